@@ -1,0 +1,206 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Bounded
+from torchrl.modules import MLP, ValueOperator
+from torchrl.objectives import SoftUpdate
+from torchrl.objectives.utils import ValueEstimators
+
+from torchrl_duq.objectives import BCQLoss, BCQPerturbation, BCQPolicy, BCQVAE
+
+N_OBS, N_ACT = 4, 2
+
+
+def parameters_of(params):
+    return [p for p in params.values(True, True) if isinstance(p, torch.nn.Parameter)]
+
+
+def make_loss(obs_key="observation", action_key="action", bounds=(-1.0, 1.0), phi=0.05, **kwargs):
+    actor = TensorDictModule(
+        BCQPerturbation(N_OBS, N_ACT, phi=phi, num_cells=(32, 32), bounds=bounds),
+        in_keys=[obs_key, action_key],
+        out_keys=[action_key],
+    )
+    qvalue = ValueOperator(
+        MLP(N_OBS + N_ACT, 1, num_cells=(32, 32)), in_keys=[obs_key, action_key], out_keys=["state_action_value"]
+    )
+    vae = BCQVAE(N_OBS, N_ACT, num_cells=(32, 32), bounds=bounds)
+    loss = BCQLoss(actor, qvalue, vae, bounds=bounds, **kwargs)
+    return loss
+
+
+def make_data(n=64, obs_key="observation", action_key="action", reward_key="reward", seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, N_OBS, generator=g)
+    # A deterministic behaviour policy, so the VAE has something to learn.
+    action = torch.tanh(obs[:, :N_ACT])
+    return TensorDict(
+        {
+            obs_key: obs,
+            action_key: action,
+            ("next", obs_key): torch.randn(n, N_OBS, generator=g),
+            ("next", reward_key): action.sum(-1, keepdim=True),
+            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        [n],
+    )
+
+
+def test_forward_keys_and_finite():
+    loss = make_loss()
+    loss.make_value_estimator(gamma=0.99)
+    out = loss(make_data())
+    assert {"loss_actor", "loss_qvalue", "loss_vae"} <= set(out.keys())
+    assert all(torch.isfinite(v).all() for v in out.values())
+    assert set(loss.in_keys) >= {"observation", "action", ("next", "observation"), ("next", "reward")}
+
+
+def test_loss_decreases_on_toy_problem():
+    torch.manual_seed(0)
+    loss = make_loss()
+    # gamma=0 makes the Q target the reward, a fixed regression target.
+    loss.make_value_estimator(gamma=0.0)
+    optim = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    data = make_data(256)
+    first = loss(data).detach()
+    for _ in range(150):
+        out = loss(data)
+        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_vae"]
+        optim.zero_grad()
+        total.backward()
+        optim.step()
+    last = loss(data).detach()
+    assert last["loss_vae"] < 0.5 * first["loss_vae"]
+    assert last["loss_qvalue"] < 0.1 * first["loss_qvalue"]
+    # The actor learns to push Q up: the reward grows with the action.
+    assert last["loss_actor"] < first["loss_actor"]
+
+
+def test_losses_touch_disjoint_parameters():
+    loss = make_loss()
+    loss.make_value_estimator(gamma=0.99)
+    out = loss(make_data())
+    out["loss_actor"].backward()
+    assert all(p.grad is None for p in loss.vae_network.parameters())
+    assert all(p.grad is None for p in loss.qvalue_network_params.values(True, True))
+    assert any(p.grad is not None for p in loss.actor_network_params.values(True, True))
+
+
+def test_target_networks_update():
+    loss = make_loss()
+    loss.make_value_estimator(gamma=0.99)
+    updater = SoftUpdate(loss, tau=0.5)
+    with torch.no_grad():
+        for p in parameters_of(loss.actor_network_params) + parameters_of(loss.qvalue_network_params):
+            p.add_(1.0)
+    before_actor = loss.target_actor_network_params.clone()
+    before_q = loss.target_qvalue_network_params.clone()
+    updater.step()
+    for before, target, current in (
+        (before_actor, loss.target_actor_network_params, loss.actor_network_params),
+        (before_q, loss.target_qvalue_network_params, loss.qvalue_network_params),
+    ):
+        for key, value in target.items(True, True):
+            if not isinstance(current.get(key), torch.nn.Parameter):
+                continue
+            expected = 0.5 * before.get(key) + 0.5 * current.get(key).data
+            torch.testing.assert_close(value.data, expected)
+            assert not torch.equal(value.data, before.get(key))
+
+
+def test_targets_are_used_in_qvalue_target():
+    torch.manual_seed(0)
+    loss = make_loss()
+    loss.make_value_estimator(gamma=0.99)
+    data = make_data()
+    torch.manual_seed(1)
+    target_before = loss(data.clone())["target_value"]
+    with torch.no_grad():
+        for p in parameters_of(loss.actor_network_params) + parameters_of(loss.qvalue_network_params):
+            p.add_(1.0)
+    torch.manual_seed(1)
+    # Only the current networks changed: the target, read from target networks, does not.
+    torch.testing.assert_close(loss(data.clone())["target_value"], target_before)
+
+
+def test_set_keys_renames():
+    loss = make_loss(obs_key="obs", action_key="act")
+    loss.set_keys(observation="obs", action="act", reward="reward_original")
+    loss.make_value_estimator(gamma=0.0)
+    data = make_data(obs_key="obs", action_key="act", reward_key="reward_original")
+    out = loss(data)
+    assert torch.isfinite(out["loss_qvalue"])
+    # With gamma=0 the target is exactly the renamed reward.
+    torch.testing.assert_close(out["target_value"], data["next", "reward_original"].mean())
+    assert "obs" in loss.in_keys and ("next", "reward_original") in loss.in_keys
+    policy = loss.make_policy()
+    assert policy(TensorDict({"obs": torch.randn(3, N_OBS)}, [3]))["act"].shape == (3, N_ACT)
+
+
+def test_make_value_estimator():
+    loss = make_loss()
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.5)
+    assert loss.value_estimator.gamma == 0.5
+    with pytest.raises(NotImplementedError, match="BCQLoss"):
+        loss.make_value_estimator(ValueEstimators.GAE)
+
+
+def test_bounds_validation():
+    actor = TensorDictModule(BCQPerturbation(N_OBS, N_ACT, num_cells=(8,)), ["observation", "action"], ["action"])
+    qvalue = ValueOperator(MLP(N_OBS + N_ACT, 1, num_cells=(8,)), in_keys=["observation", "action"])
+    with pytest.raises(ValueError, match="exactly one"):
+        BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)))
+
+
+@pytest.mark.parametrize("phi", [0.05, 0.3])
+def test_policy_within_phi_of_vae_samples(phi):
+    torch.manual_seed(0)
+    loss = make_loss(phi=phi, num_samples=7)
+    loss.make_value_estimator(gamma=0.99)
+    policy = loss.make_policy()
+    assert isinstance(policy, BCQPolicy) and policy.num_samples == 7
+    obs = torch.randn(16, N_OBS)
+    torch.manual_seed(3)
+    action = policy(TensorDict({"observation": obs}, [16]))["action"]
+    torch.manual_seed(3)
+    candidates = loss.vae_network.decode(obs.unsqueeze(1).expand(16, 7, N_OBS))
+    distance = (action.unsqueeze(1) - candidates).abs().amax(-1).amin(-1)
+    assert (distance <= phi + 1e-6).all()
+    assert (action.abs() <= 1).all()
+
+
+def test_policy_actions_inside_action_spec():
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([1.0, 3.0])
+    spec = Bounded(low, high, shape=(N_ACT,))
+    actor = TensorDictModule(
+        BCQPerturbation(N_OBS, N_ACT, phi=0.5, num_cells=(16,), bounds=(low, high)),
+        in_keys=["observation", "action"],
+        out_keys=["action"],
+    )
+    qvalue = ValueOperator(MLP(N_OBS + N_ACT, 1, num_cells=(16,)), in_keys=["observation", "action"])
+    loss = BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(16,), bounds=(low, high)), action_spec=spec)
+    policy = loss.make_policy(num_samples=5)
+    # Unbatched and batched inputs, as an env rollout and a batch give them.
+    single = policy(TensorDict({"observation": 10 * torch.randn(N_OBS)}, []))["action"]
+    assert single.shape == (N_ACT,) and spec.is_in(single)
+    batch = policy(TensorDict({"observation": 10 * torch.randn(2, 50, N_OBS)}, [2, 50]))["action"]
+    assert batch.shape == (2, 50, N_ACT) and spec.is_in(batch)
+
+
+def test_policy_in_env_rollout():
+    from torchrl_duq.envs import env_info, make_env
+
+    info = env_info("hopper")
+    env = make_env("hopper", seed=0)
+    actor = TensorDictModule(
+        BCQPerturbation(info.obs_dim, info.action_dim, num_cells=(16,)),
+        in_keys=["observation", "action"],
+        out_keys=["action"],
+    )
+    qvalue = ValueOperator(MLP(info.obs_dim + info.action_dim, 1, num_cells=(16,)), in_keys=["observation", "action"])
+    vae = BCQVAE(info.obs_dim, info.action_dim, num_cells=(16,))
+    loss = BCQLoss(actor, qvalue, vae, action_spec=env.action_spec)
+    td = env.rollout(5, loss.make_policy())
+    assert env.action_spec.is_in(td["action"])

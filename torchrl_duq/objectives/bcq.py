@@ -1,0 +1,503 @@
+"""Batch-Constrained deep Q-learning (BCQ) for continuous actions, as a TorchRL loss."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, dispatch
+from tensordict.utils import NestedKey
+from torch import nn
+
+from torchrl.data.tensor_specs import Bounded, Composite, TensorSpec
+from torchrl.modules import MLP
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import (
+    ValueEstimators,
+    _cache_values,
+    _vmap_func,
+    dispatch_value_estimator,
+    distance_loss,
+)
+from torchrl.objectives.value import ValueEstimatorBase
+
+__all__ = ["BCQLoss", "BCQPerturbation", "BCQPolicy", "BCQVAE"]
+
+
+def _bounds(action_spec: TensorSpec | None, bounds, action_key: NestedKey):
+    """Low and high action bounds from a spec or a ``(low, high)`` pair."""
+    if (action_spec is None) == (bounds is None):
+        raise ValueError(
+            f"BCQ needs exactly one of 'action_spec' and 'bounds'; got action_spec={action_spec} "
+            f"and bounds={bounds}."
+        )
+    if action_spec is not None:
+        if isinstance(action_spec, Composite):
+            action_spec = action_spec[action_key]
+        if not isinstance(action_spec, Bounded):
+            raise ValueError(f"BCQ needs a Bounded action spec, got {type(action_spec).__name__}.")
+        low, high = action_spec.space.low, action_spec.space.high
+    else:
+        low, high = bounds
+    low = torch.as_tensor(low, dtype=torch.float32)
+    high = torch.as_tensor(high, dtype=torch.float32)
+    if (low > high).any():
+        raise ValueError(f"BCQ got a low action bound above the high one: low={low}, high={high}.")
+    return low, high
+
+
+class BCQVAE(nn.Module):
+    r"""The conditional VAE of BCQ, a generative model of the behaviour policy.
+
+    The encoder maps a state-action pair to a diagonal Gaussian over a latent
+    :math:`z`; the decoder maps a state and a latent to an action squashed into
+    the action bounds. At action selection the latent is drawn from
+    :math:`\mathcal{N}(0, 1)` clipped to :math:`[-0.5, 0.5]`, as in Fujimoto et al. (2019).
+
+    Args:
+        observation_dim (int): state size.
+        action_dim (int): action size.
+
+    Keyword Args:
+        latent_dim (int, optional): latent size. Default: ``2 * action_dim``.
+        num_cells (sequence of int, optional): hidden sizes of both the encoder
+            and the decoder. Default: ``(750, 750)``.
+        bounds (tuple of float or Tensor, optional): action bounds ``(low, high)``.
+            Default: ``(-1.0, 1.0)``.
+
+    Examples:
+        >>> vae = BCQVAE(3, 2, num_cells=(8,))
+        >>> recon, mean, std = vae(torch.zeros(5, 3), torch.zeros(5, 2))
+        >>> recon.shape, mean.shape
+        (torch.Size([5, 2]), torch.Size([5, 4]))
+        >>> bool(vae.decode(torch.zeros(5, 3)).abs().max() <= 1)
+        True
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        *,
+        latent_dim: int | None = None,
+        num_cells: Sequence[int] = (750, 750),
+        bounds=(-1.0, 1.0),
+    ) -> None:
+        super().__init__()
+        self.latent_dim = int(latent_dim or 2 * action_dim)
+        self.encoder = MLP(
+            in_features=observation_dim + action_dim,
+            out_features=2 * self.latent_dim,
+            num_cells=list(num_cells),
+            activation_class=nn.ReLU,
+        )
+        self.decoder = MLP(
+            in_features=observation_dim + self.latent_dim,
+            out_features=action_dim,
+            num_cells=list(num_cells),
+            activation_class=nn.ReLU,
+        )
+        low, high = (torch.as_tensor(b, dtype=torch.float32).expand(action_dim) for b in bounds)
+        self.register_buffer("action_center", (high + low) / 2)
+        self.register_buffer("action_scale", (high - low) / 2)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor):
+        """Encodes then decodes; returns ``(reconstruction, mean, std)``."""
+        mean, log_std = self.encoder(torch.cat([observation, action], -1)).chunk(2, -1)
+        # The bounds of Fujimoto's reference code, which keep the KL term finite.
+        std = log_std.clamp(-4, 15).exp()
+        z = mean + std * torch.randn_like(std)
+        return self.decode(observation, z), mean, std
+
+    def decode(self, observation: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+        """Decodes an action; draws a clipped standard-normal latent when ``z`` is None."""
+        if z is None:
+            z = torch.randn(
+                *observation.shape[:-1], self.latent_dim, device=observation.device, dtype=observation.dtype
+            ).clamp(-0.5, 0.5)
+        out = self.decoder(torch.cat([observation, z], -1))
+        return self.action_center + self.action_scale * torch.tanh(out)
+
+
+class BCQPerturbation(nn.Module):
+    r"""The perturbation actor of BCQ.
+
+    .. math::
+        \xi_\phi(s, a) = \mathrm{clip}\big(a + \Phi \cdot \mathrm{scale} \cdot \tanh f(s, a),\ \mathrm{low},\ \mathrm{high}\big)
+
+    so that the output is within :math:`\Phi` (times the half-width of the action
+    range) of the input action and inside the action bounds.
+
+    Args:
+        observation_dim (int): state size.
+        action_dim (int): action size.
+
+    Keyword Args:
+        phi (float, optional): the largest perturbation, relative to the half-width
+            of the action range. Default: ``0.05``.
+        num_cells (sequence of int, optional): hidden sizes. Default: ``(256, 256)``.
+        bounds (tuple of float or Tensor, optional): action bounds ``(low, high)``.
+            Default: ``(-1.0, 1.0)``.
+
+    Examples:
+        >>> actor = BCQPerturbation(3, 2, phi=0.05, num_cells=(8,))
+        >>> a = torch.zeros(4, 2)
+        >>> bool(((actor(torch.randn(4, 3), a) - a).abs() <= 0.05).all())
+        True
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        *,
+        phi: float = 0.05,
+        num_cells: Sequence[int] = (256, 256),
+        bounds=(-1.0, 1.0),
+    ) -> None:
+        super().__init__()
+        self.phi = float(phi)
+        self.net = MLP(
+            in_features=observation_dim + action_dim,
+            out_features=action_dim,
+            num_cells=list(num_cells),
+            activation_class=nn.ReLU,
+        )
+        low, high = (torch.as_tensor(b, dtype=torch.float32).expand(action_dim) for b in bounds)
+        self.register_buffer("action_low", low.clone())
+        self.register_buffer("action_high", high.clone())
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        scale = (self.action_high - self.action_low) / 2
+        delta = self.phi * scale * torch.tanh(self.net(torch.cat([observation, action], -1)))
+        return torch.maximum(torch.minimum(action + delta, self.action_high), self.action_low)
+
+
+class BCQLoss(LossModule):
+    r"""The BCQ loss for continuous actions (Fujimoto, Meger and Precup, 2019).
+
+    `"Off-Policy Deep Reinforcement Learning without Exploration" <https://arxiv.org/abs/1812.02900>`_.
+    Three losses are computed from one batch:
+
+    - ``loss_vae``: the reconstruction error of the conditional VAE plus half its
+      KL divergence to :math:`\mathcal{N}(0, 1)`;
+    - ``loss_qvalue``: the regression of both Q networks on the soft clipped
+      double-Q target, maximised over ``num_samples`` perturbed VAE actions of
+      the next state,
+
+      .. math::
+          y = r + \gamma (1 - d) \max_{a_i}\big[\lambda \min_j Q'_j(s', a_i) + (1 - \lambda) \max_j Q'_j(s', a_i)\big],
+          \quad a_i = \xi'_\phi(s', G_\omega(s'));
+
+    - ``loss_actor``: :math:`-Q_1(s, \xi_\phi(s, a))` for VAE actions :math:`a`
+      (detached, so that the actor loss does not train the VAE).
+
+    The three losses touch disjoint parameters, so their sum can be back-propagated
+    at once. Target actor and Q parameters are updated with
+    :class:`~torchrl.objectives.SoftUpdate` (Fujimoto's :math:`\tau = 0.005`).
+
+    Args:
+        actor_network (TensorDictModule): the perturbation actor, e.g. a
+            :class:`BCQPerturbation` reading ``[observation, action]`` and
+            writing ``action``.
+        qvalue_network (TensorDictModule): a Q network reading
+            ``[observation, action]`` and writing ``"state_action_value"``;
+            copied ``num_qvalue_nets`` times.
+        vae_network (BCQVAE): the behaviour model; any module with
+            ``forward(observation, action) -> (reconstruction, mean, std)`` and
+            ``decode(observation) -> action`` fits.
+
+    Keyword Args:
+        action_spec (TensorSpec, optional): a bounded action spec. Exclusive
+            with ``bounds``.
+        bounds (tuple, optional): ``(low, high)`` action bounds. Exclusive with
+            ``action_spec``.
+        num_qvalue_nets (int, optional): number of Q networks. Default: ``2``.
+        lmbda (float, optional): weight of the minimum in the soft clipped
+            double-Q target. Default: ``0.75``.
+        num_samples (int, optional): VAE actions sampled per next state for the
+            target (and per state by :meth:`make_policy`). Default: ``10``.
+        kl_weight (float, optional): weight of the KL term of ``loss_vae``.
+            Default: ``0.5``.
+        loss_function (str, optional): distance of the Q regression,
+            ``"l2"``, ``"l1"`` or ``"smooth_l1"``. Default: ``"l2"``.
+        gamma (float, optional): discount; otherwise set through
+            :meth:`make_value_estimator`.
+        delay_actor (bool, optional): keep target actor parameters. Default: ``True``.
+        delay_qvalue (bool, optional): keep target Q parameters. Default: ``True``.
+
+    Examples:
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import MLP, ValueOperator
+        >>> from torchrl.objectives import SoftUpdate
+        >>> n_obs, n_act = 3, 2
+        >>> actor = TensorDictModule(
+        ...     BCQPerturbation(n_obs, n_act, num_cells=(16,)),
+        ...     in_keys=["observation", "action"], out_keys=["action"])
+        >>> qvalue = ValueOperator(MLP(n_obs + n_act, 1, num_cells=(16,)),
+        ...     in_keys=["observation", "action"])
+        >>> vae = BCQVAE(n_obs, n_act, num_cells=(16,))
+        >>> loss = BCQLoss(actor, qvalue, vae, bounds=(-1.0, 1.0))
+        >>> loss.make_value_estimator(gamma=0.99)
+        >>> updater = SoftUpdate(loss, tau=0.005)
+        >>> data = TensorDict({
+        ...     "observation": torch.randn(8, n_obs),
+        ...     "action": torch.rand(8, n_act) * 2 - 1,
+        ...     ("next", "observation"): torch.randn(8, n_obs),
+        ...     ("next", "reward"): torch.randn(8, 1),
+        ...     ("next", "done"): torch.zeros(8, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(8, 1, dtype=torch.bool),
+        ... }, [8])
+        >>> out = loss(data)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_qvalue', 'loss_vae']
+        >>> policy = loss.make_policy()
+        >>> policy(TensorDict({"observation": torch.randn(4, n_obs)}, [4]))["action"].shape
+        torch.Size([4, 2])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys, set with ``set_keys(key_name=key_value)``.
+
+        Attributes:
+            observation (NestedKey): the state read by the VAE. Default: ``"observation"``.
+            action (NestedKey): the dataset action. Default: ``"action"``.
+            state_action_value (NestedKey): written by the Q network.
+                Default: ``"state_action_value"``.
+            priority (NestedKey): where the TD error is written. Default: ``"td_error"``.
+            reward (NestedKey): the reward, under ``"next"``. Default: ``"reward"``.
+            done (NestedKey): the done flag, under ``"next"``. Default: ``"done"``.
+            terminated (NestedKey): the terminated flag, under ``"next"``.
+                Default: ``"terminated"``.
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        state_action_value: NestedKey = "state_action_value"
+        priority: NestedKey = "td_error"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
+    out_keys = [
+        "loss_actor",
+        "loss_qvalue",
+        "loss_vae",
+        "vae_recon",
+        "vae_kl",
+        "pred_value",
+        "target_value",
+    ]
+
+    actor_network: TensorDictModule
+    qvalue_network: TensorDictModule
+    actor_network_params: TensorDictParams
+    qvalue_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    target_qvalue_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        qvalue_network: TensorDictModule,
+        vae_network: nn.Module,
+        *,
+        action_spec: TensorSpec | None = None,
+        bounds=None,
+        num_qvalue_nets: int = 2,
+        lmbda: float = 0.75,
+        num_samples: int = 10,
+        kl_weight: float = 0.5,
+        loss_function: str = "l2",
+        gamma: float | None = None,
+        delay_actor: bool = True,
+        delay_qvalue: bool = True,
+    ) -> None:
+        super().__init__()
+        self._in_keys = None
+        self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
+        self.convert_to_functional(
+            qvalue_network, "qvalue_network", num_qvalue_nets, create_target_params=delay_qvalue
+        )
+        self.vae_network = vae_network
+        low, high = _bounds(action_spec, bounds, self.tensor_keys.action)
+        self.register_buffer("min_action", low)
+        self.register_buffer("max_action", high)
+        self.num_qvalue_nets = num_qvalue_nets
+        self.lmbda = float(lmbda)
+        self.num_samples = int(num_samples)
+        self.kl_weight = float(kl_weight)
+        self.loss_function = loss_function
+        if gamma is not None:
+            self.gamma = gamma
+        self._vmap_qvalue = _vmap_func(self.qvalue_network, randomness=self.vmap_randomness)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                value=self.tensor_keys.state_action_value,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        self._in_keys = None
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            keys = {
+                self.tensor_keys.observation,
+                self.tensor_keys.action,
+                ("next", self.tensor_keys.observation),
+                ("next", self.tensor_keys.reward),
+                ("next", self.tensor_keys.done),
+                ("next", self.tensor_keys.terminated),
+                *self.actor_network.in_keys,
+                *self.qvalue_network.in_keys,
+            }
+            self._in_keys = sorted(keys, key=str)
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    @property
+    @_cache_values
+    def _cached_detached_qvalue_params(self):
+        return self.qvalue_network_params.detach()
+
+    def _perturb(self, observation, action, params):
+        """Runs the actor (with ``params``) on ``observation`` and proposed ``action``."""
+        td = TensorDict(
+            {self.tensor_keys.observation: observation, self.tensor_keys.action: action},
+            batch_size=observation.shape[:-1],
+        )
+        with params.to_module(self.actor_network, preserve_module_state=False):
+            return self.actor_network(td).get(self.tensor_keys.action)
+
+    def _qvalues(self, observation, action, params):
+        """All Q networks' values ``[num_qvalue_nets, *batch]``."""
+        td = TensorDict(
+            {self.tensor_keys.observation: observation, self.tensor_keys.action: action},
+            batch_size=observation.shape[:-1],
+        ).expand(self.num_qvalue_nets, *observation.shape[:-1])
+        return self._vmap_qvalue(td, params).get(self.tensor_keys.state_action_value).squeeze(-1)
+
+    def vae_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """The VAE's reconstruction + ``kl_weight`` * KL loss and its two parts."""
+        obs = tensordict.get(self.tensor_keys.observation)
+        action = tensordict.get(self.tensor_keys.action)
+        recon, mean, std = self.vae_network(obs, action)
+        recon_loss = (recon - action).pow(2).mean()
+        kl = (-0.5 * (1 + (std.pow(2)).log() - mean.pow(2) - std.pow(2))).mean()
+        return recon_loss + self.kl_weight * kl, {"vae_recon": recon_loss.detach(), "vae_kl": kl.detach()}
+
+    def qvalue_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """The Q regression on the soft clipped double-Q target."""
+        obs_key = self.tensor_keys.observation
+        batch = tensordict.batch_size
+        with torch.no_grad():
+            next_obs = tensordict.get(("next", obs_key))
+            next_obs = next_obs.unsqueeze(-2).expand(*batch, self.num_samples, next_obs.shape[-1])
+            next_action = self._perturb(next_obs, self.vae_network.decode(next_obs), self.target_actor_network_params)
+            next_q = self._qvalues(next_obs, next_action, self.target_qvalue_network_params)
+            next_q = self.lmbda * next_q.min(0).values + (1 - self.lmbda) * next_q.max(0).values
+            next_value = next_q.max(-1).values.unsqueeze(-1)
+            target_td = tensordict.select("next", strict=False).clone(False)
+            target_td.set(("next", self.tensor_keys.state_action_value), next_value)
+            target_value = self.value_estimator.value_estimate(target_td).squeeze(-1)
+        pred = self._qvalues(
+            tensordict.get(obs_key), tensordict.get(self.tensor_keys.action), self.qvalue_network_params
+        )
+        loss = distance_loss(pred, target_value.expand_as(pred), loss_function=self.loss_function).sum(0).mean()
+        td_error = (pred - target_value).pow(2).detach().max(0).values
+        return loss, {"td_error": td_error, "pred_value": pred.detach().mean(), "target_value": target_value.mean()}
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``-Q_1(s, xi(s, a))`` for detached VAE actions ``a``."""
+        obs = tensordict.get(self.tensor_keys.observation)
+        with torch.no_grad():
+            sampled = self.vae_network.decode(obs)
+        action = self._perturb(obs, sampled, self.actor_network_params)
+        q = self._qvalues(obs, action, self._cached_detached_qvalue_params)[0]
+        return -q.mean(), {}
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Computes :meth:`vae_loss`, :meth:`qvalue_loss` and :meth:`actor_loss`."""
+        loss_vae, meta_vae = self.vae_loss(tensordict)
+        loss_qvalue, meta_q = self.qvalue_loss(tensordict)
+        loss_actor, _ = self.actor_loss(tensordict)
+        tensordict.set(self.tensor_keys.priority, meta_q.pop("td_error"))
+        return TensorDict(
+            {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "loss_vae": loss_vae, **meta_vae, **meta_q}
+        )
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        """Builds the TD(0) value estimator (the only one BCQ's target supports)."""
+        if value_type is None:
+            value_type = self.default_value_estimator
+        if isinstance(value_type, ValueEstimatorBase) or (
+            isinstance(value_type, type) and issubclass(value_type, ValueEstimatorBase)
+        ):
+            return LossModule.make_value_estimator(self, value_type, **hyperparams)
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            tensor_keys={
+                "value": self.tensor_keys.state_action_value,
+                "reward": self.tensor_keys.reward,
+                "done": self.tensor_keys.done,
+                "terminated": self.tensor_keys.terminated,
+            },
+            value_network=None,
+            **hyperparams,
+        )
+
+    def make_policy(self, num_samples: int | None = None) -> BCQPolicy:
+        """The evaluation policy that shares this loss's (current, not target) parameters."""
+        return BCQPolicy(self, num_samples=num_samples)
+
+
+class BCQPolicy(TensorDictModuleBase):
+    """BCQ's action selection: the best of ``num_samples`` perturbed VAE actions by :math:`Q_1`.
+
+    It reads the loss's current parameters at every call, so one policy serves
+    a whole training run. Build it with :meth:`BCQLoss.make_policy`.
+
+    Args:
+        loss (BCQLoss): the loss whose networks act.
+
+    Keyword Args:
+        num_samples (int, optional): candidates per state; Fujimoto's reference
+            code uses 100 here and 10 in the target. Default: the loss's ``num_samples``.
+    """
+
+    def __init__(self, loss: BCQLoss, *, num_samples: int | None = None) -> None:
+        super().__init__()
+        # Not a submodule: the policy must not own (and re-register) the loss's parameters.
+        self.__dict__["loss"] = loss
+        self.num_samples = int(num_samples or loss.num_samples)
+        self.in_keys = [loss.tensor_keys.observation]
+        self.out_keys = [loss.tensor_keys.action]
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        loss = self.loss
+        obs = tensordict.get(loss.tensor_keys.observation)
+        flat = obs.reshape(-1, obs.shape[-1])
+        rep = flat.unsqueeze(-2).expand(flat.shape[0], self.num_samples, flat.shape[-1])
+        action = loss._perturb(rep, loss.vae_network.decode(rep), loss.actor_network_params)
+        q = loss._qvalues(rep, action, loss.qvalue_network_params)[0]
+        best = q.argmax(-1)
+        chosen = action[torch.arange(flat.shape[0]), best]
+        tensordict.set(loss.tensor_keys.action, chosen.reshape(*obs.shape[:-1], chosen.shape[-1]))
+        return tensordict
