@@ -1,0 +1,392 @@
+"""Behaviour policies: SAC trained online and stopped at a "medium" level, as D4RL did.
+
+D4RL's ``*-medium`` datasets were collected by a SAC policy stopped early, at
+about a third of expert performance. :func:`train_behaviour_policy` does the
+same with TorchRL's :class:`~torchrl.objectives.SACLoss` on the Gymnasium v5
+tasks: every ``eval_every`` steps it rolls the *stochastic* policy (the one a
+dataset is sampled from) for ``eval_episodes`` episodes, and stops as soon as
+their mean D4RL normalised score enters :data:`MEDIUM_BANDS`. The actor is
+then written to ``torchrl_duq/data/policies/<domain>-medium.pt`` with a JSON
+record and the training log.
+
+Training checkpoints (networks, optimisers, replay buffer, step counter and
+RNG states) go to ``<run_dir>/checkpoint.pt`` after each evaluation; running
+the same command again resumes from there (the episode in progress at the
+checkpoint is restarted).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+
+from torchrl_duq.envs import env_info, normalized_score
+
+__all__ = [
+    "MEDIUM_BANDS",
+    "POLICY_DIR",
+    "BehaviourConfig",
+    "load_policy",
+    "make_actor",
+    "policy_path",
+    "sha256_file",
+    "train_behaviour_policy",
+]
+
+#: D4RL normalised-score band (lower, upper) that counts as "medium" per domain.
+MEDIUM_BANDS: dict[str, tuple[float, float]] = {
+    "hopper": (35.0, 55.0),
+    "halfcheetah": (35.0, 45.0),
+    "walker2d": (50.0, 70.0),
+    "ant": (65.0, 90.0),
+}
+
+#: Where the committed behaviour policies live.
+POLICY_DIR = Path(__file__).parent / "policies"
+
+
+def policy_path(name: str, level: str = "medium") -> Path:
+    """Path of the committed behaviour policy of a domain or dataset name.
+
+    Examples:
+        >>> policy_path("hopper-medium").name
+        'hopper-medium.pt'
+    """
+    return POLICY_DIR / f"{env_info(name).name}-{level}.pt"
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def make_actor(obs_dim: int, action_dim: int, hidden: int = 256, depth: int = 2):
+    """A tanh-Gaussian MLP actor in TorchRL's layout.
+
+    The actor reads ``"observation"`` and writes ``"loc"``, ``"scale"`` and a
+    sampled ``"action"`` in ``[-1, 1]`` (the action box of all four domains).
+
+    Args:
+        obs_dim (int): observation size.
+        action_dim (int): action size.
+        hidden (int, optional): width of the hidden layers. Default: ``256``.
+        depth (int, optional): number of hidden layers. Default: ``2``.
+
+    Examples:
+        >>> actor = make_actor(11, 3)
+        >>> td = actor(TensorDict(observation=torch.zeros(4, 11), batch_size=[4]))
+        >>> td["action"].shape
+        torch.Size([4, 3])
+    """
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+
+    net = nn.Sequential(
+        MLP(in_features=obs_dim, out_features=2 * action_dim, num_cells=[hidden] * depth, activation_class=nn.ReLU),
+        NormalParamExtractor(),
+    )
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        out_keys=["action"],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0},
+        return_log_prob=True,
+        default_interaction_type="random",
+    )
+
+
+def _make_qvalue(obs_dim: int, action_dim: int, hidden: int, depth: int):
+    from torchrl.modules import MLP, ValueOperator
+
+    net = MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=[hidden] * depth, activation_class=nn.ReLU)
+    return ValueOperator(net, in_keys=["observation", "action"])
+
+
+def load_policy(path_or_name: str | Path):
+    """Loads a behaviour policy saved by :func:`train_behaviour_policy`.
+
+    Args:
+        path_or_name (str or Path): a ``.pt`` file or a dataset name such as
+            ``"hopper-medium"`` (resolved in :data:`POLICY_DIR`).
+
+    Returns:
+        ``(actor, meta)``: the actor from :func:`make_actor` in eval mode, and
+        the dict saved beside its weights (domain, sizes).
+
+    Examples:
+        >>> actor, meta = load_policy("hopper-medium")  # doctest: +SKIP
+    """
+    path = Path(path_or_name)
+    if not path.suffix == ".pt":
+        path = policy_path(str(path_or_name))
+    if not path.exists():
+        raise FileNotFoundError(
+            f"No behaviour policy at {path}. Train one with "
+            f"`torchrl-duq dataset train-policy {path.stem}`."
+        )
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    meta = blob["meta"]
+    actor = make_actor(meta["obs_dim"], meta["action_dim"], meta["hidden"], meta["depth"])
+    actor.load_state_dict(blob["state_dict"])
+    actor.eval()
+    return actor, meta
+
+
+@dataclass
+class BehaviourConfig:
+    """Configuration of one behaviour-policy training run (SAC)."""
+
+    env: str = "hopper"  # domain or dataset name
+    seed: int = 0  # seeds torch, numpy, python and the env
+    max_steps: int = 1_000_000  # give up (without saving a policy) after this many env steps
+    init_random_steps: int = 5_000  # uniform random actions before learning starts
+    batch_size: int = 256  # SAC minibatch
+    utd: int = 1  # gradient updates per env step
+    lr: float = 3e-4  # Adam learning rate, actor, critics and alpha
+    gamma: float = 0.99  # discount
+    tau: float = 0.005  # target-network Polyak rate
+    hidden: int = 256  # hidden width of actor and critics
+    depth: int = 2  # hidden layers of actor and critics
+    eval_every: int = 2_500  # env steps between evaluations (and checkpoints)
+    eval_episodes: int = 10  # episodes per evaluation, stochastic policy as in D4RL
+    run_dir: str = "runs/behaviour"  # checkpoints and log go to <run_dir>/<domain>-medium/
+    out_dir: str = field(default_factory=lambda: str(POLICY_DIR))  # where the final actor is written
+    num_threads: int = 1  # torch intra-op threads; the machine is shared
+
+    @property
+    def band(self) -> tuple[float, float]:
+        return MEDIUM_BANDS[env_info(self.env).name]
+
+
+def _evaluate(actor, env, episodes: int, seed: int) -> list[float]:
+    returns = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        done, ret = False, 0.0
+        while not done:
+            with torch.no_grad():
+                td = actor(TensorDict(observation=torch.as_tensor(obs, dtype=torch.float32)))
+            obs, r, term, trunc, _ = env.step(td["action"].numpy())
+            ret += float(r)
+            done = term or trunc
+        returns.append(ret)
+    return returns
+
+
+def _logger(path: Path) -> logging.Logger:
+    log = logging.getLogger(f"torchrl_duq.behaviour.{path}")
+    log.setLevel(logging.INFO)
+    if not log.handlers:
+        fmt = logging.Formatter("%(asctime)s %(message)s", "%Y-%m-%d %H:%M:%S")
+        for h in (logging.FileHandler(path), logging.StreamHandler(sys.stdout)):
+            h.setFormatter(fmt)
+            log.addHandler(h)
+    return log
+
+
+def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) -> Path | None:
+    """Trains SAC online until the stochastic policy's score enters the medium band.
+
+    Args:
+        config (BehaviourConfig): the run's configuration.
+        command (str, optional): the command line, recorded in the policy's JSON.
+
+    Returns:
+        the path of the saved actor, or ``None`` if ``max_steps`` ran out first.
+    """
+    import gymnasium as gym
+    from torchrl.objectives import SACLoss, SoftUpdate
+
+    torch.set_num_threads(config.num_threads)
+    info = env_info(config.env)
+    name = f"{info.name}-medium"
+    run_dir = Path(config.run_dir) / name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    log = _logger(run_dir / "train.log")
+    ckpt_path = run_dir / "checkpoint.pt"
+    lo, hi = config.band
+
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+    env = gym.make(info.gym_id, **info.gym_kwargs)
+    eval_env = gym.make(info.gym_id, **info.gym_kwargs)
+    env.action_space.seed(config.seed)
+
+    actor = make_actor(info.obs_dim, info.action_dim, config.hidden, config.depth)
+    qvalue = _make_qvalue(info.obs_dim, info.action_dim, config.hidden, config.depth)
+    from torchrl.data import Bounded
+
+    action_spec = Bounded(-1.0, 1.0, (info.action_dim,))
+    loss = SACLoss(
+        actor, qvalue, num_qvalue_nets=2, loss_function="l2", action_spec=action_spec
+    )
+    loss.make_value_estimator(gamma=config.gamma)
+    updater = SoftUpdate(loss, tau=config.tau)
+    opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=config.lr)
+    opt_q = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=config.lr)
+    opt_alpha = torch.optim.Adam([loss.log_alpha], lr=config.lr)
+
+    cap = config.max_steps
+    buf = {
+        "observation": torch.zeros(cap, info.obs_dim),
+        "action": torch.zeros(cap, info.action_dim),
+        "reward": torch.zeros(cap, 1),
+        "terminated": torch.zeros(cap, 1, dtype=torch.bool),
+        "next_observation": torch.zeros(cap, info.obs_dim),
+    }
+    step, evals, history = 0, 0, []
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if ck["config"] != asdict(config):
+            log.info("checkpoint config differs from this run's; resuming with the checkpoint's networks anyway")
+        loss.load_state_dict(ck["loss"])
+        opt_actor.load_state_dict(ck["opt_actor"])
+        opt_q.load_state_dict(ck["opt_q"])
+        opt_alpha.load_state_dict(ck["opt_alpha"])
+        step, evals, history = ck["step"], ck["evals"], ck["history"]
+        for k in buf:
+            buf[k][:step] = ck["buffer"][k]
+        torch.set_rng_state(ck["torch_rng"])
+        np.random.set_state(ck["numpy_rng"])
+        random.setstate(ck["python_rng"])
+        log.info(f"resumed {name} from {ckpt_path} at step {step}")
+    else:
+        log.info(f"training {name}: {json.dumps(asdict(config))}")
+
+    obs, _ = env.reset(seed=config.seed + step)
+    ep_ret, t0, t_last, saved = 0.0, time.time(), time.time(), None
+    while step < config.max_steps:
+        if step < config.init_random_steps:
+            action = env.action_space.sample()
+        else:
+            with torch.no_grad():
+                action = actor(TensorDict(observation=torch.as_tensor(obs, dtype=torch.float32)))["action"].numpy()
+        next_obs, r, term, trunc, _ = env.step(action)
+        buf["observation"][step] = torch.as_tensor(obs)
+        buf["action"][step] = torch.as_tensor(action)
+        buf["reward"][step] = float(r)
+        buf["terminated"][step] = bool(term)
+        buf["next_observation"][step] = torch.as_tensor(next_obs)
+        step += 1
+        ep_ret += float(r)
+        obs = next_obs
+        if term or trunc:
+            obs, _ = env.reset()
+            ep_ret = 0.0
+
+        if step >= config.init_random_steps:
+            for _ in range(config.utd):
+                idx = torch.randint(step, (config.batch_size,))
+                batch = TensorDict(
+                    {
+                        "observation": buf["observation"][idx],
+                        "action": buf["action"][idx],
+                        "next": {
+                            "observation": buf["next_observation"][idx],
+                            "reward": buf["reward"][idx],
+                            "terminated": buf["terminated"][idx],
+                            "done": buf["terminated"][idx],
+                        },
+                    },
+                    batch_size=[config.batch_size],
+                )
+                out = loss(batch)
+                opt_q.zero_grad()
+                opt_actor.zero_grad()
+                opt_alpha.zero_grad()
+                (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+                opt_q.step()
+                opt_actor.step()
+                opt_alpha.step()
+                updater.step()
+
+        if step % config.eval_every == 0:
+            evals += 1
+            returns = _evaluate(actor, eval_env, config.eval_episodes, seed=10_000 * evals)
+            mean, sd = float(np.mean(returns)), float(np.std(returns))
+            score = normalized_score(info.name, mean)
+            fps = config.eval_every / (time.time() - t_last)
+            t_last = time.time()
+            history.append({"step": step, "return_mean": mean, "return_sd": sd, "score": score})
+            log.info(
+                f"step {step:>8d}  return {mean:8.1f} ± {sd:6.1f}  score {score:6.1f}  "
+                f"band [{lo}, {hi}]  alpha {loss.log_alpha.exp().item():.3f}  {fps:.0f} steps/s"
+            )
+            if lo <= score <= hi and step >= config.init_random_steps:
+                saved = _save_policy(actor, config, info, name, step, returns, score, history, command, run_dir)
+                log.info(f"score {score:.1f} in band: saved {saved}")
+                break
+            torch.save(
+                {
+                    "config": asdict(config),
+                    "loss": loss.state_dict(),
+                    "opt_actor": opt_actor.state_dict(),
+                    "opt_q": opt_q.state_dict(),
+                    "opt_alpha": opt_alpha.state_dict(),
+                    "step": step,
+                    "evals": evals,
+                    "history": history,
+                    "buffer": {k: v[:step].clone() for k, v in buf.items()},
+                    "torch_rng": torch.get_rng_state(),
+                    "numpy_rng": np.random.get_state(),
+                    "python_rng": random.getstate(),
+                },
+                ckpt_path.with_suffix(".tmp"),
+            )
+            ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+    else:
+        log.info(f"max_steps {config.max_steps} reached without entering the band")
+    log.info(f"done in {time.time() - t0:.0f}s")
+    if saved is not None:
+        (Path(config.out_dir) / f"{name}.log").write_text((run_dir / "train.log").read_text())
+    return saved
+
+
+def _save_policy(actor, config, info, name, step, returns, score, history, command, run_dir) -> Path:
+    out = Path(config.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{name}.pt"
+    meta = {
+        "env": info.name,
+        "gym_id": info.gym_id,
+        "gym_kwargs": info.gym_kwargs,
+        "obs_dim": info.obs_dim,
+        "action_dim": info.action_dim,
+        "hidden": config.hidden,
+        "depth": config.depth,
+    }
+    torch.save({"state_dict": actor.state_dict(), "meta": meta}, path)
+    record = {
+        **meta,
+        "normalized_score": score,
+        "return_mean": float(np.mean(returns)),
+        "return_sd": float(np.std(returns)),
+        "eval_episodes": len(returns),
+        "eval_policy": "stochastic",
+        "band": list(config.band),
+        "env_steps": step,
+        "seed": config.seed,
+        "command": command,
+        "config": asdict(config),
+        "history": history,
+        "sha256": sha256_file(path),
+    }
+    path.with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
+    return path

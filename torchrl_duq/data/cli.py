@@ -1,0 +1,94 @@
+"""``torchrl-duq dataset make|info|coverage|train-policy``."""
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+
+    p = sub.add_parser("train-policy", help="train a medium-level SAC behaviour policy (resumes from its checkpoint)")
+    p.add_argument("env", help="domain or dataset name, e.g. hopper or hopper-medium")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=1_000_000)
+    p.add_argument("--eval-every", type=int, default=2_500)
+    p.add_argument("--run-dir", default="runs/behaviour", help="checkpoints and log (default: runs/behaviour)")
+    p.add_argument("--out-dir", default=None, help="where the actor is saved (default: the package's policies/)")
+
+    p = sub.add_parser("make", help="roll a behaviour policy out and write a dataset")
+    p.add_argument("name", help="dataset name, e.g. hopper-medium")
+    p.add_argument("--size", type=int, default=1_000_000, help="number of transitions (default: 1M)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
+    p.add_argument("--format", default="both", choices=["d4rl", "minari", "both"])
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--policy", default=None, help="a .pt policy file (default: the committed one)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+
+    p = sub.add_parser("info", help="print a dataset's metadata and statistics")
+    p.add_argument("name", help="dataset name, .hdf5 file or Minari dataset dir/id")
+    p.add_argument("--root", default=None)
+
+    p = sub.add_parser("coverage", help="PNG of dataset states vs random-exploration states, in 2D (paper Fig. 1)")
+    p.add_argument("name", help="dataset name, .hdf5 file or Minari dataset dir/id")
+    p.add_argument("--root", default=None)
+    p.add_argument("--out", default=None, help="PNG path (default: <name>-coverage.png)")
+    p.add_argument("--dim", type=int, default=0, help="state dimension used as colour (default: 0)")
+    p.add_argument("--method", default="pca", choices=["pca", "tsne"])
+    p.add_argument("--samples", type=int, default=5_000, help="points drawn from each source")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def run(args: argparse.Namespace) -> int:
+    command = "torchrl-duq dataset " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    if args.action == "train-policy":
+        from torchrl_duq.data.behaviour import BehaviourConfig, POLICY_DIR, train_behaviour_policy
+
+        config = BehaviourConfig(
+            env=args.env,
+            seed=args.seed,
+            max_steps=args.max_steps,
+            eval_every=args.eval_every,
+            run_dir=args.run_dir,
+            out_dir=args.out_dir or str(POLICY_DIR),
+        )
+        path = train_behaviour_policy(config, command=command)
+        return 0 if path is not None else 1
+    if args.action == "make":
+        from torchrl_duq.data.generate import make_dataset
+
+        path = make_dataset(
+            args.name,
+            size=args.size,
+            seed=args.seed,
+            root=args.root,
+            format=args.format,
+            overwrite=args.overwrite,
+            num_envs=args.num_envs,
+            policy=args.policy,
+        )
+        print(path)
+        return 0
+    if args.action == "info":
+        from torchrl_duq.data.loaders import dataset_info
+
+        print(json.dumps(dataset_info(args.name, root=args.root), indent=1))
+        return 0
+    if args.action == "coverage":
+        from torchrl_duq.data.coverage import plot_coverage
+
+        out = plot_coverage(
+            args.name,
+            root=args.root,
+            out=args.out,
+            dim=args.dim,
+            method=args.method,
+            samples=args.samples,
+            seed=args.seed,
+        )
+        print(out)
+        return 0
+    raise ValueError(f"Unknown action {args.action!r}")

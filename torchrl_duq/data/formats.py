@@ -1,0 +1,349 @@
+"""Reading and writing the two offline formats TorchRL knows: D4RL HDF5 and Minari.
+
+Both readers return the same flat *transitions* dict of NumPy arrays, in
+D4RL's names (``observations``, ``actions``, ``rewards``, ``terminals``,
+``timeouts``, ``next_observations``) plus ``episode`` (the episode index of
+each step), so that one function (:func:`transitions_to_tensordict`) builds
+TorchRL's layout from either.
+
+* D4RL: one ``.hdf5`` file with the six keys above, one row per transition;
+  ``terminals`` is the MDP's termination, ``timeouts`` a truncation (time
+  limit, or the end of the data). Our files also carry their metadata as a
+  JSON string in the root attribute ``"torchrl_duq"``.
+* Minari (>= 0.5): ``<datasets_root>/<dataset_id>/data/main_data.hdf5`` holding
+  ``episode_{i}`` groups (``observations`` of length ``T + 1``, ``actions``,
+  ``rewards``, ``terminations``, ``truncations``, ``infos``) and
+  ``data/metadata.json`` with the serialised spaces and the env spec.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "DatasetError",
+    "MINARI_VERSION",
+    "TRANSITION_KEYS",
+    "episodes_to_transitions",
+    "minari_data_file",
+    "read_d4rl",
+    "read_minari",
+    "transitions_to_tensordict",
+    "validate_transitions",
+    "write_d4rl",
+    "write_minari",
+]
+
+#: The Minari dataset version our Minari files declare.
+MINARI_VERSION = "0.5.0"
+#: D4RL's keys, as returned by the readers (``episode`` is added).
+TRANSITION_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+
+
+class DatasetError(ValueError):
+    """Raised for a dataset that is missing, unreadable or does not match its environment."""
+
+    CORRUPT = "{path} is not a readable HDF5 file ({err}); it may be truncated or corrupt. Delete it and make it again."
+    MISSING_KEYS = "{path} lacks the D4RL keys {missing}; found {found}."
+    SHAPE = (
+        "{path}: {what} has shape {shape}, but {env} ({gym_id}) has {expected}. "
+        "Is this the dataset of another environment?"
+    )
+    LENGTHS = "{path}: the D4RL arrays have different lengths {lengths}."
+
+
+def episodes_to_transitions(episodes: list[dict]) -> dict[str, np.ndarray]:
+    """Flattens per-episode arrays (Minari's layout) into D4RL-style transitions.
+
+    Args:
+        episodes (list of dict): each with ``observations`` ``[T + 1, obs]``,
+            ``actions`` ``[T, act]``, ``rewards``, ``terminations`` and
+            ``truncations`` ``[T]``.
+
+    Examples:
+        >>> ep = dict(observations=np.arange(4.0)[:, None], actions=np.zeros((3, 1)),
+        ...           rewards=np.ones(3), terminations=np.array([0, 0, 1], bool),
+        ...           truncations=np.zeros(3, bool))
+        >>> tr = episodes_to_transitions([ep, ep])
+        >>> tr["next_observations"][:3, 0], tr["episode"]
+        (array([1., 2., 3.]), array([0, 0, 0, 1, 1, 1]))
+    """
+    cat = np.concatenate
+    return {
+        "observations": cat([e["observations"][:-1] for e in episodes]),
+        "actions": cat([e["actions"] for e in episodes]),
+        "rewards": cat([e["rewards"] for e in episodes]),
+        "terminals": cat([e["terminations"] for e in episodes]).astype(bool),
+        "timeouts": cat([e["truncations"] for e in episodes]).astype(bool),
+        "next_observations": cat([e["observations"][1:] for e in episodes]),
+        "episode": cat([np.full(len(e["rewards"]), i, dtype=np.int64) for i, e in enumerate(episodes)]),
+    }
+
+
+def _open(path: Path):
+    import h5py
+
+    try:
+        return h5py.File(path, "r")
+    except FileNotFoundError:
+        raise
+    except OSError as err:
+        raise DatasetError(DatasetError.CORRUPT.format(path=path, err=err)) from err
+
+
+def _read(path: Path, dset):
+    try:
+        return dset[()]
+    except OSError as err:  # a file cut short opens, then fails on the missing chunks
+        raise DatasetError(DatasetError.CORRUPT.format(path=path, err=err)) from err
+
+
+def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: dict | None = None) -> Path:
+    """Writes transitions to a D4RL-style HDF5 file (observations and rewards as float32, as D4RL's).
+
+    Args:
+        path (str or Path): the ``.hdf5`` file; its parent is created.
+        transitions (dict): the arrays of :data:`TRANSITION_KEYS` (``episode`` is optional).
+        metadata (dict, optional): stored as JSON in the root attribute ``"torchrl_duq"``.
+    """
+    import h5py
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with h5py.File(tmp, "w") as f:
+        for key in TRANSITION_KEYS:
+            value = transitions[key]
+            f.create_dataset(key, data=value.astype(np.float32) if value.dtype.kind == "f" else value)
+        if "episode" in transitions:
+            f.create_dataset("episode", data=transitions["episode"])
+        if metadata is not None:
+            f.attrs["torchrl_duq"] = json.dumps(metadata)
+    tmp.replace(path)  # a crash mid-write never leaves a half file under the real name
+    return path
+
+
+def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """Reads a D4RL HDF5 file (ours, or one of D4RL's own ``*-v2.hdf5``).
+
+    Files without ``next_observations`` (D4RL's v0 files) get them from the
+    next row within an episode; each episode's last transition, whose next
+    state is unknown, is dropped, as D4RL's ``qlearning_dataset`` does.
+
+    Returns:
+        ``(transitions, metadata)``; ``metadata`` is the ``"torchrl_duq"``
+        attribute of our files, else ``{}``.
+    """
+    path = Path(path)
+    with _open(path) as f:
+        required = [k for k in TRANSITION_KEYS if k != "next_observations"]
+        missing = [k for k in required if k not in f]
+        if missing:
+            raise DatasetError(DatasetError.MISSING_KEYS.format(path=path, missing=missing, found=sorted(f.keys())))
+        out = {k: _read(path, f[k]) for k in TRANSITION_KEYS if k in f}
+        if "episode" in f:
+            out["episode"] = _read(path, f["episode"])
+        metadata = json.loads(f.attrs["torchrl_duq"]) if "torchrl_duq" in f.attrs else {}
+    lengths = {k: len(v) for k, v in out.items()}
+    if len(set(lengths.values())) != 1:
+        raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths))
+    out["terminals"] = out["terminals"].astype(bool)
+    out["timeouts"] = out["timeouts"].astype(bool)
+    if "episode" not in out:
+        ends = out["terminals"] | out["timeouts"]
+        out["episode"] = np.concatenate([[0], np.cumsum(ends[:-1])]).astype(np.int64)
+    if "next_observations" not in out:
+        same_episode = np.append(out["episode"][1:] == out["episode"][:-1], False)
+        nxt = np.append(out["observations"][1:], out["observations"][-1:], axis=0)
+        keep = same_episode | out["terminals"]  # a terminal's next state is never bootstrapped from
+        out["next_observations"] = nxt
+        out = {k: v[keep] for k, v in out.items()}
+    return out, metadata
+
+
+def minari_data_file(dataset_dir: str | Path) -> Path:
+    """``<dataset_dir>/data/main_data.hdf5``."""
+    return Path(dataset_dir) / "data" / "main_data.hdf5"
+
+
+def _box_json(low, high, dtype: str) -> str:
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    return json.dumps({"type": "Box", "dtype": dtype, "shape": list(low.shape), "low": low.tolist(), "high": high.tolist()})
+
+
+def write_minari(
+    dataset_dir: str | Path,
+    episodes: list[dict],
+    *,
+    dataset_id: str,
+    observation_space,
+    action_space,
+    env_spec_json: str | None = None,
+    metadata: dict | None = None,
+) -> Path:
+    """Writes episodes in Minari's HDF5 layout, readable by ``minari.load_dataset``
+    and by :class:`~torchrl.data.datasets.MinariExperienceReplay` with
+    ``load_from_local_minari=True`` when ``dataset_dir`` is
+    ``$MINARI_DATASETS_PATH/<dataset_id>``.
+
+    Args:
+        dataset_dir (str or Path): ``<datasets_root>/<dataset_id>``.
+        episodes (list of dict): see :func:`episodes_to_transitions`; observations
+            keep their dtype (Gymnasium's MuJoCo envs give float64).
+
+    Keyword Args:
+        dataset_id (str): the Minari id, e.g. ``"hopper-medium-v0"``.
+        observation_space, action_space (gymnasium.spaces.Box): the env's spaces.
+        env_spec_json (str, optional): ``env.spec.to_json()``, for ``recover_environment``.
+        metadata (dict, optional): our metadata, stored under ``"torchrl_duq"``.
+    """
+    import h5py
+
+    data_dir = Path(dataset_dir) / "data"
+    data_dir.mkdir(parents=True, exist_ok=True)
+    h5_path = data_dir / "main_data.hdf5"
+    tmp = h5_path.with_suffix(".tmp")
+    with h5py.File(tmp, "w", track_order=True) as f:
+        for i, ep in enumerate(episodes):
+            g = f.create_group(f"episode_{i}")
+            g.attrs["id"] = i
+            g.attrs["total_steps"] = len(ep["rewards"])
+            if ep.get("seed") is not None:
+                g.attrs["seed"] = ep["seed"]
+            g.create_dataset("observations", data=ep["observations"])
+            g.create_dataset("actions", data=ep["actions"])
+            g.create_dataset("rewards", data=ep["rewards"])
+            g.create_dataset("terminations", data=np.asarray(ep["terminations"], dtype=bool))
+            g.create_dataset("truncations", data=np.asarray(ep["truncations"], dtype=bool))
+            g.create_group("infos")
+    tmp.replace(h5_path)
+    meta = {
+        "dataset_id": dataset_id,
+        "total_episodes": len(episodes),
+        "total_steps": int(sum(len(e["rewards"]) for e in episodes)),
+        "data_format": "hdf5",
+        "observation_space": _box_json(
+            observation_space.low, observation_space.high, str(observation_space.dtype)
+        ),
+        "action_space": _box_json(action_space.low, action_space.high, str(action_space.dtype)),
+        "minari_version": MINARI_VERSION,
+        "author": ["torchrl_duq"],
+        "algorithm_name": "SAC (medium, stochastic rollouts)",
+        "dataset_size": round(h5_path.stat().st_size / 1e6, 1),
+    }
+    if env_spec_json is not None:
+        meta["env_spec"] = env_spec_json
+    if metadata is not None:
+        meta["torchrl_duq"] = metadata
+        for key in ("ref_min_score", "ref_max_score"):
+            if key in metadata:
+                meta[key] = metadata[key]
+    (data_dir / "metadata.json").write_text(json.dumps(meta))
+    return Path(dataset_dir)
+
+
+def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """Reads a local Minari dataset directory (the one holding ``data/``).
+
+    Returns:
+        ``(transitions, metadata)``: see :func:`episodes_to_transitions`;
+        ``metadata`` is ``data/metadata.json``.
+    """
+    h5_path = minari_data_file(dataset_dir)
+    if not h5_path.exists():
+        raise FileNotFoundError(f"No Minari data at {h5_path} (expected <dataset_dir>/data/main_data.hdf5).")
+    meta_path = h5_path.parent / "metadata.json"
+    metadata = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    with _open(h5_path) as f:
+        keys = sorted(f.keys(), key=lambda k: int(k.split("_")[-1]))
+        episodes = []
+        for k in keys:
+            g = f[k]
+            ep = {n: _read(h5_path, g[n]) for n in ("observations", "actions", "rewards", "terminations", "truncations")}
+            if len(ep["observations"]) != len(ep["rewards"]) + 1:
+                raise DatasetError(
+                    f"{h5_path}: {k} has {len(ep['observations'])} observations for {len(ep['rewards'])} steps; "
+                    f"Minari stores T + 1 observations per episode."
+                )
+            episodes.append(ep)
+    if not episodes:
+        raise DatasetError(f"{h5_path} holds no episode_* groups.")
+    return episodes_to_transitions(episodes), metadata
+
+
+def validate_transitions(transitions: dict[str, np.ndarray], env: str, source: str | Path) -> dict[str, np.ndarray]:
+    """Checks the arrays' shapes against the environment's.
+
+    D4RL's Ant files hold 111-dim observations (27 + 84 contact forces, all
+    zero under MuJoCo >= 2); these are cut to the paper's 27 dims.
+    """
+    from torchrl_duq.envs import env_info
+
+    info = env_info(env)
+    obs = transitions["observations"]
+    if info.name == "ant" and obs.ndim == 2 and obs.shape[1] == 111:
+        for k in ("observations", "next_observations"):
+            transitions[k] = transitions[k][:, : info.obs_dim]
+        obs = transitions["observations"]
+    checks = [
+        ("observations", obs.shape[1:], (info.obs_dim,)),
+        ("next_observations", transitions["next_observations"].shape[1:], (info.obs_dim,)),
+        ("actions", transitions["actions"].shape[1:], (info.action_dim,)),
+        ("rewards", transitions["rewards"].shape[1:], ()),
+    ]
+    for what, shape, expected in checks:
+        if tuple(shape) != expected:
+            raise DatasetError(
+                DatasetError.SHAPE.format(
+                    path=source, what=what, shape=tuple(transitions[what].shape), env=info.name,
+                    gym_id=info.gym_id, expected=f"[N, {', '.join(map(str, expected))}]" if expected else "[N]",
+                )
+            )
+    return transitions
+
+
+def transitions_to_tensordict(transitions: dict[str, np.ndarray]):
+    """TorchRL's offline layout of the transitions, all floats float32.
+
+    Root ``done``/``terminated``/``truncated`` are all ``False`` (no state in a
+    dataset is reached after a done), as in TorchRL's D4RL and Minari buffers.
+
+    Examples:
+        >>> n = 4
+        >>> tr = dict(observations=np.zeros((n, 2)), actions=np.zeros((n, 1)), rewards=np.arange(n, dtype=np.float64),
+        ...           terminals=np.array([0, 0, 0, 1], bool), timeouts=np.array([0, 1, 0, 0], bool),
+        ...           next_observations=np.ones((n, 2)), episode=np.array([0, 0, 1, 1]))
+        >>> td = transitions_to_tensordict(tr)
+        >>> td["next", "reward"].dtype, td["next", "done"].squeeze(-1).tolist()
+        (torch.float32, [False, True, False, True])
+    """
+    import torch
+    from tensordict import TensorDict
+
+    def f32(x):
+        return torch.from_numpy(np.ascontiguousarray(x)).to(torch.float32)
+
+    n = len(transitions["rewards"])
+    term = torch.from_numpy(transitions["terminals"].astype(bool)).reshape(n, 1)
+    trunc = torch.from_numpy(transitions["timeouts"].astype(bool)).reshape(n, 1)
+    false = torch.zeros(n, 1, dtype=torch.bool)
+    return TensorDict(
+        {
+            "observation": f32(transitions["observations"]),
+            "action": f32(transitions["actions"]),
+            "episode": torch.from_numpy(transitions["episode"].astype(np.int64)),
+            "done": false,
+            "terminated": false.clone(),
+            "truncated": false.clone(),
+            "next": {
+                "observation": f32(transitions["next_observations"]),
+                "reward": f32(transitions["rewards"]).reshape(n, 1),
+                "done": term | trunc,
+                "terminated": term,
+                "truncated": trunc,
+            },
+        },
+        batch_size=[n],
+    )

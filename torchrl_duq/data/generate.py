@@ -1,0 +1,264 @@
+"""Dataset generation: roll a behaviour policy out, the way D4RL made its ``*-medium`` data.
+
+The committed policy's *stochastic* actions are sampled (D4RL's medium
+datasets roll the stochastic SAC policy) in ``num_envs`` Gymnasium envs
+stepped side by side, with one batched policy call per step. Each env gets
+an equal share of the ``size`` transitions; the episode it is running when
+its share is used up is cut there and marked ``truncated``, as D4RL marks
+the end of its data with a ``timeout``. Time-limit ends are ``truncated``,
+MDP terminations ``terminated``; the two are never merged.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_duq.data.behaviour import load_policy, policy_path, sha256_file
+from torchrl_duq.data.formats import (
+    episodes_to_transitions,
+    write_d4rl,
+    write_minari,
+)
+from torchrl_duq.envs import env_info, normalized_score
+
+__all__ = [
+    "DATASETS_ENV_VAR",
+    "dataset_paths",
+    "default_root",
+    "make_dataset",
+    "rollout",
+]
+
+#: Environment variable that overrides the default dataset root.
+DATASETS_ENV_VAR = "TORCHRL_DUQ_DATASETS"
+_LEVELS = ("medium",)
+
+
+def default_root() -> Path:
+    """``$TORCHRL_DUQ_DATASETS``, else ``~/.cache/torchrl_duq/datasets``."""
+    return Path(os.environ.get(DATASETS_ENV_VAR, Path.home() / ".cache" / "torchrl_duq" / "datasets"))
+
+
+def _check_name(name: str) -> tuple[str, str]:
+    parts = name.lower().split("-")
+    if len(parts) != 2 or parts[1] not in _LEVELS:
+        raise ValueError(
+            f"Unknown dataset name {name!r}: expected '<domain>-<level>' with a domain in "
+            f"['ant', 'halfcheetah', 'hopper', 'walker2d'] and a level in {list(_LEVELS)}, e.g. 'hopper-medium'."
+        )
+    return env_info(parts[0]).name, parts[1]
+
+
+def dataset_paths(name: str, root: str | Path | None = None) -> dict[str, Path]:
+    """Where :func:`make_dataset` writes a dataset.
+
+    Returns:
+        ``{"d4rl": <root>/<name>.hdf5, "minari": <root>/minari/<name>-v0}``;
+        ``<root>/minari`` can serve as ``MINARI_DATASETS_PATH``.
+
+    Examples:
+        >>> sorted(p.name for p in dataset_paths("hopper-medium", root="/tmp/x").values())
+        ['hopper-medium-v0', 'hopper-medium.hdf5']
+    """
+    domain, level = _check_name(name)
+    root = Path(root) if root is not None else default_root()
+    return {"d4rl": root / f"{domain}-{level}.hdf5", "minari": root / "minari" / f"{domain}-{level}-v0"}
+
+
+def rollout(actor, env_name: str, *, size: int, seed: int = 0, num_envs: int = 16, progress: bool = True) -> list[dict]:
+    """Collects ``size`` transitions with a stochastic actor in ``num_envs`` envs.
+
+    Args:
+        actor: a TorchRL actor reading ``"observation"`` and writing ``"action"``.
+        env_name (str): domain or dataset name.
+
+    Keyword Args:
+        size (int): total number of transitions.
+        seed (int, optional): seeds torch (actions) and the envs' first resets
+            (env ``i`` resets with ``seed + i``; later resets continue its RNG). Default: ``0``.
+        num_envs (int, optional): envs stepped side by side. Default: ``16``.
+        progress (bool, optional): a tqdm bar. Default: ``True``.
+
+    Returns:
+        a list of episodes in Minari's layout (observations float64, ``T + 1`` of them),
+        each with ``"complete"`` (``False`` for an episode cut by the size budget)
+        and ``"return"``.
+    """
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    info = env_info(env_name)
+    num_envs = max(1, min(num_envs, size))
+    budgets = [size // num_envs + (i < size % num_envs) for i in range(num_envs)]
+    envs = [gym.make(info.gym_id, **info.gym_kwargs) for _ in range(num_envs)]
+    gen = torch.Generator().manual_seed(seed)
+    obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
+    seeds = [seed + i for i in range(num_envs)]
+    bufs = [{"obs": [o], "act": [], "rew": [], "term": [], "trunc": []} for o in obs]
+    used = [0] * num_envs
+    episodes = []
+    active = list(range(num_envs))
+    torch_state, threads = torch.get_rng_state(), torch.get_num_threads()
+    torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
+    torch.set_num_threads(1)  # batches of a few rows: more threads only contend with the simulator
+    try:
+        with tqdm(total=size, desc=f"rollout {info.name}", disable=not progress, mininterval=2) as bar:
+            while active:
+                with torch.no_grad():
+                    batch = torch.as_tensor(obs[active], dtype=torch.float32)
+                    actions = actor(TensorDict(observation=batch, batch_size=[len(active)]))["action"].numpy()
+                still = []
+                for j, i in enumerate(active):
+                    a = actions[j].astype(envs[i].action_space.dtype)
+                    o, r, term, trunc, _ = envs[i].step(a)
+                    b = bufs[i]
+                    used[i] += 1
+                    cut = used[i] >= budgets[i] and not (term or trunc)
+                    b["act"].append(a)
+                    b["rew"].append(r)
+                    b["term"].append(term)
+                    b["trunc"].append(trunc or cut)
+                    b["obs"].append(o)
+                    if term or trunc or cut:
+                        rew = np.asarray(b["rew"], dtype=np.float64)
+                        episodes.append(
+                            {
+                                "observations": np.stack(b["obs"]),
+                                "actions": np.stack(b["act"]),
+                                "rewards": rew,
+                                "terminations": np.asarray(b["term"], dtype=bool),
+                                "truncations": np.asarray(b["trunc"], dtype=bool),
+                                "seed": seeds[i],
+                                "complete": not cut,
+                                "return": float(rew.sum()),
+                            }
+                        )
+                        seeds[i] = None
+                        if used[i] < budgets[i]:
+                            o, _ = envs[i].reset()
+                            bufs[i] = {"obs": [o], "act": [], "rew": [], "term": [], "trunc": []}
+                    obs[i] = o
+                    if used[i] < budgets[i]:
+                        still.append(i)
+                bar.update(len(active))
+                active = still
+    finally:
+        torch.set_rng_state(torch_state)
+        torch.set_num_threads(threads)
+        for env in envs:
+            env.close()
+    return episodes
+
+
+def make_dataset(
+    name: str,
+    *,
+    size: int,
+    seed: int = 0,
+    root: str | Path | None = None,
+    format: str = "both",
+    overwrite: bool = False,
+    num_envs: int = 16,
+    policy: str | Path | None = None,
+    progress: bool = True,
+) -> Path:
+    """Generates a dataset by rolling a committed behaviour policy out, and writes it.
+
+    Args:
+        name (str): ``"<domain>-medium"``, e.g. ``"hopper-medium"``.
+
+    Keyword Args:
+        size (int): number of transitions (D4RL's: ``1_000_000``).
+        seed (int, optional): seeds actions and envs. Default: ``0``.
+        root (str or Path, optional): dataset root. Default: :func:`default_root`.
+        format (str, optional): ``"d4rl"`` (one HDF5 file), ``"minari"`` (a
+            Minari dataset directory) or ``"both"``. Default: ``"both"``.
+        overwrite (bool, optional): replace an existing dataset. Default: ``False``.
+        num_envs (int, optional): envs stepped side by side. Default: ``16``.
+        policy (str or Path, optional): a ``.pt`` policy file. Default: the
+            committed ``torchrl_duq/data/policies/<name>.pt``.
+        progress (bool, optional): a tqdm bar. Default: ``True``.
+
+    Returns:
+        the D4RL file's path (``format`` ``"d4rl"`` or ``"both"``), else the Minari directory.
+
+    Examples:
+        >>> import tempfile
+        >>> path = make_dataset("hopper-medium", size=200, root=tempfile.mkdtemp(), num_envs=2,
+        ...                     progress=False)  # doctest: +SKIP
+    """
+    import gymnasium as gym
+    import mujoco
+
+    domain, level = _check_name(name)
+    name = f"{domain}-{level}"
+    if format not in ("d4rl", "minari", "both"):
+        raise ValueError(f"make_dataset: format must be 'd4rl', 'minari' or 'both', got {format!r}.")
+    if size < 1:
+        raise ValueError(f"make_dataset: size must be positive, got {size}.")
+    paths = dataset_paths(name, root)
+    targets = {k: p for k, p in paths.items() if format in (k, "both")}
+    existing = [str(p) for p in targets.values() if p.exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"Dataset {name!r} already exists at {existing}; pass overwrite=True (--overwrite) to replace it.")
+    policy_file = Path(policy) if policy is not None else policy_path(name)
+    actor, _ = load_policy(policy_file)
+    info = env_info(name)
+
+    t0 = time.time()
+    episodes = rollout(actor, name, size=size, seed=seed, num_envs=num_envs, progress=progress)
+    elapsed = time.time() - t0
+    returns = np.array([e["return"] for e in episodes if e["complete"]])
+    if len(returns) == 0:  # too small to finish an episode: score the cut ones
+        returns = np.array([e["return"] for e in episodes])
+    env = gym.make(info.gym_id, **info.gym_kwargs)
+    metadata = {
+        "name": name,
+        "env": domain,
+        "gym_id": info.gym_id,
+        "gym_kwargs": info.gym_kwargs,
+        "gymnasium_version": gym.__version__,
+        "mujoco_version": mujoco.__version__,
+        "python": platform.python_version(),
+        "policy_file": policy_file.name,
+        "policy_sha256": sha256_file(policy_file),
+        "policy_sampling": "stochastic",
+        "seed": seed,
+        "size": size,
+        "num_envs": num_envs,
+        "episodes": len(episodes),
+        "complete_episodes": int(sum(e["complete"] for e in episodes)),
+        "terminated_episodes": int(sum(bool(e["terminations"][-1]) for e in episodes)),
+        "return_mean": float(returns.mean()),
+        "return_sd": float(returns.std()),
+        "normalized_score": float(normalized_score(domain, float(returns.mean()))),
+        "normalized_score_sd": float(100.0 * returns.std() / (info.expert_score - info.random_score)),
+        "ref_min_score": info.random_score,
+        "ref_max_score": info.expert_score,
+        "rollout_seconds": round(elapsed, 1),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    for key, path in targets.items():
+        if path.exists():
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    if "minari" in targets:
+        write_minari(
+            targets["minari"],
+            episodes,
+            dataset_id=targets["minari"].name,
+            observation_space=env.observation_space,
+            action_space=env.action_space,
+            env_spec_json=env.spec.to_json(),
+            metadata=metadata,
+        )
+    if "d4rl" in targets:
+        write_d4rl(targets["d4rl"], episodes_to_transitions(episodes), metadata)
+        return targets["d4rl"]
+    return targets["minari"]

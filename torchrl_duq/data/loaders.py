@@ -1,0 +1,260 @@
+"""One loader for every offline source: our generated data, a D4RL HDF5 file, a local Minari dataset.
+
+All roads lead to :func:`load_dataset`, which reads the file's arrays with
+``h5py`` and returns a :class:`~torchrl.data.TensorDictReplayBuffer` in
+TorchRL's offline layout, all floats float32. It does not go through
+TorchRL 0.15's own dataset classes, for three reasons the tests pin down:
+
+* ``MinariExperienceReplay(..., load_from_local_minari=True)`` fills a
+  tensordict and then calls ``memmap_like`` on it, which allocates a *new,
+  zero* memory map: every value it returns is 0.
+* Minari files hold float64 observations and rewards (Gymnasium's dtype);
+  TorchRL's losses expect float32.
+* ``D4RLExperienceReplay`` zeroes ``("next", "observation")`` on truncated
+  steps and drops the last transition when it rebuilds next states.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from torchrl_duq.data.formats import (
+    DatasetError,
+    minari_data_file,
+    read_d4rl,
+    read_minari,
+    transitions_to_tensordict,
+    validate_transitions,
+)
+from torchrl_duq.data.generate import dataset_paths, default_root, make_dataset
+
+__all__ = ["dataset_info", "load_dataset", "load_transitions", "small_dataset"]
+
+
+def _minari_roots(root) -> list[Path]:
+    roots = [default_root() / "minari"] if root is None else [Path(root) / "minari", Path(root)]
+    roots.append(Path(os.environ.get("MINARI_DATASETS_PATH", Path.home() / ".minari" / "datasets")))
+    return roots
+
+
+def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
+    """``("d4rl" | "minari", path)`` of a dataset name, file or Minari dataset."""
+    path = Path(name_or_path).expanduser()
+    if path.suffix in (".hdf5", ".h5"):
+        if not path.exists():
+            raise FileNotFoundError(f"No D4RL HDF5 file at {path}.")
+        return "d4rl", path
+    if path.is_dir():
+        if minari_data_file(path).exists():
+            return "minari", path
+        raise FileNotFoundError(f"{path} is a directory but not a Minari dataset (no data/main_data.hdf5 in it).")
+    name = str(name_or_path)
+    try:
+        paths = dataset_paths(name, root)
+    except ValueError:
+        paths = None
+    if paths is not None:
+        if paths["d4rl"].exists():
+            return "d4rl", paths["d4rl"]
+        if minari_data_file(paths["minari"]).exists():
+            return "minari", paths["minari"]
+    for minari_root in _minari_roots(root):
+        if minari_data_file(minari_root / name).exists():
+            return "minari", minari_root / name
+    if paths is None:
+        raise ValueError(
+            f"Unknown dataset {name!r}: not a dataset name such as 'hopper-medium', not an .hdf5 file, "
+            f"and no Minari dataset of that id under {[str(r) for r in _minari_roots(root)]}."
+        )
+    raise FileNotFoundError(
+        f"Dataset {name!r} has not been made yet (looked for {paths['d4rl']} and {paths['minari']}). "
+        f"Make it with `torchrl-duq dataset make {name}` or torchrl_duq.data.make_dataset({name!r}, size=...)."
+    )
+
+
+def _env_of(metadata: dict, name_or_path, env: str | None) -> str:
+    if env is not None:
+        return env
+    if "env" in metadata:
+        return metadata["env"]
+    if "torchrl_duq" in metadata:
+        return metadata["torchrl_duq"]["env"]
+    if "env_spec" in metadata:
+        return json.loads(metadata["env_spec"])["id"]
+    # D4RL's own files carry no metadata; their names do ("hopper-medium-v2.hdf5").
+    return Path(str(name_or_path)).name
+
+
+def load_transitions(name_or_path: str | Path, *, root=None, env: str | None = None):
+    """The flat arrays of a dataset, checked against its environment.
+
+    Returns:
+        ``(transitions, metadata, env_name)``; see :func:`~torchrl_duq.data.formats.read_d4rl`.
+    """
+    kind, path = _resolve(name_or_path, root)
+    transitions, metadata = read_d4rl(path) if kind == "d4rl" else read_minari(path)
+    try:
+        env_name = _env_of(metadata, name_or_path, env)
+        from torchrl_duq.envs import env_info
+
+        env_name = env_info(env_name).name
+    except ValueError as err:
+        raise DatasetError(f"Cannot tell the environment of {path}; pass env='hopper' (or another domain). {err}") from err
+    metadata = metadata.get("torchrl_duq", metadata)
+    return validate_transitions(transitions, env_name, path), {**metadata, "path": str(path), "format": kind}, env_name
+
+
+def load_dataset(
+    name_or_path: str | Path,
+    *,
+    root: str | Path | None = None,
+    batch_size: int = 256,
+    device="cpu",
+    env: str | None = None,
+    sampler=None,
+    transform=None,
+    prefetch: int | None = None,
+):
+    """A TorchRL replay buffer holding a whole offline dataset.
+
+    Args:
+        name_or_path (str or Path): a dataset name (``"hopper-medium"``, made by
+            :func:`~torchrl_duq.data.make_dataset` under ``root``), a D4RL-style
+            ``.hdf5`` file (ours or D4RL's own), or a local Minari dataset:
+            its directory, or its id under ``<root>/minari``,
+            ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``.
+
+    Keyword Args:
+        root (str or Path, optional): dataset root. Default: ``$TORCHRL_DUQ_DATASETS``
+            or ``~/.cache/torchrl_duq/datasets``.
+        batch_size (int, optional): the buffer's sampling batch size. Default: ``256``.
+        device (str or torch.device, optional): where the storage lives. Default: ``"cpu"``.
+        env (str, optional): the domain, for files that do not say. Default: read from the file.
+        sampler (Sampler, optional): Default: :class:`~torchrl.data.RandomSampler`.
+        transform (Transform, optional): applied on sampling (e.g. the DUQ transform).
+        prefetch (int, optional): batches prefetched in background threads.
+
+    Returns:
+        a :class:`~torchrl.data.TensorDictReplayBuffer` over a
+        :class:`~torchrl.data.TensorStorage` of the whole dataset, with entries
+        ``"observation"``, ``"action"``, ``"episode"``, root ``done/terminated/truncated``
+        (all ``False``) and ``("next", ...)`` ``observation``, ``reward`` ``[N, 1]``,
+        ``done``, ``terminated``, ``truncated``. Its ``metadata`` attribute is the
+        dataset's metadata (path, format, env, and for our data the policy hash,
+        seed and normalised score).
+
+    Raises:
+        ValueError: an unknown dataset name.
+        FileNotFoundError: a known name whose data has not been made.
+        DatasetError: a corrupt or truncated file, or arrays that do not match the environment.
+
+    Examples:
+        >>> import tempfile, numpy as np
+        >>> from torchrl_duq.data.formats import write_d4rl
+        >>> n = 5
+        >>> path = write_d4rl(tempfile.mkdtemp() + "/tiny.hdf5", dict(
+        ...     observations=np.random.randn(n, 11), actions=np.zeros((n, 3)), rewards=np.ones(n),
+        ...     terminals=np.eye(n, dtype=bool)[-1], timeouts=np.zeros(n, bool),
+        ...     next_observations=np.random.randn(n, 11)), {"env": "hopper"})
+        >>> rb = load_dataset(path, batch_size=2)
+        >>> len(rb), rb.sample()["next", "reward"].shape
+        (5, torch.Size([2, 1]))
+    """
+    from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+    from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
+
+    transitions, metadata, env_name = load_transitions(name_or_path, root=root, env=env)
+    td = transitions_to_tensordict(transitions).to(device)
+    rb = TensorDictReplayBuffer(
+        storage=TensorStorage(td, device=device),
+        sampler=sampler if sampler is not None else RandomSampler(),
+        writer=ImmutableDatasetWriter(),
+        batch_size=batch_size,
+        transform=transform,
+        prefetch=prefetch,
+    )
+    rb.metadata = {**metadata, "env": env_name}
+    return rb
+
+
+def small_dataset(
+    name: str = "hopper-medium",
+    size: int = 50_000,
+    seed: int = 0,
+    *,
+    root: str | Path | None = None,
+    batch_size: int = 256,
+    num_envs: int = 16,
+    policy: str | Path | None = None,
+    progress: bool = True,
+    **kwargs,
+):
+    """A small dataset made on the fly (cached on disk), for tests, tutorials and the demo.
+
+    The first call rolls the committed behaviour policy out for ``size``
+    steps (under a minute for 50k hopper steps) and writes a D4RL file under
+    ``<root>/small/``, named by the arguments and the policy file's hash; a
+    later call with the same arguments and policy loads that file.
+
+    Args:
+        name (str, optional): dataset name. Default: ``"hopper-medium"``.
+        size (int, optional): transitions. Default: ``50_000``.
+        seed (int, optional): rollout seed. Default: ``0``.
+
+    Keyword Args:
+        root (str or Path, optional): dataset root. Default: :func:`~torchrl_duq.data.generate.default_root`.
+        batch_size (int, optional): the buffer's batch size. Default: ``256``.
+        num_envs (int, optional): envs stepped side by side. Default: ``16``.
+        policy (str or Path, optional): policy file. Default: the committed one.
+        progress (bool, optional): a tqdm bar while generating. Default: ``True``.
+        **kwargs: forwarded to :func:`load_dataset`.
+
+    Examples:
+        >>> rb = small_dataset("hopper-medium", size=500, progress=False)  # doctest: +SKIP
+        >>> len(rb)  # doctest: +SKIP
+        500
+    """
+    from torchrl_duq.data.behaviour import policy_path, sha256_file
+
+    policy_file = Path(policy) if policy is not None else policy_path(name)
+    if not policy_file.exists():
+        raise FileNotFoundError(f"No behaviour policy at {policy_file}; small_dataset needs one to roll out.")
+    key = hashlib.sha256(f"{name}|{size}|{seed}|{num_envs}|{sha256_file(policy_file)}".encode()).hexdigest()[:12]
+    small_root = (Path(root) if root is not None else default_root()) / "small" / f"{name}-{size}-seed{seed}-{key}"
+    path = dataset_paths(name, small_root)["d4rl"]
+    if not path.exists():
+        make_dataset(
+            name, size=size, seed=seed, root=small_root, format="d4rl", num_envs=num_envs,
+            policy=policy_file, progress=progress,
+        )
+    return load_dataset(path, batch_size=batch_size, **kwargs)
+
+
+def dataset_info(name_or_path: str | Path, *, root=None, env: str | None = None) -> dict:
+    """Metadata and simple statistics of a dataset (what ``torchrl-duq dataset info`` prints).
+
+    Returns:
+        a dict: the file's metadata plus ``transitions``, ``episodes``,
+        ``terminated``/``truncated`` counts and per-episode return statistics.
+    """
+    import numpy as np
+
+    from torchrl_duq.envs import normalized_score
+
+    tr, metadata, env_name = load_transitions(name_or_path, root=root, env=env)
+    ep = tr["episode"]
+    returns = np.bincount(ep - ep.min(), weights=tr["rewards"].astype(np.float64))
+    return {
+        **metadata,
+        "env": env_name,
+        "transitions": int(len(ep)),
+        "episodes": int(len(returns)),
+        "terminated": int(tr["terminals"].sum()),
+        "truncated": int(tr["timeouts"].sum()),
+        "observation_dim": int(tr["observations"].shape[1]),
+        "action_dim": int(tr["actions"].shape[1]),
+        "file_return_mean_all_episodes": float(returns.mean()),
+        "file_score_all_episodes": float(normalized_score(env_name, float(returns.mean()))),
+    }
