@@ -37,6 +37,7 @@ __all__ = [
     "MEDIUM_BANDS",
     "POLICY_DIR",
     "BehaviourConfig",
+    "export_checkpoint_policy",
     "load_policy",
     "make_actor",
     "policy_path",
@@ -359,7 +360,30 @@ def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) 
     return saved
 
 
-def _save_policy(actor, config, info, name, step, returns, score, history, command, run_dir) -> Path:
+def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None) -> Path:
+    """Writes the actor of a run's latest checkpoint as a *provisional* policy.
+
+    For a run still short of its band: the JSON says ``"provisional": true``
+    and gives the checkpoint's last evaluation; the run keeps training, and
+    replaces the file when it enters the band.
+    """
+    info = env_info(config.env)
+    name = f"{info.name}-medium"
+    ckpt_path = Path(config.run_dir) / name / "checkpoint.pt"
+    if not ckpt_path.exists():
+        raise FileNotFoundError(f"No checkpoint at {ckpt_path}; start the run with `torchrl-duq dataset train-policy {name}`.")
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    cfg = BehaviourConfig(**{**ck["config"], "out_dir": config.out_dir})
+    actor = make_actor(info.obs_dim, info.action_dim, cfg.hidden, cfg.depth)
+    prefix = "actor_network_params."
+    actor_state = {k[len(prefix):]: v for k, v in ck["loss"].items() if k.startswith(prefix)}
+    actor.load_state_dict(actor_state)
+    last = ck["history"][-1]
+    path = _save_policy(actor, cfg, info, name, ck["step"], None, last["score"], ck["history"], command, None, last)
+    return path
+
+
+def _save_policy(actor, config, info, name, step, returns, score, history, command, run_dir, last=None) -> Path:
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.pt"
@@ -375,10 +399,11 @@ def _save_policy(actor, config, info, name, step, returns, score, history, comma
     torch.save({"state_dict": actor.state_dict(), "meta": meta}, path)
     record = {
         **meta,
+        "provisional": last is not None,
         "normalized_score": score,
-        "return_mean": float(np.mean(returns)),
-        "return_sd": float(np.std(returns)),
-        "eval_episodes": len(returns),
+        "return_mean": float(np.mean(returns)) if last is None else last["return_mean"],
+        "return_sd": float(np.std(returns)) if last is None else last["return_sd"],
+        "eval_episodes": config.eval_episodes,
         "eval_policy": "stochastic",
         "band": list(config.band),
         "env_steps": step,

@@ -17,6 +17,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-every", type=int, default=2_500)
     p.add_argument("--run-dir", default="runs/behaviour", help="checkpoints and log (default: runs/behaviour)")
     p.add_argument("--out-dir", default=None, help="where the actor is saved (default: the package's policies/)")
+    p.add_argument(
+        "--export-checkpoint", action="store_true",
+        help="do not train: save the latest checkpoint's actor as a provisional policy",
+    )
 
     p = sub.add_parser("make", help="roll a behaviour policy out and write a dataset")
     p.add_argument("name", help="dataset name, e.g. hopper-medium")
@@ -45,7 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     command = "torchrl-duq dataset " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     if args.action == "train-policy":
-        from torchrl_duq.data.behaviour import BehaviourConfig, POLICY_DIR, train_behaviour_policy
+        from torchrl_duq.data.behaviour import (
+            POLICY_DIR,
+            BehaviourConfig,
+            export_checkpoint_policy,
+            train_behaviour_policy,
+        )
 
         config = BehaviourConfig(
             env=args.env,
@@ -55,6 +64,9 @@ def run(args: argparse.Namespace) -> int:
             run_dir=args.run_dir,
             out_dir=args.out_dir or str(POLICY_DIR),
         )
+        if args.export_checkpoint:
+            print(export_checkpoint_policy(config, command=command))
+            return 0
         path = train_behaviour_policy(config, command=command)
         return 0 if path is not None else 1
     if args.action == "make":
