@@ -1,0 +1,67 @@
+"""``torchrl-duq train``: one offline training run from the command line.
+
+Every :class:`~torchrl_duq.train.TrainConfig` field is an option, e.g.::
+
+    torchrl-duq train --algo bcq --dataset walker2d-medium --duq --n-clusters 2048 --seed 1
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+from torchrl_duq.train.config import ALGOS, TrainConfig
+
+__all__ = ["add_arguments", "config_from_args", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Adds one option per :class:`TrainConfig` field to ``parser``."""
+    defaults = TrainConfig()
+    parser.add_argument("--algo", choices=sorted(ALGOS), default=defaults.algo, help="offline algorithm")
+    parser.add_argument("--dataset", default=defaults.dataset, help="dataset name (hopper-medium) or file path")
+    parser.add_argument("--env", default=None, help="evaluation domain; default: from the dataset name")
+    parser.add_argument(
+        "--duq", action=argparse.BooleanOptionalAction, default=defaults.duq, help="reshape the reward with DUQ"
+    )
+    parser.add_argument("--n-clusters", type=int, default=defaults.n_clusters, help="DUQ: k-means clusters")
+    parser.add_argument(
+        "--sigmoid-range", type=float, nargs=2, default=defaults.sigmoid_range, metavar=("LOW", "HIGH"),
+        help="DUQ: input range of the sigmoid",
+    )
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--steps", type=int, default=defaults.steps, help="gradient steps")
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--actor-lr", type=float, default=None, help="default: the paper's value per algorithm")
+    parser.add_argument("--critic-lr", type=float, default=None, help="default: the paper's value per algorithm")
+    parser.add_argument("--gamma", type=float, default=defaults.gamma)
+    parser.add_argument("--tau", type=float, default=defaults.tau)
+    parser.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden), help="hidden sizes")
+    parser.add_argument("--vae-hidden", type=int, nargs="+", default=list(defaults.vae_hidden), help="BCQ VAE sizes")
+    parser.add_argument(
+        "--loss-kwargs", type=json.loads, default={}, help='JSON object of loss keywords, e.g. \'{"phi": 0.1}\''
+    )
+    parser.add_argument("--eval-interval", type=int, default=defaults.eval_interval, help="steps between evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
+    parser.add_argument("--eval-max-steps", type=int, default=defaults.eval_max_steps)
+    parser.add_argument("--out-dir", default=defaults.out_dir, help="root of run directories")
+    parser.add_argument("--resume", action=argparse.BooleanOptionalAction, default=defaults.resume)
+    parser.add_argument("--logger", default=defaults.logger, help="csv, tensorboard, wandb, mlflow or ''")
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=defaults.compile)
+    parser.add_argument("--num-threads", type=int, default=None)
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=defaults.progress)
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The :class:`TrainConfig` of parsed arguments."""
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    return TrainConfig.from_dict({k: v for k, v in vars(args).items() if k in names})
+
+
+def run(args: argparse.Namespace) -> int:
+    from torchrl_duq.train.loop import train
+
+    cfg = config_from_args(args)
+    result = train(cfg)
+    print(json.dumps(result, indent=2))
+    return 0

@@ -1,0 +1,154 @@
+"""The configuration of one training run."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torchrl_duq.envs import env_info
+
+__all__ = ["ALGOS", "ConfigMismatchError", "TrainConfig"]
+
+#: algorithm -> (actor learning rate, critic learning rate), Section 5.2 of the
+#: paper for CQL, BCQ and SAC; the IQL and TD3+BC papers' own values for the other two.
+ALGOS: dict[str, tuple[float, float]] = {
+    "cql": (1e-4, 3e-4),
+    "bcq": (1e-3, 1e-3),
+    "sac": (3e-4, 3e-4),
+    "iql": (3e-4, 3e-4),
+    "td3bc": (3e-4, 3e-4),
+}
+
+
+class ConfigMismatchError(ValueError):
+    """Raised when a run directory holds a run of a different configuration."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines one offline training run; saved as ``config.json`` beside its results.
+
+    Examples:
+        >>> cfg = TrainConfig(algo="bcq", dataset="walker2d-medium", duq=True)
+        >>> cfg.validate().env, cfg.lr()
+        ('walker2d', (0.001, 0.001))
+        >>> str(cfg.run_dir())
+        'runs/walker2d/bcq-duq/seed0'
+    """
+
+    # Algorithm: one of "cql", "bcq", "sac" (plain SAC trained offline), "iql", "td3bc".
+    algo: str = "cql"
+    # Dataset name for torchrl_duq.data.load_dataset ("hopper-medium") or a file path;
+    # ignored when train() is given a replay buffer (then it only names the run).
+    dataset: str = "hopper-medium"
+    # Evaluation domain ("hopper", "halfcheetah", "walker2d", "ant"); None: from the dataset name.
+    env: str | None = None
+    # Reshape the reward with a DUQTransform fitted on the dataset (False: the original reward).
+    duq: bool = False
+    # DUQ: number of k-means clusters (Table 2 of the paper: 512 to 4096).
+    n_clusters: int = 1024
+    # DUQ: input range of the sigmoid that turns cluster counts into weights.
+    sigmoid_range: tuple[float, float] = (-10.0, 25.0)
+    # Seed of networks, sampling, DUQ's k-means and evaluation episodes.
+    seed: int = 0
+    # Total gradient steps (one step = one sampled batch and one update of every network).
+    steps: int = 1_000_000
+    # Transitions per gradient step (256 in all of the paper's runs).
+    batch_size: int = 256
+    # Actor learning rate; None: the paper's value for the algorithm (see ALGOS).
+    actor_lr: float | None = None
+    # Critic (Q, value, VAE) learning rate; None: the paper's value for the algorithm.
+    critic_lr: float | None = None
+    # Discount factor.
+    gamma: float = 0.99
+    # Polyak factor of the target networks (SoftUpdate's tau).
+    tau: float = 0.005
+    # Hidden sizes of actor, Q and value networks (256x256 as in the algorithms' papers).
+    hidden: tuple[int, ...] = (256, 256)
+    # Hidden sizes of BCQ's VAE (750x750 in Fujimoto et al.).
+    vae_hidden: tuple[int, ...] = (750, 750)
+    # Extra keyword arguments of the algorithm's loss, over the factory defaults
+    # (e.g. {"min_q_weight": 10.0} for CQL, {"phi": 0.1} for BCQ, {"expectile": 0.9} for IQL).
+    loss_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Gradient steps between evaluations (each one is also a checkpoint).
+    eval_interval: int = 10_000
+    # Episodes per evaluation (10 in the paper).
+    eval_episodes: int = 10
+    # Step limit of an evaluation episode (1000 as in D4RL's MuJoCo tasks).
+    eval_max_steps: int = 1000
+    # Root folder of run directories: <out_dir>/<env>/<algo>-<duq|original>/seed<seed>.
+    out_dir: str = "runs"
+    # Continue from the run directory's checkpoint when there is one (False: error if one exists).
+    resume: bool = True
+    # TorchRL logger: "csv", "tensorboard", "wandb", "mlflow" or "" for none.
+    logger: str = "csv"
+    # Compile the update with torch.compile (measured in benchmarks/bench_train.py).
+    compile: bool = False
+    # CPU threads for torch; None: leave torch's default.
+    num_threads: int | None = None
+    # Show a progress bar with the running score.
+    progress: bool = True
+
+    #: fields that may change between a run and its resumption
+    RESUMABLE_FIELDS = frozenset({"steps", "resume", "logger", "num_threads", "progress", "out_dir"})
+
+    def validate(self) -> TrainConfig:
+        """Checks names and values; returns a copy with ``env`` filled in."""
+        if self.algo not in ALGOS:
+            raise ValueError(f"Unknown algorithm {self.algo!r}. Known algorithms: {sorted(ALGOS)}.")
+        env = env_info(self.env or Path(str(self.dataset)).name.split(".")[0]).name
+        low, high = self.sigmoid_range
+        if not low < high:
+            raise ValueError(f"sigmoid_range must be (low, high) with low < high, got {self.sigmoid_range}.")
+        for name in ("steps", "batch_size", "eval_interval", "eval_episodes", "eval_max_steps", "n_clusters"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}.")
+        return dataclasses.replace(
+            self,
+            env=env,
+            sigmoid_range=(float(low), float(high)),
+            hidden=tuple(self.hidden),
+            vae_hidden=tuple(self.vae_hidden),
+        )
+
+    def lr(self) -> tuple[float, float]:
+        """``(actor_lr, critic_lr)`` with the paper's defaults filled in."""
+        actor, critic = ALGOS[self.algo]
+        return (self.actor_lr or actor, self.critic_lr or critic)
+
+    def run_dir(self) -> Path:
+        """The run's directory, ``<out_dir>/<env>/<algo>-<duq|original>/seed<seed>``."""
+        env = self.env or env_info(Path(str(self.dataset)).name.split(".")[0]).name
+        return Path(self.out_dir) / env / f"{self.algo}-{'duq' if self.duq else 'original'}" / f"seed{self.seed}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"Unknown TrainConfig fields {sorted(unknown)}.")
+        data = dict(data)
+        for key in ("sigmoid_range", "hidden", "vae_hidden"):
+            if key in data:
+                data[key] = tuple(data[key])
+        return cls(**data)
+
+    def check_same_run(self, saved: dict[str, Any], where: str | Path) -> None:
+        """Raises :class:`ConfigMismatchError` if ``saved`` is another run's configuration."""
+        mine = self.to_dict()
+        diff = {
+            k: (saved.get(k), mine[k])
+            for k in mine
+            if k not in self.RESUMABLE_FIELDS and saved.get(k) != mine[k]
+        }
+        if diff:
+            lines = ", ".join(f"{k}: saved {a!r} vs now {b!r}" for k, (a, b) in sorted(diff.items()))
+            raise ConfigMismatchError(
+                f"{where} holds a run of a different configuration ({lines}). "
+                f"Use another out_dir or delete that run directory."
+            )

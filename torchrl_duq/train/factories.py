@@ -1,0 +1,220 @@
+"""Networks, losses and optimisers of each algorithm, in the shape of TorchRL's ``sota-implementations``.
+
+Each ``make_<algo>(config, action_spec, obs_dim)`` returns an :class:`Agent`: the
+loss module, a deterministic evaluation policy, one optimiser per group of
+parameters, the loss entries each optimiser minimises and the target updater.
+Defaults follow d3rlpy (which the paper used) and the algorithms' papers; every
+loss keyword can be overridden through :attr:`TrainConfig.loss_kwargs`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.data import TensorSpec
+from torchrl.modules import MLP, ProbabilisticActor, TanhModule, TanhNormal, ValueOperator
+from torchrl.objectives import CQLLoss, IQLLoss, LossModule, SACLoss, SoftUpdate, TD3BCLoss
+
+from torchrl_duq.objectives import BCQLoss, BCQPerturbation, BCQVAE
+from torchrl_duq.train.config import TrainConfig
+
+__all__ = ["FACTORIES", "Agent", "make_agent", "make_bcq", "make_cql", "make_iql", "make_sac", "make_td3bc"]
+
+
+@dataclass
+class Agent:
+    """What the training loop needs of an algorithm.
+
+    Attributes:
+        loss: the TorchRL loss module.
+        policy: a deterministic policy for evaluation, sharing the loss's parameters.
+        optimizers: one optimiser per parameter group.
+        loss_keys: for each optimiser, the ``loss_*`` entries whose sum it minimises.
+        updater: the :class:`~torchrl.objectives.SoftUpdate` of the target networks.
+        actor_every: the actor optimiser (and the target update) runs every this
+            many steps (TD3+BC's policy delay); 1 elsewhere.
+    """
+
+    loss: LossModule
+    policy: TensorDictModuleBase
+    optimizers: dict[str, torch.optim.Optimizer]
+    loss_keys: dict[str, tuple[str, ...]]
+    updater: SoftUpdate
+    actor_every: int = 1
+
+
+def _params(*groups) -> list[nn.Parameter]:
+    out = []
+    for group in groups:
+        values = group.values(True, True) if hasattr(group, "values") else group
+        out.extend(p for p in values if isinstance(p, nn.Parameter) and p.requires_grad)
+    return out
+
+
+def _adam(params, lr: float) -> torch.optim.Adam:
+    # foreach Adam: one kernel per op over all tensors; the default on CPU is the per-tensor loop.
+    return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+def _mlp(in_features: int, out_features: int, cfg: TrainConfig) -> MLP:
+    return MLP(in_features=in_features, out_features=out_features, num_cells=list(cfg.hidden), activation_class=nn.ReLU)
+
+
+def _qvalue(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ValueOperator:
+    return ValueOperator(_mlp(obs_dim + act_dim, 1, cfg), in_keys=["observation", "action"])
+
+
+def _tanh_normal_actor(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> ProbabilisticActor:
+    act_dim = spec.shape[-1]
+    module = TensorDictModule(
+        nn.Sequential(_mlp(obs_dim, 2 * act_dim, cfg), NormalParamExtractor(scale_mapping="biased_softplus_1.0")),
+        in_keys=["observation"],
+        out_keys=["loc", "scale"],
+    )
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high, "tanh_loc": False},
+        return_log_prob=False,
+    )
+
+
+def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
+    """CQL (Kumar et al., 2020) with d3rlpy's defaults: conservative weight 5, Lagrange threshold 10."""
+    actor = _tanh_normal_actor(cfg, spec, obs_dim)
+    kwargs = dict(
+        loss_function="l2",
+        min_q_weight=5.0,
+        with_lagrange=True,
+        lagrange_thresh=10.0,
+        num_random=10,
+        temperature=1.0,
+        deterministic_backup=False,
+    )
+    loss = CQLLoss(actor, _qvalue(cfg, obs_dim, spec.shape[-1]), action_spec=spec, **{**kwargs, **cfg.loss_kwargs})
+    loss.make_value_estimator(gamma=cfg.gamma)
+    actor_lr, critic_lr = cfg.lr()
+    optimizers = {
+        "actor": _adam(_params(loss.actor_network_params), actor_lr),
+        "critic": _adam(_params(loss.qvalue_network_params), critic_lr),
+        # d3rlpy's temperature and alpha learning rates.
+        "alpha": _adam(_params([loss.log_alpha]), 1e-4),
+    }
+    keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue", "loss_cql"), "alpha": ("loss_alpha",)}
+    if loss.with_lagrange:
+        optimizers["alpha_prime"] = _adam(_params([loss.log_alpha_prime]), 1e-4)
+        keys["alpha_prime"] = ("loss_alpha_prime",)
+    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
+
+
+def make_sac(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
+    """SAC (Haarnoja et al., 2018) trained offline, as in the paper: no behaviour regularisation."""
+    actor = _tanh_normal_actor(cfg, spec, obs_dim)
+    loss = SACLoss(
+        actor,
+        _qvalue(cfg, obs_dim, spec.shape[-1]),
+        action_spec=spec,
+        **{"loss_function": "l2", "alpha_init": 1.0, **cfg.loss_kwargs},
+    )
+    loss.make_value_estimator(gamma=cfg.gamma)
+    actor_lr, critic_lr = cfg.lr()
+    optimizers = {
+        "actor": _adam(_params(loss.actor_network_params), actor_lr),
+        "critic": _adam(_params(loss.qvalue_network_params), critic_lr),
+        "alpha": _adam(_params([loss.log_alpha]), actor_lr),
+    }
+    keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "alpha": ("loss_alpha",)}
+    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
+
+
+def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
+    """IQL (Kostrikov et al., 2021) with the paper's MuJoCo values: expectile 0.7, temperature 3."""
+    actor = _tanh_normal_actor(cfg, spec, obs_dim)
+    value = ValueOperator(_mlp(obs_dim, 1, cfg), in_keys=["observation"])
+    loss = IQLLoss(
+        actor,
+        _qvalue(cfg, obs_dim, spec.shape[-1]),
+        value,
+        **{"loss_function": "l2", "expectile": 0.7, "temperature": 3.0, **cfg.loss_kwargs},
+    )
+    loss.make_value_estimator(gamma=cfg.gamma)
+    actor_lr, critic_lr = cfg.lr()
+    optimizers = {
+        "actor": _adam(_params(loss.actor_network_params), actor_lr),
+        "critic": _adam(_params(loss.qvalue_network_params, loss.value_network_params), critic_lr),
+    }
+    keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue", "loss_value")}
+    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
+
+
+def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
+    """TD3+BC (Fujimoto and Gu, 2021): alpha 2.5, policy noise 0.2 clipped at 0.5, actor every 2 steps."""
+    act_dim = spec.shape[-1]
+    actor = TensorDictSequential(
+        TensorDictModule(_mlp(obs_dim, act_dim, cfg), in_keys=["observation"], out_keys=["param"]),
+        TanhModule(in_keys=["param"], out_keys=["action"], spec=spec),
+    )
+    loss = TD3BCLoss(
+        actor,
+        _qvalue(cfg, obs_dim, act_dim),
+        action_spec=spec,
+        **{"loss_function": "l2", "alpha": 2.5, "policy_noise": 0.2, "noise_clip": 0.5, **cfg.loss_kwargs},
+    )
+    loss.make_value_estimator(gamma=cfg.gamma)
+    actor_lr, critic_lr = cfg.lr()
+    optimizers = {
+        "actor": _adam(_params(loss.actor_network_params), actor_lr),
+        "critic": _adam(_params(loss.qvalue_network_params), critic_lr),
+    }
+    keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",)}
+    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), actor_every=2)
+
+
+def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
+    """BCQ (Fujimoto et al., 2019): phi 0.05, lambda 0.75, 10 sampled actions, VAE latent 2 x action size."""
+    act_dim = spec.shape[-1]
+    kwargs = {"phi": 0.05, "lmbda": 0.75, "num_samples": 10, **cfg.loss_kwargs}
+    bounds = (spec.space.low, spec.space.high)
+    actor = TensorDictModule(
+        BCQPerturbation(obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, bounds=bounds),
+        in_keys=["observation", "action"],
+        out_keys=["action"],
+    )
+    vae = BCQVAE(obs_dim, act_dim, num_cells=cfg.vae_hidden, bounds=bounds)
+    loss = BCQLoss(actor, _qvalue(cfg, obs_dim, act_dim), vae, action_spec=spec, **kwargs)
+    loss.make_value_estimator(gamma=cfg.gamma)
+    actor_lr, critic_lr = cfg.lr()
+    optimizers = {
+        "actor": _adam(_params(loss.actor_network_params), actor_lr),
+        "critic": _adam(_params(loss.qvalue_network_params), critic_lr),
+        "vae": _adam(_params(vae.parameters()), critic_lr),
+    }
+    keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "vae": ("loss_vae",)}
+    return Agent(loss, loss.make_policy(), optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
+
+
+FACTORIES: dict[str, Callable[[TrainConfig, TensorSpec, int], Agent]] = {
+    "cql": make_cql,
+    "bcq": make_bcq,
+    "sac": make_sac,
+    "iql": make_iql,
+    "td3bc": make_td3bc,
+}
+
+
+def make_agent(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
+    """The :class:`Agent` of ``cfg.algo``.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> cfg = TrainConfig(algo="td3bc", hidden=(8,))
+        >>> agent = make_agent(cfg, Bounded(-1.0, 1.0, shape=(2,)), obs_dim=3)
+        >>> sorted(agent.optimizers), agent.actor_every
+        (['actor', 'critic'], 2)
+    """
+    return FACTORIES[cfg.algo](cfg, spec, obs_dim)

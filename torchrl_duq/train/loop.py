@@ -1,0 +1,339 @@
+"""The offline training loop: sample, update, log, evaluate, checkpoint.
+
+A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
+
+    config.json      the full TrainConfig, written when the run starts
+    evals.jsonl      one JSON row per evaluation (rewritten atomically each time)
+    checkpoint.pt    networks, optimisers, RNG, evaluation history (atomic)
+    result.json      the final summary, written when the run finishes
+    logs/            the TorchRL logger's output (CSV by default)
+
+A run with a ``result.json`` for at least its ``steps`` is finished and is not
+run again; a run with a ``checkpoint.pt`` resumes from it. The checkpoint is
+saved before the evaluation rows are rewritten from it, so a run killed at any
+point keeps every finished evaluation.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
+from torchrl_duq.train.config import TrainConfig
+from torchrl_duq.train.factories import Agent, make_agent
+
+__all__ = ["DatasetMismatchError", "RunFiles", "check_dataset", "evaluate", "make_update", "train"]
+
+
+class DatasetMismatchError(ValueError):
+    """Raised when a dataset's keys or shapes do not fit the evaluation environment."""
+
+
+def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+class RunFiles:
+    """Reads and writes the files of one run directory.
+
+    Examples:
+        >>> import tempfile
+        >>> files = RunFiles(tempfile.mkdtemp())
+        >>> files.write_evals([{"step": 10, "score_mean": 1.0}])
+        >>> files.read_evals()
+        [{'step': 10, 'score_mean': 1.0}]
+    """
+
+    def __init__(self, run_dir: str | Path) -> None:
+        self.dir = Path(run_dir)
+        self.config = self.dir / "config.json"
+        self.evals = self.dir / "evals.jsonl"
+        self.checkpoint = self.dir / "checkpoint.pt"
+        self.result = self.dir / "result.json"
+
+    @staticmethod
+    def _read_json(path: Path) -> dict | None:
+        return json.loads(path.read_text()) if path.exists() else None
+
+    def read_config(self) -> dict | None:
+        return self._read_json(self.config)
+
+    def read_result(self) -> dict | None:
+        return self._read_json(self.result)
+
+    def read_evals(self) -> list[dict]:
+        if not self.evals.exists():
+            return []
+        return [json.loads(line) for line in self.evals.read_text().splitlines() if line.strip()]
+
+    def write_json(self, path: Path, data: dict) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        _atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2) + "\n"))
+
+    def write_evals(self, rows: list[dict]) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        text = "".join(json.dumps(row) + "\n" for row in rows)
+        _atomic_write(self.evals, lambda tmp: tmp.write_text(text))
+
+    def save_checkpoint(self, state: dict) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        _atomic_write(self.checkpoint, lambda tmp: torch.save(state, tmp))
+
+    def load_checkpoint(self) -> dict | None:
+        if not self.checkpoint.exists():
+            return None
+        return torch.load(self.checkpoint, map_location="cpu", weights_only=False)
+
+
+def check_dataset(replay_buffer, info: EnvInfo) -> int:
+    """Checks that a replay buffer holds transitions of ``info``'s domain; returns its size.
+
+    Raises:
+        DatasetMismatchError: a key is missing or a shape differs from the env's.
+    """
+    if len(replay_buffer) == 0:
+        raise DatasetMismatchError("The replay buffer is empty.")
+    sample = replay_buffer[:2]
+    expected = {
+        "observation": info.obs_dim,
+        ("next", "observation"): info.obs_dim,
+        "action": info.action_dim,
+        ("next", "reward"): 1,
+        ("next", "done"): 1,
+        ("next", "terminated"): 1,
+    }
+    keys = set(sample.keys(True, True))
+    for key, dim in expected.items():
+        if key not in keys:
+            raise DatasetMismatchError(
+                f"The dataset has no {key!r} entry (it has {sorted(map(str, keys))}); "
+                f"TorchRL's offline layout is expected."
+            )
+        shape = tuple(sample.get(key).shape[1:])
+        if shape != (dim,):
+            raise DatasetMismatchError(
+                f"The dataset's {key!r} has shape {shape} per transition but {info.gym_id} needs "
+                f"({dim},): is the dataset of another environment?"
+            )
+    return len(replay_buffer)
+
+
+def make_update(agent: Agent, *, compile: bool = False) -> Callable[[TensorDictBase, bool], TensorDictBase]:
+    """One gradient step on a batch: ``update(batch, update_actor) -> losses``.
+
+    The losses of all optimisers are summed and back-propagated once (TorchRL's
+    losses detach what each optimiser must not move), then every optimiser steps.
+    On steps with ``update_actor=False`` the actor's loss and optimiser are left out.
+    """
+    groups = {True: list(agent.optimizers), False: [n for n in agent.optimizers if n != "actor"]}
+    loss_names = sorted({k for keys in agent.loss_keys.values() for k in keys})
+
+    def update(batch: TensorDictBase, update_actor: bool) -> TensorDictBase:
+        out = agent.loss(batch)
+        names = groups[update_actor]
+        total = sum(out.get(k) for n in names for k in agent.loss_keys[n])
+        for n in names:
+            agent.optimizers[n].zero_grad(set_to_none=True)
+        total.backward()
+        for n in names:
+            agent.optimizers[n].step()
+        return out.select(*loss_names).detach()
+
+    return torch.compile(update) if compile else update
+
+
+def evaluate(policy, env, *, episodes: int, max_steps: int, seed: int) -> list[float]:
+    """Undiscounted returns of ``episodes`` deterministic episodes, seeded by ``seed``."""
+    env.set_seed(seed)
+    returns = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            td = env.rollout(max_steps, policy, break_when_any_done=True)
+            returns.append(float(td["next", "reward"].sum()))
+    return returns
+
+
+def _resolve_dataset(cfg: TrainConfig, replay_buffer):
+    if replay_buffer is not None:
+        return replay_buffer
+    from torchrl_duq.data import load_dataset
+
+    return load_dataset(cfg.dataset, batch_size=cfg.batch_size)
+
+
+def _apply_duq(cfg: TrainConfig, replay_buffer) -> None:
+    """Fits DUQ on the dataset and appends it to the buffer's transforms, as a user would."""
+    from torchrl_duq.transform import DUQTransform
+
+    existing = [t for t in replay_buffer.transform if isinstance(t, DUQTransform)]
+    if existing:
+        # A buffer the caller already equipped: fit it only if it is not fitted yet.
+        if not hasattr(existing[0], "cluster_centers_"):
+            existing[0].fit(replay_buffer)
+        return
+    transform = DUQTransform(n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, seed=cfg.seed)
+    transform.fit(replay_buffer)
+    replay_buffer.append_transform(transform)
+
+
+def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
+    """Trains one offline run and returns its ``result.json`` content.
+
+    Everything that can be wrong (algorithm, environment, dataset shapes, a
+    run directory of another configuration) raises before training starts.
+
+    Args:
+        config (TrainConfig): the run.
+        replay_buffer (TensorDictReplayBuffer, optional): the dataset; loaded
+            with :func:`torchrl_duq.data.load_dataset` from ``config.dataset``
+            when not given. With ``config.duq`` a fitted
+            :class:`~torchrl_duq.DUQTransform` is appended to its transforms.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_duq import make_env
+        >>> data = make_env("hopper", seed=0).rollout(200, break_when_any_done=False)
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200))
+        >>> _ = rb.extend(data)
+        >>> cfg = TrainConfig(algo="td3bc", dataset="hopper-random", steps=20, batch_size=32,
+        ...     hidden=(16,), eval_interval=10, eval_episodes=1, eval_max_steps=20,
+        ...     out_dir=tempfile.mkdtemp(), progress=False)
+        >>> result = train(cfg, rb)
+        >>> result["steps"], len(RunFiles(cfg.run_dir()).read_evals())
+        (20, 2)
+    """
+    cfg = config.validate()
+    info = env_info(cfg.env)
+    files = RunFiles(cfg.run_dir())
+    saved = files.read_config()
+    if saved is not None:
+        cfg.check_same_run(saved, files.dir)
+    result = files.read_result()
+    if result is not None and result["steps"] >= cfg.steps:
+        return result
+    ckpt = files.load_checkpoint()
+    if ckpt is not None and not cfg.resume:
+        raise FileExistsError(f"{files.checkpoint} exists and resume=False; use another out_dir or delete it.")
+
+    replay_buffer = _resolve_dataset(cfg, replay_buffer)
+    dataset_size = check_dataset(replay_buffer, info)
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    env = make_env(cfg.env)
+    agent = make_agent(cfg, env.action_spec, info.obs_dim)
+    update = make_update(agent, compile=cfg.compile)
+    if cfg.duq:
+        _apply_duq(cfg, replay_buffer)
+
+    step, evals, logger_state = 0, [], None
+    if ckpt is not None:
+        agent.loss.load_state_dict(ckpt["loss"])
+        for name, opt in agent.optimizers.items():
+            opt.load_state_dict(ckpt["optimizers"][name])
+        agent.updater.load_state_dict(ckpt["updater"])
+        torch.set_rng_state(ckpt["rng"])
+        step, evals, logger_state = ckpt["step"], ckpt["evals"], ckpt["logger"]
+        files.write_evals(evals)
+    else:
+        files.write_json(files.config, {**cfg.to_dict(), "dataset_size": dataset_size})
+    logger = _make_logger(cfg, files, logger_state)
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc=f"{cfg.algo} {cfg.env}")
+    if evals:
+        bar.set_postfix(score=f"{evals[-1]['score_mean']:.1f}")
+    sums, count, tic, started = None, 0, time.perf_counter(), time.perf_counter()
+    while step < cfg.steps:
+        batch = replay_buffer.sample(cfg.batch_size)
+        losses = update(batch, step % agent.actor_every == 0)
+        if step % agent.actor_every == 0:
+            agent.updater.step()
+        sums = losses if sums is None else sums + losses
+        count += 1
+        step += 1
+        bar.update(1)
+        if step % cfg.eval_interval == 0 or step == cfg.steps:
+            train_time = time.perf_counter() - tic
+            returns = evaluate(
+                agent.policy,
+                env,
+                episodes=cfg.eval_episodes,
+                max_steps=cfg.eval_max_steps,
+                seed=cfg.seed + 1000 * (len(evals) + 1),
+            )
+            scores = normalized_score(cfg.env, returns)
+            row = {
+                "step": step,
+                "epoch": step * cfg.batch_size / dataset_size,
+                "return_mean": float(torch.tensor(returns).mean()),
+                "return_std": float(torch.tensor(returns).std(unbiased=False)),
+                "score_mean": float(scores.mean()),
+                "score_std": float(scores.std(unbiased=False)),
+                "returns": returns,
+                "updates_per_s": count / train_time,
+                **{k: float(v) / count for k, v in sums.items()},
+            }
+            evals.append(row)
+            if logger is not None:
+                for key, value in row.items():
+                    if key not in ("step", "returns"):
+                        logger.log_scalar(key, value, step=step)
+            files.save_checkpoint(
+                {
+                    "step": step,
+                    "config": cfg.to_dict(),
+                    "loss": agent.loss.state_dict(),
+                    "optimizers": {n: o.state_dict() for n, o in agent.optimizers.items()},
+                    "updater": agent.updater.state_dict(),
+                    "rng": torch.get_rng_state(),
+                    "evals": evals,
+                    "logger": None if logger is None else logger.state_dict(),
+                }
+            )
+            files.write_evals(evals)
+            bar.set_postfix(score=f"{row['score_mean']:.1f}", **{k: f"{v:.3g}" for k, v in row.items() if k.startswith("loss_")})
+            sums, count, tic = None, 0, time.perf_counter()
+    bar.close()
+
+    last = evals[-1]
+    result = {
+        "algo": cfg.algo,
+        "env": cfg.env,
+        "dataset": cfg.dataset,
+        "duq": cfg.duq,
+        "seed": cfg.seed,
+        "n_clusters": cfg.n_clusters if cfg.duq else None,
+        "sigmoid_range": list(cfg.sigmoid_range) if cfg.duq else None,
+        "steps": step,
+        "epochs": last["epoch"],
+        "final_score": last["score_mean"],
+        "final_score_std": last["score_std"],
+        "final_return": last["return_mean"],
+        "best_score": max(row["score_mean"] for row in evals),
+        "n_evals": len(evals),
+        "all_finite": all(math.isfinite(v) for row in evals for k, v in row.items() if k.startswith("loss_")),
+        "train_wall_s_this_session": time.perf_counter() - started,
+    }
+    files.write_json(files.result, result)
+    return result
+
+
+def _make_logger(cfg: TrainConfig, files: RunFiles, state: dict | None):
+    if not cfg.logger:
+        return None
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(cfg.logger, logger_name=str(files.dir), experiment_name="logs", state_dict=state)
