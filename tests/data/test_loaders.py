@@ -1,0 +1,264 @@
+"""Loaders against the files' own values: D4RL HDF5, Minari, and TorchRL's readers' pitfalls."""
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from torchrl_duq.data import DatasetError, load_dataset, make_dataset, write_d4rl, write_minari
+from torchrl_duq.data.formats import episodes_to_transitions
+from torchrl_duq.envs import env_info
+
+OBS, ACT = 11, 3  # hopper
+
+
+def _box(n, low=-np.inf, high=np.inf, dtype=np.float64):
+    import gymnasium as gym
+
+    return gym.spaces.Box(low, high, (n,), dtype)
+
+
+@pytest.fixture
+def episodes():
+    """Three hopper-shaped episodes: terminated, time-limit truncated, cut by the data's end."""
+    rng = np.random.default_rng(0)
+    out = []
+    for length, end in [(5, "term"), (7, "trunc"), (4, "cut")]:
+        out.append(
+            {
+                "observations": rng.normal(size=(length + 1, OBS)) * 1e3,  # float64 with digits float32 drops
+                "actions": rng.uniform(-1, 1, size=(length, ACT)).astype(np.float32),
+                "rewards": rng.normal(size=length),
+                "terminations": np.eye(length, dtype=bool)[-1] if end == "term" else np.zeros(length, bool),
+                "truncations": np.zeros(length, bool) if end == "term" else np.eye(length, dtype=bool)[-1],
+            }
+        )
+    return out
+
+
+@pytest.fixture
+def d4rl_file(tmp_path, episodes):
+    return write_d4rl(tmp_path / "tiny.hdf5", episodes_to_transitions(episodes), {"env": "hopper"})
+
+
+@pytest.fixture
+def minari_dir(tmp_path, episodes):
+    return write_minari(
+        tmp_path / "minari" / "tiny-hopper-v0", episodes, dataset_id="tiny-hopper-v0",
+        observation_space=_box(OBS), action_space=_box(ACT, -1.0, 1.0, np.float32),
+        metadata={"env": "hopper"},
+    )
+
+
+def _storage(rb):
+    return rb[:]
+
+
+def test_d4rl_values_match_file(d4rl_file):
+    rb = load_dataset(d4rl_file)
+    td = _storage(rb)
+    with h5py.File(d4rl_file, "r") as f:
+        raw = {k: f[k][()] for k in f.keys()}
+    assert len(rb) == len(raw["rewards"]) == 16
+    torch.testing.assert_close(td["observation"], torch.from_numpy(raw["observations"]), rtol=0, atol=0)
+    torch.testing.assert_close(td["next", "observation"], torch.from_numpy(raw["next_observations"]), rtol=0, atol=0)
+    torch.testing.assert_close(td["action"], torch.from_numpy(raw["actions"]), rtol=0, atol=0)
+    torch.testing.assert_close(td["next", "reward"][:, 0], torch.from_numpy(raw["rewards"]), rtol=0, atol=0)
+    assert td["next", "terminated"][:, 0].tolist() == raw["terminals"].tolist()
+    assert td["next", "truncated"][:, 0].tolist() == raw["timeouts"].tolist()
+    assert td["next", "done"][:, 0].tolist() == (raw["terminals"] | raw["timeouts"]).tolist()
+
+
+def test_minari_values_match_file(minari_dir, episodes):
+    rb = load_dataset(minari_dir)
+    td = _storage(rb)
+    with h5py.File(minari_dir / "data" / "main_data.hdf5", "r") as f:
+        eps = [f[f"episode_{i}"] for i in range(3)]
+        obs = np.concatenate([e["observations"][:-1] for e in eps])
+        nxt = np.concatenate([e["observations"][1:] for e in eps])
+        rew = np.concatenate([e["rewards"][()] for e in eps])
+        term = np.concatenate([e["terminations"][()] for e in eps])
+        trunc = np.concatenate([e["truncations"][()] for e in eps])
+        assert eps[0]["observations"].dtype == np.float64  # Minari keeps Gymnasium's float64
+    for key in ("observation", "action", ("next", "observation"), ("next", "reward")):
+        assert td[key].dtype == torch.float32, key
+    torch.testing.assert_close(td["observation"], torch.from_numpy(obs).float(), rtol=0, atol=0)
+    torch.testing.assert_close(td["next", "observation"], torch.from_numpy(nxt).float(), rtol=0, atol=0)
+    torch.testing.assert_close(td["next", "reward"][:, 0], torch.from_numpy(rew).float(), rtol=0, atol=0)
+    assert td["next", "terminated"][:, 0].tolist() == term.tolist()
+    assert td["next", "truncated"][:, 0].tolist() == trunc.tolist()
+    assert td["episode"].tolist() == [0] * 5 + [1] * 7 + [2] * 4
+
+
+def test_terminated_and_truncated_kept_apart(d4rl_file):
+    td = _storage(load_dataset(d4rl_file))
+    term, trunc = td["next", "terminated"][:, 0], td["next", "truncated"][:, 0]
+    assert term.nonzero().squeeze(-1).tolist() == [4]
+    assert trunc.nonzero().squeeze(-1).tolist() == [11, 15]
+    assert not (term & trunc).any()
+    # Root-level flags exist (as in TorchRL's dataset buffers) and are all False.
+    for key in ("done", "terminated", "truncated"):
+        assert td[key].shape == (16, 1) and not td[key].any()
+    # A truncated step keeps its real next state (TorchRL's D4RL loader zeroes it).
+    assert td["next", "observation"][11].abs().sum() > 0
+
+
+def test_minari_id_found_under_root(tmp_path, minari_dir):
+    rb = load_dataset("tiny-hopper-v0", root=tmp_path)
+    assert len(rb) == 16
+
+
+def test_sampling_and_metadata(d4rl_file):
+    rb = load_dataset(d4rl_file, batch_size=4)
+    batch = rb.sample()
+    assert batch["observation"].shape == (4, OBS) and batch["next", "reward"].shape == (4, 1)
+    assert rb.metadata["env"] == "hopper" and rb.metadata["format"] == "d4rl"
+
+
+def test_torchrl_minari_reader_on_our_layout(tmp_path, minari_dir, monkeypatch):
+    """TorchRL reads our Minari layout; in 0.15 its local conversion returns zeros (memmap_like after filling)."""
+    pytest.importorskip("minari")
+    from torchrl.data.datasets import MinariExperienceReplay
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    theirs = MinariExperienceReplay(
+        "tiny-hopper-v0", batch_size=4, root=tmp_path / "torchrl", load_from_local_minari=True
+    )[:]
+    ours = _storage(load_dataset(minari_dir))
+    assert theirs.shape == ours.shape
+    assert theirs["observation"].dtype == torch.float64  # not cast: losses would need float32
+    if not theirs["observation"].any():  # the bug: every value is zero
+        assert ours["observation"].abs().sum() > 0
+        return
+    torch.testing.assert_close(theirs["observation"].float(), ours["observation"])
+    assert theirs["next", "truncated"].tolist() == ours["next", "truncated"].tolist()
+
+
+def test_minari_library_reads_our_layout(tmp_path, minari_dir, monkeypatch, episodes):
+    minari = pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    ds = minari.load_dataset("tiny-hopper-v0")
+    assert ds.total_steps == 16 and ds.total_episodes == 3
+    ep = next(iter(ds.iterate_episodes([1])))
+    np.testing.assert_array_equal(ep.observations, episodes[1]["observations"])
+    np.testing.assert_array_equal(ep.truncations, episodes[1]["truncations"])
+
+
+def test_torchrl_d4rl_reader_pitfalls(tmp_path, d4rl_file, monkeypatch):
+    """TorchRL's D4RL buffer (direct download, here of our file) zeroes truncated next states and drops a step."""
+    import torchrl.data.datasets.d4rl as d4rl_mod
+
+    monkeypatch.setitem(d4rl_mod.D4RL_DATASETS, "tiny-hopper-v2", "file://unused")
+    monkeypatch.setattr(d4rl_mod, "_download_dataset_from_url", lambda url, path: str(d4rl_file))
+    theirs = d4rl_mod.D4RLExperienceReplay(
+        "tiny-hopper-v2", batch_size=4, direct_download=True, terminate_on_end=True, root=tmp_path / "d4rl"
+    )[:]
+    ours = _storage(load_dataset(d4rl_file))
+    assert len(theirs) == len(ours) - 1  # the last transition is dropped
+    assert theirs["next", "observation"][11].abs().sum() == 0  # truncated: next state zeroed
+    assert ours["next", "observation"][11].abs().sum() > 0
+    torch.testing.assert_close(theirs["observation"], ours["observation"][:-1])
+
+
+# ---------------------------------------------------------------- bad input
+
+
+def test_unknown_name():
+    with pytest.raises(ValueError, match="Unknown dataset 'pong-expert'"):
+        load_dataset("pong-expert")
+    with pytest.raises(ValueError, match="Unknown dataset name"):
+        make_dataset("hopper-expert", size=10)
+
+
+def test_known_name_not_made(tmp_path):
+    with pytest.raises(FileNotFoundError, match="dataset make hopper-medium"):
+        load_dataset("hopper-medium", root=tmp_path)
+
+
+def test_corrupt_file(tmp_path):
+    bad = tmp_path / "bad.hdf5"
+    bad.write_bytes(b"this is not hdf5" * 100)
+    with pytest.raises(DatasetError, match="not a readable HDF5 file"):
+        load_dataset(bad, env="hopper")
+
+
+def test_truncated_file(tmp_path, d4rl_file):
+    data = d4rl_file.read_bytes()
+    cut = tmp_path / "cut.hdf5"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="truncated or corrupt"):
+        load_dataset(cut, env="hopper")
+
+
+def test_shape_mismatch(d4rl_file):
+    with pytest.raises(DatasetError, match=r"observations has shape \(16, 11\), but walker2d"):
+        load_dataset(d4rl_file, env="walker2d")
+
+
+def test_missing_keys(tmp_path):
+    path = tmp_path / "partial.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = np.zeros((3, OBS))
+    with pytest.raises(DatasetError, match="lacks the D4RL keys"):
+        load_dataset(path, env="hopper")
+
+
+def test_d4rl_ant_111_dims_cut_to_27(tmp_path):
+    n, info = 6, env_info("ant")
+    tr = dict(
+        observations=np.random.randn(n, 111), actions=np.zeros((n, 8)), rewards=np.ones(n),
+        terminals=np.zeros(n, bool), timeouts=np.eye(n, dtype=bool)[-1], next_observations=np.random.randn(n, 111),
+    )
+    path = write_d4rl(tmp_path / "ant-medium-v2.hdf5", tr)  # no metadata: the env comes from the name
+    td = _storage(load_dataset(path))
+    assert td["observation"].shape == (n, info.obs_dim)
+    torch.testing.assert_close(td["observation"], torch.from_numpy(tr["observations"][:, :27]).float())
+
+
+def test_d4rl_without_next_observations(tmp_path):
+    obs = np.arange(12, dtype=np.float32)[:, None].repeat(OBS, 1)
+    path = tmp_path / "hopper-medium-v0.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = obs[:6]
+        f["actions"] = np.zeros((6, ACT))
+        f["rewards"] = np.arange(6.0)
+        f["terminals"] = np.array([0, 1, 0, 0, 0, 0], bool)
+        f["timeouts"] = np.array([0, 0, 0, 0, 1, 0], bool)
+    td = _storage(load_dataset(path))
+    # kept: 0 (next=1), 1 (terminal), 2, 3 ; dropped: 4 (timeout, next unknown), 5 (last row)
+    assert td["next", "reward"][:, 0].tolist() == [0, 1, 2, 3]
+    assert td["next", "observation"][:, 0].tolist() == [1, 2, 3, 4]
+
+
+def test_no_overwrite_without_flag(tmp_path, d4rl_file):
+    target = tmp_path / "root" / "hopper-medium.hdf5"
+    target.parent.mkdir()
+    target.write_bytes(d4rl_file.read_bytes())
+    before = target.read_bytes()
+    with pytest.raises(FileExistsError, match="overwrite"):
+        make_dataset("hopper-medium", size=10, root=tmp_path / "root", format="d4rl")
+    assert target.read_bytes() == before
+
+
+def test_make_dataset_small(tmp_path):
+    path = make_dataset("hopper-medium", size=300, seed=1, root=tmp_path, num_envs=3, progress=False)
+    rb = load_dataset("hopper-medium", root=tmp_path)
+    assert path.exists() and len(rb) == 300
+    meta = json.loads(h5py.File(path, "r").attrs["torchrl_duq"])
+    for key in ("gym_id", "policy_sha256", "seed", "size", "return_mean", "return_sd", "normalized_score"):
+        assert key in meta
+    assert meta["seed"] == 1 and meta["size"] == 300 and meta["gym_id"] == "Hopper-v5"
+    # Minari copy of the same rollout holds the same values.
+    td_m = _storage(load_dataset(tmp_path / "minari" / "hopper-medium-v0"))
+    torch.testing.assert_close(td_m["observation"], _storage(rb)["observation"])
+    # Every env's share ends on a done, and the data's end is a truncation, not a termination.
+    td = _storage(rb)
+    assert td["next", "done"][-1].item()
+    assert (td["episode"][1:] != td["episode"][:-1]).sum() == td["next", "done"][:-1].sum()
+    with pytest.raises(FileExistsError):
+        make_dataset("hopper-medium", size=300, root=tmp_path, num_envs=3, progress=False)
+    make_dataset("hopper-medium", size=200, root=tmp_path, num_envs=2, progress=False, overwrite=True)
+    assert len(load_dataset("hopper-medium", root=tmp_path)) == 200
