@@ -168,7 +168,7 @@ def _resolve_dataset(cfg: TrainConfig, replay_buffer):
         return replay_buffer
     from torchrl_duq.data import load_dataset
 
-    return load_dataset(cfg.dataset, batch_size=cfg.batch_size)
+    return load_dataset(cfg.dataset, batch_size=cfg.batch_size, env=cfg.env)
 
 
 def _apply_duq(cfg: TrainConfig, replay_buffer) -> None:

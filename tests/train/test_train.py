@@ -1,0 +1,192 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+import torchrl_duq.train.loop as loop
+from torchrl_duq.envs import make_env
+from torchrl_duq.train import (
+    ALGOS,
+    ConfigMismatchError,
+    DatasetMismatchError,
+    RunFiles,
+    TrainConfig,
+    make_agent,
+    make_update,
+    train,
+)
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+N = 400
+
+
+def rollout_buffer(name="hopper", n=N, seed=0):
+    data = make_env(name, seed=seed).rollout(n, break_when_any_done=False)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n))
+    rb.extend(data)
+    return rb
+
+
+@pytest.fixture(scope="module")
+def hopper_data():
+    return rollout_buffer()
+
+
+def tiny(tmp_path, algo="td3bc", **kwargs):
+    defaults = dict(
+        algo=algo,
+        dataset="hopper-random",
+        steps=30,
+        batch_size=32,
+        hidden=(32, 32),
+        vae_hidden=(32,),
+        eval_interval=15,
+        eval_episodes=2,
+        eval_max_steps=20,
+        out_dir=str(tmp_path),
+        progress=False,
+    )
+    return TrainConfig(**{**defaults, **kwargs})
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_every_algorithm_trains(tmp_path, hopper_data, algo):
+    cfg = tiny(tmp_path, algo)
+    result = train(cfg, hopper_data)
+    files = RunFiles(cfg.run_dir())
+    assert files.dir == tmp_path / "hopper" / f"{algo}-original" / "seed0"
+    assert result == json.loads(files.result.read_text())
+    assert result["algo"] == algo and result["steps"] == 30 and result["all_finite"]
+    evals = files.read_evals()
+    assert [row["step"] for row in evals] == [15, 30]
+    for row in evals:
+        assert len(row["returns"]) == 2
+        assert np.isfinite(row["score_mean"])
+        losses = {k: v for k, v in row.items() if k.startswith("loss_")}
+        assert losses and all(np.isfinite(v) for v in losses.values())
+    assert result["final_score"] == evals[-1]["score_mean"]
+    config = files.read_config()
+    assert config["algo"] == algo and config["dataset_size"] == N and config["env"] == "hopper"
+    # One row per evaluation in the TorchRL CSV logger's files.
+    assert len((files.dir / "logs" / "scalars" / "score_mean.csv").read_text().splitlines()) == 2
+
+
+def test_update_trains_each_parameter_group(hopper_data):
+    torch.manual_seed(0)
+    cfg = tiny(".", "td3bc")
+    agent = make_agent(cfg.validate(), make_env("hopper").action_spec, 11)
+    update = make_update(agent)
+    actor = [p.detach().clone() for p in agent.optimizers["actor"].param_groups[0]["params"]]
+    critic = [p.detach().clone() for p in agent.optimizers["critic"].param_groups[0]["params"]]
+    update(hopper_data.sample(32), False)
+    # A delayed step moves the critic only.
+    assert all(torch.equal(a, p) for a, p in zip(actor, agent.optimizers["actor"].param_groups[0]["params"]))
+    assert not all(torch.equal(a, p) for a, p in zip(critic, agent.optimizers["critic"].param_groups[0]["params"]))
+    update(hopper_data.sample(32), True)
+    assert not all(torch.equal(a, p) for a, p in zip(actor, agent.optimizers["actor"].param_groups[0]["params"]))
+
+
+def test_resume_continues_from_checkpoint(tmp_path, hopper_data):
+    first = train(tiny(tmp_path, steps=15), hopper_data)
+    files = RunFiles(tiny(tmp_path).run_dir())
+    evals_before = files.read_evals()
+    assert first["steps"] == 15 and len(evals_before) == 1
+    assert torch.load(files.checkpoint, weights_only=False)["step"] == 15
+    result = train(tiny(tmp_path, steps=45), hopper_data)
+    evals = files.read_evals()
+    assert [row["step"] for row in evals] == [15, 30, 45]
+    assert evals[0] == evals_before[0]
+    assert result["steps"] == 45 and result["n_evals"] == 3
+    # A finished run is not run again.
+    assert train(tiny(tmp_path, steps=45), hopper_data) == result
+
+
+def test_killed_run_keeps_finished_evaluations(tmp_path, hopper_data, monkeypatch):
+    calls = []
+    evaluate = loop.evaluate
+
+    def dying_evaluate(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed")
+        return evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "evaluate", dying_evaluate)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny(tmp_path, steps=45), hopper_data)
+    files = RunFiles(tiny(tmp_path).run_dir())
+    kept = files.read_evals()
+    assert [row["step"] for row in kept] == [15] and not files.result.exists()
+    monkeypatch.setattr(loop, "evaluate", evaluate)
+    steps_seen = []
+    update = loop.make_update
+
+    def counting_make_update(agent, **kwargs):
+        inner = update(agent, **kwargs)
+        return lambda batch, flag: steps_seen.append(1) or inner(batch, flag)
+
+    monkeypatch.setattr(loop, "make_update", counting_make_update)
+    result = train(tiny(tmp_path, steps=45), hopper_data)
+    assert len(steps_seen) == 30  # resumed at step 15
+    assert files.read_evals()[0] == kept[0]
+    assert result["n_evals"] == 3
+
+
+def test_resume_with_other_config_errors(tmp_path, hopper_data):
+    train(tiny(tmp_path, steps=15), hopper_data)
+    with pytest.raises(ConfigMismatchError, match="batch_size"):
+        train(tiny(tmp_path, steps=30, batch_size=64), hopper_data)
+    with pytest.raises(FileExistsError):
+        train(tiny(tmp_path, steps=30, resume=False), hopper_data)
+
+
+def test_unknown_algorithm_and_environment():
+    with pytest.raises(ValueError, match="Unknown algorithm 'dqn'"):
+        TrainConfig(algo="dqn").validate()
+    with pytest.raises(ValueError, match="Unknown environment"):
+        TrainConfig(dataset="pendulum-medium").validate()
+
+
+def test_dataset_shape_mismatch_errors_before_training(tmp_path, hopper_data, monkeypatch):
+    monkeypatch.setattr(loop, "make_agent", lambda *a: pytest.fail("training started"))
+    with pytest.raises(DatasetMismatchError, match=r"Walker2d-v5 needs \(17,\)"):
+        train(tiny(tmp_path, env="walker2d"), hopper_data)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
+    rb.extend(hopper_data[:10].exclude(("next", "terminated")))
+    with pytest.raises(DatasetMismatchError, match="terminated"):
+        train(tiny(tmp_path), rb)
+
+
+def test_duq_run(tmp_path, hopper_data):
+    pytest.importorskip("torchrl_duq.transform")
+    rb = rollout_buffer()
+    result = train(tiny(tmp_path, "iql", duq=True, n_clusters=8), rb)
+    assert result["duq"] and result["all_finite"]
+    assert RunFiles(tiny(tmp_path, duq=True).run_dir()).dir.name == "seed0"
+    batch = rb.sample(16)
+    assert ("next", "reward_original") in batch.keys(True)
+
+
+def test_cli_trains_from_a_dataset_file(tmp_path, hopper_data):
+    from torchrl_duq.cli import main
+    from torchrl_duq.data import write_d4rl
+
+    td = hopper_data[:]
+    transitions = {
+        "observations": td["observation"].numpy(),
+        "actions": td["action"].numpy(),
+        "rewards": td["next", "reward"].squeeze(-1).numpy(),
+        "terminals": td["next", "terminated"].squeeze(-1).numpy(),
+        "timeouts": td["next", "truncated"].squeeze(-1).numpy(),
+        "next_observations": td["next", "observation"].numpy(),
+    }
+    path = write_d4rl(tmp_path / "hopper-tiny.hdf5", transitions)
+    argv = ["train", "--algo", "bcq", "--dataset", str(path), "--steps", "20", "--batch-size", "32",
+            "--hidden", "16", "--vae-hidden", "16", "--eval-interval", "10", "--eval-episodes", "1",
+            "--eval-max-steps", "10", "--out-dir", str(tmp_path / "runs"), "--no-progress"]
+    assert main(argv) == 0
+    result = json.loads((tmp_path / "runs" / "hopper" / "bcq-original" / "seed0" / "result.json").read_text())
+    assert result["steps"] == 20 and result["dataset"] == str(path)
