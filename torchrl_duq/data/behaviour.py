@@ -166,6 +166,7 @@ class BehaviourConfig:
     depth: int = 2  # hidden layers of actor and critics
     eval_every: int = 2_500  # env steps between evaluations (and checkpoints)
     eval_episodes: int = 10  # episodes per evaluation, stochastic policy as in D4RL
+    confirm_episodes: int = 20  # more episodes when an evaluation is in band; stop only if all are in band too
     run_dir: str = "runs/behaviour"  # checkpoints and log go to <run_dir>/<domain>-medium/
     out_dir: str = field(default_factory=lambda: str(POLICY_DIR))  # where the final actor is written
     num_threads: int = 1  # torch intra-op threads; the machine is shared
@@ -330,6 +331,12 @@ def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) 
                 f"step {step:>8d}  return {mean:8.1f} ± {sd:6.1f}  score {score:6.1f}  "
                 f"band [{lo}, {hi}]  alpha {loss.log_alpha.exp().item():.3f}  {fps:.0f} steps/s"
             )
+            if lo <= score <= hi and step >= config.init_random_steps and config.confirm_episodes:
+                # One lucky evaluation is not a medium policy: the dataset's mean must land in the band too.
+                returns = returns + _evaluate(actor, eval_env, config.confirm_episodes, seed=10_000 * evals + 5_000)
+                score = normalized_score(info.name, float(np.mean(returns)))
+                history[-1]["confirm_score"] = score
+                log.info(f"in band; confirmation over {len(returns)} episodes: score {score:6.1f}")
             if lo <= score <= hi and step >= config.init_random_steps:
                 saved = _save_policy(actor, config, info, name, step, returns, score, history, command, run_dir)
                 log.info(f"score {score:.1f} in band: saved {saved}")
@@ -403,7 +410,7 @@ def _save_policy(actor, config, info, name, step, returns, score, history, comma
         "normalized_score": score,
         "return_mean": float(np.mean(returns)) if last is None else last["return_mean"],
         "return_sd": float(np.std(returns)) if last is None else last["return_sd"],
-        "eval_episodes": config.eval_episodes,
+        "eval_episodes": config.eval_episodes if returns is None else len(returns),
         "eval_policy": "stochastic",
         "band": list(config.band),
         "env_steps": step,

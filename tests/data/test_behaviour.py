@@ -1,0 +1,59 @@
+"""Behaviour-policy training: saving, the JSON record, resuming from a checkpoint."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from torchrl_duq.data import behaviour
+from torchrl_duq.data.behaviour import (
+    BehaviourConfig,
+    export_checkpoint_policy,
+    load_policy,
+    sha256_file,
+    train_behaviour_policy,
+)
+
+
+def _config(tmp_path, **kw):
+    base = dict(
+        env="hopper", max_steps=400, init_random_steps=200, eval_every=200, eval_episodes=1,
+        confirm_episodes=1, hidden=16, batch_size=32, run_dir=str(tmp_path / "runs"), out_dir=str(tmp_path / "out"),
+    )
+    return BehaviourConfig(**{**base, **kw})
+
+
+def test_stops_in_band_and_saves(tmp_path, monkeypatch):
+    monkeypatch.setitem(behaviour.MEDIUM_BANDS, "hopper", (-100.0, 100.0))
+    path = train_behaviour_policy(_config(tmp_path), command="test")
+    assert path is not None and path.exists()
+    record = json.loads(path.with_suffix(".json").read_text())
+    assert record["sha256"] == sha256_file(path) and record["command"] == "test"
+    assert record["eval_episodes"] == 2 and not record["provisional"]  # 1 + 1 confirmation episode
+    assert -100 <= record["normalized_score"] <= 100
+    assert path.with_suffix(".log").exists()
+    actor, meta = load_policy(path)
+    from tensordict import TensorDict
+
+    out = actor(TensorDict(observation=torch.zeros(3, 11), batch_size=[3]))
+    assert out["action"].shape == (3, 3) and out["action"].abs().max() <= 1
+
+
+def test_resume_and_export(tmp_path, monkeypatch):
+    monkeypatch.setitem(behaviour.MEDIUM_BANDS, "hopper", (1e6, 1e6 + 1))  # unreachable
+    assert train_behaviour_policy(_config(tmp_path)) is None
+    ckpt = torch.load(tmp_path / "runs" / "hopper-medium" / "checkpoint.pt", weights_only=False)
+    assert ckpt["step"] == 400
+    assert train_behaviour_policy(_config(tmp_path, max_steps=600)) is None
+    log = (tmp_path / "runs" / "hopper-medium" / "train.log").read_text()
+    assert "resumed hopper-medium" in log and "at step 400" in log
+    assert torch.load(tmp_path / "runs" / "hopper-medium" / "checkpoint.pt", weights_only=False)["step"] == 600
+    path = export_checkpoint_policy(_config(tmp_path))
+    assert json.loads(path.with_suffix(".json").read_text())["provisional"]
+    load_policy(path)
+
+
+def test_missing_policy_message(tmp_path):
+    with pytest.raises(FileNotFoundError, match="train-policy"):
+        load_policy(tmp_path / "walker2d-medium.pt")
