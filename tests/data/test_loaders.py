@@ -262,3 +262,12 @@ def test_make_dataset_small(tmp_path):
         make_dataset("hopper-medium", size=300, root=tmp_path, num_envs=3, progress=False)
     make_dataset("hopper-medium", size=200, root=tmp_path, num_envs=2, progress=False, overwrite=True)
     assert len(load_dataset("hopper-medium", root=tmp_path)) == 200
+
+
+def test_make_dataset_workers(tmp_path):
+    make_dataset("hopper-medium", size=201, root=tmp_path, format="d4rl", num_envs=2, workers=2, progress=False)
+    rb = load_dataset("hopper-medium", root=tmp_path)
+    assert len(rb) == 201 and rb.metadata["workers"] == 2
+    # the two workers drew different actions
+    td = _storage(rb)
+    assert not torch.equal(td["action"][:50], td["action"][101:151])

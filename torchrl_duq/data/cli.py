@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
     p.add_argument("--format", default="both", choices=["d4rl", "minari", "both"])
-    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--num-envs", type=int, default=16, help="envs stepped side by side, per worker")
+    p.add_argument("--workers", type=int, default=1, help="rollout processes (up to the free cores)")
     p.add_argument("--policy", default=None, help="a .pt policy file (default: the committed one)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
 
@@ -80,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
             format=args.format,
             overwrite=args.overwrite,
             num_envs=args.num_envs,
+            workers=args.workers,
             policy=args.policy,
         )
         print(path)

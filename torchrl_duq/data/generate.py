@@ -72,7 +72,9 @@ def dataset_paths(name: str, root: str | Path | None = None) -> dict[str, Path]:
     return {"d4rl": root / f"{domain}-{level}.hdf5", "minari": root / "minari" / f"{domain}-{level}-v0"}
 
 
-def rollout(actor, env_name: str, *, size: int, seed: int = 0, num_envs: int = 16, progress: bool = True) -> list[dict]:
+def rollout(
+    actor, env_name: str, *, size: int, seed: int = 0, num_envs: int = 16, worker: int = 0, progress: bool = True
+) -> list[dict]:
     """Collects ``size`` transitions with a stochastic actor in ``num_envs`` envs.
 
     Args:
@@ -82,8 +84,11 @@ def rollout(actor, env_name: str, *, size: int, seed: int = 0, num_envs: int = 1
     Keyword Args:
         size (int): total number of transitions.
         seed (int, optional): seeds torch (actions) and the envs' first resets
-            (env ``i`` resets with ``seed + i``; later resets continue its RNG). Default: ``0``.
+            (env ``i`` resets with ``seed + worker * num_envs + i``; later resets
+            continue its RNG). Default: ``0``.
         num_envs (int, optional): envs stepped side by side. Default: ``16``.
+        worker (int, optional): index of this rollout among parallel ones, so
+            that each draws its own random numbers. Default: ``0``.
         progress (bool, optional): a tqdm bar. Default: ``True``.
 
     Returns:
@@ -98,9 +103,9 @@ def rollout(actor, env_name: str, *, size: int, seed: int = 0, num_envs: int = 1
     num_envs = max(1, min(num_envs, size))
     budgets = [size // num_envs + (i < size % num_envs) for i in range(num_envs)]
     envs = [gym.make(info.gym_id, **info.gym_kwargs) for _ in range(num_envs)]
-    gen = torch.Generator().manual_seed(seed)
-    obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
-    seeds = [seed + i for i in range(num_envs)]
+    gen = torch.Generator().manual_seed(seed * 1_000 + worker)
+    seeds = [seed + worker * num_envs + i for i in range(num_envs)]
+    obs = np.stack([env.reset(seed=s)[0] for s, env in zip(seeds, envs)])
     bufs = [{"obs": [o], "act": [], "rew": [], "term": [], "trunc": []} for o in obs]
     used = [0] * num_envs
     episodes = []
@@ -109,7 +114,8 @@ def rollout(actor, env_name: str, *, size: int, seed: int = 0, num_envs: int = 1
     torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
     torch.set_num_threads(1)  # batches of a few rows: more threads only contend with the simulator
     try:
-        with tqdm(total=size, desc=f"rollout {info.name}", disable=not progress, mininterval=2) as bar:
+        desc = f"rollout {info.name}" + (f" [worker {worker}]" if worker else "")
+        with tqdm(total=size, desc=desc, disable=not progress, mininterval=2, position=worker) as bar:
             while active:
                 with torch.no_grad():
                     batch = torch.as_tensor(obs[active], dtype=torch.float32)
@@ -157,6 +163,11 @@ def rollout(actor, env_name: str, *, size: int, seed: int = 0, num_envs: int = 1
     return episodes
 
 
+def _rollout_worker(policy_file: str, name: str, size: int, seed: int, num_envs: int, worker: int, progress: bool):
+    actor, _ = load_policy(policy_file)
+    return rollout(actor, name, size=size, seed=seed, num_envs=num_envs, worker=worker, progress=progress)
+
+
 def make_dataset(
     name: str,
     *,
@@ -166,6 +177,7 @@ def make_dataset(
     format: str = "both",
     overwrite: bool = False,
     num_envs: int = 16,
+    workers: int = 1,
     policy: str | Path | None = None,
     progress: bool = True,
 ) -> Path:
@@ -181,7 +193,9 @@ def make_dataset(
         format (str, optional): ``"d4rl"`` (one HDF5 file), ``"minari"`` (a
             Minari dataset directory) or ``"both"``. Default: ``"both"``.
         overwrite (bool, optional): replace an existing dataset. Default: ``False``.
-        num_envs (int, optional): envs stepped side by side. Default: ``16``.
+        num_envs (int, optional): envs stepped side by side (per worker). Default: ``16``.
+        workers (int, optional): rollout processes, each making an equal share
+            of ``size``; use up to the number of free cores. Default: ``1``.
         policy (str or Path, optional): a ``.pt`` policy file. Default: the
             committed ``torchrl_duq/data/policies/<name>.pt``.
         progress (bool, optional): a tqdm bar. Default: ``True``.
@@ -209,11 +223,20 @@ def make_dataset(
     if existing and not overwrite:
         raise FileExistsError(f"Dataset {name!r} already exists at {existing}; pass overwrite=True (--overwrite) to replace it.")
     policy_file = Path(policy) if policy is not None else policy_path(name)
-    actor, _ = load_policy(policy_file)
+    load_policy(policy_file)  # fail here, before any worker starts
     info = env_info(name)
 
     t0 = time.time()
-    episodes = rollout(actor, name, size=size, seed=seed, num_envs=num_envs, progress=progress)
+    workers = max(1, min(workers, size))
+    shares = [size // workers + (w < size % workers) for w in range(workers)]
+    jobs = [(str(policy_file), name, share, seed, num_envs, w, progress) for w, share in enumerate(shares)]
+    if workers == 1:
+        episodes = _rollout_worker(*jobs[0])
+    else:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            episodes = [ep for part in pool.starmap(_rollout_worker, jobs) for ep in part]
     elapsed = time.time() - t0
     returns = np.array([e["return"] for e in episodes if e["complete"]])
     if len(returns) == 0:  # too small to finish an episode: score the cut ones
@@ -233,6 +256,7 @@ def make_dataset(
         "seed": seed,
         "size": size,
         "num_envs": num_envs,
+        "workers": workers,
         "episodes": len(episodes),
         "complete_episodes": int(sum(e["complete"] for e in episodes)),
         "terminated_episodes": int(sum(bool(e["terminations"][-1]) for e in episodes)),
