@@ -84,7 +84,7 @@ def rollout(
     Keyword Args:
         size (int): total number of transitions.
         seed (int, optional): seeds torch (actions) and the envs' first resets
-            (env ``i`` resets with ``seed + worker * num_envs + i``; later resets
+            (env ``i`` resets with ``10000 * seed + worker * num_envs + i``; later resets
             continue its RNG). Default: ``0``.
         num_envs (int, optional): envs stepped side by side. Default: ``16``.
         worker (int, optional): index of this rollout among parallel ones, so
@@ -104,7 +104,7 @@ def rollout(
     budgets = [size // num_envs + (i < size % num_envs) for i in range(num_envs)]
     envs = [gym.make(info.gym_id, **info.gym_kwargs) for _ in range(num_envs)]
     gen = torch.Generator().manual_seed(seed * 1_000 + worker)
-    seeds = [seed + worker * num_envs + i for i in range(num_envs)]
+    seeds = [seed * 10_000 + worker * num_envs + i for i in range(num_envs)]
     obs = np.stack([env.reset(seed=s)[0] for s, env in zip(seeds, envs)])
     bufs = [{"obs": [o], "act": [], "rew": [], "term": [], "trunc": []} for o in obs]
     used = [0] * num_envs
