@@ -1,10 +1,17 @@
 """DUQ (Discrete Uncertainty Quantification) reward shaping for offline RL in TorchRL."""
-from torchrl_duq.envs import make_env, normalized_score
+from torchrl_duq import functional
+from torchrl_duq.envs import env_info, make_env, normalized_score
 from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
+from torchrl_duq.kmeans import KMeans
+from torchrl_duq.transform import DUQTransform
 
 __all__ = [
+    "DUQTransform",
     "DegenerateFitWarning",
+    "KMeans",
     "NotFittedError",
+    "env_info",
+    "functional",
     "make_env",
     "normalized_score",
 ]

@@ -95,8 +95,8 @@ def normalized_score(name: str, returns: float | Sequence[float] | torch.Tensor)
     Examples:
         >>> normalized_score("hopper", 3234.3)
         100.0
-        >>> normalized_score("hopper", [-20.272305, 1607.01])
-        tensor([ 0.0000, 50.0000])
+        >>> normalized_score("hopper", [-20.272305, 1607.0138475])
+        tensor([ 0., 50.])
     """
     info = env_info(name)
     scale = info.expert_score - info.random_score

@@ -1,0 +1,97 @@
+"""Fit time and inertia of DUQ's k-means against scikit-learn, side by side in one process.
+
+    python benchmarks/bench_kmeans.py                     # 1M x 17, k=1024 (the issue's setup)
+    python benchmarks/bench_kmeans.py --n 200000 --threads 1
+    python benchmarks/bench_kmeans.py --dataset halfcheetah-medium   # real states
+
+Baselines: scikit-learn ``KMeans(n_clusters=k)`` with its defaults (greedy
+k-means++ on all points, Lloyd to tol=1e-4: the paper's setup) and
+``MiniBatchKMeans(n_clusters=k)``. Ours: ``DUQTransform.fit`` (the whole fit:
+standardisation, k-means, counts, weights) with the default k-means, and with
+``max_iter=20``. Every line prints seconds, inertia relative to scikit-learn's
+KMeans, and the speed-up over it. Both libraries get the same thread count
+(torch.set_num_threads and threadpoolctl), and the data are standardised once
+up front, so every method clusters the same points.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+
+def synthetic_states(n: int, d: int, seed: int) -> torch.Tensor:
+    # Anisotropic blobs of very different sizes, like MuJoCo states: a few
+    # dense modes and a long tail of rarely visited regions.
+    g = torch.Generator().manual_seed(seed)
+    modes = 400
+    means = torch.randn(modes, d, generator=g) * 3.0
+    scales = torch.rand(modes, d, generator=g) * 1.5 + 0.2
+    weights = torch.distributions.Dirichlet(torch.full((modes,), 0.3)).sample()
+    which = torch.multinomial(weights, n, replacement=True, generator=g)
+    x = means[which] + torch.randn(n, d, generator=g) * scales[which]
+    return ((x - x.mean(0)) / x.std(0)).float()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=1_000_000)
+    parser.add_argument("--d", type=int, default=17)
+    parser.add_argument("--k", type=int, default=1024)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--dataset", default=None, help="use the states of this dataset instead")
+    parser.add_argument("--skip-sklearn", action="store_true", help="only our runs (no ratio)")
+    args = parser.parse_args()
+
+    from threadpoolctl import threadpool_limits
+    from sklearn.cluster import KMeans as SkKMeans, MiniBatchKMeans
+
+    from torchrl_duq import DUQTransform
+
+    torch.set_num_threads(args.threads)
+    if args.dataset:
+        from torchrl_duq.data import load_dataset
+
+        states = load_dataset(args.dataset).storage[:]["observation"].float()
+        states = (states - states.mean(0)) / states.std(0).clamp_min(1e-6)
+    else:
+        states = synthetic_states(args.n, args.d, seed=0)
+    print(f"data: {tuple(states.shape)}, k={args.k}, threads={args.threads}")
+    rows = []
+
+    def record(name, seconds, inertia, extra=""):
+        rows.append((name, seconds, inertia, extra))
+        print(f"{name:38s} {seconds:8.2f} s  inertia {inertia:.6g} {extra}", flush=True)
+
+    for label, kwargs in [("DUQTransform.fit (torch, defaults)", {}), ("DUQTransform.fit (torch, max_iter=20)", {"max_iter": 20})]:
+        t0 = time.perf_counter()
+        duq = DUQTransform(n_clusters=args.k, normalize=False, seed=0, kmeans_kwargs=kwargs).fit(states)
+        record(label, time.perf_counter() - t0, float(duq.inertia_), f"n_iter={int(duq.n_iter_)}")
+
+    if not args.skip_sklearn:
+        x = states.numpy()
+        with threadpool_limits(args.threads):
+            t0 = time.perf_counter()
+            mb = MiniBatchKMeans(n_clusters=args.k, random_state=0).fit(x)
+            record("sklearn MiniBatchKMeans (defaults)", time.perf_counter() - t0, _inertia(states, mb))
+            t0 = time.perf_counter()
+            sk = SkKMeans(n_clusters=args.k, random_state=0).fit(x)
+            record("sklearn KMeans (defaults)", time.perf_counter() - t0, float(sk.inertia_), f"n_iter={sk.n_iter_}")
+        base_t, base_i = rows[-1][1], rows[-1][2]
+        print("\nmethod                                 speed-up vs sklearn KMeans   inertia vs sklearn KMeans")
+        for name, seconds, inertia, _ in rows:
+            print(f"{name:38s} {base_t / seconds:8.1f}x                   {100 * (inertia / base_i - 1):+.2f}%")
+
+
+def _inertia(states: torch.Tensor, estimator) -> float:
+    # MiniBatchKMeans' own inertia_ is that of its last batch pass; score all points.
+    from torchrl_duq.functional import augment_centers, nearest_center
+
+    centers = torch.as_tensor(estimator.cluster_centers_, dtype=torch.float32)
+    _, dist = nearest_center(states, augment_centers(centers), return_distances=True)
+    return float(dist.sum(dtype=torch.float64))
+
+
+if __name__ == "__main__":
+    main()

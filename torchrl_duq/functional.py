@@ -1,0 +1,248 @@
+"""Pure tensor maths of DUQ, shared by the transform, the k-means, the tests and the benchmarks.
+
+One definition of each formula lives here:
+
+* :func:`standardization_stats` / :func:`standardize` — the z-score of step 1;
+* :func:`augment_centers` / :func:`nearest_center` — the Voronoi assignment of
+  Eq. (4), :math:`\\arg\\min_i \\|x - c_i\\|^2`;
+* :func:`counts_to_weights` — the sigmoid shaping of the counts :math:`|R_i|`
+  (Eq. 6) into :math:`W_i \\in (0, 1)`.
+"""
+from __future__ import annotations
+
+import math
+from typing import Iterator, Sequence
+
+import torch
+
+__all__ = [
+    "augment_centers",
+    "counts_to_weights",
+    "iter_chunks",
+    "nearest_center",
+    "standardization_stats",
+    "standardize",
+]
+
+# Rows per chunk of the distance matrix: chunk × n_clusters floats should stay
+# near the L2 cache, where the block-max reduction runs at memory speed.
+_DISTANCE_FLOATS_PER_CHUNK = 1 << 20
+# Width of a block in the two-level argmax (see nearest_center).
+_BLOCK = 32
+
+
+def iter_chunks(n: int, chunk_size: int) -> Iterator[slice]:
+    """Yields consecutive slices of ``range(n)`` of at most ``chunk_size`` items.
+
+    Examples:
+        >>> list(iter_chunks(5, 2))
+        [slice(0, 2, None), slice(2, 4, None), slice(4, 5, None)]
+    """
+    for start in range(0, n, chunk_size):
+        yield slice(start, min(start + chunk_size, n))
+
+
+def standardization_stats(
+    x: torch.Tensor, *, eps: float = 1e-6, chunk_size: int = 1 << 18
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""Mean and standard deviation of each column of ``x``, for a z-score.
+
+    Sums are accumulated in float64 over chunks, so a memory-mapped ``x`` of
+    millions of rows is read once and never copied whole. Columns whose standard
+    deviation is below ``eps`` get a scale of 1, so that a constant state
+    dimension maps to 0 instead of to NaN.
+
+    .. math::
+        \mu_j = \frac{1}{N}\sum_n x_{nj}, \qquad
+        \sigma_j = \sqrt{\frac{1}{N}\sum_n (x_{nj} - \mu_j)^2}
+
+    Args:
+        x (Tensor): ``[N, D]`` data, any real dtype.
+
+    Keyword Args:
+        eps (float, optional): smallest standard deviation kept as is. Default: ``1e-6``.
+        chunk_size (int, optional): rows read at a time. Default: ``262144``.
+
+    Returns:
+        ``(loc, scale)``, two float32 tensors of shape ``[D]``.
+
+    Examples:
+        >>> loc, scale = standardization_stats(torch.tensor([[0.0, 5.0], [2.0, 5.0]]))
+        >>> loc, scale
+        (tensor([1., 5.]), tensor([1., 1.]))
+    """
+    n = x.shape[0]
+    total = torch.zeros(x.shape[-1], dtype=torch.float64, device=x.device)
+    for sl in iter_chunks(n, chunk_size):
+        total += x[sl].to(torch.float64).sum(0)
+    mean = total / n
+    sq = torch.zeros_like(total)
+    for sl in iter_chunks(n, chunk_size):
+        sq += (x[sl].to(torch.float64) - mean).square().sum(0)
+    std = (sq / n).sqrt()
+    std = torch.where(std < eps, torch.ones_like(std), std)
+    return mean.float(), std.float()
+
+
+def standardize(x: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Returns ``(x - loc) / scale`` in float32.
+
+    Examples:
+        >>> standardize(torch.tensor([[3.0]]), torch.tensor([1.0]), torch.tensor([2.0]))
+        tensor([[1.]])
+    """
+    return (x.to(torch.float32) - loc) / scale
+
+
+def augment_centers(centers: torch.Tensor) -> torch.Tensor:
+    r"""Packs centroids into one ``[D + 1, K]`` matrix for :func:`nearest_center`.
+
+    Since :math:`\|x - c\|^2 = \|x\|^2 - 2\,(x \cdot c - \tfrac12\|c\|^2)`, the
+    nearest centroid maximises :math:`x \cdot c - \tfrac12\|c\|^2`; the last row
+    holds :math:`-\tfrac12\|c\|^2` so that one ``addmm`` gives every score.
+
+    Examples:
+        >>> augment_centers(torch.tensor([[1.0, 2.0]]))
+        tensor([[ 1.0000],
+                [ 2.0000],
+                [-2.5000]])
+    """
+    c = centers.to(torch.float32)
+    half_sq = -0.5 * c.square().sum(1, keepdim=True)
+    return torch.cat([c, half_sq], 1).T.contiguous()
+
+
+def _top_two_level(scores: torch.Tensor, second: bool = False):
+    # torch's argmax over a long row is several times slower than the matmul that
+    # made the row; the max over short contiguous blocks vectorises well, so we
+    # find the winning block first, then the winner inside it. Ties break to the
+    # lowest index in both levels, as a flat argmax would. With second=True the
+    # runner-up score comes too: the best of the other blocks or the second of
+    # the winning block.
+    n, k = scores.shape
+    if k % _BLOCK or k < 4 * _BLOCK:
+        if not second:
+            values, index = scores.max(1)
+            return index, values
+        top = scores.topk(min(2, k), dim=1)
+        return top.indices[:, 0], top.values[:, 0], top.values[:, -1]
+    rows = torch.arange(n, device=scores.device)
+    blocks = scores.view(n, k // _BLOCK, _BLOCK)
+    block_max = blocks.amax(2)
+    values, block = block_max.max(1)
+    winning = blocks[rows, block]
+    inner = winning.argmax(1)
+    index = block * _BLOCK + inner
+    if not second:
+        return index, values
+    block_max[rows, block] = -torch.inf
+    winning[rows, inner] = -torch.inf
+    return index, values, torch.maximum(block_max.amax(1), winning.amax(1))
+
+
+def nearest_center(
+    x: torch.Tensor,
+    centers_aug: torch.Tensor,
+    *,
+    chunk_size: int | None = None,
+    return_distances: bool = False,
+):
+    r"""Index of the nearest centroid of each row of ``x`` (the Voronoi region, Eq. 4).
+
+    .. math::
+        i(x) = \arg\min_i \|x - c_i\|^2
+
+    Args:
+        x (Tensor): ``[N, D]`` float32 points (already standardised if the
+            centroids were fitted on standardised data).
+        centers_aug (Tensor): ``[D + 1, K]`` from :func:`augment_centers`.
+
+    Keyword Args:
+        chunk_size (int, optional): rows scored at a time; defaults to a size
+            that keeps the ``chunk × K`` score block near the L2 cache.
+        return_distances (bool, optional): also return the squared distance to
+            the nearest centroid. Default: ``False``.
+
+    Returns:
+        a long tensor ``[N]`` of indices, and the ``[N]`` float32 squared
+        distances when ``return_distances=True``.
+
+    Examples:
+        >>> centers = torch.tensor([[0.0, 0.0], [10.0, 0.0]])
+        >>> x = torch.tensor([[1.0, 1.0], [9.0, -1.0], [4.0, 0.0]])
+        >>> nearest_center(x, augment_centers(centers), return_distances=True)
+        (tensor([0, 1, 0]), tensor([ 2.,  2., 16.]))
+    """
+    if x.shape[-1] + 1 != centers_aug.shape[0]:
+        raise ValueError(
+            f"Points have {x.shape[-1]} features but the centroids have "
+            f"{centers_aug.shape[0] - 1}; pass points of the dimension the centroids were fitted on."
+        )
+    n, k = x.shape[0], centers_aug.shape[1]
+    if chunk_size is None:
+        chunk_size = max(256, _DISTANCE_FLOATS_PER_CHUNK // k)
+    weight, bias = centers_aug[:-1], centers_aug[-1]
+    labels = torch.empty(n, dtype=torch.long, device=x.device)
+    dist = torch.empty(n, dtype=torch.float32, device=x.device) if return_distances else None
+    for sl in iter_chunks(n, chunk_size):
+        xc = x[sl]
+        scores = torch.addmm(bias, xc, weight)
+        labels[sl], best = _top_two_level(scores)
+        if dist is not None:
+            dist[sl] = (xc.square().sum(1) - 2.0 * best).clamp_min_(0.0)
+    if return_distances:
+        return labels, dist
+    return labels
+
+
+def counts_to_weights(
+    counts: torch.Tensor, sigmoid_range: Sequence[float] = (-10.0, 25.0)
+) -> torch.Tensor:
+    r"""Shapes per-cluster counts :math:`|R_i|` into DUQ weights in :math:`(0, 1)`.
+
+    The counts are mapped linearly onto the sigmoid's input range
+    :math:`[\text{low}, \text{high}]`, then squashed:
+
+    .. math::
+        x_i = \text{low} + \frac{c_i - c_{\min}}{c_{\max} - c_{\min}}\,(\text{high} - \text{low}),
+        \qquad W_i = \frac{1}{1 + e^{-x_i}}
+
+    When every count is equal (:math:`c_{\max} = c_{\min}`) every region is as
+    well known as any other, and every :math:`W_i = 1`.
+
+    Args:
+        counts (Tensor): ``[K]`` counts (any numeric dtype).
+        sigmoid_range (pair of float, optional): ``(low, high)``, ``low < high``.
+            Default: ``(-10.0, 25.0)``, the paper's Table 2.
+
+    Returns:
+        a float32 tensor ``[K]``.
+
+    Examples:
+        >>> counts_to_weights(torch.tensor([0, 50, 100]), (-2.0, 2.0))
+        tensor([0.1192, 0.5000, 0.8808])
+        >>> counts_to_weights(torch.tensor([7, 7]))
+        tensor([1., 1.])
+    """
+    low, high = _check_range(sigmoid_range)
+    c = counts.to(torch.float64)
+    c_min, c_max = c.min(), c.max()
+    if c_max == c_min:
+        return torch.ones_like(c, dtype=torch.float32)
+    x = low + (c - c_min) / (c_max - c_min) * (high - low)
+    return torch.sigmoid(x).float()
+
+
+def _check_range(sigmoid_range: Sequence[float]) -> tuple[float, float]:
+    try:
+        low, high = (float(v) for v in sigmoid_range)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"sigmoid_range must be a pair (low, high) of numbers, got {sigmoid_range!r}."
+        ) from None
+    if not (math.isfinite(low) and math.isfinite(high)) or low >= high:
+        raise ValueError(
+            f"sigmoid_range must satisfy low < high with finite values, got {sigmoid_range!r}; "
+            "the paper uses (-10.0, 25.0)."
+        )
+    return low, high

@@ -1,0 +1,518 @@
+"""DUQTransform: DUQ reward shaping as a TorchRL transform."""
+from __future__ import annotations
+
+import secrets
+import warnings
+from typing import Any, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import nn
+from torchrl.data import Composite
+from torchrl.envs.transforms import Transform
+
+from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
+from torchrl_duq.functional import (
+    _check_range,
+    augment_centers,
+    counts_to_weights,
+    nearest_center,
+    standardization_stats,
+    standardize,
+)
+from torchrl_duq.kmeans import check_finite, fit_centers
+
+__all__ = ["DUQTransform"]
+
+_FITTED = ("loc_", "scale_", "cluster_centers_", "counts_", "weights_", "inertia_", "n_iter_", "fit_token_")
+
+
+class DUQTransform(Transform):
+    r"""Discrete Uncertainty Quantification: scales rewards by how often the dataset visits a region.
+
+    :meth:`fit` standardises the dataset's states, clusters them with k-means
+    into ``n_clusters`` Voronoi regions :math:`R_i`, counts the states in each
+    (:math:`\mathrm{DUQ}(x) = |R_i|`, Eq. 6 of the paper) and squashes the
+    counts into weights with a sigmoid over ``sigmoid_range``. On every sample
+    from a replay buffer (or every env step) the reward is rewritten (Eq. 7):
+
+    .. math::
+        x_i = \text{low} + \frac{c_i - c_{\min}}{c_{\max} - c_{\min}}(\text{high} - \text{low}),
+        \quad W_i = \sigma(x_i), \quad r_\text{DUQ} = r \cdot W(s')
+
+    The original reward is kept under ``original_reward_key`` so nothing is
+    lost. The stored data are never modified; when :meth:`fit` is given a
+    replay buffer with an in-memory storage, it adds one integer column
+    (``cache_key``) holding each transition's cluster, so that sampling costs a
+    table look-up instead of a nearest-centroid search; new data written with
+    ``extend`` get the column from the transform's inverse pass. Rows whose
+    column is missing or stems from an earlier fit are searched exactly.
+
+    Args:
+        n_clusters (int, optional): number of Voronoi regions. Default: ``1024``.
+
+    Keyword Args:
+        sigmoid_range (pair of float, optional): ``(low, high)`` input range of
+            the sigmoid. Default: ``(-10.0, 25.0)`` (the paper's Table 2).
+        weight_on (str, optional): ``"next"`` weighs by the next state
+            :math:`s'` (Eq. 7), ``"current"`` by :math:`s` (Algorithm 2).
+            Default: ``"next"`` for state features, ``"current"`` for state-action.
+        features (str, optional): ``"state"`` clusters states (the paper);
+            ``"state_action"`` clusters state-action pairs, so the weight says
+            which actions are known in a state (the paper's future work); it
+            weighs :math:`(s, a)` of each transition. Default: ``"state"``.
+        state_key (NestedKey, optional): the state entry. Default: ``"observation"``.
+        action_key (NestedKey, optional): the action entry (state-action
+            features only). Default: ``"action"``.
+        reward_key (NestedKey, optional): the reward entry of replay-buffer
+            data; in an env its ``"next"`` prefix is dropped. Default: ``("next", "reward")``.
+        original_reward_key (NestedKey, optional): where the unshaped reward is
+            kept; ``None`` keeps nothing. Default: ``("next", "reward_original")``.
+        cache_key (str, optional): name of the cluster column (``None``: never
+            add one). Default: ``"duq_cluster"``.
+        normalize (bool, optional): z-score features before clustering.
+            Default: ``True``.
+        backend (str or estimator, optional): ``"torch"`` (:class:`~torchrl_duq.KMeans`),
+            ``"sklearn"`` (scikit-learn, as in the paper) or any estimator with
+            ``fit`` and ``cluster_centers_``. Default: ``"torch"``.
+        algorithm (str, optional): ``"lloyd"`` or ``"minibatch"``. Default: ``"lloyd"``.
+        kmeans_kwargs (dict, optional): extra arguments of the backend
+            (``max_iter``, ``tol``, ``batch_size``...). Default: ``None``.
+        seed (int, optional): seed of the k-means. Default: ``None``.
+        device (torch.device, optional): where to fit; the fitted buffers then
+            live there (move them with ``.to``). Default: the data's device.
+
+    Attributes:
+        loc_, scale_ (Tensor): standardisation statistics, ``[D]``.
+        cluster_centers_ (Tensor): ``[K, D]`` centroids, in standardised units.
+        counts_ (Tensor): ``[K]`` dataset states per region, :math:`|R_i|`.
+        weights_ (Tensor): ``[K]`` weights :math:`W_i`.
+        inertia_ (Tensor): sum of squared distances of the fitted points to
+            their centroid (standardised units).
+        n_iter_ (Tensor): k-means iterations run.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> obs = torch.cat([torch.zeros(6, 2), torch.ones(2, 2)])  # 6 states in one place, 2 in another
+        >>> data = TensorDict({
+        ...     "observation": obs,
+        ...     "action": torch.zeros(8, 1),
+        ...     "next": {"observation": obs, "reward": torch.ones(8, 1)},
+        ... }, batch_size=[8])
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(8), batch_size=8)
+        >>> _ = rb.extend(data)
+        >>> duq = DUQTransform(n_clusters=2, sigmoid_range=(-1.0, 1.0), seed=0).fit(rb)
+        >>> sorted(duq.counts_.tolist())
+        [2, 6]
+        >>> rb.append_transform(duq)  # doctest: +ELLIPSIS
+        TensorDictReplayBuffer(...)
+        >>> batch = rb.sample()
+        >>> batch
+        TensorDict(batch_size=[8], device=cpu, fields={
+            action: f32[1],
+            index: i64[],
+            next: {observation: f32[2], reward: f32[1], reward_original: f32[1]},
+            observation: f32[2]})
+        >>> sorted(set(batch["next", "reward"].flatten().tolist()))  # sigmoid(-1), sigmoid(1)
+        [0.2689414322376251, 0.7310585975646973]
+    """
+
+    ERR_NOT_FITTED = (
+        "This DUQTransform is not fitted yet: call transform.fit(data) with the offline "
+        "dataset (a replay buffer, its storage, a TensorDict or a tensor of states) first."
+    )
+
+    def __init__(
+        self,
+        n_clusters: int = 1024,
+        *,
+        sigmoid_range: Sequence[float] = (-10.0, 25.0),
+        weight_on: str | None = None,
+        features: str = "state",
+        state_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        reward_key: NestedKey = ("next", "reward"),
+        original_reward_key: NestedKey | None = ("next", "reward_original"),
+        cache_key: str | None = "duq_cluster",
+        normalize: bool = True,
+        backend: Any = "torch",
+        algorithm: str = "lloyd",
+        kmeans_kwargs: dict | None = None,
+        seed: int | None = None,
+        device: torch.device | str | None = None,
+    ):
+        if features not in ("state", "state_action"):
+            raise ValueError(f"features must be 'state' or 'state_action', got {features!r}.")
+        if weight_on is None:
+            weight_on = "next" if features == "state" else "current"
+        if weight_on not in ("next", "current"):
+            raise ValueError(f"weight_on must be 'next' or 'current', got {weight_on!r}.")
+        if features == "state_action" and weight_on == "next":
+            raise ValueError(
+                "features='state_action' weighs the pair (s, a) of each transition, and a "
+                "transition holds no action for s'; use weight_on='current' (the default for "
+                "state-action features)."
+            )
+        if not isinstance(n_clusters, int) or isinstance(n_clusters, bool) or n_clusters < 1:
+            raise ValueError(f"n_clusters must be a positive int, got {n_clusters!r}.")
+        self.sigmoid_range = _check_range(sigmoid_range)
+        self.n_clusters = n_clusters
+        self.weight_on = weight_on
+        self.features = features
+        self.state_key = unravel_key(state_key)
+        self.action_key = unravel_key(action_key)
+        self.reward_key = unravel_key(reward_key)
+        self.original_reward_key = (
+            unravel_key(original_reward_key) if original_reward_key is not None else None
+        )
+        self.cache_key = cache_key
+        self.normalize = normalize
+        self.backend = backend
+        self.algorithm = algorithm
+        self.kmeans_kwargs = dict(kmeans_kwargs or {})
+        self.seed = seed
+        self.fit_device = device
+        in_keys = [self._feature_key(self.state_key)]
+        if features == "state_action":
+            in_keys.append(self.action_key)
+        in_keys.append(self.reward_key)
+        out_keys = [self.reward_key]
+        if self.original_reward_key is not None:
+            out_keys.append(self.original_reward_key)
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        for name in _FITTED:
+            self.register_buffer(name, nn.parameter.UninitializedBuffer())
+
+    # ------------------------------------------------------------------ state
+    def __getattr__(self, name: str):
+        if name in _FITTED:
+            buffer = self._buffers.get(name)
+            if buffer is None or isinstance(buffer, nn.parameter.UninitializedBuffer):
+                raise NotFittedError(f"{name} is not available. {self.ERR_NOT_FITTED}")
+        return super().__getattr__(name)
+
+    @property
+    def is_fitted(self) -> bool:
+        """Whether :meth:`fit` has run (or a fitted ``state_dict`` was loaded)."""
+        return not isinstance(self._buffers["counts_"], nn.parameter.UninitializedBuffer)
+
+    def _check_fitted(self) -> None:
+        if not self.is_fitted:
+            raise NotFittedError(self.ERR_NOT_FITTED)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Uninitialised buffers take the shape and dtype of what is loaded.
+        for name in _FITTED:
+            value = state_dict.get(prefix + name)
+            if value is not None and isinstance(self._buffers[name], nn.parameter.UninitializedBuffer):
+                self._buffers[name] = torch.empty_like(value, device=self._buffers[name].device)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def extra_repr(self) -> str:
+        fitted = f", inertia={float(self.inertia_):.4g}" if self.is_fitted else ", fitted=False"
+        return (
+            f"n_clusters={self.n_clusters}, sigmoid_range={self.sigmoid_range}, "
+            f"weight_on={self.weight_on!r}, features={self.features!r}{fitted}"
+        )
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.extra_repr()})"
+
+    # -------------------------------------------------------------- features
+    def _feature_key(self, state_key: NestedKey) -> NestedKey:
+        # Replay-buffer data: s' lives under "next".
+        if self.weight_on == "next":
+            return unravel_key(("next", state_key))
+        return state_key
+
+    def _features(self, td: TensorDictBase, state_key: NestedKey) -> torch.Tensor:
+        states = _get(td, state_key)
+        if self.features == "state_action":
+            actions = _get(td, self.action_key)
+            return torch.cat([states.to(torch.float32), actions.to(torch.float32)], -1)
+        return states
+
+    def _fit_features(self, data) -> tuple[torch.Tensor, TensorDictBase | None]:
+        """Features of the dataset's current states, and the writable storage if there is one."""
+        from torchrl.data import ReplayBuffer
+        from torchrl.data.replay_buffers.storages import Storage, TensorStorage
+
+        storage_td = None
+        if isinstance(data, ReplayBuffer):
+            data = data.storage
+        if isinstance(data, Storage):
+            if not isinstance(data, TensorStorage) or not getattr(data, "initialized", False):
+                raise TypeError(
+                    f"Cannot read the states of a {type(data).__name__}: fit needs a tensor "
+                    "storage (LazyTensorStorage, LazyMemmapStorage, ...) that holds data."
+                )
+            stored = data._storage
+            n = len(data)
+            if not isinstance(stored, TensorDictBase):
+                raise TypeError("fit needs a storage of TensorDicts, not of plain tensors.")
+            if not stored.is_locked and not stored.is_memmap():
+                storage_td = stored
+            data = stored[:n] if n < stored.shape[0] else stored
+        if isinstance(data, TensorDictBase):
+            if data.batch_dims != 1:
+                data = data.reshape(-1)
+            return self._features(data, self.state_key), storage_td
+        if isinstance(data, torch.Tensor) or hasattr(data, "__array__"):
+            x = torch.as_tensor(data)
+            if x.ndim != 2:
+                raise ValueError(
+                    f"A tensor passed to fit must be [N, D] features, got shape {tuple(x.shape)}."
+                )
+            return x, None
+        raise TypeError(
+            f"fit expects a replay buffer, a storage, a TensorDict or a [N, D] tensor, "
+            f"got {type(data).__name__}."
+        )
+
+    # -------------------------------------------------------------------- fit
+    def fit(self, data) -> "DUQTransform":
+        """Fits the clusters, counts and weights on the offline dataset and returns ``self``.
+
+        Args:
+            data: a replay buffer (incl. TorchRL's ``D4RLExperienceReplay`` and
+                ``MinariExperienceReplay``), its storage, a ``TensorDict`` of
+                transitions, or a ``[N, D]`` tensor of features (states, or
+                states and actions concatenated for ``features="state_action"``).
+
+        A second call replaces the first fit. Nothing is changed before the data
+        pass every check.
+        """
+        x, storage_td = self._fit_features(data)
+        if x.shape[0] == 0:
+            raise ValueError("The dataset is empty: fit needs at least n_clusters states.")
+        if x.dtype == torch.bool or x.is_complex():
+            raise TypeError(f"States must be real numbers, got dtype {x.dtype}.")
+        if x.shape[0] < self.n_clusters:
+            raise ValueError(
+                f"n_clusters={self.n_clusters} is larger than the number of states "
+                f"({x.shape[0]}); use n_clusters <= {x.shape[0]} or a larger dataset."
+            )
+        check_finite(x, "states")
+        device = torch.device(self.fit_device) if self.fit_device is not None else x.device
+        if self.normalize:
+            loc, scale = standardization_stats(x)
+        else:
+            loc = torch.zeros(x.shape[1])
+            scale = torch.ones(x.shape[1])
+        loc, scale = loc.to(device), scale.to(device)
+        z = standardize(x.to(device), loc, scale)
+        kwargs = dict(self.kmeans_kwargs)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DegenerateFitWarning)
+            centers, labels, inertia, n_iter = fit_centers(
+                z, self.n_clusters, backend=self.backend, algorithm=self.algorithm,
+                seed=self.seed, device=device, **kwargs,
+            )
+        counts = torch.bincount(labels, minlength=self.n_clusters)
+        empty = int((counts == 0).sum())
+        if empty:
+            warnings.warn(
+                f"{empty} of n_clusters={self.n_clusters} clusters hold no state (the dataset has "
+                "fewer distinct states than clusters); they get the lowest weight.",
+                DegenerateFitWarning,
+                stacklevel=2,
+            )
+        self.loc_ = loc
+        self.scale_ = scale
+        self.cluster_centers_ = centers
+        self.counts_ = counts
+        self.weights_ = counts_to_weights(counts, self.sigmoid_range).to(device)
+        self.inertia_ = torch.tensor(inertia, dtype=torch.float64, device=device)
+        self.n_iter_ = torch.tensor(n_iter, device=device)
+        self.fit_token_ = torch.tensor(1 + secrets.randbelow(2**31 - 1), device=device)
+        self._centers_aug = None
+        if storage_td is not None and self.cache_key is not None:
+            self._write_cache(storage_td, labels)
+        return self
+
+    def set_sigmoid_range(self, sigmoid_range: Sequence[float]) -> "DUQTransform":
+        """Re-shapes the fitted counts with a new range, without clustering again."""
+        low_high = _check_range(sigmoid_range)
+        self.sigmoid_range = low_high
+        if self.is_fitted:
+            self.weights_ = counts_to_weights(self.counts_, low_high).to(self.counts_.device)
+        return self
+
+    # ----------------------------------------------------------------- cache
+    def _cache_entry(self) -> NestedKey:
+        return unravel_key(("next", self.cache_key)) if self.weight_on == "next" else self.cache_key
+
+    def _write_cache(self, storage_td: TensorDictBase, fit_labels: torch.Tensor) -> None:
+        n = fit_labels.shape[0]
+        if self.weight_on == "next":
+            labels = self.predict(storage_td[:n])
+        else:
+            labels = fit_labels
+        codes = torch.zeros(storage_td.shape[0], dtype=torch.int64, device=storage_td.device)
+        codes[:n] = self._encode(labels).to(codes.device)
+        storage_td.set(self._cache_entry(), codes)
+
+    def _encode(self, labels: torch.Tensor) -> torch.Tensor:
+        return self.fit_token_.to(labels.device) * self.n_clusters + labels
+
+    def _cached_labels(self, td: TensorDictBase):
+        """Labels from the cluster column where it is fresh; ``None`` where it is absent."""
+        if self.cache_key is None:
+            return None, None
+        codes = td.get(self._cache_entry(), None)
+        if codes is None:
+            return None, None
+        token = self.fit_token_.to(codes.device)
+        fresh = torch.div(codes, self.n_clusters, rounding_mode="floor") == token
+        return codes - token * self.n_clusters, fresh
+
+    # ----------------------------------------------------------- assignment
+    def _aug(self) -> torch.Tensor:
+        aug = self.__dict__.get("_centers_aug")
+        centers = self.cluster_centers_
+        if aug is None or aug.device != centers.device or aug.shape[1] != centers.shape[0]:
+            aug = augment_centers(centers)
+            self.__dict__["_centers_aug"] = aug
+        return aug
+
+    def _assign(self, x: torch.Tensor) -> torch.Tensor:
+        centers = self.cluster_centers_
+        if x.shape[-1] != centers.shape[1]:
+            what = "states" if self.features == "state" else "state-action features"
+            raise ValueError(
+                f"DUQTransform was fitted on {what} of dimension {centers.shape[1]} but got "
+                f"dimension {x.shape[-1]}; pass data from the same environment or fit again."
+            )
+        batch = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
+        if x.dtype.is_floating_point and not torch.isfinite(x).all():
+            raise ValueError(
+                f"{int((~torch.isfinite(x).all(-1)).sum())} states hold NaN or inf; DUQ "
+                "cannot place them in a cluster. Repair or drop those transitions."
+            )
+        z = standardize(x.to(centers.device), self.loc_, self.scale_)
+        return nearest_center(z, self._aug()).reshape(batch)
+
+    def predict(self, data) -> torch.Tensor:
+        """Cluster index of each transition (of its ``s'`` or ``s`` per ``weight_on``).
+
+        Args:
+            data: a TensorDict of transitions, or a tensor of features ``[..., D]``.
+
+        Returns:
+            a long tensor of the data's batch shape.
+        """
+        self._check_fitted()
+        if isinstance(data, TensorDictBase):
+            return self._assign(self._features(data, self._feature_key(self.state_key)))
+        return self._assign(torch.as_tensor(data))
+
+    def weight(self, data) -> torch.Tensor:
+        """DUQ weight :math:`W` of each transition (or of each row of a feature tensor).
+
+        Examples:
+            >>> duq = DUQTransform(n_clusters=2, sigmoid_range=(-1.0, 1.0), seed=0)
+            >>> duq = duq.fit(torch.tensor([[0.0], [0.0], [0.0], [5.0]]))
+            >>> duq.weight(torch.tensor([[0.1], [4.9]]))
+            tensor([0.7311, 0.2689])
+        """
+        return self.weights_[self.predict(data)]
+
+    def _weights_for(self, td: TensorDictBase, states: torch.Tensor | None = None) -> torch.Tensor:
+        labels, fresh = self._cached_labels(td)
+        if labels is not None and bool(fresh.all()):
+            return self.weights_[labels.to(self.weights_.device)]
+        if states is None:
+            states = self._features(td, self._feature_key(self.state_key))
+        if labels is None:
+            return self.weights_[self._assign(states)]
+        # Some rows were written before this fit: search those only.
+        labels = labels.clone()
+        labels[~fresh] = self._assign(states[~fresh]).to(labels.device)
+        return self.weights_[labels.to(self.weights_.device)]
+
+    def _reshape_reward(self, td: TensorDictBase, reward_key, original_key, weights) -> TensorDictBase:
+        reward = _get(td, reward_key)
+        # weights have the batch shape; rewards usually carry a trailing [1]
+        weights = weights.to(device=reward.device, dtype=reward.dtype)
+        shaped = reward * weights.reshape(weights.shape + (1,) * (reward.ndim - weights.ndim))
+        if original_key is not None:
+            td.set(original_key, reward)
+        td.set(reward_key, shaped)
+        return td
+
+    # ---------------------------------------------------------- replay buffer
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Rewrites the reward of a sampled batch (replay-buffer use)."""
+        self._check_fitted()
+        _get(tensordict, self.reward_key)  # a missing reward fails before anything is written
+        weights = self._weights_for(tensordict)
+        if self.cache_key is not None:
+            tensordict.pop(self._cache_entry(), None)
+        return self._reshape_reward(tensordict, self.reward_key, self.original_reward_key, weights)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # Data written to a buffer after the fit get their cluster column, so
+        # that sampling them stays a look-up.
+        if self.is_fitted and self.cache_key is not None:
+            tensordict.set(self._cache_entry(), self._encode(self.predict(tensordict)))
+        return tensordict
+
+    # -------------------------------------------------------------------- env
+    def _env_key(self, key: NestedKey | None) -> NestedKey | None:
+        if key is None:
+            return None
+        if isinstance(key, tuple) and key[0] == "next":
+            return unravel_key(key[1:])
+        return key
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._check_fitted()
+        source = next_tensordict if self.weight_on == "next" else tensordict
+        features = self._features(source, self.state_key) if self.features == "state" else torch.cat(
+            [
+                _get(tensordict, self.state_key).to(torch.float32),
+                _get(tensordict, self.action_key).to(torch.float32),
+            ],
+            -1,
+        )
+        weights = self.weights_[self._assign(features)]
+        return self._reshape_reward(
+            next_tensordict, self._env_key(self.reward_key), self._env_key(self.original_reward_key), weights
+        )
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError(
+            "DUQTransform rewrites rewards in _step (env) or forward (replay buffer); _call is not used."
+        )
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        key = self._env_key(self.original_reward_key)
+        if key is not None and self.parent is not None:
+            spec = self.parent.full_reward_spec[self._env_key(self.reward_key)]
+            tensordict_reset.set(key, spec.zero(tensordict_reset.shape))
+        return tensordict_reset
+
+    def transform_output_spec(self, output_spec: Composite) -> Composite:
+        output_spec = super().transform_output_spec(output_spec)
+        key = self._env_key(self.original_reward_key)
+        if key is not None:
+            reward_spec = output_spec["full_reward_spec"][self._env_key(self.reward_key)]
+            output_spec["full_observation_spec"][key] = reward_spec.clone()
+        return output_spec
+
+
+def _get(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
+    value = td.get(key, None)
+    if value is None:
+        keys = sorted(str(k) for k in td.keys(include_nested=True, leaves_only=True))
+        raise KeyError(
+            f"DUQTransform needs the entry {key!r}, which is not in the data (entries present: "
+            f"{keys}). Pass the right state_key / action_key / reward_key to DUQTransform."
+        )
+    return value
+
