@@ -226,6 +226,8 @@ class BCQLoss(LossModule):
             :meth:`make_value_estimator`.
         delay_actor (bool, optional): keep target actor parameters. Default: ``True``.
         delay_qvalue (bool, optional): keep target Q parameters. Default: ``True``.
+        deactivate_vmap (bool, optional): loop over the Q networks instead of
+            ``vmap``-ing them (faster on CPU). Default: ``False``.
 
     Examples:
         >>> from tensordict.nn import TensorDictModule
@@ -318,6 +320,7 @@ class BCQLoss(LossModule):
         gamma: float | None = None,
         delay_actor: bool = True,
         delay_qvalue: bool = True,
+        deactivate_vmap: bool = False,
     ) -> None:
         super().__init__()
         self._in_keys = None
@@ -336,7 +339,9 @@ class BCQLoss(LossModule):
         self.loss_function = loss_function
         if gamma is not None:
             self.gamma = gamma
-        self._vmap_qvalue = _vmap_func(self.qvalue_network, randomness=self.vmap_randomness)
+        self._vmap_qvalue = _vmap_func(
+            self.qvalue_network, randomness=self.vmap_randomness, pseudo_vmap=deactivate_vmap
+        )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:

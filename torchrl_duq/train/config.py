@@ -86,6 +86,11 @@ class TrainConfig:
     logger: str = "csv"
     # Compile the update with torch.compile (measured in benchmarks/bench_train.py).
     compile: bool = False
+    # CPU speed-ups that keep the arithmetic: fused Adam, a loop over the Q networks
+    # instead of vmap, in-place ReLU (measured in benchmarks/bench_train.py).
+    fast_kernels: bool = True
+    # Run the losses' forward under CPU bfloat16 autocast (AMX matmuls; measured in benchmarks/bench_train.py).
+    bf16: bool = False
     # CPU threads for torch; None: leave torch's default.
     num_threads: int | None = None
     # Show a progress bar with the running score.

@@ -54,13 +54,27 @@ def _params(*groups) -> list[nn.Parameter]:
     return out
 
 
-def _adam(params, lr: float) -> torch.optim.Adam:
-    # foreach Adam: one kernel per op over all tensors; the default on CPU is the per-tensor loop.
-    return torch.optim.Adam(params, lr=lr, foreach=True)
+def _adam(params, lr: float, cfg: TrainConfig) -> torch.optim.Adam:
+    # Fused Adam: one kernel for all tensors, ~3x faster than the default per-tensor
+    # loop on CPU for these networks (benchmarks/bench_train.py); the same update rule.
+    return torch.optim.Adam(params, lr=lr, fused=cfg.fast_kernels or None)
 
 
 def _mlp(in_features: int, out_features: int, cfg: TrainConfig) -> MLP:
-    return MLP(in_features=in_features, out_features=out_features, num_cells=list(cfg.hidden), activation_class=nn.ReLU)
+    return MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=list(cfg.hidden),
+        activation_class=nn.ReLU,
+        # In place: saves an allocation per layer; Linear's backward needs its input, not its output.
+        activation_kwargs={"inplace": cfg.fast_kernels},
+    )
+
+
+def _no_vmap(cfg: TrainConfig) -> dict:
+    # On CPU, looping over the two Q networks (addmm with a fused bias) beats vmap's
+    # bmm + separate bias add: the same arithmetic, measured ~1.2-1.5x on CQL.
+    return {"deactivate_vmap": cfg.fast_kernels}
 
 
 def _qvalue(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ValueOperator:
@@ -88,6 +102,7 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     """CQL (Kumar et al., 2020) with d3rlpy's defaults: conservative weight 5, Lagrange threshold 10."""
     actor = _tanh_normal_actor(cfg, spec, obs_dim)
     kwargs = dict(
+        _no_vmap(cfg),
         loss_function="l2",
         min_q_weight=5.0,
         with_lagrange=True,
@@ -100,14 +115,14 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
-        "actor": _adam(_params(loss.actor_network_params), actor_lr),
-        "critic": _adam(_params(loss.qvalue_network_params), critic_lr),
+        "actor": _adam(_params(loss.actor_network_params), actor_lr, cfg),
+        "critic": _adam(_params(loss.qvalue_network_params), critic_lr, cfg),
         # d3rlpy's temperature and alpha learning rates.
-        "alpha": _adam(_params([loss.log_alpha]), 1e-4),
+        "alpha": _adam(_params([loss.log_alpha]), 1e-4, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue", "loss_cql"), "alpha": ("loss_alpha",)}
     if loss.with_lagrange:
-        optimizers["alpha_prime"] = _adam(_params([loss.log_alpha_prime]), 1e-4)
+        optimizers["alpha_prime"] = _adam(_params([loss.log_alpha_prime]), 1e-4, cfg)
         keys["alpha_prime"] = ("loss_alpha_prime",)
     return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
 
@@ -119,14 +134,14 @@ def make_sac(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         actor,
         _qvalue(cfg, obs_dim, spec.shape[-1]),
         action_spec=spec,
-        **{"loss_function": "l2", "alpha_init": 1.0, **cfg.loss_kwargs},
+        **{**_no_vmap(cfg), "loss_function": "l2", "alpha_init": 1.0, **cfg.loss_kwargs},
     )
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
-        "actor": _adam(_params(loss.actor_network_params), actor_lr),
-        "critic": _adam(_params(loss.qvalue_network_params), critic_lr),
-        "alpha": _adam(_params([loss.log_alpha]), actor_lr),
+        "actor": _adam(_params(loss.actor_network_params), actor_lr, cfg),
+        "critic": _adam(_params(loss.qvalue_network_params), critic_lr, cfg),
+        "alpha": _adam(_params([loss.log_alpha]), actor_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "alpha": ("loss_alpha",)}
     return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
@@ -140,13 +155,13 @@ def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         actor,
         _qvalue(cfg, obs_dim, spec.shape[-1]),
         value,
-        **{"loss_function": "l2", "expectile": 0.7, "temperature": 3.0, **cfg.loss_kwargs},
+        **{**_no_vmap(cfg), "loss_function": "l2", "expectile": 0.7, "temperature": 3.0, **cfg.loss_kwargs},
     )
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
-        "actor": _adam(_params(loss.actor_network_params), actor_lr),
-        "critic": _adam(_params(loss.qvalue_network_params, loss.value_network_params), critic_lr),
+        "actor": _adam(_params(loss.actor_network_params), actor_lr, cfg),
+        "critic": _adam(_params(loss.qvalue_network_params, loss.value_network_params), critic_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue", "loss_value")}
     return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
@@ -163,13 +178,13 @@ def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         actor,
         _qvalue(cfg, obs_dim, act_dim),
         action_spec=spec,
-        **{"loss_function": "l2", "alpha": 2.5, "policy_noise": 0.2, "noise_clip": 0.5, **cfg.loss_kwargs},
+        **{**_no_vmap(cfg), "loss_function": "l2", "alpha": 2.5, "policy_noise": 0.2, "noise_clip": 0.5, **cfg.loss_kwargs},
     )
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
-        "actor": _adam(_params(loss.actor_network_params), actor_lr),
-        "critic": _adam(_params(loss.qvalue_network_params), critic_lr),
+        "actor": _adam(_params(loss.actor_network_params), actor_lr, cfg),
+        "critic": _adam(_params(loss.qvalue_network_params), critic_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",)}
     return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), actor_every=2)
@@ -178,7 +193,7 @@ def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
 def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     """BCQ (Fujimoto et al., 2019): phi 0.05, lambda 0.75, 10 sampled actions, VAE latent 2 x action size."""
     act_dim = spec.shape[-1]
-    kwargs = {"phi": 0.05, "lmbda": 0.75, "num_samples": 10, **cfg.loss_kwargs}
+    kwargs = {**_no_vmap(cfg), "phi": 0.05, "lmbda": 0.75, "num_samples": 10, **cfg.loss_kwargs}
     bounds = (spec.space.low, spec.space.high)
     actor = TensorDictModule(
         BCQPerturbation(obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, bounds=bounds),
@@ -190,9 +205,9 @@ def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
-        "actor": _adam(_params(loss.actor_network_params), actor_lr),
-        "critic": _adam(_params(loss.qvalue_network_params), critic_lr),
-        "vae": _adam(_params(vae.parameters()), critic_lr),
+        "actor": _adam(_params(loss.actor_network_params), actor_lr, cfg),
+        "critic": _adam(_params(loss.qvalue_network_params), critic_lr, cfg),
+        "vae": _adam(_params(vae.parameters()), critic_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "vae": ("loss_vae",)}
     return Agent(loss, loss.make_policy(), optimizers, keys, SoftUpdate(loss, tau=cfg.tau))

@@ -128,20 +128,25 @@ def check_dataset(replay_buffer, info: EnvInfo) -> int:
     return len(replay_buffer)
 
 
-def make_update(agent: Agent, *, compile: bool = False) -> Callable[[TensorDictBase, bool], TensorDictBase]:
+def make_update(
+    agent: Agent, *, compile: bool = False, bf16: bool = False
+) -> Callable[[TensorDictBase, bool], TensorDictBase]:
     """One gradient step on a batch: ``update(batch, update_actor) -> losses``.
 
     The losses of all optimisers are summed and back-propagated once (TorchRL's
     losses detach what each optimiser must not move), then every optimiser steps.
     On steps with ``update_actor=False`` the actor's loss and optimiser are left out.
+    With ``bf16`` the loss's forward runs under CPU bfloat16 autocast (weights,
+    gradients and optimiser state stay float32).
     """
     groups = {True: list(agent.optimizers), False: [n for n in agent.optimizers if n != "actor"]}
     loss_names = sorted({k for keys in agent.loss_keys.values() for k in keys})
 
     def update(batch: TensorDictBase, update_actor: bool) -> TensorDictBase:
-        out = agent.loss(batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = agent.loss(batch)
         names = groups[update_actor]
-        total = sum(out.get(k) for n in names for k in agent.loss_keys[n])
+        total = sum(out.get(k).float() for n in names for k in agent.loss_keys[n])
         for n in names:
             agent.optimizers[n].zero_grad(set_to_none=True)
         total.backward()
@@ -233,7 +238,7 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env)
     agent = make_agent(cfg, env.action_spec, info.obs_dim)
-    update = make_update(agent, compile=cfg.compile)
+    update = make_update(agent, compile=cfg.compile, bf16=cfg.bf16)
     if cfg.duq:
         _apply_duq(cfg, replay_buffer)
 

@@ -1,0 +1,160 @@
+"""Updates per second of each algorithm: a plain TorchRL loop vs ``torchrl_duq.train``.
+
+Both sides run in one process on the same synthetic hopper-sized dataset
+(11-dim states, 3-dim actions, batch 256, 256x256 networks), in alternating
+timed blocks so that a noisy neighbour on the CPU slows both alike.
+
+- ``plain``: the shape of TorchRL's ``sota-implementations`` offline scripts:
+  ``rb.sample() -> loss(data) -> sum of losses -> zero_grad/backward/step`` with
+  default ``torch.optim.Adam`` per parameter group, then ``SoftUpdate.step()``.
+- ``ours``: :func:`torchrl_duq.train.make_update` on the factories' agent
+  (``foreach`` Adam), eager or with ``--compile``.
+- ``ours+duq``: ``ours`` sampling through a fitted DUQ transform, to measure its cost.
+
+Run::
+
+    python benchmarks/bench_train.py --algos cql sac --threads 2 --steps 100
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_duq.envs import env_info, make_env
+from torchrl_duq.train import TrainConfig, make_agent, make_update
+
+
+def synthetic_buffer(n: int, obs_dim: int, act_dim: int, batch_size: int, seed: int = 0) -> TensorDictReplayBuffer:
+    g = torch.Generator().manual_seed(seed)
+    data = TensorDict(
+        {
+            "observation": torch.randn(n, obs_dim, generator=g),
+            "action": torch.rand(n, act_dim, generator=g) * 2 - 1,
+            ("next", "observation"): torch.randn(n, obs_dim, generator=g),
+            ("next", "reward"): torch.randn(n, 1, generator=g),
+            ("next", "done"): torch.rand(n, 1, generator=g) < 0.01,
+            ("next", "terminated"): torch.rand(n, 1, generator=g) < 0.01,
+            ("next", "truncated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        [n],
+    )
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n), batch_size=batch_size)
+    rb.extend(data)
+    return rb
+
+
+def plain_step(agent):
+    """The sota-implementations update: one summed backward, every optimiser steps."""
+    optimizers = {name: torch.optim.Adam(opt.param_groups[0]["params"], lr=opt.param_groups[0]["lr"])
+                  for name, opt in agent.optimizers.items()}
+    keys = [k for ks in agent.loss_keys.values() for k in ks]
+    step_count = [0]
+
+    def step(rb):
+        data = rb.sample()
+        loss_td = agent.loss(data)
+        update_actor = step_count[0] % agent.actor_every == 0
+        total = sum(loss_td[k] for k in keys if update_actor or k != "loss_actor")
+        for opt in optimizers.values():
+            opt.zero_grad()
+        total.backward()
+        for name, opt in optimizers.items():
+            if update_actor or name != "actor":
+                opt.step()
+        if update_actor:
+            agent.updater.step()
+        step_count[0] += 1
+
+    return step
+
+
+def ours_step(agent, compile: bool = False, bf16: bool = False):
+    update = make_update(agent, compile=compile, bf16=bf16)
+    step_count = [0]
+
+    def step(rb):
+        update_actor = step_count[0] % agent.actor_every == 0
+        update(rb.sample(), update_actor)
+        if update_actor:
+            agent.updater.step()
+        step_count[0] += 1
+
+    return step
+
+
+def time_block(step, rb, n: int) -> float:
+    tic = time.perf_counter()
+    for _ in range(n):
+        step(rb)
+    return n / (time.perf_counter() - tic)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algos", nargs="+", default=["cql", "bcq", "sac", "iql", "td3bc"])
+    parser.add_argument("--env", default="hopper")
+    parser.add_argument("--steps", type=int, default=50, help="updates per timed block")
+    parser.add_argument("--blocks", type=int, default=3, help="timed blocks per variant (alternating)")
+    parser.add_argument("--warmup", type=int, default=10, help="untimed updates first (compile happens here)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--compile", action="store_true", help="also time ours with torch.compile")
+    parser.add_argument("--bf16", action="store_true", help="also time ours with CPU bf16 autocast")
+    parser.add_argument("--duq", action="store_true", help="also time ours sampling through a DUQ transform")
+    parser.add_argument("--n-clusters", type=int, default=1024)
+    args = parser.parse_args()
+
+    torch.set_num_threads(args.threads)
+    info = env_info(args.env)
+    spec = make_env(args.env).action_spec
+    rb = synthetic_buffer(100_000, info.obs_dim, info.action_dim, 256)
+    duq_rb = None
+    if args.duq:
+        from torchrl_duq.transform import DUQTransform
+
+        duq_rb = synthetic_buffer(100_000, info.obs_dim, info.action_dim, 256)
+        duq_rb.append_transform(DUQTransform(n_clusters=args.n_clusters).fit(duq_rb))
+    print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads, {args.env} shapes, batch 256")
+    print("| algorithm | variant | updates/s (median of blocks) | × plain |")
+    print("|---|---|---|---|")
+    for algo in args.algos:
+        cfg = TrainConfig(algo=algo, env=args.env).validate()
+        variants = {}
+        torch.manual_seed(0)
+        variants["plain"] = (plain_step(make_agent(cfg, spec, info.obs_dim)), rb)
+        torch.manual_seed(0)
+        variants["ours"] = (ours_step(make_agent(cfg, spec, info.obs_dim), compile=False), rb)
+        if args.bf16:
+            torch.manual_seed(0)
+            variants["ours+bf16"] = (ours_step(make_agent(cfg, spec, info.obs_dim), bf16=True), rb)
+        if args.compile:
+            torch.manual_seed(0)
+            variants["ours+compile"] = (ours_step(make_agent(cfg, spec, info.obs_dim), compile=True), rb)
+        if duq_rb is not None:
+            torch.manual_seed(0)
+            variants["ours+duq"] = (ours_step(make_agent(cfg, spec, info.obs_dim), compile=False), duq_rb)
+        for name, (step, buffer) in variants.items():
+            tic = time.perf_counter()
+            for _ in range(args.warmup):
+                step(buffer)
+            if "compile" in name:
+                print(f"# {algo} {name}: warm-up incl. compile {time.perf_counter() - tic:.1f} s")
+        speeds = {name: [] for name in variants}
+        for _ in range(args.blocks):
+            for name, (step, buffer) in variants.items():
+                speeds[name].append(time_block(step, buffer, args.steps))
+        base = statistics.median(speeds["plain"])
+        for name, values in speeds.items():
+            med = statistics.median(values)
+            print(f"| {algo} | {name} | {med:.1f} ({', '.join(f'{v:.1f}' for v in values)}) | {med / base:.2f} |",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
