@@ -187,9 +187,11 @@ def nearest_center(
     for sl in iter_chunks(n, chunk_size):
         xc = x[sl]
         scores = torch.addmm(bias, xc, weight)
-        labels[sl], best = _top_two_level(scores)
+        labels[sl], _ = _top_two_level(scores)
         if dist is not None:
-            dist[sl] = (xc.square().sum(1) - 2.0 * best).clamp_min_(0.0)
+            # the difference itself, not |x|^2 - 2 score, which cancels badly
+            # for points far from the origin
+            dist[sl] = (xc - weight.T[labels[sl]]).square().sum(1)
     if return_distances:
         return labels, dist
     return labels

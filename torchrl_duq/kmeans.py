@@ -212,9 +212,11 @@ class KMeans:
     The start is greedy k-means++ on a random subsample of ``init_size``
     points (on a few tens of thousands of points the start is as good as on
     all of them, at a fraction of the cost). ``algorithm="lloyd"`` then runs
-    full Lloyd iterations over all points until the centres move less than
-    ``tol`` (scikit-learn's criterion: squared shift relative to the mean
-    per-feature variance); ``algorithm="minibatch"`` runs Sculley's mini-batch
+    exact Lloyd iterations, first on a subsample of ``coarse_size`` points and
+    then on all of them, until the centres move less than ``tol``
+    (scikit-learn's criterion: total squared shift relative to the mean
+    per-feature variance), with per-group distance bounds (Yinyang k-means) so
+    that points that cannot change cluster are not scored again; ``algorithm="minibatch"`` runs Sculley's mini-batch
     updates, reading only ``batch_size`` points at a time, for data that do not
     fit in memory. Either way a last full pass assigns every point to the final
     centres, so ``labels_`` and ``counts_`` agree with :meth:`predict`.
@@ -223,6 +225,8 @@ class KMeans:
         n_clusters (int): number of clusters ``K``.
 
     Keyword Args:
+        init (str or Tensor, optional): ``"k-means++"`` or a ``[K, D]`` tensor of
+            starting centres. Default: ``"k-means++"``.
         algorithm (str, optional): ``"lloyd"`` or ``"minibatch"``. Default: ``"lloyd"``.
         max_iter (int, optional): Lloyd iterations, or mini-batch epochs. Default: ``300``.
         tol (float, optional): relative tolerance on the centre shift. Default: ``1e-4``.
@@ -231,6 +235,9 @@ class KMeans:
         batch_size (int, optional): mini-batch size. Default: ``4096``.
         max_no_improvement (int, optional): mini-batch early stop after this many
             steps without a better smoothed inertia. Default: ``10``.
+        coarse_size (int, optional): Lloyd first converges on a random subsample
+            of this many points, then polishes on all; no subsample when it is at
+            least half of ``N``. Default: ``64 * n_clusters``.
         seed (int, optional): seed of the run's own generator. Default: ``None``.
         device (str or torch.device, optional): where to compute; by default the
             data's device.
@@ -259,6 +266,7 @@ class KMeans:
         self,
         n_clusters: int = 8,
         *,
+        init: str | torch.Tensor = "k-means++",
         algorithm: str = "lloyd",
         max_iter: int = 300,
         tol: float = 1e-4,
@@ -271,6 +279,7 @@ class KMeans:
         verbose: bool = False,
     ):
         self.n_clusters = n_clusters
+        self.init = init
         self.algorithm = algorithm
         self.max_iter = max_iter
         self.tol = tol
@@ -294,7 +303,7 @@ class KMeans:
             )
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
-    def _check_params(self, n: int) -> None:
+    def _check_params(self, n: int, d: int) -> None:
         if not isinstance(self.n_clusters, int) or self.n_clusters < 1:
             raise ValueError(f"n_clusters must be a positive int, got {self.n_clusters!r}.")
         if self.n_clusters > n:
@@ -304,6 +313,14 @@ class KMeans:
             )
         if self.algorithm not in ("lloyd", "minibatch"):
             raise ValueError(f"algorithm must be 'lloyd' or 'minibatch', got {self.algorithm!r}.")
+        if isinstance(self.init, torch.Tensor):
+            if self.init.shape != (self.n_clusters, d):
+                raise ValueError(
+                    f"init has shape {tuple(self.init.shape)}, expected (n_clusters, D) = "
+                    f"{(self.n_clusters, d)}."
+                )
+        elif self.init != "k-means++":
+            raise ValueError(f"init must be 'k-means++' or a tensor of centres, got {self.init!r}.")
 
     def _device(self, x: torch.Tensor) -> torch.device:
         return torch.device(self.device) if self.device is not None else x.device
@@ -315,7 +332,7 @@ class KMeans:
         """Clusters ``x`` (``[N, D]``: a tensor, memory-mapped tensor or array) and returns ``self``."""
         x = _as_tensor(x)
         n, d = x.shape
-        self._check_params(n)
+        self._check_params(n, d)
         check_finite(x)
         device = self._device(x)
         generator = torch.Generator(device=device)
@@ -329,10 +346,13 @@ class KMeans:
                 )
             x = x.to(device=device, dtype=torch.float32)
         k = self.n_clusters
-        init_size = self.init_size or max(20 * k, 10_000)
-        init_size = min(n, max(init_size, k))
-        sub = torch.randperm(n, generator=generator, device=device)[:init_size].sort().values
-        centers = kmeans_plusplus(self._read(x, sub.to(x.device), device), k, generator)
+        if isinstance(self.init, torch.Tensor):
+            centers = self.init.to(device=device, dtype=torch.float32).clone()
+        else:
+            init_size = self.init_size or max(20 * k, 10_000)
+            init_size = min(n, max(init_size, k))
+            sub = torch.randperm(n, generator=generator, device=device)[:init_size].sort().values
+            centers = kmeans_plusplus(self._read(x, sub.to(x.device), device), k, generator)
         if self.algorithm == "lloyd":
             coarse = self.coarse_size if self.coarse_size is not None else 64 * k
             n_iter = 0

@@ -457,8 +457,9 @@ class DUQTransform(Transform):
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         # Data written to a buffer after the fit get their cluster column, so
-        # that sampling them stays a look-up.
-        if self.is_fitted and self.cache_key is not None:
+        # that sampling them stays a look-up. In an env the inverse pass
+        # carries actions in, and there is nothing to label.
+        if self.is_fitted and self.cache_key is not None and self.parent is None:
             tensordict.set(self._cache_entry(), self._encode(self.predict(tensordict)))
         return tensordict
 
@@ -494,11 +495,12 @@ class DUQTransform(Transform):
         key = self._env_key(self.original_reward_key)
         if key is not None and self.parent is not None:
             spec = self.parent.full_reward_spec[self._env_key(self.reward_key)]
-            tensordict_reset.set(key, spec.zero(tensordict_reset.shape))
+            tensordict_reset.set(key, spec.zero())
         return tensordict_reset
 
     def transform_output_spec(self, output_spec: Composite) -> Composite:
-        output_spec = super().transform_output_spec(output_spec)
+        # Only the kept original reward is new; the base class's check would
+        # look for our replay-buffer ("next", ...) keys in the env's specs.
         key = self._env_key(self.original_reward_key)
         if key is not None:
             reward_spec = output_spec["full_reward_spec"][self._env_key(self.reward_key)]

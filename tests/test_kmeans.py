@@ -1,0 +1,160 @@
+import numpy as np
+import pytest
+import torch
+from tensordict import MemoryMappedTensor
+
+from torchrl_duq import DegenerateFitWarning, KMeans, NotFittedError
+from torchrl_duq.kmeans import fit_centers
+
+
+def blobs(sizes, d=3, spread=0.05, sep=10.0, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(len(sizes), d, generator=g) * sep
+    x = torch.cat([means[i] + spread * torch.randn(n, d, generator=g) for i, n in enumerate(sizes)])
+    truth = torch.cat([torch.full((n,), i) for i, n in enumerate(sizes)])
+    return x, truth
+
+
+def same_partition(a: torch.Tensor, b: torch.Tensor) -> bool:
+    pairs = set(zip(a.tolist(), b.tolist()))
+    return len(pairs) == len(set(a.tolist())) == len(set(b.tolist()))
+
+
+def naive_lloyd(x, centers, n_iter):
+    for _ in range(n_iter):
+        labels = torch.cdist(x.double(), centers.double()).argmin(1)
+        new = torch.stack([x[labels == j].mean(0) if (labels == j).any() else centers[j] for j in range(len(centers))])
+        centers = new
+    return centers, torch.cdist(x.double(), centers.double()).argmin(1)
+
+
+class TestClearCut:
+    sizes = [100, 200, 300, 400]
+
+    @pytest.mark.parametrize(
+        "backend,algorithm",
+        [("torch", "lloyd"), ("torch", "minibatch"), ("sklearn", "lloyd"), ("sklearn", "minibatch")],
+    )
+    def test_counts_match_the_truth(self, backend, algorithm):
+        x, truth = blobs(self.sizes)
+        kwargs = {"batch_size": 256} if algorithm == "minibatch" else {}
+        centers, labels, inertia, _ = fit_centers(x, 4, backend=backend, algorithm=algorithm, seed=0, **kwargs)
+        assert sorted(torch.bincount(labels, minlength=4).tolist()) == self.sizes
+        assert same_partition(labels, truth)
+        # Lloyd's centres are the blob means; mini-batch centres are running
+        # estimates, within a fraction of the blob's spread (0.05)
+        atol = 1e-4 if algorithm == "lloyd" else 0.02
+        for j in range(4):
+            torch.testing.assert_close(centers[j], x[labels == j].mean(0), atol=atol, rtol=0)
+
+    def test_torch_and_sklearn_agree(self):
+        x, _ = blobs(self.sizes, seed=3)
+        _, a, ia, _ = fit_centers(x, 4, backend="torch", seed=1)
+        _, b, ib, _ = fit_centers(x, 4, backend="sklearn", seed=1)
+        assert same_partition(a, b)
+        assert ia == pytest.approx(ib, rel=1e-4)
+
+
+class TestLloyd:
+    def test_bounded_lloyd_equals_plain_lloyd(self):
+        # 128 centres: the grouped (Yinyang) path with 4 groups of 32.
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(4000, 5, generator=g)
+        init = x[torch.randperm(4000, generator=g)[:128]].clone()
+        km = KMeans(128, init=init, max_iter=8, tol=0.0, coarse_size=10**9).fit(x)
+        ref_centers, ref_labels = naive_lloyd(x, init, 8)
+        # the torch fit reorders centres into groups: match them by position
+        match = torch.cdist(km.cluster_centers_.double(), ref_centers.double()).argmin(1)
+        assert sorted(match.tolist()) == list(range(128))
+        torch.testing.assert_close(km.cluster_centers_.double(), ref_centers[match].double(), atol=1e-4, rtol=0)
+        assert torch.equal(match[km.labels_], ref_labels)
+        assert km.n_iter_ == 8
+
+    def test_labels_counts_inertia_consistent(self):
+        x = torch.randn(3000, 4, generator=torch.Generator().manual_seed(1))
+        km = KMeans(256, seed=0).fit(x)
+        assert torch.equal(km.predict(x), km.labels_)
+        assert torch.equal(km.counts_, torch.bincount(km.labels_, minlength=256))
+        ref = (x - km.cluster_centers_[km.labels_]).square().sum().item()
+        assert km.inertia_ == pytest.approx(ref, rel=1e-5)
+
+    def test_seed_determinism(self):
+        x = torch.randn(2000, 3, generator=torch.Generator().manual_seed(2))
+        a = KMeans(64, seed=7).fit(x)
+        b = KMeans(64, seed=7).fit(x)
+        c = KMeans(64, seed=8).fit(x)
+        assert torch.equal(a.cluster_centers_, b.cluster_centers_)
+        assert not torch.equal(a.cluster_centers_, c.cluster_centers_)
+
+    def test_coarse_stage_quality(self):
+        x, _ = blobs([300] * 40, d=6, spread=1.0, sep=4.0)
+        full = KMeans(128, seed=0, coarse_size=10**9).fit(x)
+        coarse = KMeans(128, seed=0, coarse_size=2000).fit(x)
+        assert coarse.inertia_ <= 1.01 * full.inertia_
+
+    def test_empty_cluster_is_repaired(self):
+        x = torch.cat([torch.zeros(50, 2), torch.ones(50, 2), 2 * torch.ones(50, 2)]) + 0.01 * torch.randn(150, 2)
+        init = torch.tensor([[0.0, 0.0], [1.0, 1.0], [100.0, 100.0]])  # the last wins no point
+        km = KMeans(3, init=init, seed=0).fit(x)
+        assert sorted(km.counts_.tolist()) == [50, 50, 50]
+
+
+class TestMiniBatch:
+    def test_memmap_input(self, tmp_path):
+        x, truth = blobs([500, 1500], d=4)
+        mm = MemoryMappedTensor.from_tensor(x, filename=tmp_path / "x.memmap")
+        km = KMeans(2, algorithm="minibatch", batch_size=128, seed=0).fit(mm)
+        assert sorted(km.counts_.tolist()) == [500, 1500]
+        assert same_partition(km.labels_, truth)
+
+    def test_numpy_float64_input(self):
+        x, _ = blobs([30, 70], d=2)
+        km = KMeans(2, seed=0).fit(x.double().numpy())
+        assert km.cluster_centers_.dtype == torch.float32
+        assert sorted(km.counts_.tolist()) == [30, 70]
+
+
+class TestErrors:
+    def test_not_fitted(self):
+        km = KMeans(3)
+        assert not hasattr(km, "cluster_centers_")
+        with pytest.raises(NotFittedError, match="call fit"):
+            km.predict(torch.zeros(2, 2))
+
+    def test_too_many_clusters(self):
+        with pytest.raises(ValueError, match="n_clusters=5 is larger than the number of points"):
+            KMeans(5).fit(torch.zeros(3, 2))
+
+    def test_nan(self):
+        x = torch.zeros(10, 2)
+        x[4, 1] = float("nan")
+        with pytest.raises(ValueError, match="1 of 10 points contain NaN or inf \\(first at row 4\\)"):
+            KMeans(2).fit(x)
+
+    def test_bad_shape_and_params(self):
+        with pytest.raises(ValueError, match="shape \\[N, D\\]"):
+            KMeans(2).fit(torch.zeros(5))
+        with pytest.raises(ValueError, match="algorithm"):
+            KMeans(2, algorithm="elkan").fit(torch.randn(5, 2))
+        with pytest.raises(ValueError, match="init has shape"):
+            KMeans(2, init=torch.zeros(3, 2)).fit(torch.randn(5, 2))
+        with pytest.raises(ValueError, match="fitted on 2"):
+            KMeans(2, seed=0).fit(torch.randn(5, 2)).predict(torch.zeros(1, 3))
+
+    def test_degenerate_warns(self):
+        x = torch.tensor([[0.0], [0.0], [1.0], [1.0], [2.0]])
+        with pytest.warns(DegenerateFitWarning, match="Only 3 distinct clusters"):
+            km = KMeans(4, seed=0).fit(x)
+        assert sorted(km.counts_.tolist()) == [0, 1, 2, 2]
+
+    def test_unknown_backend(self):
+        with pytest.raises(ValueError, match="Unknown k-means backend 'faiss'"):
+            fit_centers(torch.zeros(4, 1), 2, backend="faiss")
+
+    def test_estimator_backend(self):
+        from sklearn.cluster import KMeans as SkKMeans
+
+        x, _ = blobs([10, 20], d=2)
+        centers, labels, _, _ = fit_centers(x, 2, backend=SkKMeans(2, n_init=3, random_state=0))
+        assert sorted(torch.bincount(labels).tolist()) == [10, 20]
+        assert isinstance(np.asarray(centers), np.ndarray)

@@ -1,0 +1,374 @@
+"""DUQTransform: exact values on hand-built data, and TorchRL's transform test matrix."""
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.envs import Compose, ParallelEnv, RewardScaling, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+
+from torchrl_duq import DUQTransform, NotFittedError
+
+
+def sigmoid(v):
+    return 1.0 / (1.0 + math.exp(-v))
+
+
+# Three tight groups of states holding 10, 30 and 60 of the 100 states.
+# With sigmoid_range (-10, 25): x = -10 + (c - 10) / 50 * 35 -> -10, 4, 25.
+SIZES = (10, 30, 60)
+WEIGHTS = (sigmoid(-10.0), sigmoid(4.0), sigmoid(25.0))
+CENTERS = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+
+
+def hand_built(seed=0):
+    """100 transitions; s in group g_s, s' in group g_next (a different rotation), known rewards."""
+    g = torch.Generator().manual_seed(seed)
+    group = torch.cat([torch.full((n,), i) for i, n in enumerate(SIZES)])
+    obs = CENTERS[group] + 0.01 * torch.randn(100, 2, generator=g)
+    next_group = group[torch.randperm(100, generator=g)]
+    next_obs = CENTERS[next_group] + 0.01 * torch.randn(100, 2, generator=g)
+    reward = torch.linspace(-1.0, 2.0, 100).unsqueeze(1)
+    action = torch.randn(100, 1, generator=g)
+    td = TensorDict(
+        {
+            "observation": obs,
+            "action": action,
+            "next": {"observation": next_obs, "reward": reward.clone(), "done": torch.zeros(100, 1, dtype=torch.bool)},
+        },
+        batch_size=[100],
+    )
+    return td, group, next_group
+
+
+def full_buffer(td, cls=TensorDictReplayBuffer, storage=None):
+    rb = cls(storage=storage or LazyTensorStorage(len(td)), sampler=SamplerWithoutReplacement(), batch_size=len(td))
+    rb.extend(td)
+    return rb
+
+
+def expected_weight(groups):
+    return torch.tensor(WEIGHTS)[groups]
+
+
+class TestExactValues:
+    def test_counts_weights_and_reward(self):
+        td, group, next_group = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        assert sorted(duq.counts_.tolist()) == list(SIZES)
+        assert sorted(duq.weights_.tolist()) == pytest.approx(sorted(WEIGHTS), rel=1e-6)
+        assert duq.n_iter_.item() >= 1
+        rb.append_transform(duq)
+        batch = rb.sample()
+        idx = batch["index"]
+        # Eq. 7: r * W(s')
+        expected = td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+        torch.testing.assert_close(batch["next", "reward_original"], td["next", "reward"][idx])
+        assert ("next", "duq_cluster") not in batch.keys(True)
+
+    def test_standardisation_statistics(self):
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        obs = td["observation"].double()
+        torch.testing.assert_close(duq.loc_, obs.mean(0).float())
+        torch.testing.assert_close(duq.scale_, obs.std(0, unbiased=False).float())
+        # centroids live in standardised units
+        raw = duq.cluster_centers_ * duq.scale_ + duq.loc_
+        assert torch.cdist(raw, CENTERS).min(1).values.max() < 0.01
+
+    def test_no_normalisation(self):
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, normalize=False, seed=0).fit(td)
+        assert duq.loc_.tolist() == [0.0, 0.0] and duq.scale_.tolist() == [1.0, 1.0]
+        assert torch.cdist(duq.cluster_centers_, CENTERS).min(1).values.max() < 0.01
+
+    def test_weight_on_current(self):
+        td, group, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, weight_on="current", seed=0).fit(td)
+        torch.testing.assert_close(duq.weight(td), expected_weight(group))
+        out = duq(td.clone())
+        torch.testing.assert_close(out["next", "reward"].squeeze(1), td["next", "reward"].squeeze(1) * expected_weight(group))
+
+    def test_state_action_features(self):
+        td, group, _ = hand_built()
+        # actions split the 60-state group in two: 4 clusters of (s, a)
+        td["action"] = (torch.arange(100) % 2 * 20.0 * (group == 2)).unsqueeze(1).float()
+        duq = DUQTransform(n_clusters=4, features="state_action", normalize=False, seed=0).fit(td)
+        assert duq.weight_on == "current"
+        assert sorted(duq.counts_.tolist()) == [10, 30, 30, 30]
+        feats = torch.cat([td["observation"], td["action"]], 1)
+        torch.testing.assert_close(duq.weight(td), duq.weight(feats))
+        # c_min = 10, c_max = 30: the small cluster gets sigmoid(-10), the others sigmoid(25)
+        expected = torch.where(group == 0, sigmoid(-10.0), sigmoid(25.0))
+        torch.testing.assert_close(duq.weight(td), expected.float())
+
+    def test_sigmoid_range_reshape(self):
+        td, _, next_group = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        duq.set_sigmoid_range((-1.0, 1.0))
+        # x = -1 + (c - 10) / 50 * 2 -> -1, -0.2, 1
+        expected = torch.tensor([sigmoid(-1.0), sigmoid(-0.2), sigmoid(1.0)])[next_group]
+        torch.testing.assert_close(duq.weight(td), expected)
+
+    def test_dtypes(self):
+        td, _, next_group = hand_built()
+        td64 = td.clone()
+        td64["observation"] = td64["observation"].double()
+        td64["next", "observation"] = td64["next", "observation"].double()
+        td64["next", "reward"] = td64["next", "reward"].double()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td64)
+        out = duq(td64.clone())
+        assert out["next", "reward"].dtype == torch.float64
+        torch.testing.assert_close(out["next", "reward"].squeeze(1).float(), td["next", "reward"].squeeze(1) * expected_weight(next_group))
+        ints = torch.tensor([[0], [0], [0], [5]])
+        w = DUQTransform(n_clusters=2, sigmoid_range=(-1.0, 1.0), seed=0).fit(ints).weight(ints)
+        torch.testing.assert_close(w, torch.tensor([sigmoid(1.0)] * 3 + [sigmoid(-1.0)]))
+
+    def test_seed_determinism(self):
+        x = torch.randn(2000, 4, generator=torch.Generator().manual_seed(0))
+        a = DUQTransform(n_clusters=64, seed=3).fit(x)
+        b = DUQTransform(n_clusters=64, seed=3).fit(x)
+        assert torch.equal(a.cluster_centers_, b.cluster_centers_)
+        assert torch.equal(a.counts_, b.counts_)
+
+    def test_sklearn_backend_matches(self):
+        td, _, next_group = hand_built()
+        duq = DUQTransform(n_clusters=3, backend="sklearn", seed=0).fit(td)
+        torch.testing.assert_close(duq.weight(td), expected_weight(next_group))
+
+
+class TestCache:
+    def test_cached_equals_search(self):
+        td, _, _ = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        codes = rb.storage._storage["next", "duq_cluster"]
+        assert torch.equal(codes % 3, duq.predict(td))
+        rb.append_transform(duq)
+        cached = rb.sample()
+        searched = duq.clone()
+        searched.cache_key = None
+        plain = searched(td[cached["index"]].clone())
+        torch.testing.assert_close(cached["next", "reward"], plain["next", "reward"])
+
+    def test_stale_cache_is_not_used(self):
+        td, _, _ = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        rb.append_transform(duq)
+        # refit on other data: the buffer's column now belongs to an old fit
+        other = torch.cat([td["observation"][:50], 3 * td["observation"][50:]])
+        duq.fit(other)
+        batch = rb.sample()
+        expected = td["next", "reward"][batch["index"]] * duq.weight(td[batch["index"]]).unsqueeze(1)
+        torch.testing.assert_close(batch["next", "reward"], expected)
+
+    def test_extend_after_fit_writes_the_column(self):
+        td, _, next_group = hand_built()
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), sampler=SamplerWithoutReplacement(), batch_size=200)
+        rb.extend(td[:50])
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)  # fitted on all 100, not on the buffer
+        rb.append_transform(duq)
+        rb.extend(td[50:])  # inverse pass labels these rows
+        codes = rb.storage._storage["next", "duq_cluster"][:100]
+        assert (codes[:50] == 0).all() and (codes[50:] // 3 == duq.fit_token_).all()
+        batch = rb.sample(100)
+        expected = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+
+    def test_memmap_storage_is_left_untouched(self, tmp_path):
+        td, _, next_group = hand_built()
+        rb = full_buffer(td, storage=LazyMemmapStorage(100, scratch_dir=tmp_path))
+        files = sorted(p.name for p in tmp_path.rglob("*"))
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        assert sorted(p.name for p in tmp_path.rglob("*")) == files
+        rb.append_transform(duq)
+        batch = rb.sample()
+        expected = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+
+
+class TestStateDict:
+    def test_round_trip(self, tmp_path):
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        fresh = DUQTransform(n_clusters=3)
+        assert not fresh.is_fitted
+        fresh.load_state_dict(duq.state_dict())
+        assert fresh.is_fitted
+        for name in ("loc_", "scale_", "cluster_centers_", "counts_", "weights_", "inertia_", "n_iter_"):
+            assert torch.equal(getattr(fresh, name), getattr(duq, name))
+        torch.testing.assert_close(fresh.weight(td), duq.weight(td))
+        path = tmp_path / "duq.pt"
+        torch.save(duq, path)
+        loaded = torch.load(path, weights_only=False)
+        torch.testing.assert_close(loaded.weight(td), duq.weight(td))
+        moved = duq.to(torch.device("cpu"))
+        assert moved.cluster_centers_.device.type == "cpu"
+
+    def test_rb_state_dict_carries_the_fit(self):
+        td, _, _ = hand_built()
+        rb = full_buffer(td)
+        rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(rb))
+        keys = rb.state_dict()["_transform"].keys() if "_transform" in rb.state_dict() else rb._transform.state_dict().keys()
+        assert any(k.endswith("weights_") for k in keys)
+
+
+class TestReplayBuffers:
+    @pytest.mark.parametrize("cls", [ReplayBuffer, TensorDictReplayBuffer])
+    def test_buffer_classes(self, cls):
+        td, _, next_group = hand_built()
+        rb = cls(storage=LazyTensorStorage(100), batch_size=100, sampler=SamplerWithoutReplacement())
+        rb.extend(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        rb.append_transform(duq)
+        batch = rb.sample()
+        # weights are recovered from s' whichever rows were drawn
+        w = batch["next", "reward"] / batch["next", "reward_original"]
+        expected = duq.weights_[duq.predict(batch)]
+        torch.testing.assert_close(w.squeeze(1), expected)
+        assert sorted(set(round(v, 6) for v in w.squeeze(1).tolist())) == sorted(round(v, 6) for v in WEIGHTS)
+
+    def test_compose(self):
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        rb.append_transform(Compose(duq, RewardScaling(loc=0.0, scale=2.0, in_keys=[("next", "reward")])))
+        batch = rb.sample()
+        idx = batch["index"]
+        expected = 2.0 * td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+
+    def test_storage_unchanged_by_sampling(self):
+        td, _, _ = hand_built()
+        rb = full_buffer(td)
+        rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(rb))
+        for _ in range(3):
+            rb.sample()
+        torch.testing.assert_close(rb.storage._storage["next", "reward"], td["next", "reward"])
+
+    def test_inverse(self):
+        # The inverse pass labels data on extend; it never changes stored values.
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        out = duq.inv(td.clone())
+        torch.testing.assert_close(out["next", "reward"], td["next", "reward"])
+        assert torch.equal(out["next", "duq_cluster"] % 3, duq.predict(td))
+
+
+def fitted_on_mock(env, n=512):
+    data = env.rollout(n // env.batch_size.numel() if env.batch_size else n, break_when_any_done=False)
+    return DUQTransform(n_clusters=4, sigmoid_range=(-2.0, 2.0), seed=0).fit(data.reshape(-1))
+
+
+class TestEnvs:
+    def _check_rollout(self, env, duq):
+        td = env.rollout(5, break_when_any_done=False)
+        w = duq.weights_[duq._assign(td["next", "observation"])]
+        torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * w.unsqueeze(-1))
+
+    def test_single_env(self):
+        base = ContinuousActionVecMockEnv()
+        duq = fitted_on_mock(base)
+        env = TransformedEnv(ContinuousActionVecMockEnv(), duq)
+        check_env_specs(env)
+        assert "reward_original" in env.observation_spec.keys()
+        self._check_rollout(env, duq)
+
+    def test_serial_env(self):
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+        env = TransformedEnv(SerialEnv(2, ContinuousActionVecMockEnv), duq)
+        check_env_specs(env)
+        self._check_rollout(env, duq)
+
+    def test_parallel_env(self):
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+        env = TransformedEnv(ParallelEnv(2, ContinuousActionVecMockEnv, mp_start_method="fork"), duq)
+        try:
+            check_env_specs(env)
+            self._check_rollout(env, duq)
+        finally:
+            env.close()
+
+    def test_trans_env(self):
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+        env = TransformedEnv(TransformedEnv(ContinuousActionVecMockEnv(), RewardScaling(0.0, 1.0)), duq)
+        check_env_specs(env)
+        self._check_rollout(env, duq)
+
+    def test_unfitted_env_step(self):
+        env = TransformedEnv(ContinuousActionVecMockEnv(), DUQTransform(n_clusters=4))
+        with pytest.raises(NotFittedError):
+            env.rollout(2)
+
+
+class TestErrors:
+    def test_not_fitted(self):
+        duq = DUQTransform(n_clusters=3)
+        assert not hasattr(duq, "weights_")
+        td, _, _ = hand_built()
+        with pytest.raises(NotFittedError, match="call transform.fit"):
+            duq(td)
+        with pytest.raises(NotFittedError):
+            duq.weight(torch.zeros(2, 2))
+        assert issubclass(NotFittedError, ValueError) and issubclass(NotFittedError, AttributeError)
+
+    def test_missing_keys(self):
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, state_key="pixels")
+        with pytest.raises(KeyError, match="pixels.*entries present.*observation"):
+            duq.fit(td)
+        assert not duq.is_fitted
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        bad = td.clone()
+        del bad["next", "reward"]
+        with pytest.raises(KeyError, match="next.*reward"):
+            duq(bad)
+
+    def test_nan_states_change_nothing(self):
+        td, _, _ = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        before = {k: v.clone() for k, v in duq.state_dict().items()}
+        stored = rb.storage._storage.clone()
+        bad = td.clone()
+        bad["observation"][7, 0] = float("nan")
+        with pytest.raises(ValueError, match="1 of 100 states contain NaN or inf \\(first at row 7\\)"):
+            duq.fit(bad)
+        for k, v in duq.state_dict().items():
+            assert torch.equal(v, before[k])
+        assert (rb.storage._storage == stored).all()
+        batch = bad[:4].clone()
+        batch["next", "observation"][0, 0] = float("inf")
+        with pytest.raises(ValueError, match="1 states hold NaN or inf"):
+            DUQTransform(n_clusters=3, seed=0, cache_key=None).fit(td)(batch)
+
+    def test_empty_and_too_small(self):
+        with pytest.raises(ValueError, match="empty"):
+            DUQTransform(n_clusters=3).fit(torch.zeros(0, 2))
+        with pytest.raises(ValueError, match="n_clusters=3 is larger than the number of states \\(2\\)"):
+            DUQTransform(n_clusters=3).fit(torch.zeros(2, 2))
+
+    @pytest.mark.parametrize("bad", [(25.0, -10.0), (1.0, 1.0)])
+    def test_bad_sigmoid_range(self, bad):
+        with pytest.raises(ValueError, match="low < high"):
+            DUQTransform(sigmoid_range=bad)
+
+    def test_bad_options(self):
+        with pytest.raises(ValueError, match="weight_on='current'"):
+            DUQTransform(features="state_action", weight_on="next")
+        with pytest.raises(ValueError, match="weight_on"):
+            DUQTransform(weight_on="previous")
+        with pytest.raises(ValueError, match="n_clusters"):
+            DUQTransform(n_clusters=0)
+
+    def test_dimension_mismatch(self):
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        with pytest.raises(ValueError, match="dimension 2 but got dimension 5"):
+            duq.weight(torch.zeros(3, 5))
