@@ -1,0 +1,67 @@
+"""The README's main job: a small hopper-medium dataset made on the fly, DUQ, a short train, a score.
+
+``torchrl-duq demo`` rolls the committed hopper behaviour policy out for
+50,000 steps, fits a :class:`~torchrl_duq.DUQTransform` on the states, appends
+it to the replay buffer, trains an offline algorithm for a few thousand
+gradient steps on the reshaped reward and prints the D4RL normalised score of
+the result. Every knob is an argument; the defaults finish in a few minutes on
+two CPU cores.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+
+import torch
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", default="hopper-medium", help="domain of the small dataset")
+    parser.add_argument("--size", type=int, default=50_000, help="transitions to generate")
+    parser.add_argument("--algo", default="td3bc", help="cql, bcq, sac, iql or td3bc")
+    parser.add_argument("--steps", type=int, default=3_000, help="gradient steps")
+    parser.add_argument("--n-clusters", type=int, default=256)
+    parser.add_argument("--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0))
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out-dir", default=None, help="run directory root (default: a temporary one)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from torchrl_duq import DUQTransform
+    from torchrl_duq.data import small_dataset
+    from torchrl_duq.train import TrainConfig, train
+
+    torch.manual_seed(args.seed)
+    rb = small_dataset(args.dataset, size=args.size, seed=args.seed)
+    duq = DUQTransform(n_clusters=args.n_clusters, sigmoid_range=tuple(args.sigmoid_range), seed=args.seed).fit(rb)
+    rb.append_transform(duq)
+    batch = rb.sample(256)
+    counts = duq.counts_.float()
+    print(
+        f"DUQ on {len(rb)} transitions of {args.dataset}: {args.n_clusters} clusters, "
+        f"{int(counts.min())}..{int(counts.max())} states per cluster, "
+        f"weights {float(duq.weights_.min()):.3g}..{float(duq.weights_.max()):.3g}; "
+        f"a sampled batch keeps {float(batch['next', 'reward'].sum() / batch['next', 'reward_original'].sum()):.1%} "
+        "of its reward."
+    )
+    out_dir = args.out_dir or tempfile.mkdtemp(prefix="torchrl-duq-demo-")
+    config = TrainConfig(
+        algo=args.algo,
+        dataset=args.dataset,
+        duq=True,
+        n_clusters=args.n_clusters,
+        sigmoid_range=tuple(args.sigmoid_range),
+        seed=args.seed,
+        steps=args.steps,
+        eval_interval=args.steps,
+        eval_episodes=args.eval_episodes,
+        out_dir=out_dir,
+    )
+    result = train(config, rb)
+    print(
+        f"{args.algo} + DUQ, {args.steps} gradient steps: D4RL normalised score "
+        f"{result['final_score']:.1f} ± {result['final_score_std']:.1f} over {args.eval_episodes} episodes "
+        f"(run files in {config.run_dir()})"
+    )
+    return 0
