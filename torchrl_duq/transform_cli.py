@@ -1,0 +1,66 @@
+"""``torchrl-duq fit``: fit DUQ on a dataset, print its cluster statistics, save its state.
+
+    torchrl-duq fit hopper-medium --n-clusters 1024 --out duq-hopper.pt
+
+The saved file is the transform's ``state_dict``; load it into a
+``DUQTransform`` of the same ``n_clusters`` with ``load_state_dict``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset", help="dataset name (hopper-medium) or path to a D4RL/Minari file")
+    parser.add_argument("--n-clusters", type=int, default=1024)
+    parser.add_argument("--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0), metavar=("LOW", "HIGH"))
+    parser.add_argument("--weight-on", choices=("next", "current"), default=None)
+    parser.add_argument("--features", choices=("state", "state_action"), default="state")
+    parser.add_argument("--backend", choices=("torch", "sklearn"), default="torch")
+    parser.add_argument("--algorithm", choices=("lloyd", "minibatch"), default="lloyd")
+    parser.add_argument("--no-normalize", action="store_true", help="cluster raw states")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="save the fitted state_dict here")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from torchrl_duq import DUQTransform
+    from torchrl_duq.data import load_dataset
+
+    rb = load_dataset(args.dataset)
+    duq = DUQTransform(
+        n_clusters=args.n_clusters,
+        sigmoid_range=tuple(args.sigmoid_range),
+        weight_on=args.weight_on,
+        features=args.features,
+        backend=args.backend,
+        algorithm=args.algorithm,
+        normalize=not args.no_normalize,
+        seed=args.seed,
+    )
+    start = time.perf_counter()
+    duq.fit(rb)
+    seconds = time.perf_counter() - start
+    counts = duq.counts_.float()
+    summary = {
+        "dataset": args.dataset,
+        "transitions": len(rb),
+        "n_clusters": args.n_clusters,
+        "fit_seconds": round(seconds, 2),
+        "inertia": float(duq.inertia_),
+        "n_iter": int(duq.n_iter_),
+        "counts_min": int(counts.min()),
+        "counts_median": float(counts.median()),
+        "counts_max": int(counts.max()),
+        "weights_mean": float(duq.weights_.mean()),
+        "weight_below_0.5": int((duq.weights_ < 0.5).sum()),
+    }
+    print(json.dumps(summary, indent=2))
+    if args.out:
+        torch.save(duq.state_dict(), args.out)
+        print(f"saved the fitted state_dict to {args.out}")
+    return 0
