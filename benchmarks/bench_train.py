@@ -7,9 +7,12 @@ timed blocks so that a noisy neighbour on the CPU slows both alike.
 - ``plain``: the shape of TorchRL's ``sota-implementations`` offline scripts:
   ``rb.sample() -> loss(data) -> sum of losses -> zero_grad/backward/step`` with
   default ``torch.optim.Adam`` per parameter group, then ``SoftUpdate.step()``.
-- ``ours``: :func:`torchrl_duq.train.make_update` on the factories' agent
-  (``foreach`` Adam), eager or with ``--compile``.
-- ``ours+duq``: ``ours`` sampling through a fitted DUQ transform, to measure its cost.
+  TorchRL's defaults: vmap over the Q networks, out-of-place ReLU.
+- ``ours``: :func:`torchrl_duq.train.make_update` on the factories' agent with
+  ``fast_kernels`` (fused Adam, a loop over the Q networks, in-place ReLU);
+  ``ours+bf16`` adds CPU bfloat16 autocast, ``ours+compile`` ``torch.compile``.
+- ``--duq``: the extra time of sampling through a fitted DUQ transform, as a
+  share of ours' update.
 
 Run::
 
@@ -18,6 +21,7 @@ Run::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import statistics
 import time
@@ -88,6 +92,42 @@ def ours_step(agent, compile: bool = False, bf16: bool = False):
     return step
 
 
+def equivalence(plain_cfg, cfg, spec, obs_dim, rb, steps: int, bf16: bool = False) -> str:
+    """Trains plain and ours from the same initialisation on the same batches; compares their losses."""
+    batches = [rb.sample() for _ in range(steps)]
+    trajectories = []
+    for c, fast in ((plain_cfg, False), (cfg, True)):
+        torch.manual_seed(0)
+        agent = make_agent(c, spec, obs_dim)
+        update = make_update(agent, bf16=bf16 and fast)
+        torch.manual_seed(1)
+        rows = []
+        for i, batch in enumerate(batches):
+            losses = update(batch.clone(), i % agent.actor_every == 0)
+            if i % agent.actor_every == 0:
+                agent.updater.step()
+            rows.append(torch.stack([losses[k] for k in sorted(losses.keys())]))
+        trajectories.append(torch.stack(rows))
+    plain, ours = trajectories
+    rel = ((ours - plain).abs() / plain.abs().clamp_min(1e-3)).amax(1)
+    return (f"{steps} identical batches, max relative loss difference at step 1: {rel[0]:.1e}, "
+            f"median over steps: {rel.median():.1e}, at the last step: {rel[-1]:.1e}")
+
+
+def duq_cost(rb, duq_rb, reps: int = 300) -> float:
+    """Extra milliseconds of ``duq_rb.sample()`` over ``rb.sample()`` (alternating, median of 5 rounds)."""
+    extras = []
+    for _ in range(5):
+        times = []
+        for buffer in (rb, duq_rb):
+            tic = time.perf_counter()
+            for _ in range(reps):
+                buffer.sample()
+            times.append((time.perf_counter() - tic) / reps * 1e3)
+        extras.append(times[1] - times[0])
+    return statistics.median(extras)
+
+
 def time_block(step, rb, n: int) -> float:
     tic = time.perf_counter()
     for _ in range(n):
@@ -104,6 +144,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=10, help="untimed updates first (compile happens here)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--compile", action="store_true", help="also time ours with torch.compile")
+    parser.add_argument("--check", type=int, default=0, metavar="STEPS",
+                        help="first compare plain's and ours' losses over this many identical batches")
     parser.add_argument("--bf16", action="store_true", help="also time ours with CPU bf16 autocast")
     parser.add_argument("--duq", action="store_true", help="also time ours sampling through a DUQ transform")
     parser.add_argument("--n-clusters", type=int, default=1024)
@@ -125,9 +167,15 @@ def main() -> None:
     print("|---|---|---|---|")
     for algo in args.algos:
         cfg = TrainConfig(algo=algo, env=args.env).validate()
+        plain_cfg = dataclasses.replace(cfg, fast_kernels=False)
+        if args.check:
+            print(f"# {algo}: {equivalence(plain_cfg, cfg, spec, info.obs_dim, rb, args.check)}", flush=True)
+            if args.bf16:
+                bf16 = equivalence(plain_cfg, cfg, spec, info.obs_dim, rb, args.check, bf16=True)
+                print(f"# {algo} bf16: {bf16}", flush=True)
         variants = {}
         torch.manual_seed(0)
-        variants["plain"] = (plain_step(make_agent(cfg, spec, info.obs_dim)), rb)
+        variants["plain"] = (plain_step(make_agent(plain_cfg, spec, info.obs_dim)), rb)
         torch.manual_seed(0)
         variants["ours"] = (ours_step(make_agent(cfg, spec, info.obs_dim), compile=False), rb)
         if args.bf16:
@@ -136,9 +184,6 @@ def main() -> None:
         if args.compile:
             torch.manual_seed(0)
             variants["ours+compile"] = (ours_step(make_agent(cfg, spec, info.obs_dim), compile=True), rb)
-        if duq_rb is not None:
-            torch.manual_seed(0)
-            variants["ours+duq"] = (ours_step(make_agent(cfg, spec, info.obs_dim), compile=False), duq_rb)
         for name, (step, buffer) in variants.items():
             tic = time.perf_counter()
             for _ in range(args.warmup):
@@ -154,6 +199,11 @@ def main() -> None:
             med = statistics.median(values)
             print(f"| {algo} | {name} | {med:.1f} ({', '.join(f'{v:.1f}' for v in values)}) | {med / base:.2f} |",
                   flush=True)
+        if duq_rb is not None:
+            extra = duq_cost(rb, duq_rb)
+            update_ms = 1e3 / statistics.median(speeds["ours"])
+            print(f"# {algo}: DUQ adds {extra:.3f} ms per sampled batch = {100 * extra / update_ms:.2f}% "
+                  f"of ours' {update_ms:.1f} ms update", flush=True)
 
 
 if __name__ == "__main__":

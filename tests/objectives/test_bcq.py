@@ -204,3 +204,16 @@ def test_policy_in_env_rollout():
     loss = BCQLoss(actor, qvalue, vae, action_spec=env.action_spec)
     td = env.rollout(5, loss.make_policy())
     assert env.action_spec.is_in(td["action"])
+
+
+def test_deactivate_vmap_gives_the_same_losses():
+    data = make_data()
+    outs = []
+    for deactivate in (False, True):
+        torch.manual_seed(0)
+        loss = make_loss(deactivate_vmap=deactivate)
+        loss.make_value_estimator(gamma=0.99)
+        torch.manual_seed(1)
+        outs.append(loss(data.clone()))
+    for key in ("loss_actor", "loss_qvalue", "loss_vae"):
+        torch.testing.assert_close(outs[0][key], outs[1][key])

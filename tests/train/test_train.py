@@ -168,6 +168,11 @@ def test_duq_run(tmp_path, hopper_data):
     assert RunFiles(tiny(tmp_path, duq=True).run_dir()).dir.name == "seed0"
     batch = rb.sample(16)
     assert ("next", "reward_original") in batch.keys(True)
+    # A buffer that already holds a fitted DUQ transform is used as it is.
+    from torchrl_duq.transform import DUQTransform
+
+    train(tiny(tmp_path / "again", "td3bc", duq=True, n_clusters=8), rb)
+    assert sum(isinstance(t, DUQTransform) for t in rb.transform) == 1
 
 
 def test_cli_trains_from_a_dataset_file(tmp_path, hopper_data):

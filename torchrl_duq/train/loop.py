@@ -183,7 +183,7 @@ def _apply_duq(cfg: TrainConfig, replay_buffer) -> None:
     existing = [t for t in replay_buffer.transform if isinstance(t, DUQTransform)]
     if existing:
         # A buffer the caller already equipped: fit it only if it is not fitted yet.
-        if not hasattr(existing[0], "cluster_centers_"):
+        if not existing[0].is_fitted:
             existing[0].fit(replay_buffer)
         return
     transform = DUQTransform(n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, seed=cfg.seed)
