@@ -69,7 +69,8 @@ class TestExactValues:
         expected = td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx])
         torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
         torch.testing.assert_close(batch["next", "reward_original"], td["next", "reward"][idx])
-        assert ("next", "duq_cluster") not in batch.keys(True)
+        # the cluster column rides along: fit token * K + cluster
+        assert torch.equal(batch["next", "duq_cluster"] % 3, duq.predict(td[idx]))
 
     def test_standardisation_statistics(self):
         td, _, _ = hand_built()

@@ -24,6 +24,9 @@ __all__ = ["KMeans", "fit_centers", "kmeans_plusplus"]
 # once but read chunk by chunk on every pass (a memory-mapped dataset stays on disk).
 _IN_MEMORY_BYTES = 4 << 30
 _READ_CHUNK = 1 << 17
+# Above this fraction of points whose bounds overlap, one full scoring pass is
+# cheaper than gathering and re-scoring them one group at a time (measured).
+_FULL_PASS_FRACTION = 0.25
 
 
 def _as_tensor(x: Any) -> torch.Tensor:
@@ -440,7 +443,11 @@ class KMeans:
             bound = torch.maximum(lower.amin(1), 0.5 * gaps.amin(1)[labels])
             suspect = (upper > bound).nonzero().squeeze(1)
             n_rescored = 0
-            if suspect.numel():
+            if suspect.numel() > _FULL_PASS_FRACTION * x.shape[0]:
+                # Gathering that many points costs more than scoring them all.
+                labels, upper, lower = _score_groups(x, centers, group)
+                n_rescored = x.shape[0]
+            elif suspect.numel():
                 tight = (x[suspect] - centers[labels[suspect]]).norm(dim=1)
                 upper[suspect] = tight
                 redo = suspect[tight > bound[suspect]]

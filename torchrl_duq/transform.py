@@ -42,12 +42,15 @@ class DUQTransform(Transform):
         \quad W_i = \sigma(x_i), \quad r_\text{DUQ} = r \cdot W(s')
 
     The original reward is kept under ``original_reward_key`` so nothing is
-    lost. The stored data are never modified; when :meth:`fit` is given a
+    lost. Stored values are never modified; when :meth:`fit` is given a
     replay buffer with an in-memory storage, it adds one integer column
-    (``cache_key``) holding each transition's cluster, so that sampling costs a
-    table look-up instead of a nearest-centroid search; new data written with
-    ``extend`` get the column from the transform's inverse pass. Rows whose
-    column is missing or stems from an earlier fit are searched exactly.
+    (``("next", cache_key)``, or ``cache_key`` for ``weight_on="current"``)
+    holding each transition's cluster code, so that sampling costs a table
+    look-up instead of a nearest-centroid search; the column comes out in
+    sampled batches too. New data written with ``extend`` get the column from
+    the transform's inverse pass; rows whose column is missing or stems from
+    another fit are searched exactly. Locked or memory-mapped storages (such as
+    TorchRL's dataset buffers) are left alone, and every batch is searched.
 
     Args:
         n_clusters (int, optional): number of Voronoi regions. Default: ``1024``.
@@ -115,7 +118,11 @@ class DUQTransform(Transform):
         TensorDict(batch_size=[8], device=cpu, fields={
             action: f32[1],
             index: i64[],
-            next: {observation: f32[2], reward: f32[1], reward_original: f32[1]},
+            next: {
+                duq_cluster: i64[],
+                observation: f32[2],
+                reward: f32[1],
+                reward_original: f32[1]},
             observation: f32[2]})
         >>> sorted(set(batch["next", "reward"].flatten().tolist()))  # sigmoid(-1), sigmoid(1)
         [0.2689414322376251, 0.7310585975646973]
@@ -329,7 +336,6 @@ class DUQTransform(Transform):
         self.inertia_ = torch.tensor(inertia, dtype=torch.float64, device=device)
         self.n_iter_ = torch.tensor(n_iter, device=device)
         self.fit_token_ = torch.tensor(1 + secrets.randbelow(2**31 - 1), device=device)
-        self._centers_aug = None
         if storage_td is not None and self.cache_key is not None:
             self._write_cache(storage_td, labels)
         return self
@@ -357,27 +363,39 @@ class DUQTransform(Transform):
         storage_td.set(self._cache_entry(), codes)
 
     def _encode(self, labels: torch.Tensor) -> torch.Tensor:
-        return self.fit_token_.to(labels.device) * self.n_clusters + labels
+        return labels + self._code_offset()
+
+    def _derived(self, name: str, source: torch.Tensor, make):
+        # Small values derived from a buffer, recomputed when the buffer is
+        # replaced or written in place (load_state_dict copies into it).
+        key = (id(source), source._version, source.device)
+        cached = self.__dict__.get(name)
+        if cached is None or cached[0] != key:
+            cached = (key, make(source))
+            self.__dict__[name] = cached
+        return cached[1]
+
+    def _code_offset(self) -> int:
+        # A code is fit_token * n_clusters + label: codes written by another
+        # fit (or another transform) fall outside [offset, offset + K).
+        return self._derived("_offset_cache", self.fit_token_, lambda t: int(t) * self.n_clusters)
 
     def _cached_labels(self, td: TensorDictBase):
-        """Labels from the cluster column where it is fresh; ``None`` where it is absent."""
+        """Labels from the cluster column, and which rows' codes are fresh; ``(None, None)`` without one."""
         if self.cache_key is None:
             return None, None
         codes = td.get(self._cache_entry(), None)
         if codes is None:
             return None, None
-        token = self.fit_token_.to(codes.device)
-        fresh = torch.div(codes, self.n_clusters, rounding_mode="floor") == token
-        return codes - token * self.n_clusters, fresh
+        offset = self._code_offset()
+        labels = codes - offset
+        lo, hi = torch.aminmax(labels)
+        if int(lo) >= 0 and int(hi) < self.n_clusters:
+            return labels, None
+        return labels, (labels >= 0) & (labels < self.n_clusters)
 
-    # ----------------------------------------------------------- assignment
     def _aug(self) -> torch.Tensor:
-        aug = self.__dict__.get("_centers_aug")
-        centers = self.cluster_centers_
-        if aug is None or aug.device != centers.device or aug.shape[1] != centers.shape[0]:
-            aug = augment_centers(centers)
-            self.__dict__["_centers_aug"] = aug
-        return aug
+        return self._derived("_aug_cache", self.cluster_centers_, augment_centers)
 
     def _assign(self, x: torch.Tensor) -> torch.Tensor:
         centers = self.cluster_centers_
@@ -423,37 +441,37 @@ class DUQTransform(Transform):
         return self.weights_[self.predict(data)]
 
     def _weights_for(self, td: TensorDictBase, states: torch.Tensor | None = None) -> torch.Tensor:
+        weights = self.weights_
         labels, fresh = self._cached_labels(td)
-        if labels is not None and bool(fresh.all()):
-            return self.weights_[labels.to(self.weights_.device)]
+        if labels is not None and fresh is None:
+            return weights[labels]
         if states is None:
             states = self._features(td, self._feature_key(self.state_key))
         if labels is None:
-            return self.weights_[self._assign(states)]
+            return weights[self._assign(states)]
         # Some rows were written before this fit: search those only.
         labels = labels.clone()
         labels[~fresh] = self._assign(states[~fresh]).to(labels.device)
-        return self.weights_[labels.to(self.weights_.device)]
+        return weights[labels]
 
-    def _reshape_reward(self, td: TensorDictBase, reward_key, original_key, weights) -> TensorDictBase:
-        reward = _get(td, reward_key)
+    def _reshape_reward(self, td: TensorDictBase, reward, reward_key, original_key, weights) -> TensorDictBase:
+        if weights.dtype != reward.dtype or weights.device != reward.device:
+            weights = weights.to(device=reward.device, dtype=reward.dtype)
         # weights have the batch shape; rewards usually carry a trailing [1]
-        weights = weights.to(device=reward.device, dtype=reward.dtype)
-        shaped = reward * weights.reshape(weights.shape + (1,) * (reward.ndim - weights.ndim))
+        if reward.ndim > weights.ndim:
+            weights = weights.reshape(weights.shape + (1,) * (reward.ndim - weights.ndim))
         if original_key is not None:
             td.set(original_key, reward)
-        td.set(reward_key, shaped)
+        td.set(reward_key, reward * weights)
         return td
 
     # ---------------------------------------------------------- replay buffer
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Rewrites the reward of a sampled batch (replay-buffer use)."""
         self._check_fitted()
-        _get(tensordict, self.reward_key)  # a missing reward fails before anything is written
+        reward = _get(tensordict, self.reward_key)  # a missing reward fails before anything is written
         weights = self._weights_for(tensordict)
-        if self.cache_key is not None:
-            tensordict.pop(self._cache_entry(), None)
-        return self._reshape_reward(tensordict, self.reward_key, self.original_reward_key, weights)
+        return self._reshape_reward(tensordict, reward, self.reward_key, self.original_reward_key, weights)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         # Data written to a buffer after the fit get their cluster column, so
@@ -482,8 +500,10 @@ class DUQTransform(Transform):
             -1,
         )
         weights = self.weights_[self._assign(features)]
+        reward_key = self._env_key(self.reward_key)
+        reward = _get(next_tensordict, reward_key)
         return self._reshape_reward(
-            next_tensordict, self._env_key(self.reward_key), self._env_key(self.original_reward_key), weights
+            next_tensordict, reward, reward_key, self._env_key(self.original_reward_key), weights
         )
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:

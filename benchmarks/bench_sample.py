@@ -1,0 +1,84 @@
+"""``rb.sample(256)`` with DUQ against the same buffer without it, side by side in one process.
+
+    python benchmarks/bench_sample.py             # 1M transitions of 17-dim states, k=1024
+
+Three buffers share one dataset: no transform (the baseline); DUQ fitted on
+the buffer, which adds the cluster column (sampling is a table look-up); and
+DUQ with ``cache_key=None``, which searches the nearest of the 1024 centroids
+for every sampled ``s'``. The rounds interleave the three so that drift on a
+shared machine hits each alike; the figures are medians over rounds.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+
+def dataset(n: int, d: int, a: int) -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(n + 1, d, generator=g)
+    flags = torch.zeros(n, 1, dtype=torch.bool)
+    return TensorDict(
+        {
+            "observation": obs[:-1],
+            "action": torch.rand(n, a, generator=g),
+            "done": flags, "terminated": flags.clone(), "truncated": flags.clone(),
+            "next": {
+                "observation": obs[1:], "reward": torch.randn(n, 1, generator=g),
+                "done": flags.clone(), "terminated": flags.clone(), "truncated": flags.clone(),
+            },
+        },
+        batch_size=[n],
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=1_000_000)
+    parser.add_argument("--k", type=int, default=1024)
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--samples", type=int, default=200, help="samples per round and buffer")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    from torchrl_duq import DUQTransform
+
+    td = dataset(args.n, 17, 6)
+    buffers = {}
+    for name in ("baseline", "duq (cluster column)", "duq (search per batch)"):
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(args.n), batch_size=args.batch)
+        rb.extend(td)
+        buffers[name] = rb
+    # One fit (a few iterations suffice for timing), cloned onto the two DUQ buffers.
+    duq = DUQTransform(n_clusters=args.k, seed=0, kmeans_kwargs={"max_iter": 3}).fit(buffers["duq (cluster column)"])
+    buffers["duq (cluster column)"].append_transform(duq)
+    search = DUQTransform(n_clusters=args.k, cache_key=None)
+    search.load_state_dict(duq.state_dict())
+    buffers["duq (search per batch)"].append_transform(search)
+
+    times = {name: [] for name in buffers}
+    for name, rb in buffers.items():
+        for _ in range(20):
+            rb.sample()
+    for _ in range(args.rounds):
+        for name, rb in buffers.items():
+            start = time.perf_counter()
+            for _ in range(args.samples):
+                rb.sample()
+            times[name].append((time.perf_counter() - start) / args.samples)
+    base = statistics.median(times["baseline"])
+    print(f"{args.n} transitions, batch {args.batch}, k={args.k}, threads={args.threads}")
+    for name, values in times.items():
+        med = statistics.median(values)
+        print(f"{name:24s} {med * 1e6:8.1f} us per sample   {med / base:5.2f}x baseline")
+
+
+if __name__ == "__main__":
+    main()
