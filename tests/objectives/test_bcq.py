@@ -9,6 +9,9 @@ from torchrl.objectives.utils import ValueEstimators
 
 from torchrl_duq.objectives import BCQLoss, BCQPerturbation, BCQPolicy, BCQVAE
 
+# Most tests call the loss without a SoftUpdate, which TorchRL warns about.
+pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
+
 N_OBS, N_ACT = 4, 2
 
 

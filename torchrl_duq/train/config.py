@@ -97,7 +97,7 @@ class TrainConfig:
     progress: bool = True
 
     #: fields that may change between a run and its resumption
-    RESUMABLE_FIELDS = frozenset({"steps", "resume", "logger", "num_threads", "progress", "out_dir"})
+    RESUMABLE_FIELDS = frozenset({"steps", "resume", "logger", "compile", "num_threads", "progress", "out_dir"})
 
     def validate(self) -> TrainConfig:
         """Checks names and values; returns a copy with ``env`` filled in."""
