@@ -7,8 +7,9 @@
 Baselines: scikit-learn ``KMeans(n_clusters=k)`` with its defaults (greedy
 k-means++ on all points, Lloyd to tol=1e-4: the paper's setup) and
 ``MiniBatchKMeans(n_clusters=k)``. Ours: ``DUQTransform.fit`` (the whole fit:
-standardisation, k-means, counts, weights) with the default k-means, and with
-``max_iter=20``. Every line prints seconds, inertia relative to scikit-learn's
+standardisation, k-means, counts, weights) with its defaults (at most 20 Lloyd
+iterations on a subsample, then 20 on all points), and with ``max_iter=300``,
+which runs to scikit-learn's tolerance. Every line prints seconds, inertia relative to scikit-learn's
 KMeans, and the speed-up over it. Both libraries get the same thread count
 (torch.set_num_threads and threadpoolctl), and the data are standardised once
 up front, so every method clusters the same points.
@@ -64,7 +65,11 @@ def main() -> None:
         rows.append((name, seconds, inertia, extra))
         print(f"{name:38s} {seconds:8.2f} s  inertia {inertia:.6g} {extra}", flush=True)
 
-    for label, kwargs in [("DUQTransform.fit (torch, defaults)", {}), ("DUQTransform.fit (torch, max_iter=20)", {"max_iter": 20})]:
+    runs = [
+        ("DUQTransform.fit (torch, defaults)", {}),  # max_iter=20 per stage
+        ("DUQTransform.fit (torch, max_iter=300)", {"max_iter": 300}),  # to scikit-learn's tol
+    ]
+    for label, kwargs in runs:
         t0 = time.perf_counter()
         duq = DUQTransform(n_clusters=args.k, normalize=False, seed=0, kmeans_kwargs=kwargs).fit(states)
         record(label, time.perf_counter() - t0, float(duq.inertia_), f"n_iter={int(duq.n_iter_)}")

@@ -81,7 +81,9 @@ class DUQTransform(Transform):
             ``fit`` and ``cluster_centers_``. Default: ``"torch"``.
         algorithm (str, optional): ``"lloyd"`` or ``"minibatch"``. Default: ``"lloyd"``.
         kmeans_kwargs (dict, optional): extra arguments of the backend
-            (``max_iter``, ``tol``, ``batch_size``...). Default: ``None``.
+            (``max_iter``, ``tol``, ``batch_size``...). The torch Lloyd backend
+            runs at most ``max_iter=20`` iterations per stage unless told
+            otherwise; scikit-learn runs with its own defaults. Default: ``None``.
         seed (int, optional): seed of the k-means. Default: ``None``.
         device (torch.device, optional): where to fit; the fitted buffers then
             live there (move them with ``.to``). Default: the data's device.
@@ -313,6 +315,11 @@ class DUQTransform(Transform):
         loc, scale = loc.to(device), scale.to(device)
         z = standardize(x.to(device), loc, scale)
         kwargs = dict(self.kmeans_kwargs)
+        if isinstance(self.backend, str) and self.backend == "torch" and self.algorithm == "lloyd":
+            # 20 Lloyd iterations on the subsample, then 20 on all states: within
+            # 0.4% of scikit-learn's converged inertia at 1/20 of its time
+            # (benchmarks/README.md); counts barely move after that.
+            kwargs.setdefault("max_iter", 20)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DegenerateFitWarning)
             centers, labels, inertia, n_iter = fit_centers(
