@@ -119,7 +119,7 @@ def test_killed_run_keeps_finished_evaluations(tmp_path, hopper_data, monkeypatc
         train(tiny(tmp_path, steps=45), hopper_data)
     files = RunFiles(tiny(tmp_path).run_dir())
     kept = files.read_evals()
-    assert [row["step"] for row in kept] == [15] and not files.result.exists()
+    assert [row["step"] for row in kept] == [15] and files.status() == "interrupted"
     monkeypatch.setattr(loop, "evaluate", evaluate)
     steps_seen = []
     update = loop.make_update
@@ -132,7 +132,7 @@ def test_killed_run_keeps_finished_evaluations(tmp_path, hopper_data, monkeypatc
     result = train(tiny(tmp_path, steps=45), hopper_data)
     assert len(steps_seen) == 30  # resumed at step 15
     assert files.read_evals()[0] == kept[0]
-    assert result["n_evals"] == 3
+    assert result["n_evals"] == 3 and files.status() == "finished"
 
 
 def test_resume_with_other_config_errors(tmp_path, hopper_data):

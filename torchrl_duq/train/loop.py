@@ -52,6 +52,8 @@ class RunFiles:
         >>> files.write_evals([{"step": 10, "score_mean": 1.0}])
         >>> files.read_evals()
         [{'step': 10, 'score_mean': 1.0}]
+        >>> files.status()
+        'new'
     """
 
     def __init__(self, run_dir: str | Path) -> None:
@@ -88,6 +90,16 @@ class RunFiles:
     def save_checkpoint(self, state: dict) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         _atomic_write(self.checkpoint, lambda tmp: torch.save(state, tmp))
+
+    def status(self) -> str:
+        """``"finished"`` (a ``result.json``), ``"interrupted"`` (a checkpoint only) or ``"new"``.
+
+        A sweep runner skips finished runs and calls :func:`train` again on
+        interrupted ones, which resumes them.
+        """
+        if self.result.exists():
+            return "finished"
+        return "interrupted" if self.checkpoint.exists() else "new"
 
     def load_checkpoint(self) -> dict | None:
         if not self.checkpoint.exists():
