@@ -35,9 +35,9 @@ resumption. Here we write the loop out, the way TorchRL's
 # Settings: short by default, one knob for the full run
 # -----------------------------------------------------
 #
-# By default the tutorial trains each agent for a few thousand gradient
-# steps on a 50k-transition dataset: minutes on a CPU, far too short for a
-# meaningful score but enough to see the loop work. ``FULL_RUN = True`` (or
+# By default the tutorial trains each agent for 2,000 gradient steps on a
+# 50k-transition dataset: a few minutes on a GPU, a few more on a laptop CPU;
+# far too short for a meaningful score, but enough to see the loop work. ``FULL_RUN = True`` (or
 # ``TORCHRL_DUQ_TUTORIAL_FULL=1``) switches to the paper's setting: a
 # 1M-transition dataset, 1M gradient steps, 10 evaluation episodes every
 # 10k steps. That takes many hours on a GPU. ``TORCHRL_DUQ_TUTORIAL_FAST=1``
@@ -65,13 +65,13 @@ elif FAST:
     TOTAL_STEPS, EVAL_EVERY, EVAL_EPISODES, EVAL_MAX_STEPS = 100, 50, 1, 100
 else:
     DATASET_SIZE, N_CLUSTERS, HIDDEN = 50_000, 256, (256, 256)
-    TOTAL_STEPS, EVAL_EVERY, EVAL_EPISODES, EVAL_MAX_STEPS = 3_000, 1_000, 2, 1000
+    TOTAL_STEPS, EVAL_EVERY, EVAL_EPISODES, EVAL_MAX_STEPS = 2_000, 500, 2, 1000
 
 BATCH_SIZE = 256  # all of the paper's runs
 GAMMA, TAU = 0.99, 0.005
 ACTOR_LR, CRITIC_LR = 1e-4, 3e-4  # the paper's CQL learning rates (Section 5.2)
 SEED = 0
-device = torch.device("cuda" if torch.cuda.is_available() and FULL_RUN else "cpu")
+device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 ######################################################################
 # The data: two buffers over the same dataset

@@ -1,0 +1,122 @@
+"""The sphinx-gallery tutorials run top to bottom in fast mode, write their figures, and compute what they say."""
+import math
+import re
+import runpy
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+TUTORIALS = ROOT / "tutorials"
+
+FIGURES = {
+    "duq_in_five_minutes.py": ["duq_counts.png", "duq_weights.png"],
+    "train_cql_with_duq.py": ["cql_learning_curves.png"],
+    "choosing_clusters_and_range.py": [
+        "clusters_inertia.png",
+        "sigmoid_ranges.png",
+        "state_vs_state_action.png",
+        "weight_on.png",
+    ],
+}
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture
+def run_tutorial(monkeypatch, tmp_path):
+    """Runs a tutorial in fast mode with its figures in ``tmp_path``; returns its namespace."""
+    import matplotlib.pyplot as plt
+
+    monkeypatch.setenv("TORCHRL_DUQ_TUTORIAL_FAST", "1")
+    monkeypatch.setenv("TORCHRL_DUQ_TUTORIAL_OUT", str(tmp_path))
+    monkeypatch.delenv("TORCHRL_DUQ_TUTORIAL_FULL", raising=False)
+    # On a small shared CPU, torch's intra-op threads fight each other in the
+    # k-means (several times slower than one thread); the tutorials' sizes are tiny.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+
+    def run(name):
+        namespace = runpy.run_path(str(TUTORIALS / name), run_name="__main__")
+        for figure in FIGURES[name]:
+            path = tmp_path / figure
+            assert path.exists(), f"{name} did not write {figure}"
+            data = path.read_bytes()
+            assert data[:8] == PNG_MAGIC, f"{figure} is not a PNG"
+            assert len(data) > 10_000, f"{figure} is only {len(data)} bytes"
+            width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+            assert width >= 400 and height >= 250, f"{figure} is {width}x{height}"
+        return namespace
+
+    yield run
+    plt.close("all")
+    torch.set_num_threads(threads)
+
+
+def test_duq_in_five_minutes(run_tutorial):
+    from torchrl_duq.functional import counts_to_weights
+
+    ns = run_tutorial("duq_in_five_minutes.py")
+    batch, duq, rb = ns["batch"], ns["duq"], ns["rb"]
+    # the sampled reward is the original times the weight of s'
+    expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1)
+    torch.testing.assert_close(batch["next", "reward"], expected)
+    assert not torch.equal(batch["next", "reward"], batch["next", "reward_original"])
+    # Figure 2 counts every dataset state once; Figure 3's weights are the transform's
+    assert int(duq.counts_.sum()) == len(rb) == ns["DATASET_SIZE"]
+    assert duq.counts_.numel() == ns["N_CLUSTERS"]
+    torch.testing.assert_close(duq.weights_, counts_to_weights(duq.counts_, (-10.0, 25.0)))
+    assert torch.equal(ns["counts"], torch.sort(duq.counts_).values)
+
+
+def test_train_cql_with_duq(run_tutorial):
+    ns = run_tutorial("train_cql_with_duq.py")
+    # the tutorial writes its own loop rather than calling torchrl_duq.train.train
+    assert ns["train"].__code__.co_filename == str(TUTORIALS / "train_cql_with_duq.py")
+    steps = list(range(0, ns["TOTAL_STEPS"] + 1, ns["EVAL_EVERY"]))
+    assert set(ns["histories"]) == {"original reward", "DUQ reward"}
+    for history in ns["histories"].values():
+        assert history["step"] == steps
+        assert all(math.isfinite(score) for score in history["score"])
+        assert all(math.isfinite(loss) for loss in history["loss_qvalue"][1:])
+    # only the DUQ buffer reshapes rewards
+    batch = ns["rb_duq"].sample()
+    torch.testing.assert_close(
+        batch["next", "reward"], batch["next", "reward_original"] * ns["duq"].weight(batch).unsqueeze(-1)
+    )
+    assert ("next", "reward_original") not in ns["rb_original"].sample().keys(True)
+
+
+def test_choosing_clusters_and_range(run_tutorial):
+    ns = run_tutorial("choosing_clusters_and_range.py")
+    inertia = ns["inertia"]
+    assert len(inertia) == len(ns["CLUSTER_GRID"]) >= 3
+    assert all(a > b for a, b in zip(inertia, inertia[1:])), f"inertia does not fall with n_clusters: {inertia}"
+    share = ns["share"]
+    for low_mid_high in share.values():
+        assert sum(low_mid_high) == pytest.approx(1.0)
+    # a more negative low sends more of the data to weight 0; a larger high more to weight 1
+    assert share[(-50.0, 10.0)][0] >= share[(-25.0, 10.0)][0] >= share[(-10.0, 25.0)][0]
+    assert share[(-10.0, 50.0)][2] >= share[(-10.0, 25.0)][2]
+    # state features ignore the action; state-action features do not
+    assert torch.equal(ns["w_s_data"], ns["w_s_random"])
+    assert not torch.equal(ns["w_sa_data"], ns["w_sa_random"])
+    assert float(ns["d_random"].mean()) > float(ns["d_data"].mean())
+    # weight_on changes which state is looked up, not the clustering
+    torch.testing.assert_close(ns["duq_current"].cluster_centers_, ns["duq"].cluster_centers_)
+    first = ns["first"]
+    assert int(first.sum()) == int(ns["data"]["episode"].unique().numel())
+
+
+def test_tutorials_are_sphinx_gallery_files():
+    readme = (TUTORIALS / "README.rst").read_text()
+    assert re.match(r"(.+)\n(=+)\n", readme)
+    names = sorted(p.name for p in TUTORIALS.glob("*.py"))
+    assert names == sorted(FIGURES)
+    for name in names:
+        text = (TUTORIALS / name).read_text()
+        title = re.match(r'r?"""\n(.+)\n(=+)\n', text)
+        assert title, f"{name} does not open with a reST title"
+        assert len(title.group(2)) == len(title.group(1)), f"{name}: the title's underline has the wrong length"
+        assert text.count("\n" + "#" * 70 + "\n") >= 4, f"{name} has too few text cells"
+        assert name[:-3] in readme, f"README.rst does not list {name}"
