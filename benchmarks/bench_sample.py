@@ -2,10 +2,11 @@
 
     python benchmarks/bench_sample.py             # 1M transitions of 17-dim states, k=1024
 
-Three buffers share one dataset: no transform (the baseline); DUQ fitted on
-the buffer, which adds the cluster column (sampling is a table look-up); and
-DUQ with ``cache_key=None``, which searches the nearest of the 1024 centroids
-for every sampled ``s'``. The rounds interleave the three so that drift on a
+Four buffers share one dataset: no transform (the baseline); a transform
+that does nothing (what TorchRL's transform dispatch costs by itself); DUQ
+fitted on the buffer, which adds the cluster column (sampling is a table
+look-up); and DUQ with ``cache_key=None``, which searches the nearest of the
+1024 centroids for every sampled ``s'``. The rounds interleave the three so that drift on a
 shared machine hits each alike; the figures are medians over rounds.
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ import time
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.transforms import Transform
 
 
 def dataset(n: int, d: int, a: int) -> TensorDict:
@@ -37,6 +39,11 @@ def dataset(n: int, d: int, a: int) -> TensorDict:
     )
 
 
+class _NoOp(Transform):
+    def forward(self, tensordict):
+        return tensordict
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=1_000_000)
@@ -52,13 +59,14 @@ def main() -> None:
 
     td = dataset(args.n, 17, 6)
     buffers = {}
-    for name in ("baseline", "duq (cluster column)", "duq (search per batch)"):
+    for name in ("baseline", "no-op transform", "duq (cluster column)", "duq (search per batch)"):
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(args.n), batch_size=args.batch)
         rb.extend(td)
         buffers[name] = rb
     # One fit (a few iterations suffice for timing), cloned onto the two DUQ buffers.
     duq = DUQTransform(n_clusters=args.k, seed=0, kmeans_kwargs={"max_iter": 3}).fit(buffers["duq (cluster column)"])
     buffers["duq (cluster column)"].append_transform(duq)
+    buffers["no-op transform"].append_transform(_NoOp())
     search = DUQTransform(n_clusters=args.k, cache_key=None)
     search.load_state_dict(duq.state_dict())
     buffers["duq (search per batch)"].append_transform(search)
