@@ -10,7 +10,11 @@ timed blocks so that a noisy neighbour on the CPU slows both alike.
   TorchRL's defaults: vmap over the Q networks, out-of-place ReLU.
 - ``ours``: :func:`torchrl_duq.train.make_update` on the factories' agent with
   ``fast_kernels`` (fused Adam, a loop over the Q networks, in-place ReLU);
-  ``ours+bf16`` adds CPU bfloat16 autocast, ``ours+compile`` ``torch.compile``.
+  ``ours+bf16`` adds CPU bfloat16 autocast.
+- ``--compile``: ours' update around ``torch.compile(loss)`` (forward and backward
+  through AOTAutograd; the optimiser steps stay eager, as they graph-break), on
+  TorchRL's default vmap networks, since with ``deactivate_vmap`` the compiled
+  loss recompiles at every call (a guard on tensordict's ``SUPPORTED_NODES``).
 - ``--duq``: the extra time of sampling through a fitted DUQ transform, as a
   share of ours' update.
 
@@ -78,8 +82,8 @@ def plain_step(agent):
     return step
 
 
-def ours_step(agent, compile: bool = False, bf16: bool = False):
-    update = make_update(agent, compile=compile, bf16=bf16)
+def ours_step(agent, bf16: bool = False):
+    update = make_update(agent, bf16=bf16)
     step_count = [0]
 
     def step(rb):
@@ -143,7 +147,7 @@ def main() -> None:
     parser.add_argument("--blocks", type=int, default=3, help="timed blocks per variant (alternating)")
     parser.add_argument("--warmup", type=int, default=10, help="untimed updates first (compile happens here)")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--compile", action="store_true", help="also time ours with torch.compile")
+    parser.add_argument("--compile", action="store_true", help="also time a torch.compile-d loss")
     parser.add_argument("--check", type=int, default=0, metavar="STEPS",
                         help="first compare plain's and ours' losses over this many identical batches")
     parser.add_argument("--bf16", action="store_true", help="also time ours with CPU bf16 autocast")
@@ -177,13 +181,15 @@ def main() -> None:
         torch.manual_seed(0)
         variants["plain"] = (plain_step(make_agent(plain_cfg, spec, info.obs_dim)), rb)
         torch.manual_seed(0)
-        variants["ours"] = (ours_step(make_agent(cfg, spec, info.obs_dim), compile=False), rb)
+        variants["ours"] = (ours_step(make_agent(cfg, spec, info.obs_dim)), rb)
         if args.bf16:
             torch.manual_seed(0)
             variants["ours+bf16"] = (ours_step(make_agent(cfg, spec, info.obs_dim), bf16=True), rb)
         if args.compile:
             torch.manual_seed(0)
-            variants["ours+compile"] = (ours_step(make_agent(cfg, spec, info.obs_dim), compile=True), rb)
+            agent = make_agent(plain_cfg, spec, info.obs_dim)
+            agent.loss = torch.compile(agent.loss)
+            variants["ours+compile"] = (ours_step(agent), rb)
         for name, (step, buffer) in variants.items():
             tic = time.perf_counter()
             for _ in range(args.warmup):

@@ -47,7 +47,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out-dir", default=defaults.out_dir, help="root of run directories")
     parser.add_argument("--resume", action=argparse.BooleanOptionalAction, default=defaults.resume)
     parser.add_argument("--logger", default=defaults.logger, help="csv, tensorboard, wandb, mlflow or ''")
-    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=defaults.compile)
     parser.add_argument("--fast-kernels", action=argparse.BooleanOptionalAction, default=defaults.fast_kernels)
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=defaults.bf16)
     parser.add_argument("--num-threads", type=int, default=None)

@@ -84,8 +84,6 @@ class TrainConfig:
     resume: bool = True
     # TorchRL logger: "csv", "tensorboard", "wandb", "mlflow" or "" for none.
     logger: str = "csv"
-    # Compile the update with torch.compile (measured in benchmarks/bench_train.py).
-    compile: bool = False
     # CPU speed-ups that keep the arithmetic: fused Adam, a loop over the Q networks
     # instead of vmap, in-place ReLU (measured in benchmarks/bench_train.py).
     fast_kernels: bool = True
@@ -97,7 +95,7 @@ class TrainConfig:
     progress: bool = True
 
     #: fields that may change between a run and its resumption
-    RESUMABLE_FIELDS = frozenset({"steps", "resume", "logger", "compile", "num_threads", "progress", "out_dir"})
+    RESUMABLE_FIELDS = frozenset({"steps", "resume", "logger", "num_threads", "progress", "out_dir"})
 
     def validate(self) -> TrainConfig:
         """Checks names and values; returns a copy with ``env`` filled in."""

@@ -141,7 +141,7 @@ def check_dataset(replay_buffer, info: EnvInfo) -> int:
 
 
 def make_update(
-    agent: Agent, *, compile: bool = False, bf16: bool = False
+    agent: Agent, *, bf16: bool = False
 ) -> Callable[[TensorDictBase, bool], TensorDictBase]:
     """One gradient step on a batch: ``update(batch, update_actor) -> losses``.
 
@@ -166,7 +166,7 @@ def make_update(
             agent.optimizers[n].step()
         return out.select(*loss_names).detach()
 
-    return torch.compile(update) if compile else update
+    return update
 
 
 def evaluate(policy, env, *, episodes: int, max_steps: int, seed: int) -> list[float]:
@@ -250,7 +250,7 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env)
     agent = make_agent(cfg, env.action_spec, info.obs_dim)
-    update = make_update(agent, compile=cfg.compile, bf16=cfg.bf16)
+    update = make_update(agent, bf16=cfg.bf16)
     if cfg.duq:
         _apply_duq(cfg, replay_buffer)
 
