@@ -8,8 +8,10 @@ Reads every run directory under ``RUNS_DIR`` (a ``config.json`` with an
   the better reward of each algorithm and environment in bold, as in the paper.
   Only finished runs (with a ``result.json``) enter the table.
 - ``curves_<env>.png``: the normalised score against epochs, averaged over
-  seeds and smoothed with a moving average, original (dashed) vs DUQ (solid)
-  for each algorithm (the paper's Figures 4 to 6). Unfinished runs are drawn too.
+  seeds (a band of ± SD where there are several) and smoothed with a moving
+  average, original (dashed) vs DUQ (solid) for each algorithm (the paper's
+  Figures 4 to 6). Unfinished runs are drawn too, up to the evaluations all
+  seeds of a group reached.
 """
 from __future__ import annotations
 
@@ -95,12 +97,12 @@ def table1(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _mean_curve(group: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    """Mean score over seeds at the evaluation points all of them reached."""
+def _mean_curve(group: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and SD of the score over seeds at the evaluation points all of them reached."""
     n = min(len(run["evals"]) for run in group)
     epochs = np.array([row["epoch"] for row in group[0]["evals"][:n]])
     scores = np.array([[row["score_mean"] for row in run["evals"][:n]] for run in group])
-    return epochs, scores.mean(0)
+    return epochs, scores.mean(0), scores.std(0)
 
 
 def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> list[Path]:
@@ -122,19 +124,24 @@ def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> li
         fig, ax = plt.subplots(figsize=(7, 4.5))
         colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
         for (algo, reward), group in sorted(groups.items(), key=lambda kv: (ALGO_ORDER.index(kv[0][0]), kv[0][1])):
-            epochs, scores = _mean_curve(group)
+            epochs, scores, spread = _mean_curve(group)
             cfg = group[0]["config"]
+            color = colors[ALGO_ORDER.index(algo) % len(colors)]
             label = f"{ALGO_NAMES[algo]} – {reward}"
             if reward == "DUQ":
                 low, high = cfg["sigmoid_range"]
                 label += f" [{low:g},{high:g}] – {cfg['n_clusters']} clusters"
+            mean = moving_average(scores, window)
             ax.plot(
                 epochs,
-                moving_average(scores, window),
+                mean,
                 linestyle="-" if reward == "DUQ" else "--",
-                color=colors[ALGO_ORDER.index(algo) % len(colors)],
+                color=color,
                 label=f"{label} ({len(group)} seed{'s' if len(group) > 1 else ''})",
             )
+            if len(group) > 1:
+                sd = moving_average(spread, window)
+                ax.fill_between(epochs, mean - sd, mean + sd, color=color, alpha=0.12, linewidth=0)
         ax.set_xlabel("epoch (passes over the dataset)")
         ax.set_ylabel(f"normalised score (moving average of {window})")
         ax.set_title(f"{env}: original vs DUQ reward")
