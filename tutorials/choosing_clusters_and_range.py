@@ -55,7 +55,7 @@ OUT = Path(os.environ.get("TORCHRL_DUQ_TUTORIAL_OUT", "tutorial_figures"))
 OUT.mkdir(parents=True, exist_ok=True)
 
 DATASET_SIZE = 10_000 if FAST else 100_000
-CLUSTER_GRID = [8, 16, 32, 64, 128] if FAST else [32, 64, 128, 256, 512, 1024, 2048]
+CLUSTER_GRID = [8, 16, 32, 64, 128, 256, 512] if FAST else [32, 64, 128, 256, 512, 1024, 2048]
 N_CLUSTERS = 64 if FAST else 256  # used in the rest of the tutorial
 SEED = 0
 
@@ -65,6 +65,11 @@ from torchrl_duq.data import small_dataset
 rb = small_dataset("hopper-medium", size=DATASET_SIZE, batch_size=256, progress=False)
 data = rb[:]  # the whole dataset as one TensorDict
 print(data)
+
+# The episodes are stored one after the other: a new episode id marks a first step.
+episode = data["episode"]
+first = torch.ones(len(data), dtype=torch.bool)
+first[1:] = episode[1:] != episode[:-1]
 
 ######################################################################
 # Distortion against the number of clusters
@@ -80,19 +85,40 @@ print(data)
 # The shape of the counts matters as much. We plot each fit's sorted counts
 # divided by their mean: a flat curve means every region is equally visited
 # and DUQ has nothing to say; the left tail is the part of the state space
-# DUQ will penalise.
+# DUQ will penalise. And, since the weights come from the counts *min-max*
+# scaled onto the sigmoid's range, the right end matters too: the single
+# largest region sets the scale for all the others. The third panel shows
+# the mean weight per dataset state at the paper's range ``(-10, 25)``.
 
-fits = {}
+fits, mean_weight, start_share = {}, [], []
 for k in CLUSTER_GRID:
-    fits[k] = DUQTransform(n_clusters=k, seed=SEED).fit(data)
-    counts = fits[k].counts_
-    print(f"n_clusters={k:5d}  inertia={float(fits[k].inertia_):10.1f}  "
+    fit = fits[k] = DUQTransform(n_clusters=k, seed=SEED).fit(data)
+    counts = fit.counts_
+    mean_weight.append(float((fit.weights_.double() * counts).sum() / counts.sum()))
+    labels = fit.predict(data["observation"])  # the region of each state s
+    largest = labels == counts.argmax()
+    start_share.append(float(first[largest].float().mean()))
+    print(f"n_clusters={k:5d}  inertia={float(fit.inertia_):10.1f}  "
           f"states per region: min {int(counts.min()):5d}, median {int(counts.median()):5d}, "
-          f"max {int(counts.max()):5d}")
+          f"max {int(counts.max()):5d}  mean weight per state {mean_weight[-1]:.2f}  "
+          f"(largest region: {start_share[-1]:.0%} episode starts)")
 
 inertia = [float(fits[k].inertia_) for k in CLUSTER_GRID]
 
-fig, (ax_elbow, ax_counts) = plt.subplots(1, 2, figsize=(11, 4))
+######################################################################
+# Read the printout with the figure below. With few regions, the largest
+# region is just a busy part of the gait. With many, it can be the
+# episodes' *initial states*: Hopper starts every episode within a few
+# thousandths of the same pose, so as soon as the regions get small,
+# k-means gives the starts a region of their own, holding one state per
+# episode. When episodes are short, that is many times the mean count, and
+# min-max scaling then pushes every other region towards the low end of the
+# range: the mean weight collapses. Two ways out: fewer regions, or a larger
+# ``high`` (next section), which moves the sigmoid's crossing down. Which
+# region is largest depends on the data, so check it for your own dataset
+# before trusting a range taken from elsewhere.
+
+fig, (ax_elbow, ax_counts, ax_mean) = plt.subplots(1, 3, figsize=(15, 4))
 ax_elbow.plot(CLUSTER_GRID, inertia, marker="o")
 ax_elbow.set_xscale("log", base=2)
 ax_elbow.set_xticks(CLUSTER_GRID, [str(k) for k in CLUSTER_GRID])
@@ -110,6 +136,14 @@ ax_counts.set_ylabel("count / mean count")
 ax_counts.set_title("shape of the DUQ metric")
 ax_counts.legend(title="n_clusters", fontsize="small")
 ax_counts.grid(alpha=0.3)
+ax_mean.plot(CLUSTER_GRID, mean_weight, marker="o", color="tab:green")
+ax_mean.set_xscale("log", base=2)
+ax_mean.set_xticks(CLUSTER_GRID, [str(k) for k in CLUSTER_GRID])
+ax_mean.set_ylim(0, 1.05)
+ax_mean.set_xlabel("n_clusters")
+ax_mean.set_ylabel("mean weight per state")
+ax_mean.set_title("weight kept at sigmoid range (-10, 25)")
+ax_mean.grid(alpha=0.3)
 fig.tight_layout()
 fig.savefig(OUT / "clusters_inertia.png", dpi=120)
 
@@ -297,9 +331,6 @@ torch.testing.assert_close(duq_current.cluster_centers_, duq.cluster_centers_)  
 w_next = duq.weight(data)
 w_current = duq_current.weight(data)
 terminal = data["next", "terminated"].squeeze(-1)
-episode = data["episode"]
-first = torch.ones_like(terminal)
-first[1:] = episode[1:] != episode[:-1]
 middle = ~first & ~terminal
 kinds = {"first step": first, "middle": middle, "terminal (fall)": terminal}
 for name, mask in kinds.items():
@@ -333,7 +364,9 @@ fig.savefig(OUT / "weight_on.png", dpi=120)
 #
 # * Pick ``n_clusters`` near the elbow of the distortion curve, with enough
 #   states per region that the sparse tail is not noise (the paper's 512 to
-#   4096 regions for 1M transitions are a few hundred states per region).
+#   4096 regions for 1M transitions are a few hundred states per region),
+#   and check that no single region (such as the initial states) dwarfs the
+#   others: the weights are scaled by the largest count.
 # * The range's ``low`` sets how much of the data is penalised, its ``high``
 #   how much keeps its reward; try ranges with ``set_sigmoid_range``, which
 #   costs no refit.
