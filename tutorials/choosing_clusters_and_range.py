@@ -66,10 +66,13 @@ rb = small_dataset("hopper-medium", size=DATASET_SIZE, batch_size=256, progress=
 data = rb[:]  # the whole dataset as one TensorDict
 print(data)
 
-# The episodes are stored one after the other: a new episode id marks a first step.
+# The episodes are stored one after the other: a new episode id marks a
+# first step, and the distance to the last first step is the time in the episode.
 episode = data["episode"]
 first = torch.ones(len(data), dtype=torch.bool)
 first[1:] = episode[1:] != episode[:-1]
+index = torch.arange(len(data))
+time_in_episode = index - torch.cummax(torch.where(first, index, 0), 0).values
 
 ######################################################################
 # Distortion against the number of clusters
@@ -90,28 +93,29 @@ first[1:] = episode[1:] != episode[:-1]
 # largest region sets the scale for all the others. The third panel shows
 # the mean weight per dataset state at the paper's range ``(-10, 25)``.
 
-fits, mean_weight, start_share = {}, [], []
+fits, mean_weight, early_share = {}, [], []
 for k in CLUSTER_GRID:
     fit = fits[k] = DUQTransform(n_clusters=k, seed=SEED).fit(data)
     counts = fit.counts_
     mean_weight.append(float((fit.weights_.double() * counts).sum() / counts.sum()))
     labels = fit.predict(data["observation"])  # the region of each state s
     largest = labels == counts.argmax()
-    start_share.append(float(first[largest].float().mean()))
+    early_share.append(float((time_in_episode[largest] < 3).float().mean()))
     print(f"n_clusters={k:5d}  inertia={float(fit.inertia_):10.1f}  "
           f"states per region: min {int(counts.min()):5d}, median {int(counts.median()):5d}, "
           f"max {int(counts.max()):5d}  mean weight per state {mean_weight[-1]:.2f}  "
-          f"(largest region: {start_share[-1]:.0%} episode starts)")
+          f"(largest region: {early_share[-1]:.0%} of its states in an episode's first 3 steps)")
 
 inertia = [float(fits[k].inertia_) for k in CLUSTER_GRID]
 
 ######################################################################
 # Read the printout with the figure below. With few regions, the largest
-# region is just a busy part of the gait. With many, it can be the
-# episodes' *initial states*: Hopper starts every episode within a few
-# thousandths of the same pose, so as soon as the regions get small,
-# k-means gives the starts a region of their own, holding one state per
-# episode. When episodes are short, that is many times the mean count, and
+# region is just a busy part of the gait. With many, it can be made of the
+# episodes' *first states*: Hopper starts every episode within a few
+# thousandths of the same pose, and its first steps from there hardly
+# differ, so as soon as the regions get small, k-means gives them regions of
+# their own, each holding one state per episode. When episodes are short,
+# that is many times the mean count, and
 # min-max scaling then pushes every other region towards the low end of the
 # range: the mean weight collapses. Two ways out: fewer regions, or a larger
 # ``high`` (next section), which moves the sigmoid's crossing down. Which

@@ -36,12 +36,13 @@ resumption. Here we write the loop out, the way TorchRL's
 # -----------------------------------------------------
 #
 # By default the tutorial trains each agent for 2,000 gradient steps on a
-# 50k-transition dataset: a few minutes on a GPU, a few more on a laptop CPU;
-# far too short for a meaningful score, but enough to see the loop work. ``FULL_RUN = True`` (or
-# ``TORCHRL_DUQ_TUTORIAL_FULL=1``) switches to the paper's setting: a
-# 1M-transition dataset, 1M gradient steps, 10 evaluation episodes every
-# 10k steps. That takes many hours on a GPU. ``TORCHRL_DUQ_TUTORIAL_FAST=1``
-# (what the test suite sets) shrinks everything to a smoke test.
+# 50k-transition dataset: minutes on a GPU, longer on a laptop CPU; far too
+# short for a meaningful score, but enough to see the loop work.
+# ``TORCHRL_DUQ_TUTORIAL_FULL=1`` (or ``FULL_RUN = True`` below) switches to
+# the paper's setting: a 1M-transition dataset, 1M gradient steps, 10
+# evaluation episodes every 10k steps, which takes many hours even on a GPU.
+# ``TORCHRL_DUQ_TUTORIAL_FAST=1`` (what the test suite sets) shrinks
+# everything to a smoke test.
 
 import os
 from pathlib import Path
@@ -97,6 +98,15 @@ rb_duq = make_buffer()
 duq = DUQTransform(n_clusters=N_CLUSTERS, sigmoid_range=(-10.0, 25.0), seed=SEED).fit(rb_duq)
 rb_duq.append_transform(duq)
 print(rb_duq.sample())
+
+######################################################################
+# Before training, check how much reward DUQ leaves: the mean weight over the
+# dataset's states. Near 1, DUQ changes little; near 0, it wipes out the
+# reward almost everywhere, and the range or ``n_clusters`` needs another
+# look (see :doc:`choosing_clusters_and_range`).
+
+mean_weight = float((duq.weights_.double() * duq.counts_).sum() / duq.counts_.sum())
+print(f"mean DUQ weight per dataset state: {mean_weight:.2f}")
 
 ######################################################################
 # The evaluation env
@@ -182,9 +192,11 @@ print(loss_module)
 # ---------------------
 #
 # A TorchRL loss takes a batch and returns a TensorDict of ``loss_*``
-# entries (plus a few diagnostics). Each optimiser minimises its own
-# entries; TorchRL detaches what each must not move, so their sum can be
-# back-propagated once.
+# entries (plus a few diagnostics such as ``alpha`` and ``entropy``). Each
+# optimiser minimises its own entries. The losses detach what each optimiser
+# must not move (the actor's loss sees frozen Q networks, the Lagrange
+# multiplier's loss a frozen CQL penalty), so their sum can be
+# back-propagated once, as TorchRL's own offline CQL script does.
 
 batch = rb_duq.sample().to(device)
 loss_td = loss_module(batch)
