@@ -60,7 +60,9 @@ OUT.mkdir(parents=True, exist_ok=True)
 
 DATASET_SIZE = 10_000 if FAST else 100_000
 # The paper uses 512 to 4096 regions on D4RL's 1M-transition datasets
-# (1024 in its Figure 2); we keep roughly the same states per region.
+# (1024 in its Figure 2); on a smaller dataset we use fewer, keeping a few
+# hundred states per region (:doc:`choosing_clusters_and_range` shows why
+# too many regions hurt).
 N_CLUSTERS = 64 if FAST else 256
 
 torch.manual_seed(0)
