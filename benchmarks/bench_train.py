@@ -20,7 +20,7 @@ timed blocks so that a noisy neighbour on the CPU slows both alike.
 
 Run::
 
-    python benchmarks/bench_train.py --algos cql sac --threads 2 --steps 100
+    python benchmarks/bench_train.py --algos cql sac --threads 1 --steps 20 --check 20 --bf16 --duq
 """
 from __future__ import annotations
 
@@ -146,7 +146,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=50, help="updates per timed block")
     parser.add_argument("--blocks", type=int, default=3, help="timed blocks per variant (alternating)")
     parser.add_argument("--warmup", type=int, default=10, help="untimed updates first (compile happens here)")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--compile", action="store_true", help="also time a torch.compile-d loss")
     parser.add_argument("--check", type=int, default=0, metavar="STEPS",
                         help="first compare plain's and ours' losses over this many identical batches")

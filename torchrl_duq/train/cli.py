@@ -49,7 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logger", default=defaults.logger, help="csv, tensorboard, wandb, mlflow or ''")
     parser.add_argument("--fast-kernels", action=argparse.BooleanOptionalAction, default=defaults.fast_kernels)
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=defaults.bf16)
-    parser.add_argument("--num-threads", type=int, default=None)
+    parser.add_argument(
+        "--num-threads", type=int, default=defaults.num_threads, help="torch CPU threads; 0: torch's default"
+    )
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=defaults.progress)
 
 

@@ -89,8 +89,10 @@ class TrainConfig:
     fast_kernels: bool = True
     # Run the losses' forward under CPU bfloat16 autocast (AMX matmuls; measured in benchmarks/bench_train.py).
     bf16: bool = False
-    # CPU threads for torch; None: leave torch's default.
-    num_threads: int | None = None
+    # CPU threads for torch (None or 0: torch's default, one per core). 1 by default: these
+    # 256-wide networks gain little from intra-op threads, and with the cores shared
+    # (other jobs, a sweep's parallel runs) 2 threads ran 4-5x slower than 1 here.
+    num_threads: int | None = 1
     # Show a progress bar with the running score.
     progress: bool = True
 
