@@ -147,6 +147,8 @@ def main() -> None:
     parser.add_argument("--blocks", type=int, default=3, help="timed blocks per variant (alternating)")
     parser.add_argument("--warmup", type=int, default=10, help="untimed updates first (compile happens here)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--plain-threads", type=int, default=None,
+                        help="threads of the plain loop's timed blocks (default: --threads)")
     parser.add_argument("--compile", action="store_true", help="also time a torch.compile-d loss")
     parser.add_argument("--check", type=int, default=0, metavar="STEPS",
                         help="first compare plain's and ours' losses over this many identical batches")
@@ -155,6 +157,8 @@ def main() -> None:
     parser.add_argument("--n-clusters", type=int, default=1024)
     args = parser.parse_args()
 
+    if args.plain_threads is None:
+        args.plain_threads = args.threads
     torch.set_num_threads(args.threads)
     info = env_info(args.env)
     spec = make_env(args.env).action_spec
@@ -166,7 +170,7 @@ def main() -> None:
         duq_rb = synthetic_buffer(100_000, info.obs_dim, info.action_dim, 256)
         duq_rb.append_transform(DUQTransform(n_clusters=args.n_clusters).fit(duq_rb))
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, {args.env} shapes, batch 256")
+          f"{args.threads} threads ({args.plain_threads} for plain), {args.env} shapes, batch 256")
     print("| algorithm | variant | updates/s (median of blocks) | × plain |")
     print("|---|---|---|---|")
     for algo in args.algos:
@@ -199,7 +203,9 @@ def main() -> None:
         speeds = {name: [] for name in variants}
         for _ in range(args.blocks):
             for name, (step, buffer) in variants.items():
+                torch.set_num_threads(args.plain_threads if name == "plain" else args.threads)
                 speeds[name].append(time_block(step, buffer, args.steps))
+            torch.set_num_threads(args.threads)
         base = statistics.median(speeds["plain"])
         for name, values in speeds.items():
             med = statistics.median(values)
