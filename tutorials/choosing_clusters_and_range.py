@@ -313,7 +313,7 @@ fig.savefig(OUT / "state_vs_state_action.png", dpi=120)
 # in the middle of episodes the two variants weigh the same states, one step
 # apart: a single transition can differ (the points off the diagonal below
 # are steps from a sparse region into a dense one, or back), but on average
-# they agree. They part at the ends of episodes:
+# they agree. Where they can part is at the ends of episodes:
 #
 # * the first transition of an episode: ``"current"`` weighs the initial
 #   state :math:`s_0`, which is never anyone's :math:`s'`. Every episode
@@ -327,8 +327,9 @@ fig.savefig(OUT / "state_vs_state_action.png", dpi=120)
 #   :math:`s`, the hopper tipping over, is rare too; both variants cut the
 #   reward there, each for its own reason.
 #
-# The numbers below are for this fit; how much the variants differ depends
-# on ``n_clusters`` and on the data, so look at them for your own.
+# Whether they do depends on ``n_clusters`` and on the data (in the default
+# run of this tutorial the two agree almost everywhere; in the fast run the
+# first steps part sharply), so look at the numbers for your own fit.
 
 duq_current = DUQTransform(n_clusters=N_CLUSTERS, weight_on="current", seed=SEED).fit(data)
 torch.testing.assert_close(duq_current.cluster_centers_, duq.cluster_centers_)  # the same clustering
@@ -344,8 +345,9 @@ for name, mask in kinds.items():
 fig, (ax_scatter, ax_bar) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [3, 2]})
 jitter = (torch.rand(2, len(data), generator=generator) - 0.5) * 0.03
 for (name, mask), color, size in zip(kinds.items(), ["tab:purple", "tab:blue", "tab:red"], [14, 3, 14]):
+    background = name == "middle"
     ax_scatter.scatter((w_current + jitter[0])[mask], (w_next + jitter[1])[mask], s=size,
-                       alpha=0.25 if name == "middle" else 0.8, color=color, label=name)
+                       alpha=0.25 if background else 0.8, color=color, label=name, zorder=1 if background else 3)
 ax_scatter.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=1)
 ax_scatter.set_xlabel(r"$W(s)$, weight_on='current'")
 ax_scatter.set_ylabel(r"$W(s')$, weight_on='next'")
