@@ -175,8 +175,8 @@ def test_duq_run(tmp_path, hopper_data):
     assert sum(isinstance(t, DUQTransform) for t in rb.transform) == 1
 
 
-def test_cli_trains_from_a_dataset_file(tmp_path, hopper_data):
-    from torchrl_duq.cli import main
+@pytest.fixture(scope="module")
+def hopper_file(tmp_path_factory, hopper_data):
     from torchrl_duq.data import write_d4rl
 
     td = hopper_data[:]
@@ -188,10 +188,17 @@ def test_cli_trains_from_a_dataset_file(tmp_path, hopper_data):
         "timeouts": td["next", "truncated"].squeeze(-1).numpy(),
         "next_observations": td["next", "observation"].numpy(),
     }
-    path = write_d4rl(tmp_path / "hopper-tiny.hdf5", transitions)
-    argv = ["train", "--algo", "bcq", "--dataset", str(path), "--steps", "20", "--batch-size", "32",
+    return write_d4rl(tmp_path_factory.mktemp("data") / "hopper-tiny.hdf5", transitions)
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_cli_trains_from_a_dataset_file(tmp_path, hopper_file, algo):
+    from torchrl_duq.cli import main
+
+    path = hopper_file
+    argv = ["train", "--algo", algo, "--dataset", str(path), "--steps", "20", "--batch-size", "32",
             "--hidden", "16", "--vae-hidden", "16", "--eval-interval", "10", "--eval-episodes", "1",
             "--eval-max-steps", "10", "--out-dir", str(tmp_path / "runs"), "--no-progress"]
     assert main(argv) == 0
-    result = json.loads((tmp_path / "runs" / "hopper" / "bcq-original" / "seed0" / "result.json").read_text())
+    result = json.loads((tmp_path / "runs" / "hopper" / f"{algo}-original" / "seed0" / "result.json").read_text())
     assert result["steps"] == 20 and result["dataset"] == str(path)
