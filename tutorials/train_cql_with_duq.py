@@ -59,6 +59,8 @@ OUT = Path(os.environ.get("TORCHRL_DUQ_TUTORIAL_OUT", "tutorial_figures"))
 OUT.mkdir(parents=True, exist_ok=True)
 
 if FULL_RUN:
+    # the paper's 1024 regions; check the mean weight printed below (see
+    # the clusters tutorial: with short episodes, many regions starve the reward)
     DATASET_SIZE, N_CLUSTERS, HIDDEN = 1_000_000, 1024, (256, 256)
     TOTAL_STEPS, EVAL_EVERY, EVAL_EPISODES, EVAL_MAX_STEPS = 1_000_000, 10_000, 10, 1000
 elif FAST:
