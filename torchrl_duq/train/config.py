@@ -87,7 +87,8 @@ class TrainConfig:
     # CPU speed-ups that keep the arithmetic: fused Adam, a loop over the Q networks
     # instead of vmap, in-place ReLU (measured in benchmarks/bench_train.py).
     fast_kernels: bool = True
-    # Run the losses' forward under CPU bfloat16 autocast (AMX matmuls; measured in benchmarks/bench_train.py).
+    # Run the losses' forward under CPU bfloat16 autocast (AMX matmuls): 2-2.5x for CQL and BCQ, but
+    # losses move by ~1% relative (bf16 rounding), so off by default (benchmarks/bench_train.py).
     bf16: bool = False
     # CPU threads for torch (None or 0: torch's default, one per core). 1 by default: these
     # 256-wide networks gain little from intra-op threads, and with the cores shared
