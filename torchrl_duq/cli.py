@@ -16,6 +16,7 @@ COMMANDS = {
     "fit": ("torchrl_duq.transform_cli", "fit DUQ on a dataset and print its cluster statistics"),
     "dataset": ("torchrl_duq.data.cli", "make, inspect and plot offline datasets"),
     "train": ("torchrl_duq.train.cli", "train an offline algorithm with or without DUQ"),
+    "sweep": ("torchrl_duq.sweep", "run a grid of training runs, locally or on Ray"),
     "report": ("torchrl_duq.report", "Table 1 and learning curves from run files"),
     "demo": ("torchrl_duq.demo", "the README's main job: small dataset, DUQ, short train, score"),
 }

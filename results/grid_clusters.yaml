@@ -1,0 +1,20 @@
+# DUQ settings sweep (issue 5): n_clusters in {256, 1024, 4096} x two sigmoid ranges, BCQ on halfcheetah-medium.
+# Each setting gets its own out_dir, since a run directory names env, algorithm, reward and seed only.
+base:
+  dataset: halfcheetah-medium
+  algo: bcq
+  duq: true
+  steps: 50000
+  eval_interval: 5000
+  eval_episodes: 10
+grid:
+  n_clusters: [256, 1024, 4096]
+  sigmoid_range: [[-10.0, 25.0], [-25.0, 10.0]]
+  seed: [0, 1, 2]
+overrides:
+  - {match: {n_clusters: 256, sigmoid_range: [-10.0, 25.0]}, set: {out_dir: results/clusters/k256-r-10_25}}
+  - {match: {n_clusters: 1024, sigmoid_range: [-10.0, 25.0]}, set: {out_dir: results/clusters/k1024-r-10_25}}
+  - {match: {n_clusters: 4096, sigmoid_range: [-10.0, 25.0]}, set: {out_dir: results/clusters/k4096-r-10_25}}
+  - {match: {n_clusters: 256, sigmoid_range: [-25.0, 10.0]}, set: {out_dir: results/clusters/k256-r-25_10}}
+  - {match: {n_clusters: 1024, sigmoid_range: [-25.0, 10.0]}, set: {out_dir: results/clusters/k1024-r-25_10}}
+  - {match: {n_clusters: 4096, sigmoid_range: [-25.0, 10.0]}, set: {out_dir: results/clusters/k4096-r-25_10}}

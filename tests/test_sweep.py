@@ -1,0 +1,107 @@
+import json
+
+import pytest
+import torch
+
+from torchrl_duq.sweep import expand_grid, load_grid, run_sweep
+from torchrl_duq.train import RunFiles
+
+
+@pytest.fixture(scope="module")
+def hopper_file(tmp_path_factory):
+    from torchrl_duq.data import write_d4rl
+    from torchrl_duq.envs import make_env
+
+    td = make_env("hopper", seed=0).rollout(300, break_when_any_done=False)
+    transitions = {
+        "observations": td["observation"].numpy(),
+        "actions": td["action"].numpy(),
+        "rewards": td["next", "reward"].squeeze(-1).numpy(),
+        "terminals": td["next", "terminated"].squeeze(-1).numpy(),
+        "timeouts": td["next", "truncated"].squeeze(-1).numpy(),
+        "next_observations": td["next", "observation"].numpy(),
+    }
+    return write_d4rl(tmp_path_factory.mktemp("data") / "hopper-tiny.hdf5", transitions)
+
+
+def tiny_grid(out_dir, dataset, **grid):
+    return {
+        "out_dir": str(out_dir),
+        "base": {"dataset": str(dataset), "steps": 20, "batch_size": 32, "hidden": [16], "vae_hidden": [16],
+                 "eval_interval": 10, "eval_episodes": 1, "eval_max_steps": 20, "n_clusters": 8, "logger": ""},
+        "grid": grid or {"algo": ["td3bc"], "duq": [False, True]},
+    }
+
+
+class TestExpand:
+    def test_product_and_overrides(self):
+        spec = {
+            "base": {"steps": 100},
+            "grid": {"dataset": ["hopper-medium", "walker2d-medium"], "algo": ["cql", "bcq"], "duq": [False, True], "seed": [0, 1, 2]},
+            "overrides": [{"match": {"dataset": "walker2d-medium", "algo": "cql", "duq": True}, "set": {"n_clusters": 512}}],
+        }
+        runs = expand_grid(spec)
+        assert len(runs) == 24
+        assert {(c.env, c.algo, c.duq, c.n_clusters) for c in runs if c.n_clusters != 1024} == {("walker2d", "cql", True, 512)}
+        assert sum(c.n_clusters == 512 for c in runs) == 3
+        assert all(c.steps == 100 for c in runs)
+
+    def test_errors_before_running(self):
+        with pytest.raises(ValueError, match="Unknown TrainConfig field\\(s\\) \\['clusters'\\] in grid"):
+            expand_grid({"grid": {"clusters": [1]}})
+        with pytest.raises(ValueError, match="Unknown algorithm 'dqn'"):
+            expand_grid({"grid": {"algo": ["dqn"]}})
+        with pytest.raises(ValueError, match="share the run directory .*n_clusters: 256 vs 4096"):
+            expand_grid({"grid": {"duq": [True], "n_clusters": [256, 4096]}})
+        with pytest.raises(ValueError, match="non-empty list"):
+            expand_grid({"grid": {"seed": 3}})
+        with pytest.raises(ValueError, match="Unknown grid section"):
+            expand_grid({"runs": {}})
+
+    def test_yaml_file(self, tmp_path):
+        path = tmp_path / "grid.yaml"
+        path.write_text("base:\n  steps: 10\ngrid:\n  algo: [sac, iql]\n")
+        assert [c.algo for c in expand_grid(load_grid(path))] == ["sac", "iql"]
+
+
+class TestRun:
+    def test_local_runs_then_skips(self, tmp_path, hopper_file):
+        configs = expand_grid(tiny_grid(tmp_path, hopper_file))
+        records = run_sweep(configs, parallel=2, threads=1, progress=False)
+        assert sorted(r["status"] for r in records) == ["done", "done"]
+        for cfg in configs:
+            files = RunFiles(cfg.run_dir())
+            result = files.read_result()
+            assert result["steps"] == 20 and result["duq"] == cfg.duq
+            assert [row["step"] for row in files.read_evals()] == [10, 20]
+        stamps = [RunFiles(c.run_dir()).result.stat().st_mtime_ns for c in configs]
+        again = run_sweep(configs, parallel=2, threads=1, progress=False)
+        assert [r["status"] for r in again] == ["skipped", "skipped"]
+        assert [RunFiles(c.run_dir()).result.stat().st_mtime_ns for c in configs] == stamps
+
+    def test_longer_budget_resumes(self, tmp_path, hopper_file):
+        spec = tiny_grid(tmp_path, hopper_file, algo=["td3bc"])
+        run_sweep(expand_grid(spec), parallel=1, threads=1, progress=False)
+        spec["base"]["steps"] = 30
+        (cfg,) = expand_grid(spec)
+        (record,) = run_sweep([cfg], parallel=1, threads=1, progress=False)
+        assert record["status"] == "done"
+        assert [row["step"] for row in RunFiles(cfg.run_dir()).read_evals()] == [10, 20, 30]
+
+    def test_a_failed_run_does_not_stop_the_others(self, tmp_path, hopper_file):
+        spec = tiny_grid(tmp_path, hopper_file, algo=["td3bc"], env=["hopper", "walker2d"])
+        records = {r["run"].split("/")[-3]: r for r in run_sweep(expand_grid(spec), parallel=2, threads=1, progress=False)}
+        assert records["hopper"]["status"] == "done"
+        assert records["walker2d"]["status"] == "failed"
+        assert "observation" in records["walker2d"]["error"].lower() or "shape" in records["walker2d"]["error"].lower()
+
+    def test_ray_backend(self, tmp_path, hopper_file):
+        ray = pytest.importorskip("ray")
+        configs = expand_grid(tiny_grid(tmp_path, hopper_file))
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        try:
+            records = run_sweep(configs, backend="ray", progress=False)
+        finally:
+            ray.shutdown()
+        assert sorted(r["status"] for r in records) == ["done", "done"]
+        assert all(RunFiles(c.run_dir()).read_result()["steps"] == 20 for c in configs)

@@ -1,0 +1,235 @@
+"""``torchrl-duq sweep``: a grid of training runs, on this machine or on a Ray cluster.
+
+A grid is a YAML (or JSON) file::
+
+    out_dir: results/runs            # root of the run directories
+    base:                            # TrainConfig fields shared by every run
+      steps: 50000
+      eval_interval: 5000
+    grid:                            # every combination of these lists
+      dataset: [hopper-medium, walker2d-medium]
+      algo: [cql, bcq]
+      duq: [false, true]
+      seed: [0, 1, 2]
+    overrides:                       # then, where a run matches, these fields are set
+      - match: {dataset: walker2d-medium, algo: cql, duq: true}
+        set: {n_clusters: 512}
+
+Each run is one :func:`torchrl_duq.train.train` call in its own process, with
+its own share of the CPU threads. Finished runs (a ``result.json`` at the
+configured number of steps) are skipped, interrupted ones resume from their
+checkpoint, and one run's failure does not stop the others. ``--backend ray``
+sends the same runs to a Ray cluster (``ray.init(address=...)``) instead of
+local processes: Ray schedules them, nothing here does.
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import dataclasses
+import itertools
+import json
+import multiprocessing as mp
+import os
+import traceback
+from pathlib import Path
+from typing import Any
+
+from torchrl_duq.train.config import TrainConfig
+
+__all__ = ["expand_grid", "load_grid", "run_sweep"]
+
+_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
+
+
+def load_grid(path: str | Path) -> dict:
+    """Reads a grid file (YAML, or JSON by its ``.json`` suffix)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"No grid file at {path}.")
+    text = path.read_text()
+    if path.suffix == ".json":
+        return json.loads(text)
+    import yaml
+
+    return yaml.safe_load(text)
+
+
+def _check_fields(fields, where: str) -> None:
+    unknown = sorted(set(fields) - _FIELDS)
+    if unknown:
+        raise ValueError(
+            f"Unknown TrainConfig field(s) {unknown} in {where}; known fields: {sorted(_FIELDS)}."
+        )
+
+
+def expand_grid(spec: dict) -> list[TrainConfig]:
+    """The validated :class:`TrainConfig` of every run of a grid, in grid order.
+
+    Raises before anything runs if a field is unknown, a value is invalid, or
+    two different runs would share a run directory.
+
+    Examples:
+        >>> runs = expand_grid({
+        ...     "base": {"steps": 1000},
+        ...     "grid": {"algo": ["cql", "bcq"], "duq": [False, True]},
+        ...     "overrides": [{"match": {"algo": "bcq", "duq": True}, "set": {"n_clusters": 2048}}],
+        ... })
+        >>> [(c.algo, c.duq, c.n_clusters) for c in runs]
+        [('cql', False, 1024), ('cql', True, 1024), ('bcq', False, 1024), ('bcq', True, 2048)]
+    """
+    unknown_top = sorted(set(spec) - {"out_dir", "base", "grid", "overrides"})
+    if unknown_top:
+        raise ValueError(f"Unknown grid section(s) {unknown_top}; use out_dir, base, grid and overrides.")
+    base = dict(spec.get("base") or {})
+    grid = dict(spec.get("grid") or {})
+    overrides = list(spec.get("overrides") or [])
+    _check_fields(base, "base")
+    _check_fields(grid, "grid")
+    for i, rule in enumerate(overrides):
+        if set(rule) != {"match", "set"}:
+            raise ValueError(f"overrides[{i}] must have exactly the keys 'match' and 'set', got {sorted(rule)}.")
+        _check_fields(rule["match"], f"overrides[{i}].match")
+        _check_fields(rule["set"], f"overrides[{i}].set")
+    if "out_dir" in spec:
+        base["out_dir"] = spec["out_dir"]
+    for name, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise ValueError(f"grid.{name} must be a non-empty list, got {values!r}.")
+    defaults = TrainConfig().to_dict()
+    configs, seen = [], {}
+    for combo in itertools.product(*grid.values()):
+        fields = {**base, **dict(zip(grid, combo))}
+        for rule in overrides:
+            if all(fields.get(k, defaults[k]) == v for k, v in rule["match"].items()):
+                fields.update(rule["set"])
+        cfg = TrainConfig.from_dict(fields).validate()
+        run_dir = str(cfg.run_dir())
+        if run_dir in seen and seen[run_dir] != cfg:
+            raise ValueError(
+                f"Two different runs of the grid share the run directory {run_dir} "
+                f"({_diff(seen[run_dir], cfg)}); give one of them another out_dir."
+            )
+        if run_dir not in seen:
+            seen[run_dir] = cfg
+            configs.append(cfg)
+    return configs
+
+
+def _diff(a: TrainConfig, b: TrainConfig) -> str:
+    da, db = dataclasses.asdict(a), dataclasses.asdict(b)
+    return ", ".join(f"{k}: {da[k]!r} vs {db[k]!r}" for k in da if da[k] != db[k])
+
+
+def _status(cfg: TrainConfig) -> str:
+    from torchrl_duq.train import RunFiles
+
+    files = RunFiles(cfg.run_dir())
+    result = files.read_result()
+    if result is not None:
+        # a run finished at a smaller budget continues from its checkpoint
+        return "finished" if result.get("steps", 0) >= cfg.steps else "interrupted"
+    return files.status()
+
+
+def _run_one(config: dict, threads: int) -> dict:
+    # Runs in a worker process (or a Ray task): one run, its own thread budget.
+    import torch
+
+    from torchrl_duq.train import train
+
+    torch.set_num_threads(threads)
+    cfg = TrainConfig.from_dict({**config, "num_threads": threads, "progress": False})
+    try:
+        result = train(cfg)
+        return {"run": str(cfg.run_dir()), "status": "done", "final_score": result["final_score"]}
+    except Exception as err:  # one failed run must not stop the grid
+        return {"run": str(cfg.run_dir()), "status": "failed", "error": f"{type(err).__name__}: {err}",
+                "traceback": traceback.format_exc()}
+
+
+def run_sweep(
+    configs: list[TrainConfig],
+    *,
+    backend: str = "local",
+    parallel: int | None = None,
+    threads: int | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    """Runs every config not yet finished; returns one record per run.
+
+    Args:
+        configs (list of TrainConfig): from :func:`expand_grid`.
+
+    Keyword Args:
+        backend (str): ``"local"`` (worker processes) or ``"ray"``. Default: ``"local"``.
+        parallel (int, optional): local runs side by side; default: the CPU count.
+        threads (int, optional): torch threads per run; default: CPU count // parallel
+            (locally), 1 (Ray, which reserves that many CPUs per task).
+        ray_address (str, optional): an existing Ray cluster; default: a local one.
+        progress (bool): a progress bar over runs. Default: ``True``.
+
+    Returns:
+        a list of dicts with ``run``, ``status`` (``"skipped"``, ``"done"`` or
+        ``"failed"``) and ``final_score`` or ``error``.
+    """
+    from tqdm.auto import tqdm
+
+    records = [{"run": str(c.run_dir()), "status": "skipped"} for c in configs if _status(c) == "finished"]
+    todo = [c for c in configs if _status(c) != "finished"]
+    cores = os.cpu_count() or 1
+    bar = tqdm(total=len(configs), initial=len(records), disable=not progress, desc="sweep", unit="run")
+    if backend == "local":
+        parallel = max(1, min(parallel or cores, len(todo) or 1))
+        threads = threads or max(1, cores // parallel)
+        with cf.ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_run_one, c.to_dict(), threads) for c in todo]
+            for future in cf.as_completed(futures):
+                records.append(future.result())
+                bar.update(1)
+    elif backend == "ray":
+        try:
+            import ray
+        except ImportError:
+            raise ImportError("backend='ray' needs Ray: pip install 'torchrl_duq[ray]'.") from None
+        if not ray.is_initialized():
+            ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
+        threads = threads or 1
+        remote = ray.remote(num_cpus=threads)(_run_one)
+        pending = [remote.remote(c.to_dict(), threads) for c in todo]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            records.append(ray.get(done[0]))
+            bar.update(1)
+    else:
+        raise ValueError(f"Unknown sweep backend {backend!r}: use 'local' or 'ray'.")
+    bar.close()
+    return records
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("grid", help="grid file (YAML or JSON)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument("--parallel", type=int, default=None, help="local runs side by side (default: CPU count)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads per run")
+    parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
+    parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
+
+
+def run(args: argparse.Namespace) -> int:
+    configs = expand_grid(load_grid(args.grid))
+    if args.dry_run:
+        for cfg in configs:
+            print(f"{_status(cfg):12s} {cfg.run_dir()}")
+        print(f"{len(configs)} runs")
+        return 0
+    records = run_sweep(
+        configs, backend=args.backend, parallel=args.parallel, threads=args.threads, ray_address=args.ray_address
+    )
+    failed = [r for r in records if r["status"] == "failed"]
+    counts = {s: sum(r["status"] == s for r in records) for s in ("done", "skipped", "failed")}
+    print(f"{counts['done']} done, {counts['skipped']} already finished, {counts['failed']} failed")
+    for r in failed:
+        print(f"FAILED {r['run']}: {r['error']}")
+    return 1 if failed else 0
