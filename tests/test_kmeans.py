@@ -158,3 +158,13 @@ class TestErrors:
         centers, labels, _, _ = fit_centers(x, 2, backend=SkKMeans(2, n_init=3, random_state=0))
         assert sorted(torch.bincount(labels).tolist()) == [10, 20]
         assert isinstance(np.asarray(centers), np.ndarray)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_cuda_matches_cpu():
+    x, truth = blobs([100, 200, 300, 400])
+    cpu = KMeans(4, seed=0).fit(x)
+    gpu = KMeans(4, seed=0, device="cuda").fit(x)
+    assert gpu.cluster_centers_.device.type == "cuda"
+    assert same_partition(gpu.labels_.cpu(), truth)
+    assert sorted(gpu.counts_.tolist()) == sorted(cpu.counts_.tolist())

@@ -112,32 +112,18 @@ def augment_centers(centers: torch.Tensor) -> torch.Tensor:
     return torch.cat([c, half_sq], 1).T.contiguous()
 
 
-def _top_two_level(scores: torch.Tensor, second: bool = False):
+def _argmax_two_level(scores: torch.Tensor) -> torch.Tensor:
     # torch's argmax over a long row is several times slower than the matmul that
     # made the row; the max over short contiguous blocks vectorises well, so we
     # find the winning block first, then the winner inside it. Ties break to the
-    # lowest index in both levels, as a flat argmax would. With second=True the
-    # runner-up score comes too: the best of the other blocks or the second of
-    # the winning block.
+    # lowest index in both levels, as a flat argmax would.
     n, k = scores.shape
     if k % _BLOCK or k < 4 * _BLOCK:
-        if not second:
-            values, index = scores.max(1)
-            return index, values
-        top = scores.topk(min(2, k), dim=1)
-        return top.indices[:, 0], top.values[:, 0], top.values[:, -1]
-    rows = torch.arange(n, device=scores.device)
+        return scores.argmax(1)
     blocks = scores.view(n, k // _BLOCK, _BLOCK)
-    block_max = blocks.amax(2)
-    values, block = block_max.max(1)
-    winning = blocks[rows, block]
-    inner = winning.argmax(1)
-    index = block * _BLOCK + inner
-    if not second:
-        return index, values
-    block_max[rows, block] = -torch.inf
-    winning[rows, inner] = -torch.inf
-    return index, values, torch.maximum(block_max.amax(1), winning.amax(1))
+    block = blocks.amax(2).argmax(1)
+    inner = blocks[torch.arange(n, device=scores.device), block].argmax(1)
+    return block * _BLOCK + inner
 
 
 def nearest_center(
@@ -187,7 +173,7 @@ def nearest_center(
     for sl in iter_chunks(n, chunk_size):
         xc = x[sl]
         scores = torch.addmm(bias, xc, weight)
-        labels[sl], _ = _top_two_level(scores)
+        labels[sl] = _argmax_two_level(scores)
         if dist is not None:
             # the difference itself, not |x|^2 - 2 score, which cancels badly
             # for points far from the origin
