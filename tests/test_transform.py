@@ -373,3 +373,37 @@ class TestErrors:
         duq = DUQTransform(n_clusters=3, seed=0).fit(td)
         with pytest.raises(ValueError, match="dimension 2 but got dimension 5"):
             duq.weight(torch.zeros(3, 5))
+
+
+class TestTorchRLDatasets:
+    def test_d4rl_experience_replay(self, tmp_path, monkeypatch):
+        """Fit on TorchRL's own D4RL buffer (read here from a file we write in D4RL's format)."""
+        import torchrl.data.datasets.d4rl as d4rl_mod
+
+        from torchrl_duq.data import write_d4rl
+
+        td, _, _ = hand_built()
+        path = write_d4rl(
+            tmp_path / "tiny.hdf5",
+            {
+                "observations": td["observation"].numpy(),
+                "actions": td["action"].numpy(),
+                "rewards": td["next", "reward"].squeeze(1).numpy(),
+                "terminals": td["next", "done"].squeeze(1).numpy(),
+                "timeouts": td["next", "done"].squeeze(1).numpy(),
+                "next_observations": td["next", "observation"].numpy(),
+            },
+        )
+        monkeypatch.setitem(d4rl_mod.D4RL_DATASETS, "tiny-v2", "file://unused")
+        monkeypatch.setattr(d4rl_mod, "_download_dataset_from_url", lambda url, p: str(path))
+        rb = d4rl_mod.D4RLExperienceReplay("tiny-v2", batch_size=32, direct_download=True, root=tmp_path / "d4rl")
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        assert sorted(duq.counts_.tolist()) == [s - (s == 60) for s in SIZES]  # TorchRL drops the last step
+        assert ("next", "duq_cluster") not in rb.storage._storage.keys(True)  # locked memmap: left alone
+        rb.append_transform(duq)
+        batch = rb.sample()
+        expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(1)
+        torch.testing.assert_close(batch["next", "reward"], expected)
+        # counts 10, 30, 59: x = -10 + (c - 10) / 49 * 35
+        shaped = [sigmoid(-10.0), sigmoid(-10.0 + 20 / 49 * 35), sigmoid(25.0)]
+        assert sorted(duq.weights_.tolist()) == pytest.approx(shaped, rel=1e-6)
