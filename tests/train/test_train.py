@@ -202,3 +202,10 @@ def test_cli_trains_from_a_dataset_file(tmp_path, hopper_file, algo):
     assert main(argv) == 0
     result = json.loads((tmp_path / "runs" / "hopper" / f"{algo}-original" / "seed0" / "result.json").read_text())
     assert result["steps"] == 20 and result["dataset"] == str(path)
+
+
+@pytest.mark.parametrize("algo", ["cql", "bcq"])
+def test_bf16_and_plain_kernels_train(tmp_path, hopper_data, algo):
+    for name, kwargs in (("bf16", {"bf16": True}), ("plain", {"fast_kernels": False})):
+        result = train(tiny(tmp_path / name, algo, steps=15, **kwargs), hopper_data)
+        assert result["all_finite"] and result["steps"] == 15
