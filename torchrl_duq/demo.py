@@ -25,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out-dir", default=None, help="run directory root (default: a temporary one)")
+    parser.add_argument(
+        "--threads", type=int, default=1,
+        help="torch CPU threads (default 1: with the cores shared, more threads ran many times slower)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from torchrl_duq.data import small_dataset
     from torchrl_duq.train import TrainConfig, train
 
+    torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rb = small_dataset(args.dataset, size=args.size, seed=args.seed)
     duq = DUQTransform(n_clusters=args.n_clusters, sigmoid_range=tuple(args.sigmoid_range), seed=args.seed).fit(rb)
@@ -57,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         eval_interval=args.steps,
         eval_episodes=args.eval_episodes,
         out_dir=out_dir,
+        num_threads=args.threads,
     )
     result = train(config, rb)
     print(

@@ -23,6 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-normalize", action="store_true", help="cluster raw states")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="save the fitted state_dict here")
+    parser.add_argument(
+        "--threads", type=int, default=1,
+        help="torch CPU threads (default 1: with the cores shared, more threads ran many times slower)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from torchrl_duq import DUQTransform
     from torchrl_duq.data import load_dataset
 
+    torch.set_num_threads(args.threads)
     rb = load_dataset(args.dataset)
     duq = DUQTransform(
         n_clusters=args.n_clusters,
