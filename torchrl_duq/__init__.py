@@ -3,13 +3,17 @@ from torchrl_duq import functional
 from torchrl_duq.envs import env_info, make_env, normalized_score
 from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
 from torchrl_duq.kmeans import KMeans
+from torchrl_duq.objectives import BCQLoss
+from torchrl_duq.train.config import TrainConfig
 from torchrl_duq.transform import DUQTransform
 
 __all__ = [
+    "BCQLoss",
     "DUQTransform",
     "DegenerateFitWarning",
     "KMeans",
     "NotFittedError",
+    "TrainConfig",
     "env_info",
     "functional",
     "make_env",
