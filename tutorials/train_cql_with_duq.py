@@ -265,8 +265,8 @@ def train(rb, label):
             history["loss_qvalue"].append(torch.stack(q_losses).mean().item())
             q_losses.clear()
             pbar.set_postfix(score=f"{score:.1f}")
-            print(f"[{label}] step {step:>7}: normalised score {score:6.1f}, "
-                  f"mean Q loss {history['loss_qvalue'][-1]:.3f}")
+            pbar.write(f"[{label}] step {step:>7}: normalised score {score:6.1f}, "
+                       f"mean Q loss {history['loss_qvalue'][-1]:.3f}")
     return history
 
 
