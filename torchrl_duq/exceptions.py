@@ -19,4 +19,14 @@ class NotFittedError(ValueError, AttributeError):
 
 
 class DegenerateFitWarning(UserWarning):
-    """Warned when a fit found fewer distinct clusters than were asked for."""
+    """Warned when a fit found fewer distinct clusters than were asked for.
+
+    Examples:
+        >>> import warnings
+        >>> from torchrl_duq import KMeans
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     km = KMeans(3, seed=0).fit(torch.tensor([[0.0], [0.0], [1.0]]))
+        >>> caught[0].category.__name__, sorted(km.counts_.tolist())
+        ('DegenerateFitWarning', [0, 1, 2])
+    """

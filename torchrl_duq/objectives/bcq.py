@@ -484,6 +484,19 @@ class BCQPolicy(TensorDictModuleBase):
     Keyword Args:
         num_samples (int, optional): candidates per state; Fujimoto's reference
             code uses 100 here and 10 in the target. Default: the loss's ``num_samples``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import MLP, ValueOperator
+        >>> actor = TensorDictModule(BCQPerturbation(3, 2, num_cells=(16,)),
+        ...     in_keys=["observation", "action"], out_keys=["action"])
+        >>> qvalue = ValueOperator(MLP(5, 1, num_cells=(16,)), in_keys=["observation", "action"])
+        >>> loss = BCQLoss(actor, qvalue, BCQVAE(3, 2, num_cells=(16,)), bounds=(-1.0, 1.0))
+        >>> policy = loss.make_policy()
+        >>> out = policy(TensorDict({"observation": torch.randn(4, 3)}, [4]))
+        >>> out["action"].shape, bool(out["action"].abs().max() <= 1.0)
+        (torch.Size([4, 2]), True)
     """
 
     def __init__(self, loss: BCQLoss, *, num_samples: int | None = None) -> None:

@@ -23,7 +23,16 @@ ALGOS: dict[str, tuple[float, float]] = {
 
 
 class ConfigMismatchError(ValueError):
-    """Raised when a run directory holds a run of a different configuration."""
+    """Raised when a run directory holds a run of a different configuration.
+
+    Examples:
+        >>> a, b = TrainConfig(seed=0), TrainConfig(seed=0, gamma=0.9)
+        >>> try:
+        ...     b.check_same_run(a.to_dict(), "runs/x")
+        ... except ConfigMismatchError as err:
+        ...     print(type(err).__name__, "gamma" in str(err))
+        ConfigMismatchError True
+    """
 
 
 @dataclass

@@ -36,6 +36,13 @@ class Agent:
         updater: the :class:`~torchrl.objectives.SoftUpdate` of the target networks.
         actor_every: the actor optimiser (and the target update) runs every this
             many steps (TD3+BC's policy delay); 1 elsewhere.
+
+    Examples:
+        >>> from torchrl_duq.envs import make_env
+        >>> from torchrl_duq.train import TrainConfig, make_agent
+        >>> agent = make_agent(TrainConfig(algo="cql", hidden=(16,)), make_env("hopper").action_spec, 11)
+        >>> type(agent.loss).__name__, sorted(agent.optimizers), agent.actor_every
+        ('CQLLoss', ['actor', 'alpha', 'alpha_prime', 'critic'], 1)
     """
 
     loss: LossModule

@@ -34,7 +34,19 @@ __all__ = ["DatasetMismatchError", "RunFiles", "check_dataset", "evaluate", "mak
 
 
 class DatasetMismatchError(ValueError):
-    """Raised when a dataset's keys or shapes do not fit the evaluation environment."""
+    """Raised when a dataset's keys or shapes do not fit the evaluation environment.
+
+    Examples:
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_duq.envs import env_info, make_env
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(5))
+        >>> _ = rb.extend(make_env("hopper", seed=0).rollout(5))
+        >>> try:
+        ...     check_dataset(rb, env_info("walker2d"))
+        ... except DatasetMismatchError as err:
+        ...     print(str(err)[:50])
+        The dataset's 'observation' has shape (11,) per tr
+    """
 
 
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
@@ -112,6 +124,14 @@ def check_dataset(replay_buffer, info: EnvInfo) -> int:
 
     Raises:
         DatasetMismatchError: a key is missing or a shape differs from the env's.
+
+    Examples:
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_duq.envs import env_info, make_env
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(5))
+        >>> _ = rb.extend(make_env("hopper", seed=0).rollout(5))
+        >>> check_dataset(rb, env_info("hopper"))
+        5
     """
     if len(replay_buffer) == 0:
         raise DatasetMismatchError("The replay buffer is empty.")
@@ -150,6 +170,19 @@ def make_update(
     On steps with ``update_actor=False`` the actor's loss and optimiser are left out.
     With ``bf16`` the loss's forward runs under CPU bfloat16 autocast (weights,
     gradients and optimiser state stay float32).
+
+    Examples:
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_duq.envs import make_env
+        >>> from torchrl_duq.train import TrainConfig, make_agent
+        >>> env = make_env("hopper", seed=0)
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(64), batch_size=16)
+        >>> _ = rb.extend(env.rollout(64, break_when_any_done=False))
+        >>> agent = make_agent(TrainConfig(algo="td3bc", hidden=(16,)), env.action_spec, 11)
+        >>> update = make_update(agent)
+        >>> losses = update(rb.sample(), True)
+        >>> sorted(losses.keys())
+        ['loss_actor', 'loss_qvalue']
     """
     groups = {True: list(agent.optimizers), False: [n for n in agent.optimizers if n != "actor"]}
     loss_names = sorted({k for keys in agent.loss_keys.values() for k in keys})
@@ -170,7 +203,16 @@ def make_update(
 
 
 def evaluate(policy, env, *, episodes: int, max_steps: int, seed: int) -> list[float]:
-    """Undiscounted returns of ``episodes`` deterministic episodes, seeded by ``seed``."""
+    """Undiscounted returns of ``episodes`` deterministic episodes, seeded by ``seed``.
+
+    Examples:
+        >>> from torchrl.envs.utils import RandomPolicy
+        >>> from torchrl_duq.envs import make_env
+        >>> env = make_env("hopper")
+        >>> returns = evaluate(RandomPolicy(env.action_spec), env, episodes=2, max_steps=5, seed=0)
+        >>> len(returns), all(isinstance(r, float) for r in returns)
+        (2, True)
+    """
     env.set_seed(seed)
     returns = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
