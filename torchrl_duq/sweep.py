@@ -43,7 +43,15 @@ _FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 
 
 def load_grid(path: str | Path) -> dict:
-    """Reads a grid file (YAML, or JSON by its ``.json`` suffix)."""
+    r"""Reads a grid file (YAML, or JSON by its ``.json`` suffix).
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "grid.yaml"
+        >>> _ = path.write_text("grid:\n  algo: [cql, bcq]\n  seed: [0, 1]\n")
+        >>> load_grid(path)
+        {'grid': {'algo': ['cql', 'bcq'], 'seed': [0, 1]}}
+    """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"No grid file at {path}.")
@@ -173,6 +181,15 @@ def run_sweep(
     Returns:
         a list of dicts with ``run``, ``status`` (``"skipped"``, ``"done"`` or
         ``"failed"``) and ``final_score`` or ``error``.
+
+    Examples:
+        >>> import tempfile
+        >>> configs = expand_grid({"out_dir": tempfile.mkdtemp(), "grid": {"algo": ["cql"]}})
+        >>> run_sweep([], progress=False)  # nothing to run
+        []
+        >>> [c.algo for c in configs]  # doctest: +SKIP
+        ['cql']
+        >>> run_sweep(configs, parallel=2)  # trains the grid; see tests/test_sweep.py  # doctest: +SKIP
     """
     from tqdm.auto import tqdm
 

@@ -1,0 +1,28 @@
+"""Every public class and function has a docstring with an example (run as a doctest by pytest)."""
+import inspect
+
+import pytest
+
+import torchrl_duq
+import torchrl_duq.functional
+import torchrl_duq.kmeans
+import torchrl_duq.objectives
+import torchrl_duq.sweep
+import torchrl_duq.train
+
+MODULES = [torchrl_duq, torchrl_duq.functional, torchrl_duq.kmeans, torchrl_duq.objectives, torchrl_duq.train, torchrl_duq.sweep]
+
+
+def public_callables():
+    for module in MODULES:
+        for name in module.__all__:
+            obj = getattr(module, name)
+            if inspect.isclass(obj) or inspect.isfunction(obj):
+                yield f"{module.__name__}.{name}", obj
+
+
+@pytest.mark.parametrize("name,obj", list(public_callables()), ids=lambda v: v if isinstance(v, str) else "")
+def test_docstring_with_example(name, obj):
+    doc = inspect.getdoc(obj) or ""
+    assert doc.strip(), f"{name} has no docstring"
+    assert ">>>" in doc, f"{name}'s docstring has no example"
