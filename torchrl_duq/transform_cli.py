@@ -62,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
         "counts_median": float(counts.median()),
         "counts_max": int(counts.max()),
         "weights_mean": float(duq.weights_.mean()),
+        # the share of the dataset's reward DUQ keeps (weights averaged over states, not clusters)
+        "state_weight_mean": float((counts * duq.weights_).sum() / counts.sum()),
         "weight_below_0.5": int((duq.weights_ < 0.5).sum()),
     }
     print(json.dumps(summary, indent=2))
