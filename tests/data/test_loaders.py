@@ -271,3 +271,17 @@ def test_make_dataset_workers(tmp_path):
     # the two workers drew different actions
     td = _storage(rb)
     assert not torch.equal(td["action"][:50], td["action"][101:151])
+
+
+def test_small_dataset_cached(tmp_path):
+    from torchrl_duq.data import small_dataset
+
+    rb = small_dataset(size=300, root=tmp_path, num_envs=3, progress=False, batch_size=8)
+    files = list((tmp_path / "small").rglob("*.hdf5"))
+    assert len(rb) == 300 and len(files) == 1 and rb.sample()["observation"].shape == (8, OBS)
+    stamp = files[0].stat().st_mtime_ns
+    rb2 = small_dataset(size=300, root=tmp_path, num_envs=3, progress=False)
+    assert files[0].stat().st_mtime_ns == stamp  # loaded, not made again
+    torch.testing.assert_close(rb2[:]["observation"], rb[:]["observation"])
+    small_dataset(size=300, seed=1, root=tmp_path, num_envs=3, progress=False)
+    assert len(list((tmp_path / "small").rglob("*.hdf5"))) == 2
