@@ -85,8 +85,20 @@ class TestExactValues:
     def test_no_normalisation(self):
         td, _, _ = hand_built()
         duq = DUQTransform(n_clusters=3, normalize=False, seed=0).fit(td)
-        assert duq.loc_.tolist() == [0.0, 0.0] and duq.scale_.tolist() == [1.0, 1.0]
-        assert torch.cdist(duq.cluster_centers_, CENTERS).min(1).values.max() < 0.01
+        # centred (it leaves the regions as they are) but not scaled
+        torch.testing.assert_close(duq.loc_, td["observation"].double().mean(0).float())
+        assert duq.scale_.tolist() == [1.0, 1.0]
+        assert torch.cdist(duq.cluster_centers_ + duq.loc_, CENTERS).min(1).values.max() < 0.01
+
+    def test_far_from_origin_no_normalisation(self):
+        # states near 1000 with a spread of 0.05: uncentred float32 scores would cancel
+        g = torch.Generator().manual_seed(0)
+        centers = 1000.0 + torch.tensor([[0.0, 0.0], [0.3, 0.0], [0.0, 0.3]])
+        group = torch.arange(300) % 3
+        x = centers[group] + 0.05 * torch.randn(300, 2, generator=g)
+        duq = DUQTransform(n_clusters=3, normalize=False, seed=0).fit(x)
+        truth = torch.cdist(x.double(), (duq.cluster_centers_ + duq.loc_).double()).argmin(1)
+        assert torch.equal(duq.predict(x), truth)
 
     def test_weight_on_current(self):
         td, group, _ = hand_built()
@@ -177,10 +189,56 @@ class TestCache:
         rb.append_transform(duq)
         rb.extend(td[50:])  # inverse pass labels these rows
         codes = rb.storage._storage["next", "duq_cluster"][:100]
-        assert (codes[:50] == 0).all() and (codes[50:] // 3 == duq.fit_token_).all()
+        fingerprint = duq._fingerprint(td["next", "observation"], duq._token())
+        assert (codes[:50] == 0).all()
+        assert torch.equal(codes[50:], fingerprint[50:] * 3 + duq.predict(td[50:]))
         batch = rb.sample(100)
         expected = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
         torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+
+    def test_circular_overwrite_without_inverse_pass(self):
+        # rows rewritten before the transform is on the buffer keep old codes:
+        # their fingerprints no longer match, so they are searched, not trusted
+        td, _, _ = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        other, _, _ = hand_built(seed=1)
+        other["next", "observation"] = other["next", "observation"].flip(0)
+        rb.extend(other)  # the buffer is full: overwrites every row
+        rb.append_transform(duq)
+        batch = rb.sample()
+        expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(1)
+        torch.testing.assert_close(batch["next", "reward"], expected)
+        assert not torch.equal(duq.weight(batch), duq.weight(td[batch["index"]]))
+
+    @pytest.mark.parametrize("features", ["state", "state_action"])
+    def test_current_state_column(self, features):
+        td, group, _ = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, weight_on="current", features=features, seed=0).fit(rb)
+        assert "duq_cluster" in rb.storage._storage.keys() and ("next", "duq_cluster") not in rb.storage._storage.keys(True)
+        rb.append_transform(duq)
+        batch = rb.sample()
+        expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(1)
+        torch.testing.assert_close(batch["next", "reward"], expected)
+        searched = DUQTransform(n_clusters=3, weight_on="current", features=features, cache_key=None)
+        searched.load_state_dict(duq.state_dict())
+        torch.testing.assert_close(searched(td[batch["index"]].clone())["next", "reward"], batch["next", "reward"])
+
+    def test_refit_on_the_same_buffer_and_a_loaded_clone(self):
+        td, _, _ = hand_built()
+        rb = full_buffer(td)
+        first = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        clone = DUQTransform(n_clusters=3)
+        clone.load_state_dict(first.state_dict())
+        rb.append_transform(clone)
+        batch = rb.sample()
+        torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * first.weight(batch).unsqueeze(1))
+        # a refit with another cluster count replaces the column; the clone's codes no longer pass
+        second = DUQTransform(n_clusters=3, sigmoid_range=(-1.0, 1.0), seed=1).fit(rb)
+        batch = rb.sample()
+        torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * clone.weight(batch).unsqueeze(1))
+        assert second.fit_token_ != clone.fit_token_
 
     def test_memmap_storage_is_left_untouched(self, tmp_path):
         td, _, next_group = hand_built()
@@ -202,7 +260,7 @@ class TestStateDict:
         assert not fresh.is_fitted
         fresh.load_state_dict(duq.state_dict())
         assert fresh.is_fitted
-        for name in ("loc_", "scale_", "cluster_centers_", "counts_", "weights_", "inertia_", "n_iter_"):
+        for name in ("loc_", "scale_", "cluster_centers_", "counts_", "weights_", "inertia_", "n_iter_", "fit_token_"):
             assert torch.equal(getattr(fresh, name), getattr(duq, name))
         torch.testing.assert_close(fresh.weight(td), duq.weight(td))
         path = tmp_path / "duq.pt"
@@ -212,12 +270,32 @@ class TestStateDict:
         moved = duq.to(torch.device("cpu"))
         assert moved.cluster_centers_.device.type == "cpu"
 
+    def test_load_checks_the_configuration_first(self):
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        with pytest.raises(ValueError, match="weight_on='next' \\(this transform: 'current'\\)"):
+            DUQTransform(n_clusters=3, weight_on="current").load_state_dict(duq.state_dict())
+        other = DUQTransform(n_clusters=4, seed=0).fit(torch.randn(50, 2))
+        before = {k: v.clone() for k, v in other.state_dict().items() if isinstance(v, torch.Tensor)}
+        with pytest.raises(ValueError, match="n_clusters=3 \\(this transform: 4\\)"):
+            other.load_state_dict(duq.state_dict())
+        for k, v in other.state_dict().items():
+            if isinstance(v, torch.Tensor):
+                assert torch.equal(v, before[k])  # nothing was half-loaded
+        ranged = DUQTransform(n_clusters=3, seed=0, sigmoid_range=(-1.0, 1.0))
+        ranged.load_state_dict(duq.state_dict())
+        assert ranged.sigmoid_range == (-10.0, 25.0)  # the loaded weights' range
+
     def test_rb_state_dict_carries_the_fit(self):
         td, _, _ = hand_built()
         rb = full_buffer(td)
         rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(rb))
-        keys = rb.state_dict()["_transform"].keys() if "_transform" in rb.state_dict() else rb._transform.state_dict().keys()
-        assert any(k.endswith("weights_") for k in keys)
+        # TorchRL's buffer state_dict holds the storage, not the transforms:
+        # the fit travels with the buffer's transform
+        state = rb.transform.state_dict()
+        fresh = Compose(DUQTransform(n_clusters=3))
+        fresh.load_state_dict(state)
+        torch.testing.assert_close(fresh[0].weight(td), rb.transform[0].weight(td))
 
 
 class TestReplayBuffers:
@@ -262,34 +340,49 @@ class TestReplayBuffers:
         assert torch.equal(out["next", "duq_cluster"] % 3, duq.predict(td))
 
 
-def fitted_on_mock(env, n=512):
-    data = env.rollout(n // env.batch_size.numel() if env.batch_size else n, break_when_any_done=False)
-    return DUQTransform(n_clusters=4, sigmoid_range=(-2.0, 2.0), seed=0).fit(data.reshape(-1))
+def fitted_on_mock(env):
+    # The mock envs' 7-dim observations drift by about a unit over a rollout from
+    # a random start: many regions on a unit Gaussian cloud make a rollout cross
+    # several of them, with different weights.
+    states = torch.randn(4000, env.observation_spec["observation"].shape[-1], generator=torch.Generator().manual_seed(0))
+    return DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), seed=0).fit(states)
+
+
+def with_reward(duq):
+    # the mock envs pay 0: shift the reward to 1 + r so that DUQ's scaling shows
+    return Compose(RewardScaling(loc=1.0, scale=1.0), duq)
 
 
 class TestEnvs:
     def _check_rollout(self, env, duq):
-        td = env.rollout(5, break_when_any_done=False)
-        w = duq.weights_[duq._assign(td["next", "observation"])]
-        torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * w.unsqueeze(-1))
+        seen = set()
+        for _ in range(8):  # each reset starts somewhere else
+            td = env.rollout(16, break_when_any_done=False)
+            # expected weights from an independent nearest-centroid search (float64 cdist)
+            z = (td["next", "observation"].double() - duq.loc_.double()) / duq.scale_.double()
+            nearest = torch.cdist(z.reshape(-1, z.shape[-1]), duq.cluster_centers_.double()).argmin(1)
+            w = duq.weights_[nearest].reshape(td.shape).unsqueeze(-1)
+            assert (td["next", "reward_original"] != 0).all()
+            torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * w)
+            seen.update(w.flatten().tolist())
+        assert len(seen) > 1  # several regions visited: the check can fail
 
     def test_single_env(self):
-        base = ContinuousActionVecMockEnv()
-        duq = fitted_on_mock(base)
-        env = TransformedEnv(ContinuousActionVecMockEnv(), duq)
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+        env = TransformedEnv(ContinuousActionVecMockEnv(), with_reward(duq))
         check_env_specs(env)
         assert "reward_original" in env.observation_spec.keys()
         self._check_rollout(env, duq)
 
     def test_serial_env(self):
         duq = fitted_on_mock(ContinuousActionVecMockEnv())
-        env = TransformedEnv(SerialEnv(2, ContinuousActionVecMockEnv), duq)
+        env = TransformedEnv(SerialEnv(2, ContinuousActionVecMockEnv), with_reward(duq))
         check_env_specs(env)
         self._check_rollout(env, duq)
 
     def test_parallel_env(self):
         duq = fitted_on_mock(ContinuousActionVecMockEnv())
-        env = TransformedEnv(ParallelEnv(2, ContinuousActionVecMockEnv, mp_start_method="fork"), duq)
+        env = TransformedEnv(ParallelEnv(2, ContinuousActionVecMockEnv, mp_start_method="fork"), with_reward(duq))
         try:
             check_env_specs(env)
             self._check_rollout(env, duq)
@@ -298,7 +391,7 @@ class TestEnvs:
 
     def test_trans_env(self):
         duq = fitted_on_mock(ContinuousActionVecMockEnv())
-        env = TransformedEnv(TransformedEnv(ContinuousActionVecMockEnv(), RewardScaling(0.0, 1.0)), duq)
+        env = TransformedEnv(TransformedEnv(ContinuousActionVecMockEnv(), RewardScaling(1.0, 1.0)), duq)
         check_env_specs(env)
         self._check_rollout(env, duq)
 
@@ -335,14 +428,21 @@ class TestErrors:
         td, _, _ = hand_built()
         rb = full_buffer(td)
         duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
-        before = {k: v.clone() for k, v in duq.state_dict().items()}
+        before = {k: v.clone() for k, v in duq.state_dict().items() if isinstance(v, torch.Tensor)}
         stored = rb.storage._storage.clone()
         bad = td.clone()
         bad["observation"][7, 0] = float("nan")
         with pytest.raises(ValueError, match="1 of 100 states contain NaN or inf \\(first at row 7\\)"):
             duq.fit(bad)
+        # a NaN in the buffer's s' (only checked for the cluster column) fails before any change too
+        bad_rb = full_buffer(td.clone())
+        bad_rb.storage._storage["next", "observation"][3, 1] = float("inf")
+        with pytest.raises(ValueError, match="1 of 100 next states contain NaN or inf \\(first at row 3\\)"):
+            duq.fit(bad_rb)
+        assert ("next", "duq_cluster") not in bad_rb.storage._storage.keys(True)
         for k, v in duq.state_dict().items():
-            assert torch.equal(v, before[k])
+            if isinstance(v, torch.Tensor):
+                assert torch.equal(v, before[k])
         assert (rb.storage._storage == stored).all()
         batch = bad[:4].clone()
         batch["next", "observation"][0, 0] = float("inf")

@@ -74,7 +74,9 @@ class DUQTransform(Transform):
             kept; ``None`` keeps nothing. Default: ``("next", "reward_original")``.
         cache_key (str, optional): name of the cluster column (``None``: never
             add one). Default: ``"duq_cluster"``.
-        normalize (bool, optional): z-score features before clustering.
+        normalize (bool, optional): z-score features before clustering;
+            ``False`` keeps their scale (they are still centred, which leaves
+            the Voronoi regions unchanged and keeps float32 distances exact).
             Default: ``True``.
         backend (str or estimator, optional): ``"torch"`` (:class:`~torchrl_duq.KMeans`),
             ``"sklearn"`` (scikit-learn, as in the paper) or any estimator with
@@ -213,7 +215,44 @@ class DUQTransform(Transform):
         if not self.is_fitted:
             raise NotFittedError(self.ERR_NOT_FITTED)
 
+    def get_extra_state(self) -> dict:
+        # Saved beside the buffers, so that a fit is never loaded into a
+        # transform that would read it differently.
+        return {
+            "n_clusters": self.n_clusters,
+            "weight_on": self.weight_on,
+            "features": self.features,
+            "normalize": self.normalize,
+            "sigmoid_range": self.sigmoid_range,
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        # checked in _load_from_state_dict before anything is copied
+        self.sigmoid_range = tuple(state["sigmoid_range"])
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        extra = state_dict.get(prefix + "_extra_state")
+        if extra is not None:
+            mine = self.get_extra_state()
+            wrong = {k: (v, mine[k]) for k, v in extra.items() if k != "sigmoid_range" and mine.get(k) != v}
+            if wrong:
+                details = ", ".join(f"{k}={v!r} (this transform: {m!r})" for k, (v, m) in wrong.items())
+                raise ValueError(
+                    f"This state_dict was fitted with {details}; build the DUQTransform with the same "
+                    "settings before loading it."
+                )
+        centers = state_dict.get(prefix + "cluster_centers_")
+        if centers is not None:
+            k, d = centers.shape
+            expected = {"counts_": (k,), "weights_": (k,), "loc_": (d,), "scale_": (d,)}
+            for name, shape in expected.items():
+                value = state_dict.get(prefix + name)
+                if value is not None and tuple(value.shape) != shape:
+                    raise ValueError(f"state_dict entry {name} has shape {tuple(value.shape)}, expected {shape}.")
+            if k != self.n_clusters:
+                raise ValueError(
+                    f"This state_dict holds {k} clusters but the transform has n_clusters={self.n_clusters}."
+                )
         # Uninitialised buffers take the shape and dtype of what is loaded.
         for name in _FITTED:
             value = state_dict.get(prefix + name)
@@ -263,6 +302,11 @@ class DUQTransform(Transform):
             n = len(data)
             if not isinstance(stored, TensorDictBase):
                 raise TypeError("fit needs a storage of TensorDicts, not of plain tensors.")
+            if stored.batch_dims != 1 or getattr(data, "ndim", 1) != 1:
+                raise ValueError(
+                    f"fit reads storages of one batch dimension; this one has shape "
+                    f"{tuple(stored.shape)}. Pass its data as a TensorDict (storage[:]) instead."
+                )
             if not stored.is_locked and not stored.is_memmap():
                 storage_td = stored
             data = stored[:n] if n < stored.shape[0] else stored
@@ -292,8 +336,8 @@ class DUQTransform(Transform):
                 transitions, or a ``[N, D]`` tensor of features (states, or
                 states and actions concatenated for ``features="state_action"``).
 
-        A second call replaces the first fit. Nothing is changed before the data
-        pass every check.
+        A second call replaces the first fit. Nothing is changed, in the
+        transform or in the data, before every check has passed.
         """
         x, storage_td = self._fit_features(data)
         if x.shape[0] == 0:
@@ -306,12 +350,21 @@ class DUQTransform(Transform):
                 f"({x.shape[0]}); use n_clusters <= {x.shape[0]} or a larger dataset."
             )
         check_finite(x, "states")
+        cache_features = None
+        if storage_td is not None and self.cache_key is not None:
+            # the features the cluster column describes: s' (weight_on="next") or x itself
+            if self.weight_on == "next":
+                cache_features = self._features(storage_td[: x.shape[0]], self._feature_key(self.state_key))
+                check_finite(cache_features, "next states")
+            else:
+                cache_features = x
         device = torch.device(self.fit_device) if self.fit_device is not None else x.device
-        if self.normalize:
-            loc, scale = standardization_stats(x)
-        else:
-            loc = torch.zeros(x.shape[1])
-            scale = torch.ones(x.shape[1])
+        # Centring is always applied: it leaves the Voronoi regions unchanged and
+        # keeps float32 distances exact for states far from the origin;
+        # normalize=False only skips the scaling.
+        loc, scale = standardization_stats(x)
+        if not self.normalize:
+            scale = torch.ones_like(scale)
         loc, scale = loc.to(device), scale.to(device)
         z = standardize(x.to(device), loc, scale)
         kwargs = dict(self.kmeans_kwargs)
@@ -335,6 +388,15 @@ class DUQTransform(Transform):
                 DegenerateFitWarning,
                 stacklevel=2,
             )
+        token = torch.tensor(1 + secrets.randbelow(2**31 - 1), device=device)
+        codes = None
+        if cache_features is not None:
+            cache_labels = labels if self.weight_on == "current" else nearest_center(
+                standardize(cache_features.to(device), loc, scale), augment_centers(centers)
+            )
+            codes = torch.zeros(storage_td.shape[0], dtype=torch.int64, device=storage_td.device)
+            codes[: x.shape[0]] = self._codes(cache_features, cache_labels, int(token)).to(codes.device)
+        # Everything is computed: only now are the transform and the storage changed.
         self.loc_ = loc
         self.scale_ = scale
         self.cluster_centers_ = centers
@@ -342,9 +404,9 @@ class DUQTransform(Transform):
         self.weights_ = counts_to_weights(counts, self.sigmoid_range).to(device)
         self.inertia_ = torch.tensor(inertia, dtype=torch.float64, device=device)
         self.n_iter_ = torch.tensor(n_iter, device=device)
-        self.fit_token_ = torch.tensor(1 + secrets.randbelow(2**31 - 1), device=device)
-        if storage_td is not None and self.cache_key is not None:
-            self._write_cache(storage_td, labels)
+        self.fit_token_ = token
+        if codes is not None:
+            storage_td.set(self._cache_entry(), codes)
         return self
 
     def set_sigmoid_range(self, sigmoid_range: Sequence[float]) -> "DUQTransform":
@@ -356,50 +418,57 @@ class DUQTransform(Transform):
         return self
 
     # ----------------------------------------------------------------- cache
+    # The cluster column holds, per stored transition, code = h * K + cluster,
+    # where h is a fingerprint (about 50 bits) of the transition's own features
+    # and of the fit (fit_token_). On sampling, h is recomputed from the sampled
+    # features: a row overwritten without the inverse pass, a row of another fit
+    # or of another transform fails the check and is searched exactly, so a
+    # stale column can cost time but not give a wrong weight.
     def _cache_entry(self) -> NestedKey:
         return unravel_key(("next", self.cache_key)) if self.weight_on == "next" else self.cache_key
 
-    def _write_cache(self, storage_td: TensorDictBase, fit_labels: torch.Tensor) -> None:
-        n = fit_labels.shape[0]
-        if self.weight_on == "next":
-            labels = self.predict(storage_td[:n])
-        else:
-            labels = fit_labels
-        codes = torch.zeros(storage_td.shape[0], dtype=torch.int64, device=storage_td.device)
-        codes[:n] = self._encode(labels).to(codes.device)
-        storage_td.set(self._cache_entry(), codes)
+    def _fingerprint(self, features: torch.Tensor, token: int) -> torch.Tensor:
+        d = features.shape[-1]
+        mult = self.__dict__.get("_fp_mult")
+        if mult is None or mult.shape[0] != d or mult.device != features.device:
+            g = torch.Generator().manual_seed(0x5EED)
+            mult = (torch.randint(0, 2**61, (d,), generator=g) * 2 + 1).to(features.device)
+            self.__dict__["_fp_mult"] = mult
+        bits = features.to(torch.float32).contiguous().view(torch.int32).to(torch.int64)
+        # int64 products and sums wrap around: a multiplicative hash of the bits
+        mask = (1 << (62 - self.n_clusters.bit_length())) - 1
+        return ((bits * mult).sum(-1) ^ (token * 0x9E3779B97F4A7C15 % 2**62)) & mask
 
-    def _encode(self, labels: torch.Tensor) -> torch.Tensor:
-        return labels + self._code_offset()
+    def _codes(self, features: torch.Tensor, labels: torch.Tensor, token: int) -> torch.Tensor:
+        fp = self._fingerprint(features, token)
+        return fp * self.n_clusters + labels.to(fp.device)
 
     def _derived(self, name: str, source: torch.Tensor, make):
         # Small values derived from a buffer, recomputed when the buffer is
-        # replaced or written in place (load_state_dict copies into it).
-        key = (id(source), source._version, source.device)
+        # replaced (the cache holds the buffer itself, so a new tensor can never
+        # pass for it) or written in place (load_state_dict copies into it).
         cached = self.__dict__.get(name)
-        if cached is None or cached[0] != key:
-            cached = (key, make(source))
+        if cached is None or cached[0] is not source or cached[1] != source._version:
+            cached = (source, source._version, make(source))
             self.__dict__[name] = cached
-        return cached[1]
+        return cached[2]
 
-    def _code_offset(self) -> int:
-        # A code is fit_token * n_clusters + label: codes written by another
-        # fit (or another transform) fall outside [offset, offset + K).
-        return self._derived("_offset_cache", self.fit_token_, lambda t: int(t) * self.n_clusters)
+    def _token(self) -> int:
+        return self._derived("_token_cache", self.fit_token_, int)
 
-    def _cached_labels(self, td: TensorDictBase):
-        """Labels from the cluster column, and which rows' codes are fresh; ``(None, None)`` without one."""
+    def _cached_labels(self, td: TensorDictBase, features: torch.Tensor):
+        """Labels from the cluster column, and which rows passed the check (``None``: all)."""
         if self.cache_key is None:
             return None, None
         codes = td.get(self._cache_entry(), None)
         if codes is None:
             return None, None
-        offset = self._code_offset()
-        labels = codes - offset
-        lo, hi = torch.aminmax(labels)
-        if int(lo) >= 0 and int(hi) < self.n_clusters:
+        fp = self._fingerprint(features, self._token())
+        labels = codes - fp.to(codes.device) * self.n_clusters
+        valid = (labels >= 0) & (labels < self.n_clusters)
+        if bool(valid.all()):
             return labels, None
-        return labels, (labels >= 0) & (labels < self.n_clusters)
+        return labels, valid
 
     def _aug(self) -> torch.Tensor:
         return self._derived("_aug_cache", self.cluster_centers_, augment_centers)
@@ -447,19 +516,17 @@ class DUQTransform(Transform):
         """
         return self.weights_[self.predict(data)]
 
-    def _weights_for(self, td: TensorDictBase, states: torch.Tensor | None = None) -> torch.Tensor:
+    def _weights_for(self, td: TensorDictBase) -> torch.Tensor:
         weights = self.weights_
-        labels, fresh = self._cached_labels(td)
-        if labels is not None and fresh is None:
-            return weights[labels]
-        if states is None:
-            states = self._features(td, self._feature_key(self.state_key))
+        features = self._features(td, self._feature_key(self.state_key))
+        labels, valid = self._cached_labels(td, features)
         if labels is None:
-            return weights[self._assign(states)]
-        # Some rows were written before this fit: search those only.
-        labels = labels.clone()
-        labels[~fresh] = self._assign(states[~fresh]).to(labels.device)
-        return weights[labels]
+            return weights[self._assign(features).to(weights.device)]
+        if valid is not None:
+            # rows without a fresh code for these very features: search them
+            labels = labels.clone()
+            labels[~valid] = self._assign(features[~valid.to(features.device)]).to(labels.device)
+        return weights[labels.to(weights.device)]
 
     def _reshape_reward(self, td: TensorDictBase, reward, reward_key, original_key, weights) -> TensorDictBase:
         if weights.dtype != reward.dtype or weights.device != reward.device:
@@ -485,7 +552,8 @@ class DUQTransform(Transform):
         # that sampling them stays a look-up. In an env the inverse pass
         # carries actions in, and there is nothing to label.
         if self.is_fitted and self.cache_key is not None and self.parent is None:
-            tensordict.set(self._cache_entry(), self._encode(self.predict(tensordict)))
+            features = self._features(tensordict, self._feature_key(self.state_key))
+            tensordict.set(self._cache_entry(), self._codes(features, self._assign(features), self._token()))
         return tensordict
 
     # -------------------------------------------------------------------- env
