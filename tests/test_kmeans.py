@@ -92,6 +92,14 @@ class TestLloyd:
         coarse = KMeans(128, seed=0, coarse_size=2000).fit(x)
         assert coarse.inertia_ <= 1.01 * full.inertia_
 
+    def test_far_from_origin(self):
+        # blobs near 1000 with spread 0.05: uncentred float32 distances would cancel
+        x, truth = blobs([200, 200, 200], d=2, spread=0.05, sep=0.3)
+        x = x + 1000.0
+        km = KMeans(3, seed=0).fit(x)
+        assert same_partition(km.labels_, truth)
+        assert torch.equal(km.predict(x), km.labels_)
+
     def test_empty_cluster_is_repaired(self):
         x = torch.cat([torch.zeros(50, 2), torch.ones(50, 2), 2 * torch.ones(50, 2)]) + 0.01 * torch.randn(150, 2)
         init = torch.tensor([[0.0, 0.0], [1.0, 1.0], [100.0, 100.0]])  # the last wins no point

@@ -16,7 +16,13 @@ import numpy as np
 import torch
 
 from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
-from torchrl_duq.functional import _BLOCK, augment_centers, iter_chunks, nearest_center
+from torchrl_duq.functional import (
+    _BLOCK,
+    augment_centers,
+    iter_chunks,
+    nearest_center,
+    standardization_stats,
+)
 
 __all__ = ["KMeans", "fit_centers", "kmeans_plusplus"]
 
@@ -157,6 +163,15 @@ def _rescore_local(x, centers, group, labels, upper, lower, points):
     labels[points] = new_label
     upper[points] = new_u
     lower[rows, pair_group] = bound
+
+
+def _relocate(x, centers, empty, dist):
+    # scikit-learn's repair: an empty cluster restarts at the point farthest
+    # from its centre (here by the upper bound of that distance)
+    far = dist.topk(int(empty.sum())).indices
+    centers = centers.clone()
+    centers[empty] = x[far]
+    return centers
 
 
 def kmeans_plusplus(
@@ -329,7 +344,9 @@ class KMeans:
         return torch.device(self.device) if self.device is not None else x.device
 
     def _read(self, x: torch.Tensor, index, device) -> torch.Tensor:
-        return x[index].to(device=device, dtype=torch.float32)
+        # Raw rows, centred: distances of points far from the origin would
+        # otherwise cancel in float32 (the regions do not change).
+        return x[index].to(device=device, dtype=torch.float32) - self._shift
 
     def fit(self, x) -> "KMeans":
         """Clusters ``x`` (``[N, D]``: a tensor, memory-mapped tensor or array) and returns ``self``."""
@@ -340,6 +357,10 @@ class KMeans:
         device = self._device(x)
         generator = torch.Generator(device=device)
         generator.manual_seed(self.seed if self.seed is not None else int(torch.randint(2**62, ())))
+        shift, spread = standardization_stats(x, eps=0.0)
+        self._shift = shift.to(device)
+        # scikit-learn's tolerance: relative to the mean per-feature variance
+        tol = self.tol * float(spread.square().mean())
         if self.algorithm == "lloyd":
             if n * d * 4 > _IN_MEMORY_BYTES:
                 raise MemoryError(
@@ -347,15 +368,19 @@ class KMeans:
                     "Lloyd's in-memory pass allows; use algorithm='minibatch', which reads "
                     "batch_size points at a time."
                 )
-            x = x.to(device=device, dtype=torch.float32)
+            x = x.to(device=device, dtype=torch.float32) - self._shift
+            rows = x.__getitem__
+        else:
+            raw = x
+            rows = lambda index: self._read(raw, index.to(raw.device), device)  # noqa: E731
         k = self.n_clusters
         if isinstance(self.init, torch.Tensor):
-            centers = self.init.to(device=device, dtype=torch.float32).clone()
+            centers = self.init.to(device=device, dtype=torch.float32) - self._shift
         else:
             init_size = self.init_size or max(20 * k, 10_000)
             init_size = min(n, max(init_size, k))
             sub = torch.randperm(n, generator=generator, device=device)[:init_size].sort().values
-            centers = kmeans_plusplus(self._read(x, sub.to(x.device), device), k, generator)
+            centers = kmeans_plusplus(rows(sub), k, generator)
         if self.algorithm == "lloyd":
             coarse = self.coarse_size if self.coarse_size is not None else 64 * k
             n_iter = 0
@@ -364,14 +389,14 @@ class KMeans:
                 # scored again; run them on a subsample, then polish on all
                 # points, where the bounds let most points skip.
                 part = torch.randperm(n, generator=generator, device=device)[:coarse]
-                centers, _, n_iter = self._lloyd(x[part], centers, device)
-            centers, labels, n_full = self._lloyd(x, centers, device)
+                centers, _, n_iter = self._lloyd(x[part], centers, device, tol)
+            centers, labels, n_full = self._lloyd(x, centers, device, tol)
             n_iter += n_full
             dist = torch.cat(
                 [(x[sl] - centers[labels[sl]]).square().sum(1) for sl in iter_chunks(n, _READ_CHUNK)]
             )
         else:
-            centers, n_iter = self._minibatch(x, centers, device, generator)
+            centers, n_iter = self._minibatch(x, centers, device, generator, tol)
             labels, dist = self._assign(x, centers, device)
         counts = torch.bincount(labels, minlength=k)
         n_distinct = int((counts > 0).sum())
@@ -382,7 +407,7 @@ class KMeans:
                 DegenerateFitWarning,
                 stacklevel=2,
             )
-        self.cluster_centers_ = centers
+        self.cluster_centers_ = centers + self._shift
         self.labels_ = labels
         self.counts_ = counts
         self.inertia_ = float(dist.sum(dtype=torch.float64))
@@ -390,9 +415,8 @@ class KMeans:
         return self
 
     def _assign(self, x, centers, device):
+        # x raw, centers centred
         aug = augment_centers(centers)
-        if x.device == device and x.dtype == torch.float32:
-            return nearest_center(x, aug, return_distances=True)
         labels, dist = [], []
         for sl in iter_chunks(x.shape[0], _READ_CHUNK):
             lab, dst = nearest_center(self._read(x, sl, device), aug, return_distances=True)
@@ -400,13 +424,7 @@ class KMeans:
             dist.append(dst)
         return torch.cat(labels), torch.cat(dist)
 
-    def _variance_tol(self, x, device) -> float:
-        from torchrl_duq.functional import standardization_stats
-
-        _, scale = standardization_stats(x, eps=0.0)
-        return self.tol * float(scale.to(device).square().mean())
-
-    def _lloyd(self, x, centers, device):
+    def _lloyd(self, x, centers, device, tol):
         # Exact Lloyd iterations, accelerated with per-group bounds (Yinyang
         # k-means, Ding et al. 2015): an upper bound on each point's distance to
         # its centre and a lower bound on its distance to each group of centres.
@@ -421,7 +439,6 @@ class KMeans:
         group = _BLOCK if (k % _BLOCK == 0 and k >= 4 * _BLOCK) else k
         if group < k:
             centers = centers[_balanced_blocks(centers, group)]
-        tol = self._variance_tol(x, device)
         labels, upper, lower = _score_groups(x, centers, group)
         n_iter = 0
         while n_iter < self.max_iter:
@@ -431,7 +448,7 @@ class KMeans:
             new = sums / counts.clamp_min(1).unsqueeze(1).float()
             empty = counts == 0
             if empty.any():
-                new = self._relocate(x, new, empty, upper, device)
+                new = _relocate(x, new, empty, upper)
             moved = (new - centers).norm(dim=1)
             shift = float(moved.square().sum())
             centers = new
@@ -460,20 +477,12 @@ class KMeans:
                 break
         return centers, labels, n_iter
 
-    def _relocate(self, x, centers, empty, dist, device):
-        # scikit-learn's repair: an empty cluster restarts at the point that is
-        # farthest from its current centre.
-        far = dist.topk(int(empty.sum())).indices
-        centers = centers.clone()
-        centers[empty] = self._read(x, far.to(x.device), device)
-        return centers
-
-    def _minibatch(self, x, centers, device, generator):
+    def _minibatch(self, x, centers, device, generator, tol):
         n = x.shape[0]
         k, d = centers.shape
         weight_sums = torch.zeros(k, dtype=torch.float32, device=device)
         steps_per_epoch = math.ceil(n / self.batch_size)
-        tol = self._variance_tol(x, device) * self.batch_size / n if self.tol > 0 else 0.0
+        tol = tol * self.batch_size / n
         ewa, best, stale = None, math.inf, 0
         alpha = min(1.0, 2.0 * self.batch_size / (n + 1))
         step = 0
@@ -517,7 +526,7 @@ class KMeans:
             raise ValueError(
                 f"Points have {x.shape[1]} features but the model was fitted on {centers.shape[1]}."
             )
-        return self._assign(x, centers, centers.device)[0]
+        return self._assign(x, centers - self._shift, centers.device)[0]
 
     def fit_predict(self, x) -> torch.Tensor:
         """Fits, then returns ``labels_``."""
