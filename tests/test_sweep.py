@@ -58,6 +58,10 @@ class TestExpand:
         with pytest.raises(ValueError, match="Unknown grid section"):
             expand_grid({"runs": {}})
 
+    def test_override_on_a_derived_field(self):
+        spec = {"grid": {"dataset": ["hopper-medium", "ant-medium"]}, "overrides": [{"match": {"env": "ant"}, "set": {"n_clusters": 4096}}]}
+        assert [(c.env, c.n_clusters) for c in expand_grid(spec)] == [("hopper", 1024), ("ant", 4096)]
+
     def test_yaml_file(self, tmp_path):
         path = tmp_path / "grid.yaml"
         path.write_text("base:\n  steps: 10\ngrid:\n  algo: [sac, iql]\n")
@@ -94,6 +98,23 @@ class TestRun:
         assert records["hopper"]["status"] == "done"
         assert records["walker2d"]["status"] == "failed"
         assert "observation" in records["walker2d"]["error"].lower() or "shape" in records["walker2d"]["error"].lower()
+
+    def test_a_dead_worker_is_recorded_not_raised(self):
+        from concurrent.futures.process import BrokenProcessPool
+
+        from torchrl_duq.sweep import _collect
+
+        (cfg,) = expand_grid({"grid": {"algo": ["cql"]}})
+
+        def dead():
+            raise BrokenProcessPool("A process in the process pool was terminated abruptly")
+
+        record = _collect(dead, cfg)
+        assert record == {
+            "run": str(cfg.run_dir()),
+            "status": "failed",
+            "error": "worker died: BrokenProcessPool: A process in the process pool was terminated abruptly",
+        }
 
     def test_ray_backend(self, tmp_path, hopper_file):
         ray = pytest.importorskip("ray")

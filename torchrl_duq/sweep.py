@@ -104,12 +104,13 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
     for name, values in grid.items():
         if not isinstance(values, list) or not values:
             raise ValueError(f"grid.{name} must be a non-empty list, got {values!r}.")
-    defaults = TrainConfig().to_dict()
     configs, seen = [], {}
     for combo in itertools.product(*grid.values()):
         fields = {**base, **dict(zip(grid, combo))}
+        # match on the validated config, so derived fields (env from the dataset) match too
+        resolved = TrainConfig.from_dict(fields).validate().to_dict()
         for rule in overrides:
-            if all(fields.get(k, defaults[k]) == v for k, v in rule["match"].items()):
+            if all(resolved[k] == _jsonable(v) for k, v in rule["match"].items()):
                 fields.update(rule["set"])
         cfg = TrainConfig.from_dict(fields).validate()
         run_dir = str(cfg.run_dir())
@@ -122,6 +123,10 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
             seen[run_dir] = cfg
             configs.append(cfg)
     return configs
+
+
+def _jsonable(value):
+    return json.loads(json.dumps(value))
 
 
 def _diff(a: TrainConfig, b: TrainConfig) -> str:
@@ -154,6 +159,14 @@ def _run_one(config: dict, threads: int) -> dict:
     except Exception as err:  # one failed run must not stop the grid
         return {"run": str(cfg.run_dir()), "status": "failed", "error": f"{type(err).__name__}: {err}",
                 "traceback": traceback.format_exc()}
+
+
+def _collect(get, cfg: TrainConfig) -> dict:
+    # A worker that died (out of memory, a signal) loses its run, not the sweep.
+    try:
+        return get()
+    except Exception as err:
+        return {"run": str(cfg.run_dir()), "status": "failed", "error": f"worker died: {type(err).__name__}: {err}"}
 
 
 def run_sweep(
@@ -193,17 +206,18 @@ def run_sweep(
     """
     from tqdm.auto import tqdm
 
-    records = [{"run": str(c.run_dir()), "status": "skipped"} for c in configs if _status(c) == "finished"]
-    todo = [c for c in configs if _status(c) != "finished"]
+    finished = [_status(c) == "finished" for c in configs]
+    records = [{"run": str(c.run_dir()), "status": "skipped"} for c, done in zip(configs, finished) if done]
+    todo = [c for c, done in zip(configs, finished) if not done]
     cores = os.cpu_count() or 1
     bar = tqdm(total=len(configs), initial=len(records), disable=not progress, desc="sweep", unit="run")
     if backend == "local":
         parallel = max(1, min(parallel or cores, len(todo) or 1))
         threads = threads or max(1, cores // parallel)
         with cf.ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(_run_one, c.to_dict(), threads) for c in todo]
+            futures = {pool.submit(_run_one, c.to_dict(), threads): c for c in todo}
             for future in cf.as_completed(futures):
-                records.append(future.result())
+                records.append(_collect(future.result, futures[future]))
                 bar.update(1)
     elif backend == "ray":
         try:
@@ -214,10 +228,10 @@ def run_sweep(
             ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
         threads = threads or 1
         remote = ray.remote(num_cpus=threads)(_run_one)
-        pending = [remote.remote(c.to_dict(), threads) for c in todo]
+        pending = {remote.remote(c.to_dict(), threads): c for c in todo}
         while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            records.append(ray.get(done[0]))
+            (done,), _ = ray.wait(list(pending), num_returns=1)
+            records.append(_collect(lambda: ray.get(done), pending.pop(done)))
             bar.update(1)
     else:
         raise ValueError(f"Unknown sweep backend {backend!r}: use 'local' or 'ray'.")

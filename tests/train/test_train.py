@@ -209,3 +209,16 @@ def test_bf16_and_plain_kernels_train(tmp_path, hopper_data, algo):
     for name, kwargs in (("bf16", {"bf16": True}), ("plain", {"fast_kernels": False})):
         result = train(tiny(tmp_path / name, algo, steps=15, **kwargs), hopper_data)
         assert result["all_finite"] and result["steps"] == 15
+
+
+def test_duq_nested_in_a_compose_is_not_applied_twice(tmp_path, hopper_data):
+    from torchrl.envs.transforms import Compose, RewardScaling
+
+    from torchrl_duq import DUQTransform
+
+    rb = rollout_buffer()
+    duq = DUQTransform(n_clusters=4, seed=0).fit(rb)
+    rb.append_transform(Compose(RewardScaling(0.0, 1.0, in_keys=[("next", "reward")]), duq))
+    train(tiny(tmp_path, duq=True, steps=2, eval_interval=2, eval_episodes=1), rb)
+    found = [t for t in loop._all_transforms(rb.transform) if isinstance(t, DUQTransform)]
+    assert found == [duq]

@@ -230,11 +230,21 @@ def _resolve_dataset(cfg: TrainConfig, replay_buffer):
     return load_dataset(cfg.dataset, batch_size=cfg.batch_size, env=cfg.env)
 
 
+def _all_transforms(transform):
+    # Compose nests: a DUQ inside a user's Compose counts too (else rewards would be shaped twice)
+    from torchrl.envs.transforms import Compose
+
+    for t in transform:
+        yield t
+        if isinstance(t, Compose):
+            yield from _all_transforms(t)
+
+
 def _apply_duq(cfg: TrainConfig, replay_buffer) -> None:
     """Fits DUQ on the dataset and appends it to the buffer's transforms, as a user would."""
     from torchrl_duq.transform import DUQTransform
 
-    existing = [t for t in replay_buffer.transform if isinstance(t, DUQTransform)]
+    existing = [t for t in _all_transforms(replay_buffer.transform) if isinstance(t, DUQTransform)]
     if existing:
         # A buffer the caller already equipped: fit it only if it is not fitted yet.
         if not existing[0].is_fitted:
