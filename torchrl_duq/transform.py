@@ -437,7 +437,8 @@ class DUQTransform(Transform):
         bits = features.to(torch.float32).contiguous().view(torch.int32).to(torch.int64)
         # int64 products and sums wrap around: a multiplicative hash of the bits
         mask = (1 << (62 - self.n_clusters.bit_length())) - 1
-        return ((bits * mult).sum(-1) ^ (token * 0x9E3779B97F4A7C15 % 2**62)) & mask
+        flat = torch.mv(bits.reshape(-1, d), mult).add_(token * 0x9E3779B97F4A7C15 % 2**62)
+        return flat.bitwise_and_(mask).reshape(features.shape[:-1])
 
     def _codes(self, features: torch.Tensor, labels: torch.Tensor, token: int) -> torch.Tensor:
         fp = self._fingerprint(features, token)
@@ -464,7 +465,7 @@ class DUQTransform(Transform):
         if codes is None:
             return None, None
         fp = self._fingerprint(features, self._token())
-        labels = codes - fp.to(codes.device) * self.n_clusters
+        labels = codes.sub(fp.to(codes.device), alpha=self.n_clusters)
         valid = (labels >= 0) & (labels < self.n_clusters)
         if bool(valid.all()):
             return labels, None
