@@ -48,8 +48,11 @@ class DUQTransform(Transform):
     holding each transition's cluster code, so that sampling costs a table
     look-up instead of a nearest-centroid search; the column comes out in
     sampled batches too. New data written with ``extend`` get the column from
-    the transform's inverse pass; rows whose column is missing or stems from
-    another fit are searched exactly. Locked or memory-mapped storages (such as
+    the transform's inverse pass. Each code also carries a fingerprint of its
+    row's features and of the fit, checked on every sample: rows whose column
+    is missing, stems from another fit, or whose data were overwritten since,
+    are searched exactly, so the column can cost time but not give a wrong
+    weight. Locked or memory-mapped storages (such as
     TorchRL's dataset buffers) are left alone, and every batch is searched.
 
     Args:
