@@ -8,20 +8,8 @@ from torchrl_duq.train import RunFiles
 
 
 @pytest.fixture(scope="module")
-def hopper_file(tmp_path_factory):
-    from torchrl_duq.data import write_d4rl
-    from torchrl_duq.envs import make_env
-
-    td = make_env("hopper", seed=0).rollout(300, break_when_any_done=False)
-    transitions = {
-        "observations": td["observation"].numpy(),
-        "actions": td["action"].numpy(),
-        "rewards": td["next", "reward"].squeeze(-1).numpy(),
-        "terminals": td["next", "terminated"].squeeze(-1).numpy(),
-        "timeouts": td["next", "truncated"].squeeze(-1).numpy(),
-        "next_observations": td["next", "observation"].numpy(),
-    }
-    return write_d4rl(tmp_path_factory.mktemp("data") / "hopper-tiny.hdf5", transitions)
+def hopper_file(hopper_rollout_file):
+    return hopper_rollout_file
 
 
 def tiny_grid(out_dir, dataset, **grid):

@@ -177,18 +177,9 @@ def test_duq_run(tmp_path, hopper_data):
 
 @pytest.fixture(scope="module")
 def hopper_file(tmp_path_factory, hopper_data):
-    from torchrl_duq.data import write_d4rl
+    from rollout_files import write_rollout_d4rl
 
-    td = hopper_data[:]
-    transitions = {
-        "observations": td["observation"].numpy(),
-        "actions": td["action"].numpy(),
-        "rewards": td["next", "reward"].squeeze(-1).numpy(),
-        "terminals": td["next", "terminated"].squeeze(-1).numpy(),
-        "timeouts": td["next", "truncated"].squeeze(-1).numpy(),
-        "next_observations": td["next", "observation"].numpy(),
-    }
-    return write_d4rl(tmp_path_factory.mktemp("data") / "hopper-tiny.hdf5", transitions)
+    return write_rollout_d4rl(tmp_path_factory.mktemp("data") / "hopper-tiny.hdf5", hopper_data[:])
 
 
 @pytest.mark.parametrize("algo", sorted(ALGOS))
