@@ -32,7 +32,7 @@ class TestCountsToWeights:
         assert (w[order].diff() >= 0).all()
         assert ((w > 0) & (w <= 1)).all()
 
-    @pytest.mark.parametrize("bad", [(5.0, 5.0), (3.0, 1.0), (float("nan"), 1.0), (0.0, float("inf")), "ab", (1.0,)])
+    @pytest.mark.parametrize("bad", [(5.0, 5.0), (3.0, 1.0), (float("nan"), 1.0), (0.0, float("inf")), "ab", "12", (1.0,)])
     def test_bad_range(self, bad):
         with pytest.raises(ValueError, match="sigmoid_range"):
             F.counts_to_weights(torch.tensor([1, 2]), bad)

@@ -2,8 +2,7 @@
 
 Each sub-command lives beside the code it drives and exposes two functions,
 ``add_arguments(parser)`` and ``run(args)``; this module only dispatches, and
-imports a sub-command's module only when that sub-command is called, so that
-``torchrl-duq --help`` stays fast.
+imports a sub-command's module only when that sub-command is called.
 """
 from __future__ import annotations
 

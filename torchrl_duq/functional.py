@@ -222,6 +222,8 @@ def counts_to_weights(
 
 
 def _check_range(sigmoid_range: Sequence[float]) -> tuple[float, float]:
+    if isinstance(sigmoid_range, (str, bytes)):
+        raise ValueError(f"sigmoid_range must be a pair (low, high) of numbers, got {sigmoid_range!r}.")
     try:
         low, high = (float(v) for v in sigmoid_range)
     except (TypeError, ValueError):

@@ -266,7 +266,8 @@ class KMeans:
         labels_ (Tensor): ``[N]`` index of each fitted point's centre.
         counts_ (Tensor): ``[K]`` points per centre (the Voronoi cell sizes).
         inertia_ (float): sum of squared distances to the nearest centre.
-        n_iter_ (int): iterations (Lloyd) or steps (mini-batch) run.
+        n_iter_ (int): Lloyd iterations over both stages (subsample, then all
+            points; up to ``2 * max_iter``), or mini-batch steps.
 
     Examples:
         >>> x = torch.cat([torch.randn(100, 2) * 0.1, torch.randn(50, 2) * 0.1 + 5])

@@ -570,14 +570,9 @@ class DUQTransform(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         self._check_fitted()
+        # s' is in the step's output; s (and a, for state-action features) in its input
         source = next_tensordict if self.weight_on == "next" else tensordict
-        features = self._features(source, self.state_key) if self.features == "state" else torch.cat(
-            [
-                _get(tensordict, self.state_key).to(torch.float32),
-                _get(tensordict, self.action_key).to(torch.float32),
-            ],
-            -1,
-        )
+        features = self._features(source, self.state_key)
         weights = self.weights_[self._assign(features)]
         reward_key = self._env_key(self.reward_key)
         reward = _get(next_tensordict, reward_key)
