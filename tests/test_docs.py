@@ -4,13 +4,14 @@ import inspect
 import pytest
 
 import torchrl_duq
+import torchrl_duq.data
 import torchrl_duq.functional
 import torchrl_duq.kmeans
 import torchrl_duq.objectives
 import torchrl_duq.sweep
 import torchrl_duq.train
 
-MODULES = [torchrl_duq, torchrl_duq.functional, torchrl_duq.kmeans, torchrl_duq.objectives, torchrl_duq.train, torchrl_duq.sweep]
+MODULES = [torchrl_duq, torchrl_duq.data, torchrl_duq.functional, torchrl_duq.kmeans, torchrl_duq.objectives, torchrl_duq.train, torchrl_duq.sweep]
 
 
 def public_callables():

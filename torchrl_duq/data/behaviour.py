@@ -151,7 +151,12 @@ def load_policy(path_or_name: str | Path):
 
 @dataclass
 class BehaviourConfig:
-    """Configuration of one behaviour-policy training run (SAC)."""
+    """Configuration of one behaviour-policy training run (SAC).
+
+    Examples:
+        >>> BehaviourConfig(env="walker2d").batch_size
+        256
+    """
 
     env: str = "hopper"  # domain or dataset name
     seed: int = 0  # seeds torch, numpy, python and the env
@@ -211,6 +216,10 @@ def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) 
 
     Returns:
         the path of the saved actor, or ``None`` if ``max_steps`` ran out first.
+
+    Examples:
+        >>> path = train_behaviour_policy(BehaviourConfig(env="hopper"))  # doctest: +SKIP
+        >>> load_policy(path)  # the medium-level actor  # doctest: +SKIP
     """
     import gymnasium as gym
     from torchrl.objectives import SACLoss, SoftUpdate

@@ -43,7 +43,19 @@ TRANSITION_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts"
 
 
 class DatasetError(ValueError):
-    """Raised for a dataset that is missing, unreadable or does not match its environment."""
+    """Raised for a dataset that is missing, unreadable or does not match its environment.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> bad = Path(tempfile.mkdtemp()) / "broken.hdf5"
+        >>> _ = bad.write_bytes(b"not an HDF5 file")
+        >>> try:
+        ...     read_d4rl(bad)
+        ... except DatasetError as err:
+        ...     print("not a readable HDF5 file" in str(err))
+        True
+    """
 
     CORRUPT = "{path} is not a readable HDF5 file ({err}); it may be truncated or corrupt. Delete it and make it again."
     MISSING_KEYS = "{path} lacks the D4RL keys {missing}; found {found}."
@@ -107,6 +119,17 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
         path (str or Path): the ``.hdf5`` file; its parent is created.
         transitions (dict): the arrays of :data:`TRANSITION_KEYS` (``episode`` is optional).
         metadata (dict, optional): stored as JSON in the root attribute ``"torchrl_duq"``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_duq.data import make_actor, rollout, write_d4rl
+        >>> from torchrl_duq.data.formats import episodes_to_transitions
+        >>> episodes = rollout(make_actor(11, 3), "hopper", size=40, num_envs=2, progress=False)
+        >>> path = write_d4rl(Path(tempfile.mkdtemp()) / "tiny.hdf5", episodes_to_transitions(episodes))
+        >>> arrays, metadata = read_d4rl(path)
+        >>> arrays["observations"].shape, arrays["next_observations"].shape
+        ((40, 11), (40, 11))
     """
     import h5py
 
@@ -135,6 +158,17 @@ def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     Returns:
         ``(transitions, metadata)``; ``metadata`` is the ``"torchrl_duq"``
         attribute of our files, else ``{}``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_duq.data import make_actor, rollout, write_d4rl
+        >>> from torchrl_duq.data.formats import episodes_to_transitions
+        >>> episodes = rollout(make_actor(11, 3), "hopper", size=40, num_envs=2, progress=False)
+        >>> path = write_d4rl(Path(tempfile.mkdtemp()) / "tiny.hdf5", episodes_to_transitions(episodes))
+        >>> arrays, _ = read_d4rl(path)
+        >>> sorted(arrays)[:4]
+        ['actions', 'episode', 'next_observations', 'observations']
     """
     path = Path(path)
     with _open(path) as f:
@@ -198,6 +232,20 @@ def write_minari(
         observation_space, action_space (gymnasium.spaces.Box): the env's spaces.
         env_spec_json (str, optional): ``env.spec.to_json()``, for ``recover_environment``.
         metadata (dict, optional): our metadata, stored under ``"torchrl_duq"``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import gymnasium as gym
+        >>> from torchrl_duq.data import make_actor, rollout
+        >>> episodes = rollout(make_actor(11, 3), "hopper", size=40, num_envs=2, progress=False)
+        >>> env = gym.make("Hopper-v5")
+        >>> folder = write_minari(Path(tempfile.mkdtemp()) / "hopper-tiny-v0", episodes,
+        ...     dataset_id="hopper-tiny-v0", observation_space=env.observation_space,
+        ...     action_space=env.action_space)
+        >>> arrays, metadata = read_minari(folder)
+        >>> arrays["observations"].shape, metadata["dataset_id"]
+        ((40, 11), 'hopper-tiny-v0')
     """
     import h5py
 
@@ -250,6 +298,20 @@ def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     Returns:
         ``(transitions, metadata)``: see :func:`episodes_to_transitions`;
         ``metadata`` is ``data/metadata.json``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import gymnasium as gym
+        >>> from torchrl_duq.data import make_actor, rollout
+        >>> episodes = rollout(make_actor(11, 3), "hopper", size=40, num_envs=2, progress=False)
+        >>> env = gym.make("Hopper-v5")
+        >>> folder = write_minari(Path(tempfile.mkdtemp()) / "hopper-tiny-v0", episodes,
+        ...     dataset_id="hopper-tiny-v0", observation_space=env.observation_space,
+        ...     action_space=env.action_space)
+        >>> arrays, metadata = read_minari(folder)
+        >>> arrays["observations"].shape, metadata["dataset_id"]
+        ((40, 11), 'hopper-tiny-v0')
     """
     h5_path = minari_data_file(dataset_dir)
     if not h5_path.exists():

@@ -42,7 +42,13 @@ _LEVELS = ("medium",)
 
 
 def default_root() -> Path:
-    """``$TORCHRL_DUQ_DATASETS``, else ``~/.cache/torchrl_duq/datasets``."""
+    """``$TORCHRL_DUQ_DATASETS``, else ``~/.cache/torchrl_duq/datasets``.
+
+    Examples:
+        >>> expected = os.environ.get("TORCHRL_DUQ_DATASETS", str(Path.home() / ".cache" / "torchrl_duq" / "datasets"))
+        >>> str(default_root()) == expected
+        True
+    """
     return Path(os.environ.get(DATASETS_ENV_VAR, Path.home() / ".cache" / "torchrl_duq" / "datasets"))
 
 
@@ -95,6 +101,12 @@ def rollout(
         a list of episodes in Minari's layout (observations float64, ``T + 1`` of them),
         each with ``"complete"`` (``False`` for an episode cut by the size budget)
         and ``"return"``.
+
+    Examples:
+        >>> from torchrl_duq.data import make_actor
+        >>> episodes = rollout(make_actor(11, 3), "hopper", size=40, num_envs=2, progress=False)
+        >>> sum(len(ep["actions"]) for ep in episodes), sorted(episodes[0])[:4]
+        (40, ['actions', 'complete', 'observations', 'return'])
     """
     import gymnasium as gym
     from tqdm import tqdm

@@ -92,6 +92,17 @@ def load_transitions(name_or_path: str | Path, *, root=None, env: str | None = N
 
     Returns:
         ``(transitions, metadata, env_name)``; see :func:`~torchrl_duq.data.formats.read_d4rl`.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_duq.data import make_actor, rollout, write_d4rl
+        >>> from torchrl_duq.data.formats import episodes_to_transitions
+        >>> episodes = rollout(make_actor(11, 3), "hopper", size=40, num_envs=2, progress=False)
+        >>> path = write_d4rl(Path(tempfile.mkdtemp()) / "tiny.hdf5", episodes_to_transitions(episodes))
+        >>> arrays, metadata, env = load_transitions(path, env="hopper")
+        >>> env, arrays["observations"].shape, len(arrays["rewards"])
+        ('hopper', (40, 11), 40)
     """
     kind, path = _resolve(name_or_path, root)
     transitions, metadata = read_d4rl(path) if kind == "d4rl" else read_minari(path)
@@ -238,6 +249,17 @@ def dataset_info(name_or_path: str | Path, *, root=None, env: str | None = None)
     Returns:
         a dict: the file's metadata plus ``transitions``, ``episodes``,
         ``terminated``/``truncated`` counts and per-episode return statistics.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_duq.data import make_actor, rollout, write_d4rl
+        >>> from torchrl_duq.data.formats import episodes_to_transitions
+        >>> episodes = rollout(make_actor(11, 3), "hopper", size=40, num_envs=2, progress=False)
+        >>> path = write_d4rl(Path(tempfile.mkdtemp()) / "tiny.hdf5", episodes_to_transitions(episodes))
+        >>> info = dataset_info(path, env="hopper")
+        >>> info["format"], info["transitions"], info["observation_dim"]
+        ('d4rl', 40, 11)
     """
     import numpy as np
 
