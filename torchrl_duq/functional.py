@@ -112,13 +112,24 @@ def augment_centers(centers: torch.Tensor) -> torch.Tensor:
     return torch.cat([c, half_sq], 1).T.contiguous()
 
 
+def _rows_per_chunk(k: int) -> int:
+    # rows of a [rows, k] score block that stay near the L2 cache
+    return max(256, _DISTANCE_FLOATS_PER_CHUNK // k)
+
+
+def _block_of(k: int) -> int:
+    # the two-level max (and the k-means' centre groups) use blocks of _BLOCK
+    # centres when k splits into at least four of them; else one block of k
+    return _BLOCK if (k % _BLOCK == 0 and k >= 4 * _BLOCK) else k
+
+
 def _argmax_two_level(scores: torch.Tensor) -> torch.Tensor:
     # torch's argmax over a long row is several times slower than the matmul that
     # made the row; the max over short contiguous blocks vectorises well, so we
     # find the winning block first, then the winner inside it. Ties break to the
     # lowest index in both levels, as a flat argmax would.
     n, k = scores.shape
-    if k % _BLOCK or k < 4 * _BLOCK:
+    if _block_of(k) == k:
         return scores.argmax(1)
     blocks = scores.view(n, k // _BLOCK, _BLOCK)
     block = blocks.amax(2).argmax(1)
@@ -166,7 +177,7 @@ def nearest_center(
         )
     n, k = x.shape[0], centers_aug.shape[1]
     if chunk_size is None:
-        chunk_size = max(256, _DISTANCE_FLOATS_PER_CHUNK // k)
+        chunk_size = _rows_per_chunk(k)
     weight, bias = centers_aug[:-1], centers_aug[-1]
     labels = torch.empty(n, dtype=torch.long, device=x.device)
     dist = torch.empty(n, dtype=torch.float32, device=x.device) if return_distances else None

@@ -17,7 +17,8 @@ import torch
 
 from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
 from torchrl_duq.functional import (
-    _BLOCK,
+    _block_of,
+    _rows_per_chunk,
     augment_centers,
     iter_chunks,
     nearest_center,
@@ -98,7 +99,7 @@ def _score_groups(x: torch.Tensor, centers: torch.Tensor, group: int):
     labels = torch.empty(n, dtype=torch.long, device=x.device)
     upper = torch.empty(n, dtype=torch.float32, device=x.device)
     lower = torch.empty(n, n_groups, dtype=torch.float32, device=x.device)
-    for sl in iter_chunks(n, max(256, (1 << 20) // k)):
+    for sl in iter_chunks(n, _rows_per_chunk(k)):
         xc = x[sl]
         rows = torch.arange(xc.shape[0], device=x.device)
         scores = torch.addmm(bias, xc, weight).view(-1, n_groups, group)
@@ -437,7 +438,7 @@ class KMeans:
         # only loosens the bounds of its own group. Returns labels exact for
         # the returned centres.
         k, d = centers.shape
-        group = _BLOCK if (k % _BLOCK == 0 and k >= 4 * _BLOCK) else k
+        group = _block_of(k)
         if group < k:
             centers = centers[_balanced_blocks(centers, group)]
         labels, upper, lower = _score_groups(x, centers, group)
