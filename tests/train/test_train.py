@@ -52,6 +52,23 @@ def tiny(tmp_path, algo="td3bc", **kwargs):
     return TrainConfig(**{**defaults, **kwargs})
 
 
+def counting_updates(steps_seen, die_after=None, make_update=loop.make_update):
+    """A make_update that records each update in ``steps_seen`` and is killed after ``die_after`` of them."""
+
+    def wrapped(agent, **kwargs):
+        inner = make_update(agent, **kwargs)
+
+        def update(batch, update_actor):
+            if len(steps_seen) == die_after:
+                raise KeyboardInterrupt(f"killed after {die_after} updates")
+            steps_seen.append(1)
+            return inner(batch, update_actor)
+
+        return update
+
+    return wrapped
+
+
 @pytest.mark.parametrize("algo", sorted(ALGOS))
 def test_every_algorithm_trains(tmp_path, hopper_data, algo):
     cfg = tiny(tmp_path, algo)
@@ -122,17 +139,53 @@ def test_killed_run_keeps_finished_evaluations(tmp_path, hopper_data, monkeypatc
     assert [row["step"] for row in kept] == [15] and files.status() == "interrupted"
     monkeypatch.setattr(loop, "evaluate", evaluate)
     steps_seen = []
-    update = loop.make_update
-
-    def counting_make_update(agent, **kwargs):
-        inner = update(agent, **kwargs)
-        return lambda batch, flag: steps_seen.append(1) or inner(batch, flag)
-
-    monkeypatch.setattr(loop, "make_update", counting_make_update)
+    monkeypatch.setattr(loop, "make_update", counting_updates(steps_seen))
     result = train(tiny(tmp_path, steps=45), hopper_data)
     assert len(steps_seen) == 30  # resumed at step 15
     assert files.read_evals()[0] == kept[0]
     assert result["n_evals"] == 3 and files.status() == "finished"
+
+
+def test_run_killed_between_evaluations_resumes_from_its_last_checkpoint(tmp_path, hopper_data, monkeypatch):
+    # The uninterrupted run, for comparison.
+    whole = tiny(tmp_path / "whole", steps=45, checkpoint_interval=5)
+    train(whole, hopper_data)
+    expected = RunFiles(whole.run_dir()).read_evals()
+
+    steps_seen = []
+    cfg = tiny(tmp_path / "killed", steps=45, checkpoint_interval=5)
+    files = RunFiles(cfg.run_dir())
+    monkeypatch.setattr(loop, "make_update", counting_updates(steps_seen, die_after=22))
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, hopper_data)
+    ckpt = torch.load(files.checkpoint, weights_only=False)
+    assert ckpt["step"] == 20 and ckpt["count"] == 5  # 5 steps into the second evaluation interval
+    assert [row["step"] for row in files.read_evals()] == [15]
+
+    steps_seen.clear()
+    monkeypatch.setattr(loop, "make_update", counting_updates(steps_seen))
+    train(cfg, hopper_data)
+    assert len(steps_seen) == 25  # from step 20, not from the evaluation at 15
+    evals = files.read_evals()
+    assert [row["step"] for row in evals] == [15, 30, 45]
+    # Same batches, same updates, same means over each interval as the run that was never stopped.
+    for got, want in zip(evals, expected):
+        assert {k: v for k, v in got.items() if k != "updates_per_s"} == {
+            k: v for k, v in want.items() if k != "updates_per_s"
+        }
+        assert got["updates_per_s"] > 0
+
+
+def test_run_files_record_the_code_version(tmp_path, hopper_data):
+    cfg = tiny(tmp_path, steps=15)
+    result = train(cfg, hopper_data)
+    version = loop.code_version()
+    assert RunFiles(cfg.run_dir()).read_config()["code_version"] == version == result["code_version"]
+    import torchrl_duq
+
+    assert version["torchrl_duq"] == torchrl_duq.__version__
+    if version["git_commit"] is not None:
+        assert len(version["git_commit"]) == 40 and isinstance(version["git_dirty"], bool)
 
 
 def test_resume_with_other_config_errors(tmp_path, hopper_data):

@@ -42,6 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--loss-kwargs", type=json.loads, default={}, help='JSON object of loss keywords, e.g. \'{"phi": 0.1}\''
     )
     parser.add_argument("--eval-interval", type=int, default=defaults.eval_interval, help="steps between evaluations")
+    parser.add_argument(
+        "--checkpoint-interval", type=int, default=defaults.checkpoint_interval,
+        help="steps between checkpoints between evaluations (0: at evaluations only)",
+    )
     parser.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
     parser.add_argument("--eval-max-steps", type=int, default=defaults.eval_max_steps)
     parser.add_argument("--out-dir", default=defaults.out_dir, help="root of run directories")

@@ -83,6 +83,10 @@ class TrainConfig:
     loss_kwargs: dict[str, Any] = field(default_factory=dict)
     # Gradient steps between evaluations (each one is also a checkpoint).
     eval_interval: int = 10_000
+    # Gradient steps between the checkpoints taken between evaluations (0: at evaluations only).
+    # A killed run loses at most this many steps; at CQL's few updates/s on a CPU an
+    # evaluation interval is tens of minutes.
+    checkpoint_interval: int = 1_000
     # Episodes per evaluation (10 in the paper).
     eval_episodes: int = 10
     # Step limit of an evaluation episode (1000 as in D4RL's MuJoCo tasks).
@@ -107,7 +111,9 @@ class TrainConfig:
     progress: bool = True
 
     #: fields that may change between a run and its resumption
-    RESUMABLE_FIELDS = frozenset({"steps", "resume", "logger", "num_threads", "progress", "out_dir"})
+    RESUMABLE_FIELDS = frozenset(
+        {"steps", "resume", "logger", "num_threads", "progress", "out_dir", "checkpoint_interval"}
+    )
 
     def validate(self) -> TrainConfig:
         """Checks names and values; returns a copy with ``env`` filled in."""
@@ -120,6 +126,10 @@ class TrainConfig:
         for name in ("steps", "batch_size", "eval_interval", "eval_episodes", "eval_max_steps", "n_clusters"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}.")
+        if self.checkpoint_interval < 0:
+            raise ValueError(
+                f"TrainConfig.checkpoint_interval must be >= 0 (0: at evaluations only), got {self.checkpoint_interval}."
+            )
         return dataclasses.replace(
             self,
             env=env,

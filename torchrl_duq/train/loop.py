@@ -2,9 +2,11 @@
 
 A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
 
-    config.json      the full TrainConfig, written when the run starts
+    config.json      the full TrainConfig, written when the run starts, with the
+                     dataset size and the code version (package version, git commit)
     evals.jsonl      one JSON row per evaluation (rewritten atomically each time)
-    checkpoint.pt    networks, optimisers, RNG, evaluation history (atomic)
+    checkpoint.pt    networks, optimisers, RNG, evaluation history (atomic), at every
+                     evaluation and every ``checkpoint_interval`` steps between them
     result.json      the final summary, written when the run finishes
     logs/            the TorchRL logger's output (CSV by default)
 
@@ -15,9 +17,11 @@ point keeps every finished evaluation.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
+import subprocess
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -30,7 +34,36 @@ from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
 from torchrl_duq.train.config import TrainConfig
 from torchrl_duq.train.factories import Agent, make_agent
 
-__all__ = ["DatasetMismatchError", "RunFiles", "check_dataset", "evaluate", "make_update", "train"]
+__all__ = ["DatasetMismatchError", "RunFiles", "check_dataset", "code_version", "evaluate", "make_update", "train"]
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> dict[str, Any]:
+    """The code a run was made with: the package version and, in a git checkout, the commit.
+
+    ``git_dirty`` is True when tracked files differ from that commit; both git
+    fields are None outside a checkout (an installed wheel).
+
+    Examples:
+        >>> sorted(code_version())
+        ['git_commit', 'git_dirty', 'torchrl_duq']
+    """
+    from torchrl_duq import __version__
+
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    # only the checkout this package is imported from (not a repo around a site-packages)
+    top = git("rev-parse", "--show-toplevel")
+    commit = git("rev-parse", "HEAD") if top and Path(top).resolve() == root else None
+    dirty = None if commit is None else bool(git("status", "--porcelain", "--untracked-files=no"))
+    return {"torchrl_duq": __version__, "git_commit": commit, "git_dirty": dirty}
 
 
 class DatasetMismatchError(ValueError):
@@ -307,6 +340,8 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         _apply_duq(cfg, replay_buffer)
 
     step, evals, logger_state = 0, [], None
+    # running loss sums since the last evaluation, and the training seconds they took
+    sums, count, interval_s = None, 0, 0.0
     if ckpt is not None:
         agent.loss.load_state_dict(ckpt["loss"])
         for name, opt in agent.optimizers.items():
@@ -314,17 +349,37 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         agent.updater.load_state_dict(ckpt["updater"])
         torch.set_rng_state(ckpt["rng"])
         step, evals, logger_state = ckpt["step"], ckpt["evals"], ckpt["logger"]
+        sums, count, interval_s = ckpt.get("sums"), ckpt.get("count", 0), ckpt.get("interval_s", 0.0)
         files.write_evals(evals)
     else:
-        files.write_json(files.config, {**cfg.to_dict(), "dataset_size": dataset_size})
+        files.write_json(
+            files.config, {**cfg.to_dict(), "dataset_size": dataset_size, "code_version": code_version()}
+        )
     logger = _make_logger(cfg, files, logger_state)
+
+    def checkpoint() -> None:
+        files.save_checkpoint(
+            {
+                "step": step,
+                "config": cfg.to_dict(),
+                "loss": agent.loss.state_dict(),
+                "optimizers": {n: o.state_dict() for n, o in agent.optimizers.items()},
+                "updater": agent.updater.state_dict(),
+                "rng": torch.get_rng_state(),
+                "evals": evals,
+                "logger": None if logger is None else logger.state_dict(),
+                "sums": sums,
+                "count": count,
+                "interval_s": interval_s + time.perf_counter() - tic,
+            }
+        )
 
     from tqdm.auto import tqdm
 
     bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc=f"{cfg.algo} {cfg.env}")
     if evals:
         bar.set_postfix(score=f"{evals[-1]['score_mean']:.1f}")
-    sums, count, tic, started = None, 0, time.perf_counter(), time.perf_counter()
+    tic = started = time.perf_counter()
     while step < cfg.steps:
         batch = replay_buffer.sample(cfg.batch_size)
         losses = update(batch, step % agent.actor_every == 0)
@@ -335,7 +390,7 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         step += 1
         bar.update(1)
         if step % cfg.eval_interval == 0 or step == cfg.steps:
-            train_time = time.perf_counter() - tic
+            train_time = interval_s + time.perf_counter() - tic
             returns = evaluate(
                 agent.policy,
                 env,
@@ -360,21 +415,12 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
                 for key, value in row.items():
                     if key not in ("step", "returns"):
                         logger.log_scalar(key, value, step=step)
-            files.save_checkpoint(
-                {
-                    "step": step,
-                    "config": cfg.to_dict(),
-                    "loss": agent.loss.state_dict(),
-                    "optimizers": {n: o.state_dict() for n, o in agent.optimizers.items()},
-                    "updater": agent.updater.state_dict(),
-                    "rng": torch.get_rng_state(),
-                    "evals": evals,
-                    "logger": None if logger is None else logger.state_dict(),
-                }
-            )
+            sums, count, interval_s, tic = None, 0, 0.0, time.perf_counter()
+            checkpoint()
             files.write_evals(evals)
             bar.set_postfix(score=f"{row['score_mean']:.1f}", **{k: f"{v:.3g}" for k, v in row.items() if k.startswith("loss_")})
-            sums, count, tic = None, 0, time.perf_counter()
+        elif cfg.checkpoint_interval and step % cfg.checkpoint_interval == 0:
+            checkpoint()
     bar.close()
 
     last = evals[-1]
@@ -395,6 +441,7 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         "n_evals": len(evals),
         "all_finite": all(math.isfinite(v) for row in evals for k, v in row.items() if k.startswith("loss_")),
         "train_wall_s_this_session": time.perf_counter() - started,
+        "code_version": code_version(),
     }
     files.write_json(files.result, result)
     return result
