@@ -12,6 +12,11 @@ Reads every run directory under ``RUNS_DIR`` (a ``config.json`` with an
   average, original (dashed) vs DUQ (solid) for each algorithm (the paper's
   Figures 4 to 6). Unfinished runs are drawn too, up to the evaluations all
   seeds of a group reached.
+- ``README.md``: the whole results page — what has run (against the grid
+  files, when given), the budget next to the paper's, our Table 1 and the
+  paper's, DUQ minus original side by side, the DUQ-settings sweep (``--sweep``),
+  the curves, and a reading whose every number is computed here. Nothing in it
+  is typed by hand: rerun the command after more runs finish.
 """
 from __future__ import annotations
 
@@ -25,10 +30,37 @@ import numpy as np
 from torchrl_duq.envs import ENVS
 from torchrl_duq.train.loop import RunFiles
 
-__all__ = ["add_arguments", "collect_runs", "moving_average", "plot_curves", "run", "table1", "write_report"]
+__all__ = [
+    "PAPER_TABLE1",
+    "add_arguments",
+    "collect_runs",
+    "grid_status",
+    "moving_average",
+    "plot_curves",
+    "readme",
+    "run",
+    "sweep_table",
+    "table1",
+    "write_report",
+]
 
 ALGO_ORDER = ("cql", "bcq", "sac", "iql", "td3bc")
 ALGO_NAMES = {"cql": "CQL", "bcq": "BCQ", "sac": "SAC", "iql": "IQL", "td3bc": "TD3+BC"}
+
+#: The paper's Table 1: (algorithm, reward) -> env -> (mean, SD) of the D4RL normalised
+#: score over two seeds, on D4RL's own ``*-medium-v?`` datasets.
+PAPER_TABLE1: dict[tuple[str, str], dict[str, tuple[float, float]]] = {
+    ("cql", "original"): {"hopper": (79.84, 4.98), "halfcheetah": (24.38, 1.69), "walker2d": (75.73, 0.92), "ant": (4.77, 0.16)},
+    ("cql", "DUQ"): {"hopper": (30.01, 0.03), "halfcheetah": (40.21, 5.42), "walker2d": (81.35, 0.26), "ant": (18.33, 3.25)},
+    ("bcq", "original"): {"hopper": (74.48, 2.95), "halfcheetah": (41.09, 0.07), "walker2d": (69.55, 2.9), "ant": (75.99, 3.46)},
+    ("bcq", "DUQ"): {"hopper": (30.25, 0.05), "halfcheetah": (43.29, 0.02), "walker2d": (72.17, 1.70), "ant": (90.35, 0.43)},
+    ("sac", "original"): {"hopper": (0.71, 0.04), "halfcheetah": (10.96, 3.03), "walker2d": (1.89, 1.61), "ant": (-46.72, 0.17)},
+    ("sac", "DUQ"): {"hopper": (0.75, 0.02), "halfcheetah": (41.63, 1.64), "walker2d": (1.61, 1.42), "ant": (-46.62, 0.13)},
+}
+#: The paper's training budget (Table 2), in epochs over the 1M-transition dataset.
+PAPER_EPOCHS = {"cql": 400, "bcq": 400, "sac": 250}
+#: Where D4RL's own medium datasets sit, in normalised score (as issue 4 gives them).
+D4RL_MEDIUM_SCORES = {"hopper": 44.0, "halfcheetah": 41.0, "walker2d": 62.0, "ant": 80.0}
 
 
 def collect_runs(runs_dir: str | Path) -> list[dict]:
@@ -65,36 +97,58 @@ def moving_average(values, window: int) -> np.ndarray:
     return (cumsum[idx] - cumsum[start]) / (idx - start)
 
 
+def final_scores(runs: list[dict]) -> dict[tuple[str, str, str], list[float]]:
+    """``(algo, reward, env) -> [final score of each finished seed]``."""
+    scores = defaultdict(list)
+    for run in runs:
+        if run["result"] is not None:
+            cfg = run["config"]
+            scores[cfg["algo"], _reward(run), cfg["env"]].append(run["result"]["final_score"])
+    return dict(scores)
+
+
+def _markdown_table1(cells: dict, envs: list[str], header: list[str], fmt) -> str:
+    # cells: (algo, reward, env) -> values; fmt(values) -> (mean, text)
+    lines = ["| Algorithm | Reward | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(envs)]
+    algos = [a for a in ALGO_ORDER if any(key[0] == a for key in cells)]
+    for algo in algos:
+        for reward in ("original", "DUQ"):
+            row = []
+            for env in envs:
+                values = cells.get((algo, reward, env))
+                if not values:
+                    row.append("–")
+                    continue
+                mean, text = fmt(values)
+                other = cells.get((algo, "DUQ" if reward == "original" else "original", env))
+                row.append(f"**{text}**" if other and mean > fmt(other)[0] else text)
+            lines.append(f"| {ALGO_NAMES.get(algo, algo)} | {reward} | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _mean_sd(values) -> tuple[float, str]:
+    mean = float(np.mean(values))
+    return mean, f"{mean:.2f} ± {float(np.std(values)):.2f} (n={len(values)})"
+
+
 def table1(runs: list[dict]) -> str:
     """The markdown Table 1 of finished runs: mean ± SD (over seeds, ddof=0) of the final normalised score."""
     finished = [run for run in runs if run["result"] is not None]
     envs = _envs(finished)
-    scores = defaultdict(list)
     datasets = defaultdict(set)
     for run in finished:
-        cfg = run["config"]
-        scores[cfg["algo"], _reward(run), cfg["env"]].append(run["result"]["final_score"])
-        datasets[cfg["env"]].add(Path(str(cfg["dataset"])).name.split(".")[0])
-    header = [ds.pop() if len(ds) == 1 else env for env, ds in ((env, set(datasets[env])) for env in envs)]
-    lines = [
-        "| Algorithm | Reward | " + " | ".join(header) + " |",
-        "|---|---|" + "---|" * len(envs),
-    ]
-    algos = [a for a in ALGO_ORDER if any(key[0] == a for key in scores)]
-    for algo in algos:
-        for reward in ("original", "DUQ"):
-            cells = []
-            for env in envs:
-                values = scores.get((algo, reward, env))
-                if not values:
-                    cells.append("–")
-                    continue
-                mean = float(np.mean(values))
-                other = scores.get((algo, "DUQ" if reward == "original" else "original", env))
-                cell = f"{mean:.2f} ± {float(np.std(values)):.2f} (n={len(values)})"
-                cells.append(f"**{cell}**" if other and mean > float(np.mean(other)) else cell)
-            lines.append(f"| {ALGO_NAMES.get(algo, algo)} | {reward} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        datasets[run["config"]["env"]].add(Path(str(run["config"]["dataset"])).name.split(".")[0])
+    header = [next(iter(datasets[env])) if len(datasets[env]) == 1 else env for env in envs]
+    return _markdown_table1(final_scores(finished), envs, header, _mean_sd)
+
+
+def paper_table1(envs: list[str] | None = None) -> str:
+    """The paper's Table 1 in the same layout (its n is 2 seeds)."""
+    envs = envs or [env for env in ENVS if env in PAPER_TABLE1["cql", "original"]]
+    cells = {(algo, reward, env): PAPER_TABLE1[algo, reward][env] for algo, reward in PAPER_TABLE1 for env in envs}
+    return _markdown_table1(
+        cells, envs, [f"{env}-medium" for env in envs], lambda v: (v[0], f"{v[0]:.2f} ± {v[1]:.2f}")
+    )
 
 
 def _mean_curve(group: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -155,14 +209,255 @@ def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> li
     return paths
 
 
-def write_report(runs_dir: str | Path, out_dir: str | Path, *, window: int = 5) -> dict:
-    """Writes ``table1.md`` and the curve PNGs of ``runs_dir`` into ``out_dir``.
+def grid_status(grid_path: str | Path) -> dict:
+    """Where a sweep grid stands, from its run files (checkpoints are not needed).
 
     Returns:
-        ``{"table": markdown, "table_path": Path, "plots": [Path, ...], "runs": int}``.
+        ``{"grid", "runs", "finished", "in_progress": [(run_dir, step, steps)], "not_started"}``;
+        a run is in progress when it has evaluations but no ``result.json`` at its steps.
+    """
+    from torchrl_duq.sweep import expand_grid, load_grid
+
+    configs = expand_grid(load_grid(grid_path))
+    finished, in_progress, new = 0, [], 0
+    for cfg in configs:
+        files = RunFiles(cfg.run_dir())
+        result = files.read_result()
+        if result is not None and result.get("steps", 0) >= cfg.steps:
+            finished += 1
+            continue
+        evals = files.read_evals()
+        if evals:
+            in_progress.append((str(cfg.run_dir()), evals[-1]["step"], cfg.steps))
+        else:
+            new += 1
+    return {"grid": str(grid_path), "runs": len(configs), "finished": finished, "in_progress": in_progress, "not_started": new}
+
+
+def sweep_table(runs: list[dict]) -> str:
+    """The DUQ-settings sweep: rows ``n_clusters``, columns sigmoid range, cells mean ± SD (n) of finished runs."""
+    scores = defaultdict(list)
+    for run in runs:
+        if run["result"] is not None and run["config"]["duq"]:
+            cfg = run["config"]
+            scores[cfg["n_clusters"], tuple(cfg["sigmoid_range"])].append(run["result"]["final_score"])
+    clusters = sorted({k for k, _ in scores})
+    ranges = sorted({r for _, r in scores})
+    lines = [
+        "| clusters | " + " | ".join(f"range [{lo:g}, {hi:g}]" for lo, hi in ranges) + " |",
+        "|---|" + "---|" * len(ranges),
+    ]
+    for k in clusters:
+        cells = [_mean_sd(scores[k, r])[1] if scores.get((k, r)) else "–" for r in ranges]
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _values(runs: list[dict], key) -> str:
+    """The distinct values of ``key(run)`` over ``runs``, comma-separated."""
+    return ", ".join(str(v) for v in sorted({key(run) for run in runs}, key=str))
+
+
+def _budget(runs: list[dict]) -> str:
+    lines = [
+        "| Algorithm | runs | gradient steps | batch | epochs of the dataset | paper's epochs | evaluation |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    by_algo = defaultdict(list)
+    for run in runs:
+        by_algo[run["config"]["algo"]].append(run)
+    for algo in [a for a in ALGO_ORDER if a in by_algo]:
+        group = by_algo[algo]
+        cfg = lambda run: run["config"]  # noqa: E731
+        epochs = _values(group, lambda r: round(cfg(r)["steps"] * cfg(r)["batch_size"] / cfg(r)["dataset_size"], 2))
+        evaluation = _values(group, lambda r: f"every {cfg(r)['eval_interval']} steps, {cfg(r)['eval_episodes']} episodes")
+        lines.append(
+            f"| {ALGO_NAMES.get(algo, algo)} | {len(group)} | {_values(group, lambda r: cfg(r)['steps'])} | "
+            f"{_values(group, lambda r: cfg(r)['batch_size'])} | {epochs} | {PAPER_EPOCHS.get(algo, '–')} | {evaluation} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _datasets(runs: list[dict]) -> str:
+    seen = {}
+    for run in runs:
+        meta = run["config"].get("dataset_metadata") or {}
+        key = (run["config"]["env"], meta.get("policy_sha256"), meta.get("size"), meta.get("seed"))
+        seen.setdefault(key, meta)
+    lines = [
+        "| dataset | transitions | seed | behaviour policy (sha256) | normalised score | D4RL's medium |",
+        "|---|---|---|---|---|---|",
+    ]
+    order = list(ENVS)
+    for (env, sha, size, seed), meta in sorted(seen.items(), key=lambda kv: order.index(kv[0][0]) if kv[0][0] in order else len(order)):
+        score = meta.get("normalized_score")
+        lines.append(
+            f"| {meta.get('name', env)} | {size if size is not None else '–'} | {seed if seed is not None else '–'} | "
+            f"{sha[:12] if sha else '–'} | {f'{score:.1f}' if score is not None else '–'} | "
+            f"{D4RL_MEDIUM_SCORES.get(env, '–')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
+    """DUQ minus original per (algorithm, env), ours next to the paper's; also the rows for the reading."""
+    rows = []
+    lines = ["| Algorithm | " + " | ".join(f"{env}: ours / paper" for env in envs) + " |", "|---|" + "---|" * len(envs)]
+    for algo in [a for a in ALGO_ORDER if any(k[0] == a for k in scores)]:
+        cells = []
+        for env in envs:
+            orig, duq = scores.get((algo, "original", env)), scores.get((algo, "DUQ", env))
+            paper = None
+            if (algo, "DUQ") in PAPER_TABLE1 and env in PAPER_TABLE1[algo, "DUQ"]:
+                paper = PAPER_TABLE1[algo, "DUQ"][env][0] - PAPER_TABLE1[algo, "original"][env][0]
+            paper_text = f"{paper:+.2f}" if paper is not None else "–"
+            if not orig or not duq:
+                cells.append(f"– / {paper_text}")
+                continue
+            delta = float(np.mean(duq) - np.mean(orig))
+            noise = float(np.std(duq) + np.std(orig))
+            clear = min(len(orig), len(duq)) >= 2 and abs(delta) > noise
+            rows.append({"algo": algo, "env": env, "delta": delta, "noise": noise, "clear": clear, "paper": paper,
+                         "n": min(len(orig), len(duq))})
+            cells.append(f"{delta:+.2f}{'' if clear else ' (within seed SD)'} / {paper_text}")
+        lines.append(f"| {ALGO_NAMES.get(algo, algo)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n", rows
+
+
+def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict]) -> str:
+    out = []
+    paper_cells = [(a, e) for (a, r) in PAPER_TABLE1 if r == "DUQ" for e in PAPER_TABLE1[a, r]]
+    paper_up = sum(PAPER_TABLE1[a, "DUQ"][e][0] > PAPER_TABLE1[a, "original"][e][0] for a, e in paper_cells)
+    for st in statuses:
+        if st["finished"] < st["runs"]:
+            out.append(
+                f"- `{st['grid']}` is not complete: {st['finished']} of {st['runs']} runs finished, "
+                f"{len(st['in_progress'])} in progress, {st['not_started']} not started. "
+                "Cells with fewer than the grid's seeds are a progress report, not a result."
+            )
+        else:
+            out.append(f"- `{st['grid']}`: all {st['runs']} runs finished.")
+    if not rows:
+        out.append("- No (algorithm, environment) cell has finished runs of both rewards yet: nothing to compare.")
+    else:
+        up = [r for r in rows if r["delta"] > 0]
+        clear_up = [r for r in up if r["clear"]]
+        clear_down = [r for r in rows if r["delta"] < 0 and r["clear"]]
+        out.append(
+            f"- DUQ scores higher than the original reward in {len(up)} of {len(rows)} cells with both rewards "
+            f"finished; the difference exceeds the sum of the two seed SDs in {len(clear_up)} of those "
+            f"and, the other way, DUQ is clearly lower in {len(clear_down)}."
+        )
+        for label, group in (("helps", clear_up), ("hurts", clear_down)):
+            if group:
+                cells = ", ".join(f"{ALGO_NAMES.get(r['algo'], r['algo'])} on {r['env']} ({r['delta']:+.1f})" for r in group)
+                out.append(f"- DUQ clearly {label}: {cells}.")
+        with_paper = [r for r in rows if r["paper"] is not None]
+        if with_paper:
+            agree = sum((r["delta"] > 0) == (r["paper"] > 0) for r in with_paper)
+            out.append(f"- The sign of DUQ − original agrees with the paper's in {agree} of {len(with_paper)} comparable cells.")
+    out.append(
+        f"- The paper reports DUQ higher in {paper_up} of its {len(paper_cells)} cells, on D4RL's datasets, "
+        "over 2 seeds."
+    )
+    ratios = []
+    for run in budget_runs:
+        cfg = run["config"]
+        if cfg["algo"] in PAPER_EPOCHS:
+            ratios.append(PAPER_EPOCHS[cfg["algo"]] / (cfg["steps"] * cfg["batch_size"] / cfg["dataset_size"]))
+    if ratios:
+        low, high = f"1/{max(ratios):.0f}", f"1/{min(ratios):.0f}"
+        share = low if low == high else f"{low} to {high}"
+        out.append(
+            f"- Budget: our runs train for {share} of the paper's epochs (see Budget). "
+            "Scores still rising at the last evaluation (see the curves) are not the paper's end points."
+        )
+    out.append(
+        "- Our datasets are made here by our own SAC behaviour policies (see Datasets), not D4RL's files: "
+        "the absolute scores are not comparable with the paper's, only the direction of DUQ's effect is."
+    )
+    return "\n".join(out) + "\n"
+
+
+def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: str = "torchrl-duq report") -> str:
+    """The results page (``README.md``) of ``runs`` (Table 1 runs) and ``sweep_runs`` (DUQ settings)."""
+    finished = [run for run in runs if run["result"] is not None]
+    statuses = [grid_status(grid) for grid in grids]
+    envs = _envs(finished)
+    scores = final_scores(finished)
+    diff_table, rows = _differences(scores, envs)
+    all_runs = list(runs) + list(sweep_runs)
+    versions = defaultdict(int)
+    for run in all_runs:
+        version = run["config"].get("code_version") or {}
+        commit = version.get("git_commit")
+        versions[(commit[:12] if commit else "unknown") + (" (uncommitted changes)" if version.get("git_dirty") else "")] += 1
+    parts = [
+        "# Results: DUQ on our medium datasets\n",
+        f"Generated by `{command}` from the run files ({len(all_runs)} runs, "
+        f"{sum(r['result'] is not None for r in all_runs)} finished). Do not edit by hand: rerun the command.\n",
+        "## What has run\n",
+    ]
+    if statuses:
+        parts.append("| grid | runs | finished | in progress | not started |\n|---|---|---|---|---|")
+        parts += [f"| `{st['grid']}` | {st['runs']} | {st['finished']} | {len(st['in_progress'])} | {st['not_started']} |" for st in statuses]
+        progress = [row for st in statuses for row in st["in_progress"]]
+        if progress:
+            parts.append("\nIn progress (last evaluation / steps):\n")
+            parts += [f"- `{run_dir}`: {step} / {steps}" for run_dir, step, steps in progress]
+        parts.append("")
+    parts.append("Code versions (git commit: runs): " + ", ".join(f"`{k}`: {v}" for k, v in sorted(versions.items())) + "\n")
+    parts += ["## Budget\n", _budget(all_runs), "## Datasets\n", _datasets(all_runs)]
+    parts += [
+        "## Table 1: final normalised score (ours)\n",
+        "Mean ± SD over finished seeds (ddof = 0) of the last evaluation's mean over its episodes; "
+        "the better reward per algorithm and environment in bold.\n",
+        table1(runs) if finished else "No finished runs yet.\n",
+        "## Table 1 in the paper\n",
+        "D4RL's datasets, 2 seeds, 400 epochs (SAC 250).\n",
+        paper_table1(),
+        "## DUQ − original\n",
+        "Mean difference of the final score; \"within seed SD\" when it is no larger than the sum of the two SDs "
+        "(or a reward has a single seed).\n",
+        diff_table if envs else "No cell has finished runs yet.\n",
+    ]
+    if sweep_runs:
+        cfg = sweep_runs[0]["config"]
+        parts += [
+            f"## DUQ settings: {ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}\n",
+            "Final normalised score, mean ± SD (n) over finished seeds.\n",
+            sweep_table(sweep_runs),
+        ]
+        base = scores.get((cfg["algo"], "original", cfg["env"]))
+        if base:
+            parts.append(f"The original reward on the same data: {_mean_sd(base)[1]}.\n")
+    curve_envs = _envs(runs)
+    if curve_envs:
+        parts.append("## Learning curves\n")
+        parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
+    parts += ["## Reading\n", _reading(rows, statuses, all_runs)]
+    return "\n".join(parts)
+
+
+def write_report(
+    runs_dir: str | Path, out_dir: str | Path, *, window: int = 5, sweep_dir=None, grids=(), command: str | None = None
+) -> dict:
+    """Writes ``table1.md``, ``README.md`` and the curve PNGs of ``runs_dir`` into ``out_dir``.
+
+    Args:
+        runs_dir: root of the Table 1 run directories.
+        out_dir: where the report goes.
+        window (int): moving-average window of the curves, in evaluations.
+        sweep_dir (optional): root of the DUQ-settings sweep's run directories.
+        grids (optional): grid files whose progress the page reports.
+        command (str, optional): the command line printed at the top of the page.
+
+    Returns:
+        ``{"table": markdown, "table_path": Path, "readme_path": Path, "plots": [Path, ...], "runs": int}``.
     """
     runs = collect_runs(runs_dir)
-    if not runs:
+    sweep_runs = collect_runs(sweep_dir) if sweep_dir is not None else []
+    if not runs and not sweep_runs:
         raise FileNotFoundError(f"No run directories (config.json + evals.jsonl) under {runs_dir}.")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -170,18 +465,30 @@ def write_report(runs_dir: str | Path, out_dir: str | Path, *, window: int = 5) 
     table_path = out_dir / "table1.md"
     table_path.write_text(table)
     plots = plot_curves(runs, out_dir, window=window)
-    return {"table": table, "table_path": table_path, "plots": plots, "runs": len(runs)}
+    readme_path = out_dir / "README.md"
+    page = readme(runs, sweep_runs=sweep_runs, grids=grids, command=command or f"torchrl-duq report {runs_dir}")
+    readme_path.write_text(page)
+    return {"table": table, "table_path": table_path, "readme_path": readme_path, "plots": plots, "runs": len(runs)}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs_dir", help="root of the run directories (train's --out-dir)")
     parser.add_argument("--out", default=None, help="output folder; default: RUNS_DIR/report")
     parser.add_argument("--window", type=int, default=5, help="moving-average window, in evaluations")
+    parser.add_argument("--sweep", default=None, help="root of a DUQ-settings sweep's run directories")
+    parser.add_argument(
+        "--grid", action="append", default=[], help="a grid file whose progress to report (repeatable)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
+    import shlex
+    import sys
+
     out = args.out or str(Path(args.runs_dir) / "report")
-    report = write_report(args.runs_dir, out, window=args.window)
+    command = "torchrl-duq " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if sys.argv[1:2] == ["report"] else ["report", args.runs_dir]))
+    report = write_report(args.runs_dir, out, window=args.window, sweep_dir=args.sweep, grids=args.grid, command=command)
     print(report["table"])
-    print(json.dumps({"runs": report["runs"], "table": str(report["table_path"]), "plots": [str(p) for p in report["plots"]]}))
+    print(json.dumps({"runs": report["runs"], "table": str(report["table_path"]), "readme": str(report["readme_path"]),
+                      "plots": [str(p) for p in report["plots"]]}))
     return 0

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -244,8 +245,12 @@ def test_cli_trains_from_a_dataset_file(tmp_path, hopper_file, algo):
             "--hidden", "16", "--vae-hidden", "16", "--eval-interval", "10", "--eval-episodes", "1",
             "--eval-max-steps", "10", "--out-dir", str(tmp_path / "runs"), "--no-progress"]
     assert main(argv) == 0
-    result = json.loads((tmp_path / "runs" / "hopper" / f"{algo}-original" / "seed0" / "result.json").read_text())
+    run_dir = tmp_path / "runs" / "hopper" / f"{algo}-original" / "seed0"
+    result = json.loads((run_dir / "result.json").read_text())
     assert result["steps"] == 20 and result["dataset"] == str(path)
+    # The run records where its data came from.
+    provenance = json.loads((run_dir / "config.json").read_text())["dataset_metadata"]
+    assert provenance["format"] == "d4rl" and Path(provenance["path"]).resolve() == Path(path).resolve()
 
 
 @pytest.mark.parametrize("algo", ["cql", "bcq"])

@@ -3,7 +3,8 @@
 A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
 
     config.json      the full TrainConfig, written when the run starts, with the
-                     dataset size and the code version (package version, git commit)
+                     dataset's size and provenance (load_dataset's metadata: file,
+                     policy hash, seed, score) and the code version (git commit)
     evals.jsonl      one JSON row per evaluation (rewritten atomically each time)
     checkpoint.pt    networks, optimisers, RNG, evaluation history (atomic), at every
                      evaluation and every ``checkpoint_interval`` steps between them
@@ -263,6 +264,21 @@ def _resolve_dataset(cfg: TrainConfig, replay_buffer):
     return load_dataset(cfg.dataset, batch_size=cfg.batch_size, env=cfg.env)
 
 
+#: the dataset provenance a run records (from load_dataset's ``metadata``, when there is one)
+_DATASET_FIELDS = ("name", "path", "format", "gym_id", "policy_sha256", "seed", "size", "return_mean", "normalized_score")
+
+
+def _dataset_metadata(replay_buffer) -> dict[str, Any] | None:
+    metadata = getattr(replay_buffer, "metadata", None)
+    if not isinstance(metadata, dict):
+        return None
+    return {k: _jsonable(metadata[k]) for k in _DATASET_FIELDS if k in metadata}
+
+
+def _jsonable(value):
+    return value if isinstance(value, (str, int, float, bool, type(None))) else str(value)
+
+
 def _all_transforms(transform):
     # Compose nests: a DUQ inside a user's Compose counts too (else rewards would be shaped twice)
     from torchrl.envs.transforms import Compose
@@ -353,7 +369,13 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         files.write_evals(evals)
     else:
         files.write_json(
-            files.config, {**cfg.to_dict(), "dataset_size": dataset_size, "code_version": code_version()}
+            files.config,
+            {
+                **cfg.to_dict(),
+                "dataset_size": dataset_size,
+                "dataset_metadata": _dataset_metadata(replay_buffer),
+                "code_version": code_version(),
+            },
         )
     logger = _make_logger(cfg, files, logger_state)
 
