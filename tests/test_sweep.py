@@ -3,7 +3,7 @@ import json
 import pytest
 import torch
 
-from torchrl_duq.sweep import expand_grid, load_grid, run_sweep
+from torchrl_duq.sweep import expand_grid, load_grid, parse_only, run_sweep, select
 from torchrl_duq.train import RunFiles
 
 
@@ -54,6 +54,33 @@ class TestExpand:
         path = tmp_path / "grid.yaml"
         path.write_text("base:\n  steps: 10\ngrid:\n  algo: [sac, iql]\n")
         assert [c.algo for c in expand_grid(load_grid(path))] == ["sac", "iql"]
+
+
+class TestSelect:
+    def test_only_keeps_matching_runs(self):
+        runs = expand_grid({"grid": {"dataset": ["hopper-medium", "ant-medium"], "algo": ["cql", "sac"], "seed": [0, 1]}})
+        only = parse_only(["algo=sac", "env=ant,hopper", "seed=1"])
+        assert only == {"algo": ["sac"], "env": ["ant", "hopper"], "seed": [1]}
+        assert [(c.env, c.algo, c.seed) for c in select(runs, only)] == [("hopper", "sac", 1), ("ant", "sac", 1)]
+        assert select(runs, {}) == runs
+
+    def test_bad_only(self):
+        with pytest.raises(ValueError, match="FIELD=VALUE"):
+            parse_only(["algo"])
+        with pytest.raises(ValueError, match="Unknown TrainConfig field\\(s\\) \\['algorithm'\\] in --only"):
+            parse_only(["algorithm=sac"])
+
+    def test_cli_dry_run_lists_the_selected_runs(self, tmp_path, capsys):
+        from torchrl_duq.cli import main
+
+        grid = tmp_path / "grid.yaml"
+        grid.write_text(f"out_dir: {tmp_path}\ngrid:\n  algo: [cql, sac]\n  seed: [0, 1]\n")
+        assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac"]) == 0
+        lines = capsys.readouterr().out.splitlines()
+        assert lines == [f"new          {tmp_path}/hopper/sac-original/seed0",
+                         f"new          {tmp_path}/hopper/sac-original/seed1", "2 runs"]
+        with pytest.raises(ValueError, match="No run of .* matches --only algo=iql"):
+            main(["sweep", str(grid), "--dry-run", "--only", "algo=iql"])
 
 
 class TestRun:

@@ -483,10 +483,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import shlex
-    import sys
 
     out = args.out or str(Path(args.runs_dir) / "report")
-    command = "torchrl-duq " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if sys.argv[1:2] == ["report"] else ["report", args.runs_dir]))
+    words = ["torchrl-duq", "report", args.runs_dir]
+    words += ["--sweep", args.sweep] if args.sweep else []
+    for grid in args.grid:
+        words += ["--grid", grid]
+    words += ["--out", out] + (["--window", str(args.window)] if args.window != 5 else [])
+    command = " ".join(shlex.quote(w) for w in words)
     report = write_report(args.runs_dir, out, window=args.window, sweep_dir=args.sweep, grids=args.grid, command=command)
     print(report["table"])
     print(json.dumps({"runs": report["runs"], "table": str(report["table_path"]), "readme": str(report["readme_path"]),

@@ -37,7 +37,7 @@ from typing import Any
 
 from torchrl_duq.train.config import TrainConfig
 
-__all__ = ["expand_grid", "load_grid", "run_sweep"]
+__all__ = ["expand_grid", "load_grid", "parse_only", "run_sweep", "select"]
 
 _FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 
@@ -123,6 +123,42 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
             seen[run_dir] = cfg
             configs.append(cfg)
     return configs
+
+
+def parse_only(items: list[str]) -> dict[str, list[Any]]:
+    """``["algo=sac,bcq", "seed=0"]`` -> ``{"algo": ["sac", "bcq"], "seed": [0]}`` (values read as YAML).
+
+    Examples:
+        >>> parse_only(["algo=sac,bcq", "duq=true"])
+        {'algo': ['sac', 'bcq'], 'duq': [True]}
+    """
+    import yaml
+
+    selected: dict[str, list[Any]] = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        if not sep or not values:
+            raise ValueError(f"--only takes FIELD=VALUE[,VALUE...], got {item!r} (e.g. --only algo=sac).")
+        _check_fields({name: None}, "--only")
+        selected.setdefault(name, []).extend(yaml.safe_load(v) for v in values.split(","))
+    return selected
+
+
+def select(configs: list[TrainConfig], only: dict[str, list[Any]]) -> list[TrainConfig]:
+    """The runs whose (validated) fields take one of the listed values for every field of ``only``.
+
+    Examples:
+        >>> runs = expand_grid({"grid": {"algo": ["cql", "sac"], "seed": [0, 1]}})
+        >>> [(c.algo, c.seed) for c in select(runs, {"algo": ["sac"]})]
+        [('sac', 0), ('sac', 1)]
+    """
+    _check_fields(only, "--only")
+
+    def keep(cfg: TrainConfig) -> bool:
+        fields = cfg.to_dict()
+        return all(fields[k] in [_jsonable(v) for v in values] for k, values in only.items())
+
+    return [cfg for cfg in configs if keep(cfg)]
 
 
 def _jsonable(value):
@@ -246,10 +282,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads per run")
     parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
+    parser.add_argument(
+        "--only", action="append", default=[], metavar="FIELD=VALUE[,VALUE]",
+        help="run only the grid's runs with these values (repeatable; e.g. --only algo=cql on a GPU machine)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    configs = expand_grid(load_grid(args.grid))
+    configs = select(expand_grid(load_grid(args.grid)), parse_only(args.only))
+    if not configs:
+        raise ValueError(f"No run of {args.grid} matches --only {' '.join(args.only)}; see --dry-run for the grid's runs.")
     if args.dry_run:
         for cfg in configs:
             print(f"{_status(cfg):12s} {cfg.run_dir()}")
