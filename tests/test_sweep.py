@@ -98,6 +98,19 @@ class TestRun:
         assert [r["status"] for r in again] == ["skipped", "skipped"]
         assert [RunFiles(c.run_dir()).result.stat().st_mtime_ns for c in configs] == stamps
 
+    def test_a_run_another_process_trains_is_left_to_it(self, tmp_path, hopper_file):
+        import os
+        import socket
+
+        configs = expand_grid(tiny_grid(tmp_path, hopper_file))
+        busy = configs[1].run_dir()
+        busy.mkdir(parents=True)
+        (busy / ".lock").write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname()}))
+        records = {r["run"]: r for r in run_sweep(configs, parallel=1, threads=1, progress=False)}
+        assert records[str(configs[0].run_dir())]["status"] == "done"
+        assert records[str(busy)]["status"] == "busy" and "is being trained by pid" in records[str(busy)]["error"]
+        assert RunFiles(busy).status() == "new"
+
     def test_longer_budget_resumes(self, tmp_path, hopper_file):
         spec = tiny_grid(tmp_path, hopper_file, algo=["td3bc"])
         run_sweep(expand_grid(spec), parallel=1, threads=1, progress=False)

@@ -18,7 +18,9 @@ A grid is a YAML (or JSON) file::
 Each run is one :func:`torchrl_duq.train.train` call in its own process, with
 its own share of the CPU threads. Finished runs (a ``result.json`` at the
 configured number of steps) are skipped, interrupted ones resume from their
-checkpoint, and one run's failure does not stop the others. ``--backend ray``
+checkpoint, and one run's failure does not stop the others. A run being
+trained by another process (its ``.lock``) is left to it, so two sweeps over
+one grid share the work instead of colliding. ``--backend ray``
 sends the same runs to a Ray cluster (``ray.init(address=...)``) instead of
 local processes: Ray schedules them, nothing here does.
 """
@@ -187,11 +189,15 @@ def _run_one(config: dict, threads: int) -> dict:
 
     from torchrl_duq.train import train
 
+    from torchrl_duq.train.loop import RunLockedError
+
     torch.set_num_threads(threads)
     cfg = TrainConfig.from_dict({**config, "num_threads": threads, "progress": False})
     try:
         result = train(cfg)
         return {"run": str(cfg.run_dir()), "status": "done", "final_score": result["final_score"]}
+    except RunLockedError as err:  # another sweep (or a hand-started train) has it
+        return {"run": str(cfg.run_dir()), "status": "busy", "error": str(err)}
     except Exception as err:  # one failed run must not stop the grid
         return {"run": str(cfg.run_dir()), "status": "failed", "error": f"{type(err).__name__}: {err}",
                 "traceback": traceback.format_exc()}
@@ -228,8 +234,9 @@ def run_sweep(
         progress (bool): a progress bar over runs. Default: ``True``.
 
     Returns:
-        a list of dicts with ``run``, ``status`` (``"skipped"``, ``"done"`` or
-        ``"failed"``) and ``final_score`` or ``error``.
+        a list of dicts with ``run``, ``status`` (``"skipped"``, ``"done"``,
+        ``"busy"``: another process is training it, or ``"failed"``) and
+        ``final_score`` or ``error``.
 
     Examples:
         >>> import tempfile
@@ -301,8 +308,11 @@ def run(args: argparse.Namespace) -> int:
         configs, backend=args.backend, parallel=args.parallel, threads=args.threads, ray_address=args.ray_address
     )
     failed = [r for r in records if r["status"] == "failed"]
-    counts = {s: sum(r["status"] == s for r in records) for s in ("done", "skipped", "failed")}
-    print(f"{counts['done']} done, {counts['skipped']} already finished, {counts['failed']} failed")
+    counts = {s: sum(r["status"] == s for r in records) for s in ("done", "skipped", "busy", "failed")}
+    print(
+        f"{counts['done']} done, {counts['skipped']} already finished, "
+        f"{counts['busy']} being trained by another process, {counts['failed']} failed"
+    )
     for r in failed:
         print(f"FAILED {r['run']}: {r['error']}")
     return 1 if failed else 0

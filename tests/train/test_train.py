@@ -189,6 +189,31 @@ def test_run_files_record_the_code_version(tmp_path, hopper_data):
         assert len(version["git_commit"]) == 40 and isinstance(version["git_dirty"], bool)
 
 
+def write_lock(run_dir, pid):
+    import socket
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / ".lock").write_text(json.dumps({"pid": pid, "host": socket.gethostname()}))
+
+
+def test_a_run_locked_by_a_live_process_is_not_touched(tmp_path, hopper_data):
+    import subprocess
+
+    cfg = tiny(tmp_path)
+    other = subprocess.Popen(["sleep", "60"])
+    try:
+        write_lock(cfg.run_dir(), other.pid)
+        with pytest.raises(loop.RunLockedError, match=f"is being trained by pid {other.pid} on .*delete .*\\.lock"):
+            train(cfg, hopper_data)
+        assert sorted(p.name for p in cfg.run_dir().iterdir()) == [".lock"]  # nothing written
+    finally:
+        other.kill()
+        other.wait()
+    # Once that process is gone its lock is stale: taken over, and released at the end.
+    result = train(cfg, hopper_data)
+    assert result["steps"] == 30 and not (cfg.run_dir() / ".lock").exists()
+
+
 def test_resume_with_other_config_errors(tmp_path, hopper_data):
     train(tiny(tmp_path, steps=15), hopper_data)
     with pytest.raises(ConfigMismatchError, match="batch_size"):

@@ -18,10 +18,12 @@ point keeps every finished evaluation.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
 import os
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -35,7 +37,83 @@ from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
 from torchrl_duq.train.config import TrainConfig
 from torchrl_duq.train.factories import Agent, make_agent
 
-__all__ = ["DatasetMismatchError", "RunFiles", "check_dataset", "code_version", "evaluate", "make_update", "train"]
+__all__ = [
+    "DatasetMismatchError",
+    "RunFiles",
+    "RunLockedError",
+    "check_dataset",
+    "code_version",
+    "evaluate",
+    "make_update",
+    "run_lock",
+    "train",
+]
+
+
+class RunLockedError(RuntimeError):
+    """Raised when another live process is training the same run directory."""
+
+
+def _holder_alive(holder: dict) -> bool:
+    if holder.get("host") != socket.gethostname():
+        return True  # another machine's process: it cannot be checked from here
+    try:
+        os.kill(int(holder["pid"]), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def run_lock(run_dir: str | Path):
+    """Holds ``<run_dir>/.lock`` (pid and host) while a run trains, so that two
+    sweeps over one grid, or a sweep and a hand-started ``train``, never train
+    the same run at once. A lock left by a dead process on this machine is taken over.
+
+    Raises:
+        RunLockedError: a live process (or one on another host, which cannot be
+            checked) holds the lock.
+
+    Examples:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> with run_lock(d):
+        ...     try:
+        ...         with run_lock(d):
+        ...             pass
+        ...     except RunLockedError as err:
+        ...         print("locked:", "is being trained by pid" in str(err))
+        locked: True
+    """
+    path = Path(run_dir) / ".lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    me = {"pid": os.getpid(), "host": socket.gethostname()}
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                holder = json.loads(path.read_text())
+            except (OSError, ValueError):
+                holder = {}
+            if holder and _holder_alive(holder):
+                raise RunLockedError(
+                    f"{run_dir} is being trained by pid {holder.get('pid')} on {holder.get('host')} "
+                    f"(since its {path.name}); wait for it, or delete {path} if that process is gone."
+                ) from None
+            path.unlink(missing_ok=True)  # left by a dead process (or unreadable): take it over
+            continue
+        with os.fdopen(fd, "w") as f:
+            json.dump(me, f)
+        break
+    else:
+        raise RunLockedError(f"Could not take {path}: another process took it at the same time.")
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
 
 
 @functools.lru_cache(maxsize=1)
@@ -332,12 +410,21 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         (20, 2)
     """
     cfg = config.validate()
-    info = env_info(cfg.env)
+    env_info(cfg.env)  # an unknown environment errors here, before anything is written
     files = RunFiles(cfg.run_dir())
     saved = files.read_config()
     if saved is not None:
         cfg.check_same_run(saved, files.dir)
     result = files.read_result()
+    if result is not None and result["steps"] >= cfg.steps:
+        return result
+    with run_lock(files.dir):
+        return _train(cfg, files, replay_buffer)
+
+
+def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
+    info = env_info(cfg.env)
+    result = files.read_result()  # again, under the lock: another process may have just finished it
     if result is not None and result["steps"] >= cfg.steps:
         return result
     ckpt = files.load_checkpoint()
