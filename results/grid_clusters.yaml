@@ -1,8 +1,11 @@
-# DUQ settings sweep (issue 5): n_clusters in {256, 1024, 4096} x two sigmoid ranges, BCQ on halfcheetah-medium.
+# DUQ settings sweep (issue 5): n_clusters in {256, 1024, 4096} x two sigmoid ranges, SAC on halfcheetah-medium:
+# the paper's largest DUQ effect (SAC 10.96 -> 41.63 there), and the
+# cheapest of the three algorithms (measured on hopper-medium beside two busy cores: SAC ~45 updates/s,
+# BCQ 6.9, CQL 5.6), so the 18 runs take hours, not days.
 # Each setting gets its own out_dir, since a run directory names env, algorithm, reward and seed only.
 base:
   dataset: halfcheetah-medium
-  algo: bcq
+  algo: sac
   duq: true
   steps: 50000
   eval_interval: 5000
