@@ -213,8 +213,9 @@ def grid_status(grid_path: str | Path) -> dict:
     """Where a sweep grid stands, from its run files (checkpoints are not needed).
 
     Returns:
-        ``{"grid", "runs", "finished", "in_progress": [(run_dir, step, steps)], "not_started"}``;
-        a run is in progress when it has evaluations but no ``result.json`` at its steps.
+        ``{"grid", "runs", "finished", "in_progress": [(run_dir, step, steps)], "not_started", "plan"}``;
+        a run is in progress when it has evaluations but no ``result.json`` at its steps;
+        ``plan`` says in words how many runs of each algorithm and budget the grid holds.
     """
     from torchrl_duq.sweep import expand_grid, load_grid
 
@@ -231,7 +232,15 @@ def grid_status(grid_path: str | Path) -> dict:
             in_progress.append((str(cfg.run_dir()), evals[-1]["step"], cfg.steps))
         else:
             new += 1
-    return {"grid": str(grid_path), "runs": len(configs), "finished": finished, "in_progress": in_progress, "not_started": new}
+    plan = defaultdict(int)
+    for cfg in configs:
+        plan[ALGO_NAMES.get(cfg.algo, cfg.algo), cfg.steps, cfg.batch_size, cfg.eval_interval, cfg.eval_episodes] += 1
+    plan_text = "; ".join(
+        f"{n} {algo} runs of {steps} steps (batch {batch}), evaluated every {every} steps on {episodes} episodes"
+        for (algo, steps, batch, every, episodes), n in plan.items()
+    )
+    return {"grid": str(grid_path), "runs": len(configs), "finished": finished, "in_progress": in_progress,
+            "not_started": new, "plan": plan_text}
 
 
 def sweep_table(runs: list[dict]) -> str:
@@ -406,8 +415,14 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
             parts.append("\nIn progress (last evaluation / steps):\n")
             parts += [f"- `{run_dir}`: {step} / {steps}" for run_dir, step, steps in progress]
         parts.append("")
-    parts.append("Code versions (git commit: runs): " + ", ".join(f"`{k}`: {v}" for k, v in sorted(versions.items())) + "\n")
-    parts += ["## Budget\n", _budget(all_runs), "## Datasets\n", _datasets(all_runs)]
+    if versions:
+        parts.append("Code versions (git commit: runs): " + ", ".join(f"`{k}`: {v}" for k, v in sorted(versions.items())) + "\n")
+    parts.append("## Budget\n")
+    for st in statuses:
+        parts.append(f"- `{st['grid']}` plans: {st['plan']}.")
+    parts.append("")
+    parts += [_budget(all_runs) if all_runs else "No runs yet.\n", "## Datasets\n"]
+    parts.append(_datasets(all_runs) if all_runs else "No runs yet.\n")
     parts += [
         "## Table 1: final normalised score (ours)\n",
         "Mean ± SD over finished seeds (ddof = 0) of the last evaluation's mean over its episodes; "
@@ -457,8 +472,11 @@ def write_report(
     """
     runs = collect_runs(runs_dir)
     sweep_runs = collect_runs(sweep_dir) if sweep_dir is not None else []
-    if not runs and not sweep_runs:
-        raise FileNotFoundError(f"No run directories (config.json + evals.jsonl) under {runs_dir}.")
+    if not runs and not sweep_runs and not grids:
+        raise FileNotFoundError(
+            f"No run directories (config.json + evals.jsonl) under {runs_dir}; "
+            "pass --grid GRID.yaml to report a grid that has not started."
+        )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     table = table1(runs)
