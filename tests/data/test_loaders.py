@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import h5py
 import numpy as np
@@ -262,6 +263,27 @@ def test_make_dataset_small(tmp_path):
         make_dataset("hopper-medium", size=300, root=tmp_path, num_envs=3, progress=False)
     make_dataset("hopper-medium", size=200, root=tmp_path, num_envs=2, progress=False, overwrite=True)
     assert len(load_dataset("hopper-medium", root=tmp_path)) == 200
+
+
+def test_make_dataset_records_whether_it_is_in_the_medium_band(tmp_path, monkeypatch):
+    import torchrl_duq.data.generate as generate
+
+    monkeypatch.setitem(generate.MEDIUM_BANDS, "hopper", (-1000.0, 1000.0))
+    path = make_dataset("hopper-medium", size=1500, root=tmp_path / "a", format="d4rl", num_envs=2, progress=False)
+    meta = json.loads(h5py.File(path, "r").attrs["torchrl_duq"])
+    assert meta["band"] == [-1000.0, 1000.0] and meta["in_band"] is True and meta["policy_provisional"] is False
+    monkeypatch.setitem(generate.MEDIUM_BANDS, "hopper", (1000.0, 2000.0))
+    with pytest.warns(UserWarning, match=r"normalised score -?\d+\.\d is outside the medium band \[1000, 2000\]"):
+        path = make_dataset("hopper-medium", size=1500, root=tmp_path / "b", format="d4rl", num_envs=2, progress=False)
+    meta_b = json.loads(h5py.File(path, "r").attrs["torchrl_duq"])
+    assert meta_b["in_band"] is False and meta_b["normalized_score"] == meta["normalized_score"]  # same seed, same data
+    assert meta["complete_episodes"] > 0
+    # Too few transitions to finish an episode: no band is judged, and nothing warns.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        path = make_dataset("hopper-medium", size=20, root=tmp_path / "c", format="d4rl", num_envs=2, progress=False)
+    meta_c = json.loads(h5py.File(path, "r").attrs["torchrl_duq"])
+    assert meta_c["complete_episodes"] == 0 and meta_c["in_band"] is None and meta_c["band"] == [1000.0, 2000.0]
 
 
 def test_make_dataset_workers(tmp_path):

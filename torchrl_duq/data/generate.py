@@ -10,17 +10,19 @@ MDP terminations ``terminated``; the two are never merged.
 """
 from __future__ import annotations
 
+import json
 import os
 import platform
 import shutil
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_duq.data.behaviour import load_policy, policy_path, sha256_file
+from torchrl_duq.data.behaviour import MEDIUM_BANDS, load_policy, policy_path, sha256_file
 from torchrl_duq.data.formats import (
     episodes_to_transitions,
     write_d4rl,
@@ -251,9 +253,23 @@ def make_dataset(
             episodes = [ep for part in pool.starmap(_rollout_worker, jobs) for ep in part]
     elapsed = time.time() - t0
     returns = np.array([e["return"] for e in episodes if e["complete"]])
-    if len(returns) == 0:  # too small to finish an episode: score the cut ones
+    judged = len(returns) > 0
+    if not judged:  # too small to finish an episode: score the cut ones (but judge no band on them)
         returns = np.array([e["return"] for e in episodes])
     env = gym.make(info.gym_id, **info.gym_kwargs)
+    score = float(normalized_score(domain, float(returns.mean())))
+    band = MEDIUM_BANDS.get(domain) if level == "medium" else None
+    # judged on complete episodes only; None when there is no band or no complete episode
+    in_band = bool(band[0] <= score <= band[1]) if band is not None and judged else None
+    policy_json = policy_file.with_suffix(".json")
+    provisional = bool(json.loads(policy_json.read_text()).get("provisional")) if policy_json.exists() else None
+    if in_band is False:
+        warnings.warn(
+            f"{name}: the dataset's normalised score {score:.1f} is outside the medium band "
+            f"[{band[0]:g}, {band[1]:g}]{' (the policy is provisional)' if provisional else ''}; "
+            "it is written, and its metadata says in_band: false.",
+            stacklevel=2,
+        )
     metadata = {
         "name": name,
         "env": domain,
@@ -274,8 +290,11 @@ def make_dataset(
         "terminated_episodes": int(sum(bool(e["terminations"][-1]) for e in episodes)),
         "return_mean": float(returns.mean()),
         "return_sd": float(returns.std()),
-        "normalized_score": float(normalized_score(domain, float(returns.mean()))),
+        "normalized_score": score,
         "normalized_score_sd": float(100.0 * returns.std() / (info.expert_score - info.random_score)),
+        "band": list(band) if band is not None else None,
+        "in_band": in_band,
+        "policy_provisional": provisional,
         "ref_min_score": info.random_score,
         "ref_max_score": info.expert_score,
         "rollout_seconds": round(elapsed, 1),
