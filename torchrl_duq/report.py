@@ -262,27 +262,27 @@ def sweep_table(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _values(runs: list[dict], key) -> str:
-    """The distinct values of ``key(run)`` over ``runs``, comma-separated."""
-    return ", ".join(str(v) for v in sorted({key(run) for run in runs}, key=str))
-
-
 def _budget(runs: list[dict]) -> str:
+    """Per algorithm: the steps, batch, epochs and evaluation settings its runs used."""
     lines = [
         "| Algorithm | runs | gradient steps | batch | epochs of the dataset | paper's epochs | evaluation |",
         "|---|---|---|---|---|---|---|",
     ]
     by_algo = defaultdict(list)
     for run in runs:
-        by_algo[run["config"]["algo"]].append(run)
+        by_algo[run["config"]["algo"]].append(run["config"])
     for algo in [a for a in ALGO_ORDER if a in by_algo]:
-        group = by_algo[algo]
-        cfg = lambda run: run["config"]  # noqa: E731
-        epochs = _values(group, lambda r: round(cfg(r)["steps"] * cfg(r)["batch_size"] / cfg(r)["dataset_size"], 2))
-        evaluation = _values(group, lambda r: f"every {cfg(r)['eval_interval']} steps, {cfg(r)['eval_episodes']} episodes")
+        configs = by_algo[algo]
+
+        def values(key) -> str:  # the distinct values over the algorithm's runs
+            return ", ".join(str(v) for v in sorted({key(c) for c in configs}, key=str))
+
         lines.append(
-            f"| {ALGO_NAMES.get(algo, algo)} | {len(group)} | {_values(group, lambda r: cfg(r)['steps'])} | "
-            f"{_values(group, lambda r: cfg(r)['batch_size'])} | {epochs} | {PAPER_EPOCHS.get(algo, '–')} | {evaluation} |"
+            f"| {ALGO_NAMES.get(algo, algo)} | {len(configs)} | {values(lambda c: c['steps'])} | "
+            f"{values(lambda c: c['batch_size'])} | "
+            f"{values(lambda c: round(c['steps'] * c['batch_size'] / c['dataset_size'], 2))} | "
+            f"{PAPER_EPOCHS.get(algo, '–')} | "
+            f"{values(lambda c: 'every %d steps, %d episodes' % (c['eval_interval'], c['eval_episodes']))} |"
         )
     return "\n".join(lines) + "\n"
 
