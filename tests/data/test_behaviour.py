@@ -30,7 +30,7 @@ def test_stops_in_band_and_saves(tmp_path, monkeypatch):
     assert path is not None and path.exists()
     record = json.loads(path.with_suffix(".json").read_text())
     assert record["sha256"] == sha256_file(path) and record["command"] == "test"
-    assert record["eval_episodes"] == 2 and not record["provisional"]  # 1 + 1 confirmation episode
+    assert record["eval_episodes"] == 1 and not record["provisional"]  # the confirmation's fresh episode
     assert -100 <= record["normalized_score"] <= 100
     assert path.with_suffix(".log").exists()
     actor, meta = load_policy(path)
@@ -38,6 +38,39 @@ def test_stops_in_band_and_saves(tmp_path, monkeypatch):
 
     out = actor(TensorDict(observation=torch.zeros(3, 11), batch_size=[3]))
     assert out["action"].shape == (3, 3) and out["action"].abs().max() <= 1
+
+
+def test_score_interval():
+    from torchrl_duq.envs import ENVS
+
+    low, high = ENVS["hopper"].random_score, ENVS["hopper"].expert_score
+    returns = [low + (high - low) * f for f in (0.3, 0.5)]  # scores 30 and 50
+    mean, half = behaviour._score_interval("hopper", returns)
+    # SD (ddof=1) of the scores is 10 * sqrt(2); 2 SE = 2 * 10 * sqrt(2) / sqrt(2) = 20
+    assert mean == pytest.approx(40.0) and half == pytest.approx(20.0)
+    assert behaviour._score_interval("hopper", returns[:1]) == (pytest.approx(30.0), 0.0)
+
+
+def test_a_confirmation_straddling_the_band_trains_on(tmp_path, monkeypatch):
+    from torchrl_duq.envs import ENVS
+
+    zero = ENVS["hopper"].random_score  # the return of normalised score 0
+    monkeypatch.setitem(behaviour.MEDIUM_BANDS, "hopper", (-1.0, 1.0))
+    confirmations = iter([[zero - 100, zero + 100, zero - 100, zero + 100], [zero] * 4])
+
+    def fake_evaluate(actor, env, episodes, seed):
+        return next(confirmations) if episodes == 4 else [zero]
+
+    monkeypatch.setattr(behaviour, "_evaluate", fake_evaluate)
+    path = train_behaviour_policy(_config(tmp_path, confirm_episodes=4))
+    record = json.loads(path.with_suffix(".json").read_text())
+    # In band at step 200, but the confirmation's 2 SE (2 * SD / sqrt(4) = SD = 115.47 in return,
+    # 3.5 points) left the band (-1, 1): kept training.
+    assert record["env_steps"] == 400 and record["eval_episodes"] == 4
+    sd = (4 * 100**2 / 3) ** 0.5
+    assert record["history"][0]["confirm_2se"] == pytest.approx(100 * sd / (ENVS["hopper"].expert_score - zero))
+    log = (tmp_path / "runs" / "hopper-medium" / "train.log").read_text()
+    assert "not inside the band yet, training on" in log and log.count("fresh episodes") == 2
 
 
 def test_resume_and_export(tmp_path, monkeypatch):

@@ -171,7 +171,9 @@ class BehaviourConfig:
     depth: int = 2  # hidden layers of actor and critics
     eval_every: int = 2_500  # env steps between evaluations (and checkpoints)
     eval_episodes: int = 10  # episodes per evaluation, stochastic policy as in D4RL
-    confirm_episodes: int = 20  # more episodes when an evaluation is in band; stop only if all are in band too
+    # fresh episodes when an evaluation is in band; stop only if their mean +- 2 standard errors
+    # lies inside the band (a 1M-transition dataset's mean must land in it, not one lucky evaluation)
+    confirm_episodes: int = 100
     run_dir: str = "runs/behaviour"  # checkpoints and log go to <run_dir>/<domain>-medium/
     out_dir: str = field(default_factory=lambda: str(POLICY_DIR))  # where the final actor is written
     num_threads: int = 1  # torch intra-op threads; the machine is shared
@@ -194,6 +196,16 @@ def _evaluate(actor, env, episodes: int, seed: int) -> list[float]:
             done = term or trunc
         returns.append(ret)
     return returns
+
+
+def _score_interval(name: str, returns: list[float]) -> tuple[float, float]:
+    """Mean normalised score of ``returns`` and two standard errors of it."""
+    r = np.asarray(returns, dtype=np.float64)
+    mean = float(normalized_score(name, float(r.mean())))
+    if len(r) < 2:
+        return mean, 0.0
+    two_se = 2.0 * r.std(ddof=1) / np.sqrt(len(r))
+    return mean, float(normalized_score(name, float(r.mean() + two_se))) - mean
 
 
 def _logger(path: Path) -> logging.Logger:
@@ -340,13 +352,20 @@ def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) 
                 f"step {step:>8d}  return {mean:8.1f} ± {sd:6.1f}  score {score:6.1f}  "
                 f"band [{lo}, {hi}]  alpha {loss.log_alpha.exp().item():.3f}  {fps:.0f} steps/s"
             )
-            if lo <= score <= hi and step >= config.init_random_steps and config.confirm_episodes:
-                # One lucky evaluation is not a medium policy: the dataset's mean must land in the band too.
-                returns = returns + _evaluate(actor, eval_env, config.confirm_episodes, seed=10_000 * evals + 5_000)
-                score = normalized_score(info.name, float(np.mean(returns)))
-                history[-1]["confirm_score"] = score
-                log.info(f"in band; confirmation over {len(returns)} episodes: score {score:6.1f}")
-            if lo <= score <= hi and step >= config.init_random_steps:
+            in_band = lo <= score <= hi and step >= config.init_random_steps
+            if in_band and config.confirm_episodes:
+                # One lucky evaluation is not a medium policy: on fresh episodes (the selecting
+                # evaluation would bias the mean upwards), the mean +- 2 standard errors must lie
+                # inside the band, so that the dataset's mean lands in it too.
+                returns = _evaluate(actor, eval_env, config.confirm_episodes, seed=10_000 * evals + 5_000)
+                score, half = _score_interval(info.name, returns)
+                in_band = lo <= score - half and score + half <= hi
+                history[-1].update(confirm_score=score, confirm_2se=half, confirm_episodes=len(returns))
+                log.info(
+                    f"in band; confirmation over {len(returns)} fresh episodes: score {score:6.1f} ± {half:.1f} "
+                    f"(2 SE) -> {'in band' if in_band else 'not inside the band yet, training on'}"
+                )
+            if in_band:
                 saved = _save_policy(actor, config, info, name, step, returns, score, history, command, run_dir)
                 log.info(f"score {score:.1f} in band: saved {saved}")
                 break
