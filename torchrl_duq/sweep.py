@@ -183,6 +183,21 @@ def _status(cfg: TrainConfig) -> str:
     return files.status()
 
 
+def _die_with_parent() -> None:
+    # A local worker ends when the sweep that started it dies (killed, or its session ended):
+    # an orphan would go on taking runs from a queue nobody reads. Its run resumes from its
+    # checkpoint next time. Linux only (prctl PR_SET_PDEATHSIG); elsewhere a no-op.
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+
+
 def _run_one(config: dict, threads: int) -> dict:
     # Runs in a worker process (or a Ray task): one run, its own thread budget.
     import torch
@@ -257,7 +272,7 @@ def run_sweep(
     if backend == "local":
         parallel = max(1, min(parallel or cores, len(todo) or 1))
         threads = threads or max(1, cores // parallel)
-        with cf.ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn")) as pool:
+        with cf.ProcessPoolExecutor(parallel, mp_context=mp.get_context("spawn"), initializer=_die_with_parent) as pool:
             futures = {pool.submit(_run_one, c.to_dict(), threads): c for c in todo}
             for future in cf.as_completed(futures):
                 records.append(_collect(future.result, futures[future]))
