@@ -101,7 +101,7 @@ def run_lock(run_dir: str | Path):
             if holder and _holder_alive(holder):
                 raise RunLockedError(
                     f"{run_dir} is being trained by pid {holder.get('pid')} on {holder.get('host')} "
-                    f"(since its {path.name}); wait for it, or delete {path} if that process is gone."
+                    f"(its {path.name}); wait for it, or delete {path} if that process is gone."
                 ) from None
             path.unlink(missing_ok=True)  # left by a dead process (or unreadable): take it over
             continue
