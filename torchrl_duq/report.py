@@ -223,8 +223,7 @@ def grid_status(grid_path: str | Path) -> dict:
     finished, in_progress, new = 0, [], 0
     for cfg in configs:
         files = RunFiles(cfg.run_dir())
-        result = files.read_result()
-        if result is not None and result.get("steps", 0) >= cfg.steps:
+        if files.finished_result(cfg.steps) is not None:
             finished += 1
             continue
         evals = files.read_evals()
@@ -262,6 +261,11 @@ def sweep_table(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _epochs(cfg: dict) -> float:
+    """Passes over the dataset a run's budget makes."""
+    return cfg["steps"] * cfg["batch_size"] / cfg["dataset_size"]
+
+
 def _budget(runs: list[dict]) -> str:
     """Per algorithm: the steps, batch, epochs and evaluation settings its runs used."""
     lines = [
@@ -280,7 +284,7 @@ def _budget(runs: list[dict]) -> str:
         lines.append(
             f"| {ALGO_NAMES.get(algo, algo)} | {len(configs)} | {values(lambda c: c['steps'])} | "
             f"{values(lambda c: c['batch_size'])} | "
-            f"{values(lambda c: round(c['steps'] * c['batch_size'] / c['dataset_size'], 2))} | "
+            f"{values(lambda c: round(_epochs(c), 2))} | "
             f"{PAPER_EPOCHS.get(algo, '–')} | "
             f"{values(lambda c: 'every %d steps, %d episodes' % (c['eval_interval'], c['eval_episodes']))} |"
         )
@@ -326,8 +330,7 @@ def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
             delta = float(np.mean(duq) - np.mean(orig))
             noise = float(np.std(duq) + np.std(orig))
             clear = min(len(orig), len(duq)) >= 2 and abs(delta) > noise
-            rows.append({"algo": algo, "env": env, "delta": delta, "noise": noise, "clear": clear, "paper": paper,
-                         "n": min(len(orig), len(duq))})
+            rows.append({"algo": algo, "env": env, "delta": delta, "clear": clear, "paper": paper})
             cells.append(f"{delta:+.2f}{'' if clear else ' (within seed SD)'} / {paper_text}")
         lines.append(f"| {ALGO_NAMES.get(algo, algo)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n", rows
@@ -373,7 +376,7 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict]) ->
     for run in budget_runs:
         cfg = run["config"]
         if cfg["algo"] in PAPER_EPOCHS:
-            ratios.append(PAPER_EPOCHS[cfg["algo"]] / (cfg["steps"] * cfg["batch_size"] / cfg["dataset_size"]))
+            ratios.append(PAPER_EPOCHS[cfg["algo"]] / _epochs(cfg))
     if ratios:
         low, high = f"1/{max(ratios):.0f}", f"1/{min(ratios):.0f}"
         share = low if low == high else f"{low} to {high}"

@@ -176,11 +176,10 @@ def _status(cfg: TrainConfig) -> str:
     from torchrl_duq.train import RunFiles
 
     files = RunFiles(cfg.run_dir())
-    result = files.read_result()
-    if result is not None:
-        # a run finished at a smaller budget continues from its checkpoint
-        return "finished" if result.get("steps", 0) >= cfg.steps else "interrupted"
-    return files.status()
+    if files.finished_result(cfg.steps) is not None:
+        return "finished"
+    # a run finished at a smaller budget continues from its checkpoint
+    return "interrupted" if files.read_result() is not None else files.status()
 
 
 def _die_with_parent() -> None:
@@ -202,9 +201,7 @@ def _run_one(config: dict, threads: int) -> dict:
     # Runs in a worker process (or a Ray task): one run, its own thread budget.
     import torch
 
-    from torchrl_duq.train import train
-
-    from torchrl_duq.train.loop import RunLockedError
+    from torchrl_duq.train import RunLockedError, train
 
     torch.set_num_threads(threads)
     cfg = TrainConfig.from_dict({**config, "num_threads": threads, "progress": False})

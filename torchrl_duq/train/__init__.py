@@ -1,7 +1,15 @@
 """Offline training of CQL, BCQ, SAC, IQL and TD3+BC with or without DUQ."""
 from torchrl_duq.train.config import ALGOS, ConfigMismatchError, TrainConfig
 from torchrl_duq.train.factories import Agent, make_agent
-from torchrl_duq.train.loop import DatasetMismatchError, RunFiles, check_dataset, evaluate, make_update, train
+from torchrl_duq.train.loop import (
+    DatasetMismatchError,
+    RunFiles,
+    RunLockedError,
+    check_dataset,
+    evaluate,
+    make_update,
+    train,
+)
 
 __all__ = [
     "ALGOS",
@@ -9,6 +17,7 @@ __all__ = [
     "ConfigMismatchError",
     "DatasetMismatchError",
     "RunFiles",
+    "RunLockedError",
     "TrainConfig",
     "check_dataset",
     "evaluate",

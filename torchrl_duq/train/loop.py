@@ -197,6 +197,12 @@ class RunFiles:
     def read_result(self) -> dict | None:
         return self._read_json(self.result)
 
+    def finished_result(self, steps: int) -> dict | None:
+        """The ``result.json`` of a run finished at ``steps`` or more; None otherwise (a run
+        finished at a smaller budget continues from its checkpoint)."""
+        result = self.read_result()
+        return result if result is not None and result.get("steps", 0) >= steps else None
+
     def read_evals(self) -> list[dict]:
         if not self.evals.exists():
             return []
@@ -415,8 +421,8 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
     saved = files.read_config()
     if saved is not None:
         cfg.check_same_run(saved, files.dir)
-    result = files.read_result()
-    if result is not None and result["steps"] >= cfg.steps:
+    result = files.finished_result(cfg.steps)
+    if result is not None:
         return result
     with run_lock(files.dir):
         return _train(cfg, files, replay_buffer)
@@ -424,8 +430,8 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
 
 def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     info = env_info(cfg.env)
-    result = files.read_result()  # again, under the lock: another process may have just finished it
-    if result is not None and result["steps"] >= cfg.steps:
+    result = files.finished_result(cfg.steps)  # again, under the lock: another process may have just finished it
+    if result is not None:
         return result
     ckpt = files.load_checkpoint()
     if ckpt is not None and not cfg.resume:
