@@ -51,7 +51,18 @@ __all__ = [
 
 
 class RunLockedError(RuntimeError):
-    """Raised when another live process is training the same run directory."""
+    """Raised when another live process is training the same run directory.
+
+    Examples:
+        >>> import tempfile
+        >>> cfg = TrainConfig(out_dir=tempfile.mkdtemp())
+        >>> with run_lock(cfg.run_dir()):  # as if another process were training it
+        ...     try:
+        ...         train(cfg)
+        ...     except RunLockedError as err:
+        ...         print("busy:", "is being trained by pid" in str(err))
+        busy: True
+    """
 
 
 def _holder_alive(holder: dict) -> bool:
