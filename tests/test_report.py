@@ -7,11 +7,14 @@ from torchrl_duq.report import PAPER_TABLE1, collect_runs, grid_status, moving_a
 from torchrl_duq.train import RunFiles, TrainConfig, train
 
 
-def fake_run(root, env, algo, duq, seed, scores, finished=True, **fields):
+def fake_run(root, env, algo, duq, seed, scores, finished=True, speeds=None, **fields):
     cfg = TrainConfig(algo=algo, dataset=f"{env}-medium", duq=duq, seed=seed, out_dir=str(root), **fields).validate()
     files = RunFiles(cfg.run_dir())
     files.write_json(files.config, {**cfg.to_dict(), "dataset_size": 1000})
-    files.write_evals([{"step": 10 * (i + 1), "epoch": float(i + 1), "score_mean": s} for i, s in enumerate(scores)])
+    rows = [{"step": 10 * (i + 1), "epoch": float(i + 1), "score_mean": s} for i, s in enumerate(scores)]
+    for row, speed in zip(rows, speeds or ()):
+        row["updates_per_s"] = speed
+    files.write_evals(rows)
     if finished:
         files.write_json(files.result, {"final_score": scores[-1], "steps": 10 * len(scores)})
 
@@ -68,8 +71,8 @@ def test_report_command_on_real_runs(tmp_path, capsys):
 def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     for seed, (orig, duq) in enumerate([(10.0, 40.0), (20.0, 44.0)]):
-        fake_run("runs", "hopper", "cql", False, seed, [1.0, orig], steps=20)
-        fake_run("runs", "hopper", "cql", True, seed, [1.0, duq], steps=20)
+        fake_run("runs", "hopper", "cql", False, seed, [1.0, orig], steps=20, speeds=[1.0, 2.0])
+        fake_run("runs", "hopper", "cql", True, seed, [1.0, duq], steps=20, speeds=[3.0, 4.0])
     for seed, (orig, duq) in enumerate([(50.0, 49.0), (50.0, 51.0)]):
         fake_run("runs", "walker2d", "bcq", False, seed, [orig], steps=10)
         fake_run("runs", "walker2d", "bcq", True, seed, [duq], steps=10)
@@ -82,6 +85,8 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     status = grid_status(grid)
     assert (status["runs"], status["finished"], status["not_started"]) == (6, 4, 1)
     assert status["in_progress"] == [("runs/hopper/cql-duq/seed2", 10, 20)]
+    # seed 2 of DUQ is at step 10 of 20, seed 2 of the original reward has not started.
+    assert status["steps_left"] == {"cql": 10 + 20}
 
     report = write_report("runs", "out", sweep_dir="sweep", grids=[grid], command="torchrl-duq report runs")
     page = report["readme_path"].read_text()
@@ -91,7 +96,12 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert f"| `{grid}` | 6 | 4 | 1 | 1 |" in lines
     assert "- `runs/hopper/cql-duq/seed2`: 10 / 20" in lines
     # Budget: epochs = steps * batch / dataset size = 20 * 256 / 1000
-    assert "| CQL | 7 | 10, 20 | 256 | 2.56, 5.12 | 400 | every 10000 steps, 10 episodes |" in lines
+    # updates/s: the median of 1, 2, 3, 4 (twice each) = 2.5; the sweep's CQL runs recorded none.
+    assert "| CQL | 7 | 10, 20 | 256 | 2.56, 5.12 | 400 | every 10000 steps, 10 episodes | 2.5 |" in lines
+    assert "| BCQ | 4 | 10 | 256 | 2.56 | 400 | every 10000 steps, 10 episodes | – |" in lines
+    # 30 steps at 2.5 updates/s = 12 s = 0.0 CPU-hours.
+    assert any(line.startswith(f"- `{grid}` plans: 6 CQL runs of 20 steps") and line.endswith(
+        "Left to run: CQL 30 steps ≈ 0.0 CPU-hours of updates at 2.5 updates/s.") for line in lines)
     assert "| CQL | DUQ | **42.00 ± 2.00 (n=2)** | – |" in lines
     assert "| BCQ | original | – | 50.00 ± 0.00 (n=2) |" in lines
     # DUQ - original next to the paper's: 42 - 15 = +27 beyond 2 + 5; 0 within 1 + 0.
@@ -116,3 +126,14 @@ def test_paper_table_is_the_papers():
     assert lines[0] == "| Algorithm | Reward | hopper-medium | halfcheetah-medium | walker2d-medium | ant-medium |"
     assert lines[3] == "| CQL | DUQ | 30.01 ± 0.03 | **40.21 ± 5.42** | **81.35 ± 0.26** | **18.33 ± 3.25** |"
     assert lines[6] == "| SAC | original | 0.71 ± 0.04 | 10.96 ± 3.03 | **1.89 ± 1.61** | -46.72 ± 0.17 |"
+
+
+def test_work_left_in_cpu_hours():
+    from torchrl_duq.report import _work_left
+
+    status = {"steps_left": {"sac": 36_000, "cql": 90_000}}
+    # 36,000 steps at 10 updates/s = 3,600 s = 1 hour; CQL has no run yet.
+    assert _work_left(status, {"sac": 10.0}) == (
+        "CQL 90,000 steps (no speed measured yet); SAC 36,000 steps ≈ 1.0 CPU-hours of updates at 10.0 updates/s"
+    )
+    assert _work_left({"steps_left": {}}, {"sac": 10.0}) == "nothing"

@@ -41,6 +41,7 @@ __all__ = [
     "run",
     "sweep_table",
     "table1",
+    "update_speeds",
     "write_report",
 ]
 
@@ -213,14 +214,17 @@ def grid_status(grid_path: str | Path) -> dict:
     """Where a sweep grid stands, from its run files (checkpoints are not needed).
 
     Returns:
-        ``{"grid", "runs", "finished", "in_progress": [(run_dir, step, steps)], "not_started", "plan"}``;
-        a run is in progress when it has evaluations but no ``result.json`` at its steps;
-        ``plan`` says in words how many runs of each algorithm and budget the grid holds.
+        ``{"grid", "runs", "finished", "in_progress": [(run_dir, step, steps)], "not_started", "plan",
+        "steps_left"}``; a run is in progress when it has evaluations but no ``result.json`` at its
+        steps; ``plan`` says in words how many runs of each algorithm and budget the grid holds;
+        ``steps_left`` maps each algorithm to the gradient steps its unfinished runs still need
+        (counted from their last evaluation, as a resumed run may redo the steps after it).
     """
     from torchrl_duq.sweep import expand_grid, load_grid
 
     configs = expand_grid(load_grid(grid_path))
     finished, in_progress, new = 0, [], 0
+    steps_left = defaultdict(int)
     for cfg in configs:
         files = RunFiles(cfg.run_dir())
         if files.finished_result(cfg.steps) is not None:
@@ -231,6 +235,7 @@ def grid_status(grid_path: str | Path) -> dict:
             in_progress.append((str(cfg.run_dir()), evals[-1]["step"], cfg.steps))
         else:
             new += 1
+        steps_left[cfg.algo] += cfg.steps - (evals[-1]["step"] if evals else 0)
     plan = defaultdict(int)
     for cfg in configs:
         plan[ALGO_NAMES.get(cfg.algo, cfg.algo), cfg.steps, cfg.batch_size, cfg.eval_interval, cfg.eval_episodes] += 1
@@ -239,7 +244,39 @@ def grid_status(grid_path: str | Path) -> dict:
         for (algo, steps, batch, every, episodes), n in plan.items()
     )
     return {"grid": str(grid_path), "runs": len(configs), "finished": finished, "in_progress": in_progress,
-            "not_started": new, "plan": plan_text}
+            "not_started": new, "plan": plan_text, "steps_left": dict(steps_left)}
+
+
+def update_speeds(runs: list[dict]) -> dict[str, float]:
+    """``algo -> median updates/s`` over every evaluation row of ``runs`` that recorded one.
+
+    Each row's ``updates_per_s`` times the gradient steps of its interval alone (sampling
+    included, evaluation left out), on the machine and with the neighbours the run had.
+
+    Examples:
+        >>> runs = [{"config": {"algo": "sac"}, "evals": [{"updates_per_s": v} for v in (60.0, 70.0, 90.0)]},
+        ...         {"config": {"algo": "cql"}, "evals": [{"step": 10}]}]
+        >>> update_speeds(runs)
+        {'sac': 70.0}
+    """
+    speeds = defaultdict(list)
+    for run in runs:
+        speeds[run["config"]["algo"]] += [row["updates_per_s"] for row in run["evals"] if "updates_per_s" in row]
+    return {algo: float(np.median(values)) for algo, values in speeds.items() if values}
+
+
+def _work_left(status: dict, speeds: dict[str, float]) -> str:
+    """The steps a grid still needs per algorithm, in CPU-hours of updates where a speed was measured."""
+    parts = []
+    for algo in [a for a in ALGO_ORDER if status["steps_left"].get(a)] + sorted(set(status["steps_left"]) - set(ALGO_ORDER)):
+        steps = status["steps_left"][algo]
+        text = f"{ALGO_NAMES.get(algo, algo)} {steps:,} steps"
+        if algo in speeds:
+            text += f" ≈ {steps / speeds[algo] / 3600:.1f} CPU-hours of updates at {speeds[algo]:.1f} updates/s"
+        else:
+            text += " (no speed measured yet)"
+        parts.append(text)
+    return "; ".join(parts) if parts else "nothing"
 
 
 def sweep_table(runs: list[dict]) -> str:
@@ -267,10 +304,11 @@ def _epochs(cfg: dict) -> float:
 
 
 def _budget(runs: list[dict]) -> str:
-    """Per algorithm: the steps, batch, epochs and evaluation settings its runs used."""
+    """Per algorithm: the steps, batch, epochs and evaluation settings its runs used, and their speed."""
+    speeds = update_speeds(runs)
     lines = [
-        "| Algorithm | runs | gradient steps | batch | epochs of the dataset | paper's epochs | evaluation |",
-        "|---|---|---|---|---|---|---|",
+        "| Algorithm | runs | gradient steps | batch | epochs of the dataset | paper's epochs | evaluation | updates/s (median) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     by_algo = defaultdict(list)
     for run in runs:
@@ -286,7 +324,8 @@ def _budget(runs: list[dict]) -> str:
             f"{values(lambda c: c['batch_size'])} | "
             f"{values(lambda c: round(_epochs(c), 2))} | "
             f"{PAPER_EPOCHS.get(algo, '–')} | "
-            f"{values(lambda c: 'every %d steps, %d episodes' % (c['eval_interval'], c['eval_episodes']))} |"
+            f"{values(lambda c: 'every %d steps, %d episodes' % (c['eval_interval'], c['eval_episodes']))} | "
+            f"{'%.1f' % speeds[algo] if algo in speeds else '–'} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -421,8 +460,14 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
     if versions:
         parts.append("Code versions (git commit: runs): " + ", ".join(f"`{k}`: {v}" for k, v in sorted(versions.items())) + "\n")
     parts.append("## Budget\n")
+    speeds = update_speeds(all_runs)
     for st in statuses:
-        parts.append(f"- `{st['grid']}` plans: {st['plan']}.")
+        parts.append(f"- `{st['grid']}` plans: {st['plan']}. Left to run: {_work_left(st, speeds)}.")
+    if statuses:
+        parts.append(
+            "\nupdates/s: the median over the runs' evaluation intervals of the gradient steps per second "
+            "(sampling included, evaluation not), one torch thread per run, on the machine the runs were made on."
+        )
     parts.append("")
     parts += [_budget(all_runs) if all_runs else "No runs yet.\n", "## Datasets\n"]
     parts.append(_datasets(all_runs) if all_runs else "No runs yet.\n")
