@@ -296,9 +296,12 @@ def run_sweep(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("grid", help="grid file (YAML or JSON)")
-    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument(
+        "--backend", choices=("local", "ray"), default="local",
+        help="local: processes on this machine (default); ray: tasks on a Ray cluster",
+    )
     parser.add_argument("--parallel", type=int, default=None, help="local runs side by side (default: CPU count)")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads per run")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: CPU count / --parallel locally, 1 on Ray)")
     parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
     parser.add_argument(
