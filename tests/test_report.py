@@ -7,7 +7,7 @@ from torchrl_duq.report import PAPER_TABLE1, collect_runs, grid_status, moving_a
 from torchrl_duq.train import RunFiles, TrainConfig, train
 
 
-def fake_run(root, env, algo, duq, seed, scores, finished=True, speeds=None, **fields):
+def fake_run(root, env, algo, duq, seed, scores, finished=True, speeds=None, kept=None, **fields):
     cfg = TrainConfig(algo=algo, dataset=f"{env}-medium", duq=duq, seed=seed, out_dir=str(root), **fields).validate()
     files = RunFiles(cfg.run_dir())
     files.write_json(files.config, {**cfg.to_dict(), "dataset_size": 1000})
@@ -16,7 +16,8 @@ def fake_run(root, env, algo, duq, seed, scores, finished=True, speeds=None, **f
         row["updates_per_s"] = speed
     files.write_evals(rows)
     if finished:
-        files.write_json(files.result, {"final_score": scores[-1], "steps": 10 * len(scores)})
+        duq_fit = None if kept is None else {"state_weight_mean": kept}
+        files.write_json(files.result, {"final_score": scores[-1], "steps": 10 * len(scores), "duq_fit": duq_fit})
 
 
 def test_table_and_curves_from_run_files(tmp_path):
@@ -72,13 +73,13 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     for seed, (orig, duq) in enumerate([(10.0, 40.0), (20.0, 44.0)]):
         fake_run("runs", "hopper", "cql", False, seed, [1.0, orig], steps=20, speeds=[1.0, 2.0])
-        fake_run("runs", "hopper", "cql", True, seed, [1.0, duq], steps=20, speeds=[3.0, 4.0])
+        fake_run("runs", "hopper", "cql", True, seed, [1.0, duq], steps=20, speeds=[3.0, 4.0], kept=0.5 + seed / 10)
     for seed, (orig, duq) in enumerate([(50.0, 49.0), (50.0, 51.0)]):
         fake_run("runs", "walker2d", "bcq", False, seed, [orig], steps=10)
         fake_run("runs", "walker2d", "bcq", True, seed, [duq], steps=10)
     fake_run("runs", "hopper", "cql", True, 2, [3.0], finished=False, steps=20)
-    for k, value in ((256, 30.0), (1024, 35.0)):
-        fake_run(f"sweep/k{k}", "hopper", "cql", True, 0, [value], steps=10, n_clusters=k)
+    for k, value, kept in ((256, 30.0, 0.75), (1024, 35.0, None)):
+        fake_run(f"sweep/k{k}", "hopper", "cql", True, 0, [value], steps=10, n_clusters=k, kept=kept)
     grid = tmp_path / "grid.yaml"
     grid.write_text("out_dir: runs\nbase: {steps: 20}\ngrid:\n  dataset: [hopper-medium]\n  algo: [cql]\n"
                     "  duq: [false, true]\n  seed: [0, 1, 2]\n")
@@ -110,6 +111,11 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert "| BCQ | – / -44.23 | +0.00 (within seed SD) / +2.62 |" in lines
     # The settings sweep: one row per cluster count.
     assert "| 256 | 30.00 ± 0.00 (n=1) |" in lines and "| 1024 | 35.00 ± 0.00 (n=1) |" in lines
+    # The reward DUQ keeps: CQL on hopper, seeds at 0.5 and 0.6 (BCQ's runs recorded no fit);
+    # in the sweep, only the 256-cluster run recorded one.
+    kept = page[page.index("## How much reward DUQ keeps"):page.index("## DUQ settings")].splitlines()
+    assert "| Algorithm | hopper |" in kept and "| CQL | 0.550 (n=2) |" in kept
+    assert "| 256 | 0.750 (n=1) |" in lines and "| 1024 | – |" in lines
     reading = page[page.index("## Reading"):]
     assert f"`{grid}` is not complete: 4 of 6 runs finished, 1 in progress, 1 not started." in reading
     assert "DUQ scores higher than the original reward in 1 of 2 cells" in reading

@@ -72,6 +72,22 @@ class TestExactValues:
         # the cluster column rides along: fit token * K + cluster
         assert torch.equal(batch["next", "duq_cluster"] % 3, duq.predict(td[idx]))
 
+    def test_fit_summary(self):
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        summary = duq.fit_summary()
+        assert (summary["counts_min"], summary["counts_median"], summary["counts_max"]) == (10, 30.0, 60)
+        assert summary["weights_mean"] == pytest.approx(sum(WEIGHTS) / 3, rel=1e-6)
+        # weights averaged over the 100 states: (10 w0 + 30 w1 + 60 w2) / 100
+        assert summary["state_weight_mean"] == pytest.approx(
+            sum(n * w for n, w in zip(SIZES, WEIGHTS)) / 100, rel=1e-6
+        )
+        assert summary["weight_below_0.5"] == 1  # sigmoid(-10) only
+        assert (summary["n_clusters"], summary["sigmoid_range"]) == (3, [-10.0, 25.0])
+        assert summary["inertia"] == pytest.approx(float(duq.inertia_))
+        with pytest.raises(NotFittedError):
+            DUQTransform(n_clusters=3).fit_summary()
+
     def test_standardisation_statistics(self):
         td, _, _ = hand_built()
         duq = DUQTransform(n_clusters=3, seed=0).fit(td)
@@ -507,3 +523,21 @@ class TestTorchRLDatasets:
         # counts 10, 30, 59: x = -10 + (c - 10) / 49 * 35
         shaped = [sigmoid(-10.0), sigmoid(-10.0 + 20 / 49 * 35), sigmoid(25.0)]
         assert sorted(duq.weights_.tolist()) == pytest.approx(shaped, rel=1e-6)
+
+
+def test_fit_command_prints_the_fit_and_saves_it(hopper_rollout_file, tmp_path, capsys):
+    import json
+
+    from torchrl_duq.cli import main
+    from torchrl_duq.data import load_dataset
+
+    out = tmp_path / "duq.pt"
+    assert main(["fit", str(hopper_rollout_file), "--n-clusters", "8", "--seed", "3", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads(printed[: printed.rindex("}") + 1])
+    direct = DUQTransform(n_clusters=8, seed=3).fit(load_dataset(str(hopper_rollout_file)))
+    assert summary["transitions"] == 300 and summary["fit_seconds"] >= 0
+    assert {k: summary[k] for k in direct.fit_summary()} == direct.fit_summary()
+    loaded = DUQTransform(n_clusters=8)
+    loaded.load_state_dict(torch.load(out))
+    assert torch.equal(loaded.counts_, direct.counts_) and torch.equal(loaded.weights_, direct.weights_)

@@ -35,6 +35,7 @@ __all__ = [
     "add_arguments",
     "collect_runs",
     "grid_status",
+    "kept_share_table",
     "moving_average",
     "plot_curves",
     "readme",
@@ -279,13 +280,57 @@ def _work_left(status: dict, speeds: dict[str, float]) -> str:
     return "; ".join(parts) if parts else "nothing"
 
 
-def sweep_table(runs: list[dict]) -> str:
-    """The DUQ-settings sweep: rows ``n_clusters``, columns sigmoid range, cells mean ± SD (n) of finished runs."""
+def _kept_share(run: dict) -> float | None:
+    """The DUQ fit's ``state_weight_mean`` a finished run recorded (runs made before it was recorded: None)."""
+    return ((run["result"] or {}).get("duq_fit") or {}).get("state_weight_mean")
+
+
+def _mean_n(values) -> str:
+    return f"{float(np.mean(values)):.3f} (n={len(values)})"
+
+
+def kept_share_table(runs: list[dict]) -> str | None:
+    """Per algorithm and environment: the mean weight per dataset state of the DUQ runs' fits.
+
+    It is the share of the reward DUQ keeps (for rewards alike across states); ``None``
+    when no finished run recorded its fit.
+
+    Examples:
+        >>> run = {"config": {"algo": "cql", "env": "hopper"}, "result": {"duq_fit": {"state_weight_mean": 0.25}}}
+        >>> print(kept_share_table([run, {"config": {"algo": "cql", "env": "hopper"}, "result": None}]))
+        | Algorithm | hopper |
+        |---|---|
+        | CQL | 0.250 (n=1) |
+        <BLANKLINE>
+    """
+    cells = defaultdict(list)
+    for run in runs:
+        share = _kept_share(run)
+        if share is not None:
+            cells[run["config"]["algo"], run["config"]["env"]].append(share)
+    if not cells:
+        return None
+    envs = [env for env in ENVS if any(env == e for _, e in cells)]
+    lines = ["| Algorithm | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
+    for algo in [a for a in ALGO_ORDER if any(a == k for k, _ in cells)]:
+        row = [_mean_n(cells[algo, env]) if cells.get((algo, env)) else "–" for env in envs]
+        lines.append(f"| {ALGO_NAMES.get(algo, algo)} | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def sweep_table(runs: list[dict], value: str = "score") -> str:
+    """The DUQ-settings sweep: rows ``n_clusters``, columns sigmoid range, cells over finished runs.
+
+    ``value="score"``: mean ± SD (n) of the final normalised score; ``value="kept"``: the
+    mean (n) of the fits' weight per dataset state, the share of the reward DUQ keeps.
+    """
     scores = defaultdict(list)
     for run in runs:
         if run["result"] is not None and run["config"]["duq"]:
             cfg = run["config"]
-            scores[cfg["n_clusters"], tuple(cfg["sigmoid_range"])].append(run["result"]["final_score"])
+            v = run["result"]["final_score"] if value == "score" else _kept_share(run)
+            scores[cfg["n_clusters"], tuple(cfg["sigmoid_range"])] += [] if v is None else [v]
+    # the same rows and columns whatever the value, so that the two tables line up
     clusters = sorted({k for k, _ in scores})
     ranges = sorted({r for _, r in scores})
     lines = [
@@ -293,7 +338,8 @@ def sweep_table(runs: list[dict]) -> str:
         "|---|" + "---|" * len(ranges),
     ]
     for k in clusters:
-        cells = [_mean_sd(scores[k, r])[1] if scores.get((k, r)) else "–" for r in ranges]
+        fmt = (lambda v: _mean_sd(v)[1]) if value == "score" else _mean_n
+        cells = [fmt(scores[k, r]) if scores.get((k, r)) else "–" for r in ranges]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -484,6 +530,14 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
         "(or a reward has a single seed).\n",
         diff_table if envs else "No cell has finished runs yet.\n",
     ]
+    kept = kept_share_table(runs)
+    if kept:
+        parts += [
+            "## How much reward DUQ keeps\n",
+            "Mean DUQ weight per dataset state of each finished DUQ run's fit (`state_weight_mean`, "
+            "mean over the runs that recorded it): the share of the dataset's reward the shaped reward keeps.\n",
+            kept,
+        ]
     if sweep_runs:
         cfg = sweep_runs[0]["config"]
         parts += [
@@ -491,6 +545,9 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
             "Final normalised score, mean ± SD (n) over finished seeds.\n",
             sweep_table(sweep_runs),
         ]
+        if any(_kept_share(run) is not None for run in sweep_runs):
+            parts += ["Mean DUQ weight per dataset state of the fits (the share of the reward kept), mean (n).\n",
+                      sweep_table(sweep_runs, "kept")]
         base = scores.get((cfg["algo"], "original", cfg["env"]))
         if base:
             parts.append(f"The original reward on the same data: {_mean_sd(base)[1]}.\n")

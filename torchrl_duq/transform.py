@@ -412,6 +412,36 @@ class DUQTransform(Transform):
             storage_td.set(self._cache_entry(), codes)
         return self
 
+    def fit_summary(self) -> dict[str, float]:
+        """What the fit made of the dataset, as plain numbers (for logs and run files).
+
+        ``state_weight_mean`` is the weight averaged over the fitted states
+        (not over clusters): the share of the dataset's reward DUQ keeps when
+        the rewards are alike. Check it before training: near 0, DUQ all but
+        erases the reward (see the README's caveat on many clusters).
+
+        Examples:
+            >>> duq = DUQTransform(n_clusters=2, sigmoid_range=(-1.0, 1.0), seed=0)
+            >>> summary = duq.fit(torch.cat([torch.zeros(6, 2), torch.ones(2, 2)])).fit_summary()
+            >>> summary["counts_min"], summary["counts_max"], round(summary["state_weight_mean"], 4)
+            (2, 6, 0.6155)
+        """
+        self._check_fitted()
+        counts = self.counts_.double()
+        weights = self.weights_.double()
+        return {
+            "n_clusters": self.n_clusters,
+            "sigmoid_range": list(self.sigmoid_range),
+            "inertia": float(self.inertia_),
+            "n_iter": int(self.n_iter_),
+            "counts_min": int(counts.min()),
+            "counts_median": float(counts.median()),
+            "counts_max": int(counts.max()),
+            "weights_mean": float(weights.mean()),
+            "state_weight_mean": float((counts * weights).sum() / counts.sum()),
+            "weight_below_0.5": int((weights < 0.5).sum()),
+        }
+
     def set_sigmoid_range(self, sigmoid_range: Sequence[float]) -> "DUQTransform":
         """Re-shapes the fitted counts with a new range, without clustering again."""
         low_high = _check_range(sigmoid_range)

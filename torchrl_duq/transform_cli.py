@@ -50,21 +50,11 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     duq.fit(rb)
     seconds = time.perf_counter() - start
-    counts = duq.counts_.float()
     summary = {
         "dataset": args.dataset,
         "transitions": len(rb),
-        "n_clusters": args.n_clusters,
         "fit_seconds": round(seconds, 2),
-        "inertia": float(duq.inertia_),
-        "n_iter": int(duq.n_iter_),
-        "counts_min": int(counts.min()),
-        "counts_median": float(counts.median()),
-        "counts_max": int(counts.max()),
-        "weights_mean": float(duq.weights_.mean()),
-        # the share of the dataset's reward DUQ keeps (weights averaged over states, not clusters)
-        "state_weight_mean": float((counts * duq.weights_).sum() / counts.sum()),
-        "weight_below_0.5": int((duq.weights_ < 0.5).sum()),
+        **duq.fit_summary(),
     }
     print(json.dumps(summary, indent=2))
     if args.out:

@@ -91,13 +91,15 @@ time_in_episode = index - torch.cummax(torch.where(first, index, 0), 0).values
 # DUQ will penalise. And, since the weights come from the counts *min-max*
 # scaled onto the sigmoid's range, the right end matters too: the single
 # largest region sets the scale for all the others. The third panel shows
-# the mean weight per dataset state at the paper's range ``(-10, 25)``.
+# the mean weight per dataset state at the paper's range ``(-10, 25)``
+# (``fit_summary()["state_weight_mean"]``, which every DUQ training run also
+# records in its ``result.json``).
 
 fits, mean_weight, early_share = {}, [], []
 for k in CLUSTER_GRID:
     fit = fits[k] = DUQTransform(n_clusters=k, seed=SEED).fit(data)
     counts = fit.counts_
-    mean_weight.append(float((fit.weights_.double() * counts).sum() / counts.sum()))
+    mean_weight.append(fit.fit_summary()["state_weight_mean"])
     labels = fit.predict(data["observation"])  # the region of each state s
     largest = labels == counts.argmax()
     early_share.append(float((time_in_episode[largest] < 3).float().mean()))
@@ -186,7 +188,7 @@ for sigmoid_range in ranges:
     ax_w.plot(range(N_CLUSTERS), w, label=str(sigmoid_range), drawstyle="steps-mid")
     print(f"range {str(sigmoid_range):14s} crossing at {-sigmoid_range[0] / (sigmoid_range[1] - sigmoid_range[0]):.0%} "
           f"of the count span; states with W<0.05: {low_w:.0%}, W>0.95: {high_w:.0%}, "
-          f"mean W per state: {float((duq.weights_.double() * per_state).sum()):.2f}")
+          f"mean W per state: {duq.fit_summary()['state_weight_mean']:.2f}")
 ax_w.set_xlabel("region (sorted by count)")
 ax_w.set_ylabel(r"weight $W_i$")
 ax_w.set_title(f"weights per region ({N_CLUSTERS} regions)")

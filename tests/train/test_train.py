@@ -247,11 +247,19 @@ def test_duq_run(tmp_path, hopper_data):
     assert RunFiles(tiny(tmp_path, duq=True).run_dir()).dir.name == "seed0"
     batch = rb.sample(16)
     assert ("next", "reward_original") in batch.keys(True)
-    # A buffer that already holds a fitted DUQ transform is used as it is.
+    # The result records the fit: the buffer's transform is the one that was fitted.
     from torchrl_duq.transform import DUQTransform
 
-    train(tiny(tmp_path / "again", "td3bc", duq=True, n_clusters=8), rb)
+    (duq,) = [t for t in rb.transform if isinstance(t, DUQTransform)]
+    fit = result["duq_fit"]
+    assert fit["fit_seconds"] > 0
+    assert {k: v for k, v in fit.items() if k != "fit_seconds"} == duq.fit_summary()
+    assert fit["n_clusters"] == 8 and fit["counts_max"] == int(duq.counts_.max())
+    # A buffer that already holds a fitted DUQ transform is used as it is.
+    again = train(tiny(tmp_path / "again", "td3bc", duq=True, n_clusters=8), rb)
     assert sum(isinstance(t, DUQTransform) for t in rb.transform) == 1
+    assert again["duq_fit"]["fit_seconds"] is None and again["duq_fit"]["inertia"] == fit["inertia"]
+    assert train(tiny(tmp_path / "plain"), rollout_buffer())["duq_fit"] is None
 
 
 @pytest.fixture(scope="module")

@@ -384,19 +384,27 @@ def _all_transforms(transform):
             yield from _all_transforms(t)
 
 
-def _apply_duq(cfg: TrainConfig, replay_buffer) -> None:
-    """Fits DUQ on the dataset and appends it to the buffer's transforms, as a user would."""
+def _apply_duq(cfg: TrainConfig, replay_buffer) -> dict[str, Any]:
+    """Fits DUQ on the dataset and appends it to the buffer's transforms, as a user would.
+
+    Returns the fit's summary (:meth:`DUQTransform.fit_summary`) with ``fit_seconds``
+    (``None`` when the caller's buffer came with a fitted transform).
+    """
     from torchrl_duq.transform import DUQTransform
 
     existing = [t for t in _all_transforms(replay_buffer.transform) if isinstance(t, DUQTransform)]
-    if existing:
-        # A buffer the caller already equipped: fit it only if it is not fitted yet.
-        if not existing[0].is_fitted:
-            existing[0].fit(replay_buffer)
-        return
-    transform = DUQTransform(n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, seed=cfg.seed)
-    transform.fit(replay_buffer)
-    replay_buffer.append_transform(transform)
+    transform = existing[0] if existing else DUQTransform(
+        n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, seed=cfg.seed
+    )
+    seconds = None
+    # A buffer the caller already equipped is fitted only if it is not fitted yet.
+    if not transform.is_fitted:
+        tic = time.perf_counter()
+        transform.fit(replay_buffer)
+        seconds = time.perf_counter() - tic
+    if not existing:
+        replay_buffer.append_transform(transform)
+    return {**transform.fit_summary(), "fit_seconds": seconds}
 
 
 def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
@@ -456,8 +464,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     env = make_env(cfg.env)
     agent = make_agent(cfg, env.action_spec, info.obs_dim)
     update = make_update(agent, bf16=cfg.bf16)
-    if cfg.duq:
-        _apply_duq(cfg, replay_buffer)
+    duq_fit = _apply_duq(cfg, replay_buffer) if cfg.duq else None
 
     step, evals, logger_state = 0, [], None
     # running loss sums since the last evaluation, and the training seconds they took
@@ -567,6 +574,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         "n_evals": len(evals),
         "all_finite": all(math.isfinite(v) for row in evals for k, v in row.items() if k.startswith("loss_")),
         "train_wall_s_this_session": time.perf_counter() - started,
+        # the DUQ fit of this session (state_weight_mean: the share of the reward it keeps)
+        "duq_fit": duq_fit,
         "code_version": code_version(),
     }
     files.write_json(files.result, result)
