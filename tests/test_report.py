@@ -124,6 +124,11 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert "agrees with the paper's in 0 of 2 comparable cells" in reading
     assert "The paper reports DUQ higher in 9 of its 12 cells" in reading
     assert "our runs train for 1/156 to 1/78 of the paper's epochs" in reading  # 400 / 2.56, 400 / 5.12
+    # The sweep's best and worst setting beside the original reward (CQL on hopper: 15).
+    assert ("- Settings sweep (CQL on hopper, 2 settings with finished runs): best 35.00 (1024 clusters, "
+            "range [-10, 25]), worst 30.00 (256 clusters, range [-10, 25]); the original reward 15.00.") in reading
+    assert ("- DUQ keeps 75.0% of the dataset's reward with 256 clusters, range [-10, 25] "
+            "(the only setting whose runs recorded their fit).") in reading
     assert "![hopper](curves_hopper.png)" in lines and (tmp_path / "out" / "curves_hopper.png").exists()
 
 
@@ -143,3 +148,20 @@ def test_work_left_in_cpu_hours():
         "CQL 90,000 steps (no speed measured yet); SAC 36,000 steps ≈ 1.0 CPU-hours of updates at 10.0 updates/s"
     )
     assert _work_left({"steps_left": {}}, {"sac": 10.0}) == "nothing"
+
+
+def test_sweep_reading_ranges_the_kept_share():
+    from torchrl_duq.report import _sweep_reading
+
+    def run(k, score, kept):
+        cfg = {"algo": "sac", "env": "halfcheetah", "duq": True, "n_clusters": k, "sigmoid_range": [-25.0, 10.0]}
+        return {"config": cfg, "result": {"final_score": score, "duq_fit": {"state_weight_mean": kept}}}
+
+    lines = _sweep_reading([run(256, 4.0, 0.6), run(256, 6.0, 0.8), run(4096, 1.0, 0.05)], {})
+    assert lines == [
+        "- Settings sweep (SAC on halfcheetah, 2 settings with finished runs): best 5.00 (256 clusters, "
+        "range [-25, 10]), worst 1.00 (4096 clusters, range [-25, 10]).",
+        "- DUQ keeps from 5.0% (4096 clusters, range [-25, 10]) to 70.0% (256 clusters, range [-25, 10]) "
+        "of the dataset's reward across those settings.",
+    ]
+    assert _sweep_reading([], {}) == []

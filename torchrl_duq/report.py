@@ -421,7 +421,42 @@ def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
     return "\n".join(lines) + "\n", rows
 
 
-def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict]) -> str:
+def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
+    """The settings sweep in a sentence or two: its best and worst setting, the original beside them."""
+    cells, kept = defaultdict(list), defaultdict(list)
+    for run in sweep_runs:
+        if run["result"] is not None and run["config"]["duq"]:
+            key = run["config"]["n_clusters"], tuple(run["config"]["sigmoid_range"])
+            cells[key].append(run["result"]["final_score"])
+            if _kept_share(run) is not None:
+                kept[key].append(_kept_share(run))
+    if not cells:
+        return []
+    cfg = sweep_runs[0]["config"]
+    means = {key: float(np.mean(v)) for key, v in cells.items()}
+    best, worst = max(means, key=means.get), min(means, key=means.get)
+
+    def name(key) -> str:
+        return f"{key[0]} clusters, range [{key[1][0]:g}, {key[1][1]:g}]"
+
+    line = (f"- Settings sweep ({ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}, {len(cells)} settings "
+            f"with finished runs): best {means[best]:.2f} ({name(best)}), worst {means[worst]:.2f} ({name(worst)})")
+    base = scores.get((cfg["algo"], "original", cfg["env"]))
+    line += f"; the original reward {float(np.mean(base)):.2f}." if base else "."
+    out = [line]
+    if kept:
+        shares = {key: float(np.mean(v)) for key, v in kept.items()}
+        low, high = min(shares, key=shares.get), max(shares, key=shares.get)
+        if low == high:
+            out.append(f"- DUQ keeps {shares[low]:.1%} of the dataset's reward with {name(low)} "
+                       "(the only setting whose runs recorded their fit).")
+        else:
+            out.append(f"- DUQ keeps from {shares[low]:.1%} ({name(low)}) to {shares[high]:.1%} ({name(high)}) "
+                       "of the dataset's reward across those settings.")
+    return out
+
+
+def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], sweep_lines: list[str] = ()) -> str:
     out = []
     paper_cells = [(a, e) for (a, r) in PAPER_TABLE1 if r == "DUQ" for e in PAPER_TABLE1[a, r]]
     paper_up = sum(PAPER_TABLE1[a, "DUQ"][e][0] > PAPER_TABLE1[a, "original"][e][0] for a, e in paper_cells)
@@ -457,6 +492,7 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict]) ->
         f"- The paper reports DUQ higher in {paper_up} of its {len(paper_cells)} cells, on D4RL's datasets, "
         "over 2 seeds."
     )
+    out += sweep_lines
     ratios = []
     for run in budget_runs:
         cfg = run["config"]
@@ -555,7 +591,7 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
     if curve_envs:
         parts.append("## Learning curves\n")
         parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
-    parts += ["## Reading\n", _reading(rows, statuses, all_runs)]
+    parts += ["## Reading\n", _reading(rows, statuses, all_runs, _sweep_reading(list(sweep_runs), scores))]
     return "\n".join(parts)
 
 
