@@ -10,7 +10,8 @@ from torchrl_duq.train import RunFiles, TrainConfig, train
 def fake_run(root, env, algo, duq, seed, scores, finished=True, speeds=None, kept=None, **fields):
     cfg = TrainConfig(algo=algo, dataset=f"{env}-medium", duq=duq, seed=seed, out_dir=str(root), **fields).validate()
     files = RunFiles(cfg.run_dir())
-    files.write_json(files.config, {**cfg.to_dict(), "dataset_size": 1000})
+    files.write_json(files.config, {**cfg.to_dict(), "dataset_size": 1000,
+                                    "dataset_metadata": {"normalized_score": {"hopper": 40.0, "walker2d": 60.0}[env]}})
     rows = [{"step": 10 * (i + 1), "epoch": float(i + 1), "score_mean": s} for i, s in enumerate(scores)]
     for row, speed in zip(rows, speeds or ()):
         row["updates_per_s"] = speed
@@ -124,6 +125,11 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert "agrees with the paper's in 0 of 2 comparable cells" in reading
     assert "The paper reports DUQ higher in 9 of its 12 cells" in reading
     assert "our runs train for 1/156 to 1/78 of the paper's epochs" in reading  # 400 / 2.56, 400 / 5.12
+    # Each algorithm's best cell against the dataset's own score: 42 / 40, 50 / 60.
+    assert ("- CQL's best cell scores 42.00 (hopper, DUQ), 105% of that dataset's own score (40.0); "
+            "its 2 cells range from 15.00 to 42.00.") in reading
+    assert "- BCQ's best cell scores 50.00 (walker2d, " in reading  # a tie of the two rewards
+    assert "83% of that dataset's own score (60.0); its 2 cells range from 50.00 to 50.00." in reading
     # The sweep's best and worst setting beside the original reward (CQL on hopper: 15).
     assert ("- Settings sweep (CQL on hopper, 2 settings with finished runs): best 35.00 (1024 clusters, "
             "range [-10, 25]), worst 30.00 (256 clusters, range [-10, 25]); the original reward 15.00.") in reading

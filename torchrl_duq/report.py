@@ -421,6 +421,24 @@ def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
     return "\n".join(lines) + "\n", rows
 
 
+def _level_reading(runs: list[dict], scores: dict) -> list[str]:
+    """Per algorithm: its best cell against the behaviour policy's score on that dataset, and its spread."""
+    behaviour = {}
+    for run in runs:
+        score = (run["config"].get("dataset_metadata") or {}).get("normalized_score")
+        if score is not None:
+            behaviour.setdefault(run["config"]["env"], score)
+    out = []
+    for algo in [a for a in ALGO_ORDER if any(k[0] == a for k in scores)]:
+        means = {(reward, env): float(np.mean(v)) for (a, reward, env), v in scores.items() if a == algo}
+        reward, env = best = max(means, key=means.get)
+        line = f"- {ALGO_NAMES.get(algo, algo)}'s best cell scores {means[best]:.2f} ({env}, {reward})"
+        if env in behaviour:
+            line += f", {means[best] / behaviour[env]:.0%} of that dataset's own score ({behaviour[env]:.1f})"
+        out.append(line + f"; its {len(means)} cells range from {min(means.values()):.2f} to {max(means.values()):.2f}.")
+    return out
+
+
 def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
     """The settings sweep in a sentence or two: its best and worst setting, the original beside them."""
     cells, kept = defaultdict(list), defaultdict(list)
@@ -456,7 +474,7 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
     return out
 
 
-def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], sweep_lines: list[str] = ()) -> str:
+def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], more: list[str] = ()) -> str:
     out = []
     paper_cells = [(a, e) for (a, r) in PAPER_TABLE1 if r == "DUQ" for e in PAPER_TABLE1[a, r]]
     paper_up = sum(PAPER_TABLE1[a, "DUQ"][e][0] > PAPER_TABLE1[a, "original"][e][0] for a, e in paper_cells)
@@ -492,7 +510,7 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], sw
         f"- The paper reports DUQ higher in {paper_up} of its {len(paper_cells)} cells, on D4RL's datasets, "
         "over 2 seeds."
     )
-    out += sweep_lines
+    out += more
     ratios = []
     for run in budget_runs:
         cfg = run["config"]
@@ -591,7 +609,8 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
     if curve_envs:
         parts.append("## Learning curves\n")
         parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
-    parts += ["## Reading\n", _reading(rows, statuses, all_runs, _sweep_reading(list(sweep_runs), scores))]
+    extra = _level_reading(finished, scores) + _sweep_reading(list(sweep_runs), scores)
+    parts += ["## Reading\n", _reading(rows, statuses, all_runs, extra)]
     return "\n".join(parts)
 
 
