@@ -2,7 +2,9 @@
 # the paper's largest DUQ effect (SAC 10.96 -> 41.63 there), and the
 # cheapest of the three algorithms (measured on hopper-medium beside two busy cores: SAC ~45 updates/s,
 # BCQ 6.9, CQL 5.6), so the 18 runs take hours, not days.
-# Each setting gets its own out_dir, since a run directory names env, algorithm, reward and seed only.
+# Each setting gets its own out_dir, since a run directory names env, algorithm, reward and seed only;
+# 1024 clusters with [-10, 25] is Table 1's setting (results/grid.yaml), so it points at Table 1's runs
+# and is trained once. Report it with --sweep results/grid_clusters.yaml (the grid's runs, wherever they are).
 base:
   dataset: halfcheetah-medium
   algo: sac
@@ -16,7 +18,7 @@ grid:
   seed: [0, 1, 2]
 overrides:
   - {match: {n_clusters: 256, sigmoid_range: [-10.0, 25.0]}, set: {out_dir: results/clusters/k256-r-10_25}}
-  - {match: {n_clusters: 1024, sigmoid_range: [-10.0, 25.0]}, set: {out_dir: results/clusters/k1024-r-10_25}}
+  - {match: {n_clusters: 1024, sigmoid_range: [-10.0, 25.0]}, set: {out_dir: results/runs}}
   - {match: {n_clusters: 4096, sigmoid_range: [-10.0, 25.0]}, set: {out_dir: results/clusters/k4096-r-10_25}}
   - {match: {n_clusters: 256, sigmoid_range: [-25.0, 10.0]}, set: {out_dir: results/clusters/k256-r-25_10}}
   - {match: {n_clusters: 1024, sigmoid_range: [-25.0, 10.0]}, set: {out_dir: results/clusters/k1024-r-25_10}}

@@ -171,3 +171,28 @@ def test_sweep_reading_ranges_the_kept_share():
         "of the dataset's reward across those settings.",
     ]
     assert _sweep_reading([], {}) == []
+
+
+def test_sweep_given_as_a_grid_shares_table1_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    # Table 1's DUQ runs use 1024 clusters; the sweep's 1024 setting points at them.
+    fake_run("runs", "hopper", "cql", True, 0, [1.0, 20.0], steps=20, n_clusters=1024)
+    fake_run("runs", "hopper", "cql", False, 0, [1.0, 5.0], steps=20)
+    fake_run("sweep/k256", "hopper", "cql", True, 0, [1.0, 8.0], steps=20, n_clusters=256)
+    fake_run("sweep/k64", "hopper", "cql", True, 0, [1.0], steps=20, n_clusters=64)  # not in the grid
+    grid = tmp_path / "sweep.yaml"
+    grid.write_text(
+        "base: {dataset: hopper-medium, algo: cql, duq: true, steps: 20}\n"
+        "grid: {n_clusters: [256, 1024], seed: [0]}\n"
+        "overrides:\n"
+        "  - {match: {n_clusters: 256}, set: {out_dir: sweep/k256}}\n"
+        "  - {match: {n_clusters: 1024}, set: {out_dir: runs}}\n"
+    )
+    page = write_report("runs", "out", sweep_dir=str(grid))["readme_path"].read_text()
+    lines = page.splitlines()
+    assert "| 256 | 8.00 ± 0.00 (n=1) |" in lines and "| 1024 | 20.00 ± 0.00 (n=1) |" in lines
+    assert not any(line.startswith("| 64 |") for line in lines)
+    assert "The original reward on the same data: 5.00 ± 0.00 (n=1)." in lines
+    # A folder still works, and reads every run under it.
+    page = write_report("runs", "out", sweep_dir="sweep")["readme_path"].read_text()
+    assert "| 64 | 1.00 ± 0.00 (n=1) |" in page.splitlines() and "| 1024 |" not in page

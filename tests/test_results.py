@@ -7,7 +7,7 @@ from torchrl_duq.report import write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMAND = (
-    "torchrl-duq report results/runs --sweep results/clusters --grid results/grid.yaml "
+    "torchrl-duq report results/runs --sweep results/grid_clusters.yaml --grid results/grid.yaml "
     "--grid results/grid_clusters.yaml --out results"
 )
 
@@ -20,7 +20,7 @@ def test_results_page_is_generated_from_the_run_files(tmp_path, monkeypatch):
     report = write_report(
         "results/runs",
         tmp_path,
-        sweep_dir="results/clusters",
+        sweep_dir="results/grid_clusters.yaml",
         grids=["results/grid.yaml", "results/grid_clusters.yaml"],
         command=COMMAND,
     )

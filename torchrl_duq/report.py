@@ -33,6 +33,7 @@ from torchrl_duq.train.loop import RunFiles
 __all__ = [
     "PAPER_TABLE1",
     "add_arguments",
+    "collect_grid_runs",
     "collect_runs",
     "grid_status",
     "kept_share_table",
@@ -65,15 +66,48 @@ PAPER_EPOCHS = {"cql": 400, "bcq": 400, "sac": 250}
 D4RL_MEDIUM_SCORES = {"hopper": 44.0, "halfcheetah": 41.0, "walker2d": 62.0, "ant": 80.0}
 
 
+def _read_run(run_dir: str | Path) -> dict | None:
+    """One run's files, or None when it has no evaluation yet."""
+    files = RunFiles(run_dir)
+    evals = files.read_evals()
+    if not evals or files.read_config() is None:
+        return None
+    return {"dir": files.dir, "config": files.read_config(), "evals": evals, "result": files.read_result()}
+
+
 def collect_runs(runs_dir: str | Path) -> list[dict]:
     """Every run under ``runs_dir``: ``{"dir", "config", "evals", "result"}`` (``result`` None if unfinished)."""
-    runs = []
-    for config in sorted(Path(runs_dir).rglob("config.json")):
-        files = RunFiles(config.parent)
-        evals = files.read_evals()
-        if evals:
-            runs.append({"dir": files.dir, "config": files.read_config(), "evals": evals, "result": files.read_result()})
-    return runs
+    runs = [_read_run(config.parent) for config in sorted(Path(runs_dir).rglob("config.json"))]
+    return [run for run in runs if run is not None]
+
+
+def collect_grid_runs(grid_path: str | Path) -> list[dict]:
+    """The runs of a grid file's configurations that have started, wherever their ``out_dir`` puts them.
+
+    A settings sweep may share runs with another grid (a setting equal to Table 1's
+    points its ``out_dir`` at Table 1's runs, so they are trained once).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> grid = Path(tempfile.mkdtemp()) / "grid.yaml"
+        >>> _ = grid.write_text(f"out_dir: {grid.parent}\\ngrid:\\n  seed: [0, 1]\\n")
+        >>> collect_grid_runs(grid)  # nothing has run yet
+        []
+    """
+    from torchrl_duq.sweep import expand_grid, load_grid
+
+    runs = [_read_run(cfg.run_dir()) for cfg in expand_grid(load_grid(grid_path))]
+    return [run for run in runs if run is not None]
+
+
+def _sweep_runs(sweep) -> list[dict]:
+    """``--sweep``: a grid file (its configurations' runs) or a folder (every run under it)."""
+    if sweep is None:
+        return []
+    if Path(sweep).is_file():
+        return collect_grid_runs(sweep)
+    return collect_runs(sweep)
 
 
 def _reward(run: dict) -> str:
@@ -623,7 +657,7 @@ def write_report(
         runs_dir: root of the Table 1 run directories.
         out_dir: where the report goes.
         window (int): moving-average window of the curves, in evaluations.
-        sweep_dir (optional): root of the DUQ-settings sweep's run directories.
+        sweep_dir (optional): the DUQ-settings sweep: its grid file, or the root of its run directories.
         grids (optional): grid files whose progress the page reports.
         command (str, optional): the command line printed at the top of the page.
 
@@ -631,7 +665,7 @@ def write_report(
         ``{"table": markdown, "table_path": Path, "readme_path": Path, "plots": [Path, ...], "runs": int}``.
     """
     runs = collect_runs(runs_dir)
-    sweep_runs = collect_runs(sweep_dir) if sweep_dir is not None else []
+    sweep_runs = _sweep_runs(sweep_dir)
     if not runs and not sweep_runs and not grids:
         raise FileNotFoundError(
             f"No run directories (config.json + evals.jsonl) under {runs_dir}; "
@@ -653,7 +687,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs_dir", help="root of the run directories (train's --out-dir)")
     parser.add_argument("--out", default=None, help="output folder; default: RUNS_DIR/report")
     parser.add_argument("--window", type=int, default=5, help="moving-average window, in evaluations")
-    parser.add_argument("--sweep", default=None, help="root of a DUQ-settings sweep's run directories")
+    parser.add_argument(
+        "--sweep", default=None,
+        help="the DUQ-settings sweep: its grid file (its runs, wherever they are) or the root of its run directories",
+    )
     parser.add_argument(
         "--grid", action="append", default=[], help="a grid file whose progress to report (repeatable)"
     )
