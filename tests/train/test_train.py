@@ -304,3 +304,32 @@ def test_duq_nested_in_a_compose_is_not_applied_twice(tmp_path, hopper_data):
     train(tiny(tmp_path, duq=True, steps=2, eval_interval=2, eval_episodes=1), rb)
     found = [t for t in loop._all_transforms(rb.transform) if isinstance(t, DUQTransform)]
     assert found == [duq]
+
+
+def test_code_version_is_dirty_only_for_code_changes(tmp_path):
+    import subprocess
+
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    version = loop.code_version.__wrapped__  # uncached: the tree changes within the test
+    (tmp_path / "torchrl_duq").mkdir()
+    (tmp_path / "torchrl_duq" / "a.py").write_text("x = 1\n")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "evals.jsonl").write_text("{}\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    clean = version(tmp_path)
+    assert len(clean["git_commit"]) == 40 and clean["git_dirty"] is False
+    # a sweep rewriting its run files leaves the code clean
+    (tmp_path / "results" / "evals.jsonl").write_text("{}\n{}\n")
+    (tmp_path / "results" / "new.json").write_text("{}")
+    assert version(tmp_path)["git_dirty"] is False
+    # an edited or a new, uncommitted module is a dirty code version
+    (tmp_path / "torchrl_duq" / "b.py").write_text("y = 2\n")
+    assert version(tmp_path)["git_dirty"] is True
+    (tmp_path / "torchrl_duq" / "b.py").unlink()
+    (tmp_path / "torchrl_duq" / "a.py").write_text("x = 2\n")
+    assert version(tmp_path)["git_dirty"] is True
+    assert version(tmp_path / "torchrl_duq")["git_commit"] is None  # not the checkout's root

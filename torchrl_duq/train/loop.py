@@ -127,12 +127,21 @@ def run_lock(run_dir: str | Path):
         path.unlink(missing_ok=True)
 
 
-@functools.lru_cache(maxsize=1)
-def code_version() -> dict[str, Any]:
+#: What ``git_dirty`` looks at: the code a run executes, not the run files a sweep keeps writing.
+CODE_PATHS = ("torchrl_duq", "pyproject.toml")
+
+
+@functools.lru_cache(maxsize=8)  # per process: the code it imported does not change under it
+def code_version(root: str | Path | None = None) -> dict[str, Any]:
     """The code a run was made with: the package version and, in a git checkout, the commit.
 
-    ``git_dirty`` is True when tracked files differ from that commit; both git
-    fields are None outside a checkout (an installed wheel).
+    ``git_dirty`` is True when the package's files (:data:`CODE_PATHS`) differ from
+    that commit or new ones are not committed yet; changes elsewhere (the run files
+    under ``results/`` that a sweep writes, docs) do not count. Both git fields are
+    None outside a checkout (an installed wheel).
+
+    Args:
+        root (path, optional): the checkout; default: the one this package is imported from.
 
     Examples:
         >>> sorted(code_version())
@@ -140,7 +149,7 @@ def code_version() -> dict[str, Any]:
     """
     from torchrl_duq import __version__
 
-    root = Path(__file__).resolve().parents[2]
+    root = Path(root).resolve() if root is not None else Path(__file__).resolve().parents[2]
 
     def git(*args: str) -> str | None:
         try:
@@ -152,7 +161,7 @@ def code_version() -> dict[str, Any]:
     # only the checkout this package is imported from (not a repo around a site-packages)
     top = git("rev-parse", "--show-toplevel")
     commit = git("rev-parse", "HEAD") if top and Path(top).resolve() == root else None
-    dirty = None if commit is None else bool(git("status", "--porcelain", "--untracked-files=no"))
+    dirty = None if commit is None else bool(git("status", "--porcelain", "--", *CODE_PATHS))
     return {"torchrl_duq": __version__, "git_commit": commit, "git_dirty": dirty}
 
 
