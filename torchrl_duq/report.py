@@ -69,10 +69,10 @@ D4RL_MEDIUM_SCORES = {"hopper": 44.0, "halfcheetah": 41.0, "walker2d": 62.0, "an
 def _read_run(run_dir: str | Path) -> dict | None:
     """One run's files, or None when it has no evaluation yet."""
     files = RunFiles(run_dir)
-    evals = files.read_evals()
-    if not evals or files.read_config() is None:
+    evals, config = files.read_evals(), files.read_config()
+    if not evals or config is None:
         return None
-    return {"dir": files.dir, "config": files.read_config(), "evals": evals, "result": files.read_result()}
+    return {"dir": files.dir, "config": config, "evals": evals, "result": files.read_result()}
 
 
 def collect_runs(runs_dir: str | Path) -> list[dict]:
@@ -352,18 +352,26 @@ def kept_share_table(runs: list[dict]) -> str | None:
     return "\n".join(lines) + "\n"
 
 
+def _by_setting(runs: list[dict], value: str) -> dict[tuple, list[float]]:
+    """``(n_clusters, sigmoid_range) -> values`` over the finished DUQ runs: every such setting is a
+    key, with ``value="score"`` their final scores, with ``value="kept"`` the kept shares recorded."""
+    cells = defaultdict(list)
+    for run in runs:
+        if run["result"] is not None and run["config"]["duq"]:
+            cfg = run["config"]
+            v = run["result"]["final_score"] if value == "score" else _kept_share(run)
+            cells[cfg["n_clusters"], tuple(cfg["sigmoid_range"])] += [] if v is None else [v]
+    return dict(cells)
+
+
 def sweep_table(runs: list[dict], value: str = "score") -> str:
     """The DUQ-settings sweep: rows ``n_clusters``, columns sigmoid range, cells over finished runs.
 
     ``value="score"``: mean ± SD (n) of the final normalised score; ``value="kept"``: the
     mean (n) of the fits' weight per dataset state, the share of the reward DUQ keeps.
     """
-    scores = defaultdict(list)
-    for run in runs:
-        if run["result"] is not None and run["config"]["duq"]:
-            cfg = run["config"]
-            v = run["result"]["final_score"] if value == "score" else _kept_share(run)
-            scores[cfg["n_clusters"], tuple(cfg["sigmoid_range"])] += [] if v is None else [v]
+    scores = _by_setting(runs, value)
+    fmt = (lambda v: _mean_sd(v)[1]) if value == "score" else _mean_n
     # the same rows and columns whatever the value, so that the two tables line up
     clusters = sorted({k for k, _ in scores})
     ranges = sorted({r for _, r in scores})
@@ -372,7 +380,6 @@ def sweep_table(runs: list[dict], value: str = "score") -> str:
         "|---|" + "---|" * len(ranges),
     ]
     for k in clusters:
-        fmt = (lambda v: _mean_sd(v)[1]) if value == "score" else _mean_n
         cells = [fmt(scores[k, r]) if scores.get((k, r)) else "–" for r in ranges]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -383,9 +390,8 @@ def _epochs(cfg: dict) -> float:
     return cfg["steps"] * cfg["batch_size"] / cfg["dataset_size"]
 
 
-def _budget(runs: list[dict]) -> str:
+def _budget(runs: list[dict], speeds: dict[str, float]) -> str:
     """Per algorithm: the steps, batch, epochs and evaluation settings its runs used, and their speed."""
-    speeds = update_speeds(runs)
     lines = [
         "| Algorithm | runs | gradient steps | batch | epochs of the dataset | paper's epochs | evaluation | updates/s (median) |",
         "|---|---|---|---|---|---|---|---|",
@@ -475,13 +481,8 @@ def _level_reading(runs: list[dict], scores: dict) -> list[str]:
 
 def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
     """The settings sweep in a sentence or two: its best and worst setting, the original beside them."""
-    cells, kept = defaultdict(list), defaultdict(list)
-    for run in sweep_runs:
-        if run["result"] is not None and run["config"]["duq"]:
-            key = run["config"]["n_clusters"], tuple(run["config"]["sigmoid_range"])
-            cells[key].append(run["result"]["final_score"])
-            if _kept_share(run) is not None:
-                kept[key].append(_kept_share(run))
+    cells = _by_setting(sweep_runs, "score")
+    kept = {key: v for key, v in _by_setting(sweep_runs, "kept").items() if v}
     if not cells:
         return []
     cfg = sweep_runs[0]["config"]
@@ -603,7 +604,7 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
             "(sampling included, evaluation not), one torch thread per run, on the machine the runs were made on."
         )
     parts.append("")
-    parts += [_budget(all_runs) if all_runs else "No runs yet.\n", "## Datasets\n"]
+    parts += [_budget(all_runs, speeds) if all_runs else "No runs yet.\n", "## Datasets\n"]
     parts.append(_datasets(all_runs) if all_runs else "No runs yet.\n")
     parts += [
         "## Table 1: final normalised score (ours)\n",
