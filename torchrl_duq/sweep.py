@@ -36,7 +36,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from torchrl_duq.train.config import TrainConfig
+from torchrl_duq.train.config import TrainConfig, yaml_number
 
 __all__ = ["expand_grid", "load_grid", "parse_only", "run_sweep", "select"]
 
@@ -145,18 +145,8 @@ def parse_only(items: list[str]) -> dict[str, list[Any]]:
             parsed = yaml.safe_load(f"[{values}]")  # as a YAML list: keeps [-25, 10] whole
         except yaml.YAMLError as err:
             raise ValueError(f"--only {item!r}: cannot read {values!r} as YAML values ({err}).") from None
-        selected.setdefault(name, []).extend(_number(v) for v in parsed)
+        selected.setdefault(name, []).extend(yaml_number(v) for v in parsed)
     return selected
-
-
-def _number(value):
-    # YAML 1.1 reads 1e-4 as a string
-    if isinstance(value, str):
-        try:
-            return float(value)
-        except ValueError:
-            pass
-    return value
 
 
 def _same(a, b) -> bool:

@@ -22,6 +22,23 @@ ALGOS: dict[str, tuple[float, float]] = {
 }
 
 
+def yaml_number(value: Any) -> Any:
+    """``value`` as a float if it is a string that spells one, else unchanged.
+
+    YAML 1.1 (PyYAML) reads ``1e-4`` as a string: it needs a dot (``1.0e-4``) to be a float.
+
+    Examples:
+        >>> yaml_number("1e-4"), yaml_number("cql"), yaml_number(3)
+        (0.0001, 'cql', 3)
+    """
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            pass
+    return value
+
+
 class ConfigMismatchError(ValueError):
     """Raised when a run directory holds a run of a different configuration.
 
@@ -168,10 +185,9 @@ class TrainConfig:
         for f in dataclasses.fields(cls):
             value = data.get(f.name)
             if isinstance(value, str) and "float" in str(f.type):
-                try:  # YAML 1.1 reads 1e-4 as a string
-                    data[f.name] = float(value)
-                except ValueError:
-                    raise ValueError(f"TrainConfig.{f.name} must be a number, got {value!r}.") from None
+                data[f.name] = yaml_number(value)
+                if isinstance(data[f.name], str):
+                    raise ValueError(f"TrainConfig.{f.name} must be a number, got {value!r}.")
         for key in ("sigmoid_range", "hidden", "vae_hidden"):
             if key in data:
                 data[key] = tuple(data[key])
