@@ -1,7 +1,8 @@
 # The paper's Table 1 on our medium datasets (issue 5): 4 envs x 3 algorithms x {original, DUQ} x 3 seeds.
 # Run with:  torchrl-duq sweep results/grid.yaml            (or --backend ray on a cluster)
-# Cluster counts and the sigmoid range per run are the paper's Table 2 (its Figure 6 legend gives
-# ant BCQ 2048 clusters where Table 2 gives 1024; Table 2 is followed here).
+# Cluster counts and the sigmoid range per run are the paper's Table 2 (the legend notes of its
+# figures disagree with it: Figure 6 gives ant BCQ 2048 clusters where Table 2 gives 1024, Figure 4
+# halfcheetah BCQ 1024 where Table 2 gives 2048; Table 2 is followed here).
 out_dir: results/runs
 base:
   steps: 50000          # the same budget for every run of an algorithm (the paper: 400 epochs of 1M)

@@ -128,9 +128,17 @@ def test_cql_target_has_no_entropy_term(hopper_data):
     )
 
 
-def test_bcq_evaluates_the_best_of_100_candidates():
-    # Fujimoto's reference select_action: 100 candidates; the target: 10
-    agent = make_agent(tiny(".", "bcq").validate(), make_env("hopper").action_spec, 11)
+def test_bcq_follows_d3rlpy():
+    # d3rlpy's BCQ (the paper's library): n_action_samples=100 in the target and for the
+    # evaluation action, a 256x256 VAE (its default encoder)
+    cfg = TrainConfig(algo="bcq", dataset="hopper-medium").validate()
+    agent = make_agent(cfg, make_env("hopper").action_spec, 11)
+    assert (agent.policy.num_samples, agent.loss.num_samples) == (100, 100)
+    vae_layers = [m for m in agent.loss.vae_network.encoder.modules() if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in vae_layers][:2] == [(14, 256), (256, 256)]
+    # Fujimoto's reference settings stay one config away
+    fujimoto = TrainConfig(algo="bcq", dataset="hopper-medium", vae_hidden=(750, 750), loss_kwargs={"num_samples": 10})
+    agent = make_agent(fujimoto.validate(), make_env("hopper").action_spec, 11)
     assert (agent.policy.num_samples, agent.loss.num_samples) == (100, 10)
 
 
@@ -264,6 +272,17 @@ def test_resume_with_other_config_errors(tmp_path, hopper_data):
         train(tiny(tmp_path, steps=30, batch_size=64), hopper_data)
     with pytest.raises(FileExistsError):
         train(tiny(tmp_path, steps=30, resume=False), hopper_data)
+
+
+def test_a_field_the_algorithm_does_not_read_does_not_make_another_run(tmp_path, hopper_data):
+    # SAC and CQL runs saved before vae_hidden's default changed are the same runs; a BCQ run is not
+    old = {**TrainConfig(algo="sac").to_dict(), "vae_hidden": [750, 750]}
+    TrainConfig(algo="sac").check_same_run(old, "runs/x")
+    with pytest.raises(ConfigMismatchError, match=r"vae_hidden: saved \[750, 750\] vs now \[256, 256\]"):
+        TrainConfig(algo="bcq").check_same_run({**old, "algo": "bcq"}, "runs/x")
+    # a resumed run: the same rule in train()
+    train(tiny(tmp_path, steps=15, vae_hidden=(8,)), hopper_data)
+    assert train(tiny(tmp_path, steps=30, vae_hidden=(16,)), hopper_data)["steps"] == 30
 
 
 def test_learning_rates():

@@ -80,7 +80,8 @@ class BCQVAE(nn.Module):
     Keyword Args:
         latent_dim (int, optional): latent size. Default: ``2 * action_dim``.
         num_cells (sequence of int, optional): hidden sizes of both the encoder
-            and the decoder. Default: ``(750, 750)``.
+            and the decoder. Default: ``(750, 750)`` (Fujimoto et al.; d3rlpy uses
+            ``(256, 256)``).
         bounds (tuple of float or Tensor, optional): action bounds ``(low, high)``.
             Default: ``(-1.0, 1.0)``.
 
@@ -235,7 +236,8 @@ class BCQLoss(LossModule):
         lmbda (float, optional): weight of the minimum in the soft clipped
             double-Q target. Default: ``0.75``.
         num_samples (int, optional): VAE actions sampled per next state for the
-            target (and per state by :meth:`make_policy`). Default: ``10``.
+            target (and per state by :meth:`make_policy`). Default: ``10``
+            (Fujimoto et al.; d3rlpy uses 100).
         kl_weight (float, optional): weight of the KL term of ``loss_vae``.
             Default: ``0.5``.
         loss_function (str, optional): distance of the Q regression,
@@ -511,7 +513,8 @@ class BCQPolicy(TensorDictModuleBase):
 
     Keyword Args:
         num_samples (int, optional): candidates per state; Fujimoto's reference
-            code uses 100 here and 10 in the target. Default: the loss's ``num_samples``.
+            code uses 100 here and 10 in the target, d3rlpy 100 in both. Default: the
+            loss's ``num_samples``.
 
     Examples:
         >>> from tensordict import TensorDict

@@ -93,8 +93,8 @@ class TrainConfig:
     tau: float = 0.005
     # Hidden sizes of actor, Q and value networks (256x256: d3rlpy's default encoder).
     hidden: tuple[int, ...] = (256, 256)
-    # Hidden sizes of BCQ's VAE (750x750 in Fujimoto et al.).
-    vae_hidden: tuple[int, ...] = (750, 750)
+    # Hidden sizes of BCQ's VAE (256x256: d3rlpy's default encoder; 750x750 in Fujimoto's code).
+    vae_hidden: tuple[int, ...] = (256, 256)
     # Extra keyword arguments of the algorithm's loss, over the factory defaults
     # (e.g. {"min_q_weight": 10.0} for CQL, {"phi": 0.1} for BCQ, {"expectile": 0.9} for IQL).
     loss_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -131,6 +131,8 @@ class TrainConfig:
     RESUMABLE_FIELDS = frozenset(
         {"steps", "resume", "logger", "num_threads", "progress", "out_dir", "checkpoint_interval"}
     )
+    #: fields only some algorithms read: another algorithm's run is the same run whatever they hold
+    ALGO_FIELDS = {"vae_hidden": frozenset({"bcq"})}
 
     def validate(self) -> TrainConfig:
         """Checks names and values; returns a copy with ``env`` filled in."""
@@ -199,7 +201,9 @@ class TrainConfig:
         diff = {
             k: (saved.get(k), mine[k])
             for k in mine
-            if k not in self.RESUMABLE_FIELDS and saved.get(k) != mine[k]
+            if k not in self.RESUMABLE_FIELDS
+            and self.algo in self.ALGO_FIELDS.get(k, (self.algo,))
+            and saved.get(k) != mine[k]
         }
         if diff:
             lines = ", ".join(f"{k}: saved {a!r} vs now {b!r}" for k, (a, b) in sorted(diff.items()))

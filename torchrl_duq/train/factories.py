@@ -105,7 +105,9 @@ def _tanh_normal_actor(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Prob
     )
 
 
-BCQ_EVAL_SAMPLES = 100
+# d3rlpy's BCQ (n_action_samples=100) samples 100 VAE actions per state both for the
+# target and for the evaluation action; Fujimoto's reference code uses 10 in the target.
+BCQ_SAMPLES = 100
 
 
 def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
@@ -215,9 +217,16 @@ def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
 
 
 def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
-    """BCQ (Fujimoto et al., 2019): phi 0.05, lambda 0.75, 10 sampled actions, VAE latent 2 x action size."""
+    """BCQ (Fujimoto et al., 2019) with d3rlpy's defaults (the library the paper used).
+
+    phi 0.05, lambda 0.75, VAE latent 2 x action size (both codes); 100 sampled actions in
+    the target and for the evaluation action, and the VAE's hidden sizes from
+    :attr:`TrainConfig.vae_hidden` (256x256, d3rlpy's default encoder). Fujimoto's reference
+    code samples 10 actions in the target and uses a 750x750 VAE:
+    ``loss_kwargs={"num_samples": 10}, vae_hidden=(750, 750)``.
+    """
     act_dim = spec.shape[-1]
-    kwargs = {**_no_vmap(cfg), "phi": 0.05, "lmbda": 0.75, "num_samples": 10, **cfg.loss_kwargs}
+    kwargs = {**_no_vmap(cfg), "phi": 0.05, "lmbda": 0.75, "num_samples": BCQ_SAMPLES, **cfg.loss_kwargs}
     bounds = (spec.space.low, spec.space.high)
     actor = TensorDictModule(
         BCQPerturbation(obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, bounds=bounds),
@@ -234,9 +243,7 @@ def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         "vae": _adam(_params(vae.parameters()), critic_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "vae": ("loss_vae",)}
-    # Fujimoto's reference code (and d3rlpy) pick the evaluation action among 100
-    # candidates, and build the target from 10.
-    policy = loss.make_policy(num_samples=BCQ_EVAL_SAMPLES)
+    policy = loss.make_policy(num_samples=BCQ_SAMPLES)
     return Agent(loss, policy, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
 
 
