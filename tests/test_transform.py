@@ -144,6 +144,10 @@ class TestExactValues:
         # x = -1 + (c - 10) / 50 * 2 -> -1, -0.2, 1
         expected = torch.tensor([sigmoid(-1.0), sigmoid(-0.2), sigmoid(1.0)])[next_group]
         torch.testing.assert_close(duq.weight(td), expected)
+        # setting the attribute re-shapes too (it once changed the saved range, not the weights)
+        duq.sigmoid_range = (-10.0, 25.0)
+        torch.testing.assert_close(duq.weight(td), expected_weight(next_group))
+        assert duq.fit_summary()["sigmoid_range"] == [-10.0, 25.0]
 
     def test_dtypes(self):
         td, _, next_group = hand_built()
@@ -333,8 +337,20 @@ class TestStateDict:
             if isinstance(v, torch.Tensor):
                 assert torch.equal(v, before[k])  # nothing was half-loaded
         ranged = DUQTransform(n_clusters=3, seed=0, sigmoid_range=(-1.0, 1.0))
-        ranged.load_state_dict(duq.state_dict())
+        with pytest.warns(UserWarning, match=r"sigmoid_range \(-10.0, 25.0\) replaces this transform's \(-1.0, 1.0\)"):
+            ranged.load_state_dict(duq.state_dict())
         assert ranged.sigmoid_range == (-10.0, 25.0)  # the loaded weights' range
+        torch.testing.assert_close(ranged.weights_, duq.weights_, rtol=0, atol=0)
+
+    def test_a_clone_owns_its_fit(self):
+        # TorchRL's Transform.clone shares tensors: loading into the clone changed the original
+        td, _, next_group = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        clone = duq.clone()
+        torch.testing.assert_close(clone.weight(td), expected_weight(next_group))
+        clone.load_state_dict(DUQTransform(n_clusters=3, seed=1).fit(torch.randn(50, 2)).state_dict())
+        torch.testing.assert_close(duq.weight(td), expected_weight(next_group))
+        assert not torch.equal(clone.cluster_centers_, duq.cluster_centers_)
 
     def test_unfitted_saves_copies_and_loads(self, tmp_path):
         td, _, _ = hand_built()
@@ -399,6 +415,23 @@ class TestReplayBuffers:
         idx = batch["index"]
         expected = 2.0 * td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx])
         torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+
+    def test_applied_twice_weighs_once(self):
+        # appended twice (a re-run notebook cell), the weight was applied twice and the
+        # kept original overwritten by the shaped reward
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        rb.append_transform(duq)
+        rb.append_transform(duq.clone())
+        batch = rb.sample()
+        idx = batch["index"]
+        torch.testing.assert_close(batch["next", "reward_original"], td["next", "reward"][idx])
+        expected = td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+        # a shaped batch passed through again
+        again = duq(batch.clone())
+        torch.testing.assert_close(again["next", "reward"], batch["next", "reward"], rtol=0, atol=0)
 
     def test_storage_unchanged_by_sampling(self):
         td, _, _ = hand_built()
@@ -559,6 +592,30 @@ class TestErrors:
     def test_kmeans_kwargs_cannot_take_the_transforms_own_arguments(self):
         with pytest.raises(ValueError, match=r"may not set \['device', 'seed'\].*DUQTransform\(device=..., seed=...\)"):
             DUQTransform(n_clusters=3, kmeans_kwargs={"seed": 1, "device": "cpu", "tol": 0.0})
+
+    def test_bad_keys_and_backend_options_are_refused_at_construction(self):
+        with pytest.raises(ValueError, match=r"state_key=\('next', 'observation'\) names a next-state entry.*\('observation'\)"):
+            DUQTransform(state_key=("next", "observation"))
+        with pytest.raises(TypeError, match=r"Unknown k-means arguments \['maxiter'\] for backend 'torch'.*'max_iter'"):
+            DUQTransform(kmeans_kwargs={"maxiter": 5})
+        with pytest.raises(TypeError, match=r"Unknown k-means arguments \['foo'\] for backend 'sklearn'"):
+            DUQTransform(backend="sklearn", kmeans_kwargs={"n_init": 1, "foo": 2})
+        with pytest.raises(ValueError, match="Unknown k-means backend 'faiss'"):
+            DUQTransform(backend="faiss")
+        with pytest.raises(ValueError, match="algorithm must be 'lloyd' or 'minibatch', got 'elkan'"):
+            DUQTransform(algorithm="elkan")
+        from sklearn.cluster import KMeans as SkKMeans
+
+        with pytest.raises(TypeError, match=r"\['tol'\] were given with an estimator object.*configure the estimator"):
+            DUQTransform(backend=SkKMeans(3), kmeans_kwargs={"tol": 0.1})
+
+    def test_fit_refuses_a_buffer_of_integer_rewards(self):
+        td, _, _ = hand_built()
+        td["next", "reward"] = torch.arange(100).unsqueeze(1)
+        rb = full_buffer(td)
+        with pytest.raises(TypeError, match="dtype torch.int64.*reward.float"):
+            DUQTransform(n_clusters=3, seed=0).fit(rb)
+        assert ("next", "duq_cluster") not in rb.storage._storage.keys(True)
 
     def test_integer_reward_is_refused_before_anything_is_written(self):
         td, _, _ = hand_built()

@@ -8,6 +8,8 @@ with ``fit`` and ``cluster_centers_``.
 """
 from __future__ import annotations
 
+import inspect
+
 import math
 import warnings
 from typing import Any
@@ -575,6 +577,55 @@ class KMeans:
         return self.fit(x).labels_
 
 
+def check_backend(backend: Any, algorithm: str, kwargs: dict) -> type | None:
+    """Checks a backend, its algorithm and its keyword arguments before any data is read.
+
+    Returns the estimator class :func:`fit_centers` builds (:class:`KMeans`, or
+    scikit-learn's ``KMeans`` / ``MiniBatchKMeans``), ``None`` for an estimator object.
+
+    Examples:
+        >>> check_backend("torch", "lloyd", {"max_iter": 5}).__name__
+        'KMeans'
+        >>> check_backend("torch", "lloyd", {"maxiter": 5})
+        Traceback (most recent call last):
+        ...
+        TypeError: Unknown k-means arguments ['maxiter'] for backend 'torch'; it takes ...
+    """
+    if isinstance(backend, str):
+        if backend not in ("torch", "sklearn"):
+            raise ValueError(
+                f"Unknown k-means backend {backend!r}: use 'torch', 'sklearn' or an estimator "
+                "object with fit() and cluster_centers_."
+            )
+        if algorithm not in ("lloyd", "minibatch"):
+            raise ValueError(f"algorithm must be 'lloyd' or 'minibatch', got {algorithm!r}.")
+        if backend == "torch":
+            cls, own = KMeans, {"n_clusters", "algorithm", "seed", "device"}
+        else:
+            from sklearn.cluster import KMeans as SkKMeans, MiniBatchKMeans
+
+            cls, own = (SkKMeans if algorithm == "lloyd" else MiniBatchKMeans), {"n_clusters", "random_state"}
+        accepted = set(inspect.signature(cls.__init__).parameters) - {"self"} - own
+        unknown = sorted(set(kwargs) - accepted)
+        if unknown:
+            raise TypeError(
+                f"Unknown k-means arguments {unknown} for backend {backend!r}; it takes "
+                f"{sorted(accepted)}."
+            )
+        return cls
+    if not hasattr(backend, "fit"):
+        raise TypeError(
+            f"backend {type(backend).__name__} has no fit(); pass 'torch', 'sklearn' or an "
+            "estimator with fit(points) and cluster_centers_."
+        )
+    if kwargs:
+        raise TypeError(
+            f"k-means arguments {sorted(kwargs)} were given with an estimator object, which "
+            "would ignore them; configure the estimator itself."
+        )
+    return None
+
+
 def fit_centers(
     x: torch.Tensor,
     n_clusters: int,
@@ -616,28 +667,11 @@ def fit_centers(
         ([0.1, 9.1], 0.04)
     """
     out_device = torch.device(device) if device is not None else x.device
-    if isinstance(backend, str) and backend == "torch":
+    cls = check_backend(backend, algorithm, kwargs)
+    if cls is KMeans:
         km = KMeans(n_clusters, algorithm=algorithm, seed=seed, device=device, **kwargs).fit(x)
         return km.cluster_centers_.float(), km.labels_, km.inertia_, km.n_iter_
-    if isinstance(backend, str) and backend == "sklearn":
-        from sklearn.cluster import KMeans as SkKMeans, MiniBatchKMeans
-
-        if algorithm not in ("lloyd", "minibatch"):
-            raise ValueError(f"algorithm must be 'lloyd' or 'minibatch', got {algorithm!r}.")
-        cls = SkKMeans if algorithm == "lloyd" else MiniBatchKMeans
-        estimator = cls(n_clusters=n_clusters, random_state=seed, **kwargs)
-    elif isinstance(backend, str):
-        raise ValueError(
-            f"Unknown k-means backend {backend!r}: use 'torch', 'sklearn' or an estimator "
-            "object with fit() and cluster_centers_."
-        )
-    else:
-        estimator = backend
-        if not hasattr(estimator, "fit"):
-            raise TypeError(
-                f"backend {type(backend).__name__} has no fit(); pass 'torch', 'sklearn' or an "
-                "estimator with fit(points) and cluster_centers_."
-            )
+    estimator = backend if cls is None else cls(n_clusters=n_clusters, random_state=seed, **kwargs)
     estimator.fit(x.detach().cpu().float().numpy())
     centers = torch.as_tensor(np.asarray(estimator.cluster_centers_), dtype=torch.float32)
     if centers.shape != (n_clusters, x.shape[1]):

@@ -616,6 +616,14 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
             f"- Budget: our runs train for {share} of the paper's epochs (see Budget). "
             "Scores still rising at the last evaluation (see the curves) are not the paper's end points."
         )
+    duq_runs = [run["config"] for run in budget_runs if run["config"].get("duq")]
+    if duq_runs:
+        on_next = sum(cfg.get("weight_on", "next") == "next" for cfg in duq_runs)
+        out.append(
+            f"- Which state's weight: {on_next} of the {len(duq_runs)} DUQ runs weigh a transition by its next "
+            "state s' (the paper's Eq. 7), the others by s. The paper also writes the weight of the current "
+            "state s (its Algorithm 2 and Section 4.3); `weight_on=\"current\"` is that reading."
+        )
     out.append(
         "- Our datasets are made here by our own SAC behaviour policies (see Datasets), not D4RL's files: "
         "the absolute scores are not comparable with the paper's, only the direction of DUQ's effect is."

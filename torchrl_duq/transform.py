@@ -20,7 +20,7 @@ from torchrl_duq.functional import (
     standardization_stats,
     standardize,
 )
-from torchrl_duq.kmeans import check_finite, fit_centers
+from torchrl_duq.kmeans import check_backend, check_finite, fit_centers
 
 __all__ = ["DUQTransform"]
 
@@ -41,12 +41,16 @@ class DUQTransform(Transform):
         \quad W_i = \sigma(x_i), \quad r_\text{DUQ} = r \cdot W(s')
 
     The original reward is kept under ``original_reward_key`` so nothing is
-    lost. Stored values are never modified; when :meth:`fit` is given a
+    lost; a batch that already holds it (the transform appended twice, or a
+    shaped batch passed through again) is shaped from it, so the weight is
+    applied once. Stored values are never modified; when :meth:`fit` is given a
     replay buffer with an in-memory storage, it adds one integer column
     (``("next", cache_key)``, or ``cache_key`` for ``weight_on="current"``)
     holding each transition's cluster code, so that sampling costs a table
     look-up instead of a nearest-centroid search; the column comes out in
-    sampled batches too. New data written with ``extend`` get the column from
+    sampled batches too. It is written into the storage's TensorDict, which
+    is the user's own one if it was passed to ``TensorStorage(data)``
+    (``cache_key=None`` adds nothing). New data written with ``extend`` get the column from
     the transform's inverse pass. Each code also carries a fingerprint of its
     row's features and of the fit, checked on every sample: rows whose column
     is missing, stems from another fit, or whose data were overwritten since,
@@ -67,7 +71,9 @@ class DUQTransform(Transform):
             ``"state_action"`` clusters state-action pairs, so the weight says
             which actions are known in a state (the paper's future work); it
             weighs :math:`(s, a)` of each transition. Default: ``"state"``.
-        state_key (NestedKey, optional): the state entry. Default: ``"observation"``.
+        state_key (NestedKey, optional): the state entry :math:`s`; with
+            ``weight_on="next"`` :math:`s'` is read from ``("next", state_key)``.
+            Default: ``"observation"``.
         action_key (NestedKey, optional): the action entry (state-action
             features only). Default: ``"action"``.
         reward_key (NestedKey, optional): the reward entry of replay-buffer
@@ -93,6 +99,8 @@ class DUQTransform(Transform):
             live there (move them with ``.to``). Default: the data's device.
 
     Attributes:
+        sigmoid_range (tuple of float): the sigmoid's input range; setting it
+            re-shapes a fit's weights (:meth:`set_sigmoid_range`).
         loc_, scale_ (Tensor): standardisation statistics, ``[D]``.
         cluster_centers_ (Tensor): ``[K, D]`` centroids, in standardised units.
         counts_ (Tensor): ``[K]`` dataset states per region, :math:`|R_i|`.
@@ -172,7 +180,15 @@ class DUQTransform(Transform):
             )
         if not isinstance(n_clusters, int) or isinstance(n_clusters, bool) or n_clusters < 1:
             raise ValueError(f"n_clusters must be a positive int, got {n_clusters!r}.")
-        self.sigmoid_range = _check_range(sigmoid_range)
+        key = unravel_key(state_key)
+        if key == "next" or (isinstance(key, tuple) and key[0] == "next"):
+            own = key[1:] if isinstance(key, tuple) else ()
+            raise ValueError(
+                f"state_key={state_key!r} names a next-state entry; pass the state's own key "
+                f"({(own[0] if len(own) == 1 else own) or 'observation'!r}): weight_on='next' (the "
+                "default) reads s' from ('next', state_key), weight_on='current' reads s."
+            )
+        self.sigmoid_range = sigmoid_range
         self.n_clusters = n_clusters
         self.weight_on = weight_on
         self.features = features
@@ -193,6 +209,7 @@ class DUQTransform(Transform):
                 f"kmeans_kwargs may not set {taken}: they are DUQTransform's own arguments; "
                 f"pass them as DUQTransform({', '.join(f'{k}=...' for k in taken)})."
             )
+        check_backend(backend, algorithm, self.kmeans_kwargs)
         self.seed = seed
         self.fit_device = device
         in_keys = [self._feature_key(self.state_key)]
@@ -218,6 +235,17 @@ class DUQTransform(Transform):
         return super().__getattr__(name)
 
     @property
+    def sigmoid_range(self) -> tuple[float, float]:
+        return self.__dict__["_sigmoid_range"]
+
+    @sigmoid_range.setter
+    def sigmoid_range(self, sigmoid_range: Sequence[float]) -> None:
+        low_high = _check_range(sigmoid_range)
+        self.__dict__["_sigmoid_range"] = low_high
+        if "_buffers" in self.__dict__ and self.is_fitted:
+            self.weights_ = counts_to_weights(self.counts_, low_high).to(self.counts_.device)
+
+    @property
     def is_fitted(self) -> bool:
         """Whether :meth:`fit` has run (or a fitted ``state_dict`` was loaded)."""
         return self._buffers["counts_"].numel() > 0
@@ -238,8 +266,18 @@ class DUQTransform(Transform):
         }
 
     def set_extra_state(self, state: dict) -> None:
-        # checked in _load_from_state_dict before anything is copied
-        self.sigmoid_range = tuple(state["sigmoid_range"])
+        # checked in _load_from_state_dict before anything is copied; the loaded
+        # weights are the fit's own, so the range is set without re-shaping them
+        loaded = _check_range(state["sigmoid_range"])
+        if loaded != self.sigmoid_range:
+            warnings.warn(
+                f"The loaded fit's sigmoid_range {loaded} replaces this transform's "
+                f"{self.sigmoid_range}; set transform.sigmoid_range after loading to re-shape "
+                "the loaded counts with another range.",
+                UserWarning,
+                stacklevel=2,
+            )
+        self.__dict__["_sigmoid_range"] = loaded
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         extra = state_dict.get(prefix + "_extra_state")
@@ -265,13 +303,20 @@ class DUQTransform(Transform):
                     f"This state_dict holds {k} clusters but the transform has n_clusters={self.n_clusters}."
                 )
         # A fit replaces the transform's own (or its emptiness): buffers take the
-        # shape and dtype of what is loaded; an unfitted state_dict unfits.
+        # shape and dtype of what is loaded; an unfitted state_dict unfits. New
+        # tensors, never copies into the old ones, which another transform may share.
         for name in _FITTED:
             value = state_dict.get(prefix + name)
-            mine = self._buffers[name]
-            if value is not None and (value.shape != mine.shape or mine.numel() == 0):
-                self._buffers[name] = torch.empty_like(value, device=mine.device)
+            if value is not None:
+                self._buffers[name] = torch.empty_like(value, device=self._buffers[name].device)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def clone(self) -> "DUQTransform":
+        """A copy without parent whose fit is its own (TorchRL's clone shares tensors)."""
+        other = super().clone()
+        for name in _FITTED:
+            other._buffers[name] = self._buffers[name].clone()
+        return other
 
     def extra_repr(self) -> str:
         fitted = f", inertia={float(self.inertia_):.4g}" if self.is_fitted else ", fitted=False"
@@ -363,6 +408,7 @@ class DUQTransform(Transform):
                 f"({x.shape[0]}); use n_clusters <= {x.shape[0]} or a larger dataset."
             )
         check_finite(x, "states")
+        self._check_reward_dtype(data)
         cache_features = self._column_features(x, storage_td)
         device = torch.device(self.fit_device) if self.fit_device is not None else x.device
         # Centring is always applied: it leaves the Voronoi regions unchanged and
@@ -415,6 +461,20 @@ class DUQTransform(Transform):
         if codes is not None:
             storage_td.set(self._cache_entry(), codes)
         return self
+
+    def _check_reward_dtype(self, data) -> None:
+        # a buffer's integer rewards would fail on the first sample: say so at fit
+        from torchrl.data import ReplayBuffer
+        from torchrl.data.replay_buffers.storages import TensorStorage
+
+        if isinstance(data, ReplayBuffer):
+            data = data.storage
+        if isinstance(data, TensorStorage):
+            data = data._storage
+        if isinstance(data, TensorDictBase):
+            reward = data.get(self.reward_key, None)
+            if reward is not None:
+                _check_float_reward(reward, self.reward_key)
 
     def _column_features(self, x: torch.Tensor, storage_td) -> torch.Tensor | None:
         # the features the cluster column describes: s' (weight_on="next") or x itself
@@ -475,11 +535,17 @@ class DUQTransform(Transform):
         }
 
     def set_sigmoid_range(self, sigmoid_range: Sequence[float]) -> "DUQTransform":
-        """Re-shapes the fitted counts with a new range, without clustering again."""
-        low_high = _check_range(sigmoid_range)
-        self.sigmoid_range = low_high
-        if self.is_fitted:
-            self.weights_ = counts_to_weights(self.counts_, low_high).to(self.counts_.device)
+        """Re-shapes the fitted counts with a new range, without clustering again; returns ``self``.
+
+        The same as setting :attr:`sigmoid_range`.
+
+        Examples:
+            >>> duq = DUQTransform(n_clusters=2, sigmoid_range=(-1.0, 1.0), seed=0)
+            >>> duq = duq.fit(torch.tensor([[0.0], [0.0], [0.0], [5.0]]))
+            >>> duq.set_sigmoid_range((-2.0, 2.0)).weights_.sort().values
+            tensor([0.1192, 0.8808])
+        """
+        self.sigmoid_range = sigmoid_range
         return self
 
     # ----------------------------------------------------------------- cache
@@ -598,18 +664,18 @@ class DUQTransform(Transform):
         return weights[labels.to(weights.device)]
 
     def _reshape_reward(self, td: TensorDictBase, reward, reward_key, original_key, weights) -> TensorDictBase:
-        if not reward.dtype.is_floating_point:
-            raise TypeError(
-                f"The reward entry {reward_key!r} has dtype {reward.dtype}: multiplied by weights in "
-                "(0, 1) it would be truncated. Store rewards as floats (e.g. reward.float() before "
-                "extending the buffer, or a DoubleToFloat/DTypeCastTransform in the env)."
-            )
+        original = td.get(original_key, None) if original_key is not None else None
+        if original is not None:
+            # already shaped once (the transform appended twice, a shaped batch passed
+            # again): shape the kept original, never the shaped reward, and keep it
+            reward = original
+        _check_float_reward(reward, reward_key)
         if weights.dtype != reward.dtype or weights.device != reward.device:
             weights = weights.to(device=reward.device, dtype=reward.dtype)
         # weights have the batch shape; rewards usually carry a trailing [1]
         if reward.ndim > weights.ndim:
             weights = weights.reshape(weights.shape + (1,) * (reward.ndim - weights.ndim))
-        if original_key is not None:
+        if original_key is not None and original is None:
             td.set(original_key, reward)
         td.set(reward_key, reward * weights)
         return td
@@ -678,6 +744,15 @@ class DUQTransform(Transform):
             reward_spec = output_spec["full_reward_spec"][self._env_key(self.reward_key)]
             output_spec["full_observation_spec"][key] = reward_spec.clone()
         return output_spec
+
+
+def _check_float_reward(reward: torch.Tensor, key: NestedKey) -> None:
+    if not reward.dtype.is_floating_point:
+        raise TypeError(
+            f"The reward entry {key!r} has dtype {reward.dtype}: multiplied by weights in "
+            "(0, 1) it would be truncated. Store rewards as floats (e.g. reward.float() before "
+            "extending the buffer, or a DoubleToFloat/DTypeCastTransform in the env)."
+        )
 
 
 def _get(td: TensorDictBase, key: NestedKey) -> torch.Tensor:

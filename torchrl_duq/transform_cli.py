@@ -2,8 +2,10 @@
 
     torchrl-duq fit hopper-medium --n-clusters 1024 --out duq-hopper.pt
 
-The saved file is the transform's ``state_dict``; load it into a
-``DUQTransform`` of the same ``n_clusters`` with ``load_state_dict``.
+The saved file is the transform's ``state_dict``; load it with ``load_state_dict`` into a
+``DUQTransform`` of the same ``n_clusters``, ``weight_on``, ``features`` and ``normalize``
+(``--n-clusters``, ``--weight-on``, ``--features``, ``--no-normalize``: the load refuses a
+transform that would read the fit differently). The sigmoid range comes with the fit.
 """
 from __future__ import annotations
 

@@ -103,11 +103,11 @@ print(rb_duq.sample())
 
 ######################################################################
 # Before training, check how much reward DUQ leaves: the mean weight over the
-# dataset's states. Near 1, DUQ changes little; near 0, it wipes out the
-# reward almost everywhere, and the range or ``n_clusters`` needs another
-# look (see :doc:`choosing_clusters_and_range`).
+# dataset's states (``fit_summary()["state_weight_mean"]``). Near 1, DUQ
+# changes little; near 0, it wipes out the reward almost everywhere, and the
+# range or ``n_clusters`` needs another look (see :doc:`choosing_clusters_and_range`).
 
-mean_weight = float((duq.weights_.double() * duq.counts_).sum() / duq.counts_.sum())
+mean_weight = duq.fit_summary()["state_weight_mean"]
 print(f"mean DUQ weight per dataset state: {mean_weight:.2f}")
 
 ######################################################################
