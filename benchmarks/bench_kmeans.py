@@ -10,7 +10,10 @@ k-means++ on all points, Lloyd to tol=1e-4: the paper's setup) and
 standardisation, k-means, counts, weights) with its defaults (at most 20 Lloyd
 iterations on a subsample, then 20 on all points), and with ``max_iter=300``,
 which runs to scikit-learn's tolerance. Every line prints seconds, inertia relative to scikit-learn's
-KMeans, and the speed-up over it. Both libraries get the same thread count
+KMeans, and the speed-up over it. ``--weights`` also compares what DUQ makes of each fit: every
+state's weight W(s) at the paper's range (-10, 25), against the reference fit (scikit-learn's KMeans,
+or ``max_iter=300`` with ``--skip-sklearn``), beside a second seed of our defaults, which
+measures how far two equally good fits differ anyway. Both libraries get the same thread count
 (torch.set_num_threads and threadpoolctl), and the data are standardised once
 up front, so every method clusters the same points.
 """
@@ -43,6 +46,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--dataset", default=None, help="use the states of this dataset instead")
     parser.add_argument("--skip-sklearn", action="store_true", help="only our runs (no ratio)")
+    parser.add_argument("--weights", action="store_true", help="compare the fits' per-state DUQ weights")
     args = parser.parse_args()
 
     from threadpoolctl import threadpool_limits
@@ -61,32 +65,55 @@ def main() -> None:
     print(f"data: {tuple(states.shape)}, k={args.k}, threads={args.threads}")
     rows = []
 
-    def record(name, seconds, inertia, extra=""):
+    weights = {}
+
+    def record(name, seconds, inertia, extra="", centers=None):
         rows.append((name, seconds, inertia, extra))
         print(f"{name:38s} {seconds:8.2f} s  inertia {inertia:.6g} {extra}", flush=True)
+        if args.weights and centers is not None:
+            weights[name] = _state_weights(states, torch.as_tensor(centers, dtype=torch.float32), args.k)
 
     runs = [
-        ("DUQTransform.fit (torch, defaults)", {}),  # max_iter=20 per stage
-        ("DUQTransform.fit (torch, max_iter=300)", {"max_iter": 300}),  # to scikit-learn's tol
+        ("DUQTransform.fit (torch, defaults)", {}, 0),  # max_iter=20 per stage
+        ("DUQTransform.fit (torch, max_iter=300)", {"max_iter": 300}, 0),  # to scikit-learn's tol
     ]
-    for label, kwargs in runs:
+    if args.weights:
+        runs.append(("DUQTransform.fit (defaults, seed 1)", {}, 1))
+    for label, kwargs, seed in runs:
         t0 = time.perf_counter()
-        duq = DUQTransform(n_clusters=args.k, normalize=False, seed=0, kmeans_kwargs=kwargs).fit(states)
-        record(label, time.perf_counter() - t0, float(duq.inertia_), f"n_iter={int(duq.n_iter_)}")
+        duq = DUQTransform(n_clusters=args.k, normalize=False, seed=seed, kmeans_kwargs=kwargs).fit(states)
+        record(label, time.perf_counter() - t0, float(duq.inertia_), f"n_iter={int(duq.n_iter_)}", duq.cluster_centers_)
 
     if not args.skip_sklearn:
         x = states.numpy()
         with threadpool_limits(args.threads):
             t0 = time.perf_counter()
             mb = MiniBatchKMeans(n_clusters=args.k, random_state=0).fit(x)
-            record("sklearn MiniBatchKMeans (defaults)", time.perf_counter() - t0, _inertia(states, mb))
+            record("sklearn MiniBatchKMeans (defaults)", time.perf_counter() - t0, _inertia(states, mb), "", mb.cluster_centers_)
             t0 = time.perf_counter()
             sk = SkKMeans(n_clusters=args.k, random_state=0).fit(x)
-            record("sklearn KMeans (defaults)", time.perf_counter() - t0, float(sk.inertia_), f"n_iter={sk.n_iter_}")
+            record("sklearn KMeans (defaults)", time.perf_counter() - t0, float(sk.inertia_), f"n_iter={sk.n_iter_}", sk.cluster_centers_)
         base_t, base_i = rows[-1][1], rows[-1][2]
         print("\nmethod                                 speed-up vs sklearn KMeans   inertia vs sklearn KMeans")
         for name, seconds, inertia, _ in rows:
             print(f"{name:38s} {base_t / seconds:8.1f}x                   {100 * (inertia / base_i - 1):+.2f}%")
+    if weights:
+        ref_name = rows[-1][0] if not args.skip_sklearn else "DUQTransform.fit (torch, max_iter=300)"
+        ref = weights[ref_name]
+        print(f"\nper-state DUQ weight W(s), range (-10, 25), against {ref_name}:")
+        print("method                                 mean W(s)   mean |W - W_ref|   states |W - W_ref| > 0.1")
+        for name, w in weights.items():
+            diff = (w - ref).abs()
+            print(f"{name:38s} {float(w.mean()):9.4f}   {float(diff.mean()):16.4f}   {100 * float((diff > 0.1).double().mean()):22.2f}%")
+
+
+def _state_weights(states: torch.Tensor, centers: torch.Tensor, k: int) -> torch.Tensor:
+    # each state's W: the weight of its region, from the region counts of these centres
+    from torchrl_duq.functional import augment_centers, counts_to_weights, nearest_center
+
+    labels = nearest_center(states, augment_centers(centers))
+    counts = torch.bincount(labels, minlength=k)
+    return counts_to_weights(counts, (-10.0, 25.0)).double()[labels]
 
 
 def _inertia(states: torch.Tensor, estimator) -> float:

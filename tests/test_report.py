@@ -157,7 +157,7 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert "The paper reports DUQ higher in 9 of its 12 cells" in reading
     assert "our runs train for 1/156 to 1/78 of the paper's epochs" in reading  # 400 / 2.56, 400 / 5.12
     # 3 + 2 DUQ runs of Table 1 and the sweep's 2, all weighed by s' (the default)
-    assert "- Which state's weight: 7 of the 7 DUQ runs weigh a transition by its next state s' (the paper's Eq. 7)" in reading
+    assert "- Which state's weight: all 7 DUQ runs weigh a transition by its next state s' (the paper's Eq. 7). " in reading
     # Each algorithm's best cell against the dataset's own score: 42 / 40, 50 / 60.
     assert ("- CQL's best cell scores 42.00 (hopper, DUQ), 105% of that dataset's own score (40.0); "
             "its 2 cells range from 15.00 to 42.00.") in reading

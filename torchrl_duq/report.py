@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from torchrl_duq.envs import ENVS
+from torchrl_duq.train.config import TrainConfig
 from torchrl_duq.train.loop import RunFiles
 
 __all__ = [
@@ -95,7 +96,7 @@ def _read_run(run_dir: str | Path, steps: int | None = None) -> dict | None:
     result = files.read_result()
     if result is not None and (evals[-1]["step"] != result["steps"] or (steps is not None and result["steps"] < steps)):
         result = None
-    return {"dir": files.dir, "config": config, "evals": evals, "result": result}
+    return {"dir": files.dir, "config": TrainConfig.with_defaults(config), "evals": evals, "result": result}
 
 
 def collect_runs(runs_dir: str | Path) -> list[dict]:
@@ -202,7 +203,7 @@ def table1(runs: list[dict]) -> str:
 
 
 #: What the seeds of one cell must share to be averaged together.
-_CELL_SETTINGS = ("dataset", "batch_size", "n_clusters", "sigmoid_range")
+_CELL_SETTINGS = ("dataset", "batch_size", "n_clusters", "sigmoid_range", "weight_on")
 
 
 def _mixed_settings(finished: list[dict]) -> str:
@@ -213,7 +214,7 @@ def _mixed_settings(finished: list[dict]) -> str:
         values = cells[cfg["algo"], _reward(run), cfg["env"]]
         values["steps"].add(run["result"]["steps"])
         for key in _CELL_SETTINGS:
-            if key in ("n_clusters", "sigmoid_range") and not cfg["duq"]:
+            if key in ("n_clusters", "sigmoid_range", "weight_on") and not cfg["duq"]:
                 continue
             values[key].add(json.dumps(cfg.get(key)))
     lines = []
@@ -618,11 +619,16 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
         )
     duq_runs = [run["config"] for run in budget_runs if run["config"].get("duq")]
     if duq_runs:
-        on_next = sum(cfg.get("weight_on", "next") == "next" for cfg in duq_runs)
+        on_next = sum(cfg.get("weight_on") == "next" for cfg in duq_runs)
+        which = (
+            f"all {on_next} DUQ runs weigh" if on_next == len(duq_runs)
+            else f"{on_next} of the {len(duq_runs)} DUQ runs weigh"
+        )
+        rest = "" if on_next == len(duq_runs) else ", the others by its state s"
         out.append(
-            f"- Which state's weight: {on_next} of the {len(duq_runs)} DUQ runs weigh a transition by its next "
-            "state s' (the paper's Eq. 7), the others by s. The paper also writes the weight of the current "
-            "state s (its Algorithm 2 and Section 4.3); `weight_on=\"current\"` is that reading."
+            f"- Which state's weight: {which} a transition by its next state s' (the paper's Eq. 7){rest}. "
+            "The paper also writes the weight of the current state s (its Algorithm 2 and Section 4.3); "
+            "`weight_on=\"current\"` is that reading."
         )
     out.append(
         "- Our datasets are made here by our own SAC behaviour policies (see Datasets), not D4RL's files: "

@@ -370,6 +370,32 @@ def test_resumed_duq_run_loads_its_fit(tmp_path, hopper_data, monkeypatch):
     }
 
 
+@pytest.mark.parametrize("weight_on", ["next", "current"])
+def test_weight_on_reaches_the_transform_and_the_run_files(tmp_path, weight_on):
+    # the paper writes both W(s') (Eq. 7) and W(s) (Algorithm 2); the config picks one
+    rb = rollout_buffer()
+    cfg = tiny(tmp_path, duq=True, n_clusters=8, weight_on=weight_on, steps=10, eval_interval=10)
+    transform, _ = loop._apply_duq(cfg, rb)
+    batch = rb.sample(64)
+    state = batch["next", "observation"] if weight_on == "next" else batch["observation"]
+    torch.testing.assert_close(
+        batch["next", "reward"], batch["next", "reward_original"] * transform.weight(state).unsqueeze(-1)
+    )
+    assert transform.weight_on == weight_on
+    assert train(cfg, rollout_buffer())["weight_on"] == weight_on
+    with pytest.raises(ValueError, match="weight_on must be 'next' or 'current', got 'previous'"):
+        TrainConfig(weight_on="previous").validate()
+
+
+def test_a_saved_config_without_a_later_field_reads_its_default():
+    # runs saved before weight_on existed weighed by s': the same runs as weight_on="next"
+    old = TrainConfig(algo="cql").to_dict()
+    del old["weight_on"]
+    TrainConfig(algo="cql").check_same_run(old, "runs/x")
+    with pytest.raises(ConfigMismatchError, match="weight_on: saved 'next' vs now 'current'"):
+        TrainConfig(algo="cql", weight_on="current").check_same_run(old, "runs/x")
+
+
 def test_duq_transform_of_other_settings_than_the_config_errors(tmp_path):
     from torchrl_duq.transform import DUQTransform
 

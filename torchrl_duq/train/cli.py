@@ -29,6 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sigmoid-range", type=float, nargs=2, default=defaults.sigmoid_range, metavar=("LOW", "HIGH"),
         help="DUQ: input range of the sigmoid",
     )
+    parser.add_argument(
+        "--weight-on", choices=("next", "current"), default=defaults.weight_on,
+        help="DUQ: weigh a transition by its next state s' (Eq. 7) or its state s (Algorithm 2)",
+    )
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--steps", type=int, default=defaults.steps, help="gradient steps")
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)

@@ -77,6 +77,9 @@ class TrainConfig:
     n_clusters: int = 1024
     # DUQ: input range of the sigmoid that turns cluster counts into weights.
     sigmoid_range: tuple[float, float] = (-10.0, 25.0)
+    # DUQ: whose weight a transition gets: "next", its next state s' (the paper's Eq. 7), or
+    # "current", its state s (the paper's Algorithm 2 and Section 4.3).
+    weight_on: str = "next"
     # Seed of networks, sampling, DUQ's k-means and evaluation episodes.
     seed: int = 0
     # Total gradient steps (one step = one sampled batch and one update of every network).
@@ -140,6 +143,8 @@ class TrainConfig:
             raise ValueError(f"Unknown algorithm {self.algo!r}. Known algorithms: {sorted(ALGOS)}.")
         env = env_info(self.env or Path(str(self.dataset)).name.split(".")[0]).name
         low, high = self.sigmoid_range
+        if self.weight_on not in ("next", "current"):
+            raise ValueError(f"weight_on must be 'next' or 'current', got {self.weight_on!r}.")
         if not low < high:
             raise ValueError(f"sigmoid_range must be (low, high) with low < high, got {self.sigmoid_range}.")
         for name in ("steps", "batch_size", "eval_interval", "eval_episodes", "eval_max_steps", "n_clusters"):
@@ -195,9 +200,26 @@ class TrainConfig:
                 data[key] = tuple(data[key])
         return cls(**data)
 
+    @classmethod
+    def with_defaults(cls, saved: dict[str, Any]) -> dict[str, Any]:
+        """A saved config (``config.json``) with the fields added since it was written at their defaults.
+
+        A field added to TrainConfig must therefore default to what runs did before it existed.
+
+        Examples:
+            >>> TrainConfig.with_defaults({"algo": "cql"})["weight_on"]
+            'next'
+        """
+        return {**cls().to_dict(), **saved}
+
     def check_same_run(self, saved: dict[str, Any], where: str | Path) -> None:
-        """Raises :class:`ConfigMismatchError` if ``saved`` is another run's configuration."""
+        """Raises :class:`ConfigMismatchError` if ``saved`` is another run's configuration.
+
+        A field missing from ``saved`` (added to TrainConfig after that run started) is
+        read as its default: the run ran with what the default now names.
+        """
         mine = self.to_dict()
+        saved = self.with_defaults(saved)
         diff = {
             k: (saved.get(k), mine[k])
             for k in mine

@@ -410,15 +410,18 @@ def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     existing = [t for t in _all_transforms(replay_buffer.transform) if isinstance(t, DUQTransform)]
     if existing:
         transform = existing[0]
-        mine = (transform.n_clusters, tuple(transform.sigmoid_range))
-        if mine != (cfg.n_clusters, tuple(cfg.sigmoid_range)):
+        mine = (transform.n_clusters, tuple(transform.sigmoid_range), transform.weight_on)
+        if mine != (cfg.n_clusters, tuple(cfg.sigmoid_range), cfg.weight_on):
             raise ValueError(
-                f"The replay buffer's DUQTransform has n_clusters={mine[0]}, sigmoid_range={mine[1]} but "
-                f"the run's config says n_clusters={cfg.n_clusters}, sigmoid_range={tuple(cfg.sigmoid_range)}; "
+                f"The replay buffer's DUQTransform has n_clusters={mine[0]}, sigmoid_range={mine[1]}, "
+                f"weight_on={mine[2]!r} but the run's config says n_clusters={cfg.n_clusters}, "
+                f"sigmoid_range={tuple(cfg.sigmoid_range)}, weight_on={cfg.weight_on!r}; "
                 "set the config to the transform's settings (the run files record the config)."
             )
     else:
-        transform = DUQTransform(n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, seed=cfg.seed)
+        transform = DUQTransform(
+            n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, weight_on=cfg.weight_on, seed=cfg.seed
+        )
     summary = None
     # A buffer the caller already equipped is fitted only if it is not fitted yet.
     if not transform.is_fitted:
@@ -594,6 +597,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         "seed": cfg.seed,
         "n_clusters": cfg.n_clusters if cfg.duq else None,
         "sigmoid_range": list(cfg.sigmoid_range) if cfg.duq else None,
+        "weight_on": cfg.weight_on if cfg.duq else None,
         "steps": step,
         "epochs": last["epoch"],
         "final_score": last["score_mean"],
