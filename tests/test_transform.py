@@ -499,6 +499,21 @@ class TestEnvs:
         finally:
             env.close()
 
+    @pytest.mark.parametrize("batched", ["serial", "parallel"])
+    def test_transform_inside_the_workers(self, batched):
+        # workers may reuse a step's output buffers, which hold reward_original from the
+        # step before: the transform must shape each step's own reward, not that one
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+
+        def make():
+            return TransformedEnv(ContinuousActionVecMockEnv(), with_reward(duq.clone()))
+
+        env = SerialEnv(2, make) if batched == "serial" else ParallelEnv(2, make, mp_start_method="fork")
+        try:
+            self._check_rollout(env, duq)
+        finally:
+            env.close()
+
     def test_trans_env(self):
         duq = fitted_on_mock(ContinuousActionVecMockEnv())
         env = TransformedEnv(TransformedEnv(ContinuousActionVecMockEnv(), RewardScaling(1.0, 1.0)), duq)
