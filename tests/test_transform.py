@@ -348,6 +348,9 @@ class TestStateDict:
         duq = DUQTransform(n_clusters=3, seed=0).fit(td)
         clone = duq.clone()
         torch.testing.assert_close(clone.weight(td), expected_weight(next_group))
+        clone.weights_.mul_(0)  # the clone's own tensors (TorchRL's clone shares them)
+        torch.testing.assert_close(duq.weight(td), expected_weight(next_group))
+        clone = duq.clone()
         clone.load_state_dict(DUQTransform(n_clusters=3, seed=1).fit(torch.randn(50, 2)).state_dict())
         torch.testing.assert_close(duq.weight(td), expected_weight(next_group))
         assert not torch.equal(clone.cluster_centers_, duq.cluster_centers_)
@@ -378,6 +381,21 @@ class TestStateDict:
         doubled = copy.deepcopy(duq).double()
         assert doubled.cluster_centers_.dtype == torch.float64
         torch.testing.assert_close(doubled.weight(td).float(), expected)
+
+    def test_load_keeps_a_fitted_modules_dtype_and_old_pickles_load(self):
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        doubled = copy.deepcopy(duq).double()
+        doubled.load_state_dict(duq.state_dict())  # float32 values into a float64 module
+        assert doubled.cluster_centers_.dtype == torch.float64 and doubled.counts_.dtype == torch.int64
+        # a module pickled when sigmoid_range was a plain attribute
+        import pickle
+
+        old = copy.deepcopy(duq)
+        old.__dict__["sigmoid_range"] = old.__dict__.pop("_sigmoid_range")
+        loaded = pickle.loads(pickle.dumps(old))
+        assert loaded.sigmoid_range == (-10.0, 25.0) and "sigmoid_range=(-10.0, 25.0)" in repr(loaded)
+        torch.testing.assert_close(loaded.weight(td), duq.weight(td))
 
     def test_rb_state_dict_carries_the_fit(self):
         td, _, _ = hand_built()
@@ -416,22 +434,25 @@ class TestReplayBuffers:
         expected = 2.0 * td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx])
         torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
 
-    def test_applied_twice_weighs_once(self):
+    def test_a_batch_shaped_before_is_refused(self):
         # appended twice (a re-run notebook cell), the weight was applied twice and the
-        # kept original overwritten by the shaped reward
-        td, _, next_group = hand_built()
+        # kept original overwritten by the shaped reward; now it is an error naming the fix
+        td, _, _ = hand_built()
         rb = full_buffer(td)
         duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
         rb.append_transform(duq)
-        rb.append_transform(duq.clone())
         batch = rb.sample()
-        idx = batch["index"]
-        torch.testing.assert_close(batch["next", "reward_original"], td["next", "reward"][idx])
-        expected = td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx])
-        torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
-        # a shaped batch passed through again
-        again = duq(batch.clone())
-        torch.testing.assert_close(again["next", "reward"], batch["next", "reward"], rtol=0, atol=0)
+        rb.append_transform(duq.clone())
+        with pytest.raises(ValueError, match=r"already holds \('next', 'reward_original'\).*Append the transform once"):
+            rb.sample()
+        # a shaped batch passed through again: refused before anything is written
+        again = batch.clone()
+        with pytest.raises(ValueError, match="shaped before"):
+            duq(again)
+        assert (again == batch).all()
+        # without the kept entry, a batch is shaped as any other
+        fresh = batch.exclude(("next", "reward_original"))
+        torch.testing.assert_close(duq(fresh.clone())["next", "reward"], fresh["next", "reward"] * duq.weight(fresh).unsqueeze(1))
 
     def test_storage_unchanged_by_sampling(self):
         td, _, _ = hand_built()
@@ -531,6 +552,18 @@ class TestEnvs:
         with pytest.raises(RuntimeError, match="does not hold"):
             current._call(td["next"].clone())
 
+    def test_a_step_input_holding_an_old_original_does_not_leak(self):
+        # TransformedEnv._step copies the input's "next" entries the base env does not
+        # produce into the step's output: an old reward_original is there before DUQ runs
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+        env = TransformedEnv(ContinuousActionVecMockEnv(), with_reward(duq))
+        td = env.rand_step(env.reset())
+        td["next", "reward_original"] = torch.full_like(td["next", "reward_original"], 123.0)
+        td = env.rand_step(td)  # no step_mdp: the old "next" is still in the input
+        assert (td["next", "reward_original"] == 1.0).all()
+        w = duq.weight(td["next", "observation"]).unsqueeze(-1)
+        torch.testing.assert_close(td["next", "reward"], w)
+
     def test_unfitted_env_step(self):
         env = TransformedEnv(ContinuousActionVecMockEnv(), DUQTransform(n_clusters=4))
         with pytest.raises(NotFittedError):
@@ -607,6 +640,8 @@ class TestErrors:
     def test_kmeans_kwargs_cannot_take_the_transforms_own_arguments(self):
         with pytest.raises(ValueError, match=r"may not set \['device', 'seed'\].*DUQTransform\(device=..., seed=...\)"):
             DUQTransform(n_clusters=3, kmeans_kwargs={"seed": 1, "device": "cpu", "tol": 0.0})
+        with pytest.raises(ValueError, match=r"may not set \['random_state'\].*DUQTransform\(seed=...\)"):
+            DUQTransform(n_clusters=3, backend="sklearn", kmeans_kwargs={"random_state": 1})
 
     def test_bad_keys_and_backend_options_are_refused_at_construction(self):
         with pytest.raises(ValueError, match=r"state_key=\('next', 'observation'\) names a next-state entry.*\('observation'\)"):
@@ -625,12 +660,22 @@ class TestErrors:
             DUQTransform(backend=SkKMeans(3), kmeans_kwargs={"tol": 0.1})
 
     def test_fit_refuses_a_buffer_of_integer_rewards(self):
-        td, _, _ = hand_built()
+        td, _, next_group = hand_built()
         td["next", "reward"] = torch.arange(100).unsqueeze(1)
         rb = full_buffer(td)
         with pytest.raises(TypeError, match="dtype torch.int64.*reward.float"):
             DUQTransform(n_clusters=3, seed=0).fit(rb)
         assert ("next", "duq_cluster") not in rb.storage._storage.keys(True)
+        # the fix the message names: a buffer that casts its rewards is fitted and sampled
+        from torchrl.envs import DTypeCastTransform
+
+        rb.append_transform(DTypeCastTransform(torch.int64, torch.float32, in_keys=[("next", "reward")]))
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        rb.append_transform(duq)
+        batch = rb.sample()
+        idx = batch["index"]
+        expected = idx.float() * expected_weight(next_group[idx])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
 
     def test_integer_reward_is_refused_before_anything_is_written(self):
         td, _, _ = hand_built()

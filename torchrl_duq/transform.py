@@ -41,9 +41,9 @@ class DUQTransform(Transform):
         \quad W_i = \sigma(x_i), \quad r_\text{DUQ} = r \cdot W(s')
 
     The original reward is kept under ``original_reward_key`` so nothing is
-    lost; a batch that already holds it (the transform appended twice, or a
-    shaped batch passed through again) is shaped from it, so the weight is
-    applied once. Stored values are never modified; when :meth:`fit` is given a
+    lost; a sampled batch that already holds it was shaped before (the
+    transform appended twice, or shaped data stored again) and is refused
+    rather than weighed twice. Stored values are never modified; when :meth:`fit` is given a
     replay buffer with an in-memory storage, it adds one integer column
     (``("next", cache_key)``, or ``cache_key`` for ``weight_on="current"``)
     holding each transition's cluster code, so that sampling costs a table
@@ -203,11 +203,13 @@ class DUQTransform(Transform):
         self.backend = backend
         self.algorithm = algorithm
         self.kmeans_kwargs = dict(kmeans_kwargs or {})
-        taken = sorted(set(self.kmeans_kwargs) & {"n_clusters", "seed", "device", "backend", "algorithm"})
+        own = {"n_clusters": "n_clusters", "seed": "seed", "random_state": "seed", "device": "device",
+               "backend": "backend", "algorithm": "algorithm"}
+        taken = sorted(set(self.kmeans_kwargs) & set(own))
         if taken:
             raise ValueError(
                 f"kmeans_kwargs may not set {taken}: they are DUQTransform's own arguments; "
-                f"pass them as DUQTransform({', '.join(f'{k}=...' for k in taken)})."
+                f"pass them as DUQTransform({', '.join(dict.fromkeys(f'{own[k]}=...' for k in taken))})."
             )
         check_backend(backend, algorithm, self.kmeans_kwargs)
         self.seed = seed
@@ -237,6 +239,13 @@ class DUQTransform(Transform):
     @property
     def sigmoid_range(self) -> tuple[float, float]:
         return self.__dict__["_sigmoid_range"]
+
+    def __setstate__(self, state: dict) -> None:
+        # modules pickled before sigmoid_range became a property kept it as a plain attribute
+        if "sigmoid_range" in state:
+            state = {**state, "_sigmoid_range": _check_range(state["sigmoid_range"])}
+            del state["sigmoid_range"]
+        super().__setstate__(state)
 
     @sigmoid_range.setter
     def sigmoid_range(self, sigmoid_range: Sequence[float]) -> None:
@@ -307,8 +316,11 @@ class DUQTransform(Transform):
         # tensors, never copies into the old ones, which another transform may share.
         for name in _FITTED:
             value = state_dict.get(prefix + name)
+            mine = self._buffers[name]
             if value is not None:
-                self._buffers[name] = torch.empty_like(value, device=self._buffers[name].device)
+                # a fitted buffer keeps its dtype (after .double(), say), as a copy into it did
+                dtype = mine.dtype if mine.numel() and mine.is_floating_point() and value.is_floating_point() else value.dtype
+                self._buffers[name] = torch.empty_like(value, device=mine.device, dtype=dtype)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def clone(self) -> "DUQTransform":
@@ -463,16 +475,14 @@ class DUQTransform(Transform):
         return self
 
     def _check_reward_dtype(self, data) -> None:
-        # a buffer's integer rewards would fail on the first sample: say so at fit
+        # A buffer's stored integer rewards would fail on its first sample: say so at fit.
+        # Only for a buffer without transforms (one may cast the rewards); a TensorDict or
+        # storage may serve another use (an env, a buffer with a cast).
         from torchrl.data import ReplayBuffer
-        from torchrl.data.replay_buffers.storages import TensorStorage
 
-        if isinstance(data, ReplayBuffer):
-            data = data.storage
-        if isinstance(data, TensorStorage):
-            data = data._storage
-        if isinstance(data, TensorDictBase):
-            reward = data.get(self.reward_key, None)
+        if isinstance(data, ReplayBuffer) and len(data.transform) == 0:
+            stored = getattr(data.storage, "_storage", None)
+            reward = stored.get(self.reward_key, None) if isinstance(stored, TensorDictBase) else None
             if reward is not None:
                 _check_float_reward(reward, self.reward_key)
 
@@ -664,18 +674,13 @@ class DUQTransform(Transform):
         return weights[labels.to(weights.device)]
 
     def _reshape_reward(self, td: TensorDictBase, reward, reward_key, original_key, weights) -> TensorDictBase:
-        original = td.get(original_key, None) if original_key is not None else None
-        if original is not None:
-            # already shaped once (the transform appended twice, a shaped batch passed
-            # again): shape the kept original, never the shaped reward, and keep it
-            reward = original
         _check_float_reward(reward, reward_key)
         if weights.dtype != reward.dtype or weights.device != reward.device:
             weights = weights.to(device=reward.device, dtype=reward.dtype)
         # weights have the batch shape; rewards usually carry a trailing [1]
         if reward.ndim > weights.ndim:
             weights = weights.reshape(weights.shape + (1,) * (reward.ndim - weights.ndim))
-        if original_key is not None and original is None:
+        if original_key is not None:
             td.set(original_key, reward)
         td.set(reward_key, reward * weights)
         return td
@@ -685,6 +690,14 @@ class DUQTransform(Transform):
         """Rewrites the reward of a sampled batch (replay-buffer use)."""
         self._check_fitted()
         reward = _get(tensordict, self.reward_key)  # a missing reward fails before anything is written
+        if self.original_reward_key is not None and tensordict.get(self.original_reward_key, None) is not None:
+            raise ValueError(
+                f"The batch already holds {self.original_reward_key!r}: its reward was shaped before "
+                "(this transform appended twice, or data stored after shaping), and weighing it again "
+                "would compound the weights and overwrite the kept original. Append the transform "
+                f"once, or drop the entry from the data (td.exclude({self.original_reward_key!r})), "
+                "or give this transform another original_reward_key."
+            )
         weights = self._weights_for(tensordict)
         return self._reshape_reward(tensordict, reward, self.reward_key, self.original_reward_key, weights)
 

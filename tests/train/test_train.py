@@ -389,11 +389,20 @@ def test_weight_on_reaches_the_transform_and_the_run_files(tmp_path, weight_on):
 
 def test_a_saved_config_without_a_later_field_reads_its_default():
     # runs saved before weight_on existed weighed by s': the same runs as weight_on="next"
-    old = TrainConfig(algo="cql").to_dict()
+    old = TrainConfig(algo="cql", duq=True).to_dict()
     del old["weight_on"]
-    TrainConfig(algo="cql").check_same_run(old, "runs/x")
+    TrainConfig(algo="cql", duq=True).check_same_run(old, "runs/x")
     with pytest.raises(ConfigMismatchError, match="weight_on: saved 'next' vs now 'current'"):
-        TrainConfig(algo="cql", weight_on="current").check_same_run(old, "runs/x")
+        TrainConfig(algo="cql", duq=True, weight_on="current").check_same_run(old, "runs/x")
+    # a run of the original reward reads no DUQ field
+    original = {**TrainConfig(algo="cql").to_dict(), "n_clusters": 4096, "sigmoid_range": [-25.0, 10.0]}
+    del original["weight_on"]
+    TrainConfig(algo="cql", weight_on="current").check_same_run(original, "runs/x")
+    with pytest.raises(ConfigMismatchError, match="duq: saved False vs now True"):
+        TrainConfig(algo="cql", duq=True).check_same_run(original, "runs/x")
+    # the two readings of DUQ train in directories of their own
+    dirs = {TrainConfig(duq=d, weight_on=w).run_dir().parent.name for d in (False, True) for w in ("next", "current")}
+    assert dirs == {"cql-original", "cql-duq", "cql-duq-current"}
 
 
 def test_duq_transform_of_other_settings_than_the_config_errors(tmp_path):

@@ -136,6 +136,8 @@ class TrainConfig:
     )
     #: fields only some algorithms read: another algorithm's run is the same run whatever they hold
     ALGO_FIELDS = {"vae_hidden": frozenset({"bcq"})}
+    #: fields only DUQ runs read: a run of the original reward is the same run whatever they hold
+    DUQ_FIELDS = frozenset({"n_clusters", "sigmoid_range", "weight_on"})
 
     def validate(self) -> TrainConfig:
         """Checks names and values; returns a copy with ``env`` filled in."""
@@ -175,9 +177,13 @@ class TrainConfig:
         )
 
     def run_dir(self) -> Path:
-        """The run's directory, ``<out_dir>/<env>/<algo>-<duq|original>/seed<seed>``."""
+        """The run's directory, ``<out_dir>/<env>/<algo>-<duq|duq-current|original>/seed<seed>``.
+
+        ``duq-current``: DUQ weighing by the current state (``weight_on="current"``).
+        """
         env = self.env or env_info(Path(str(self.dataset)).name.split(".")[0]).name
-        return Path(self.out_dir) / env / f"{self.algo}-{'duq' if self.duq else 'original'}" / f"seed{self.seed}"
+        reward = ("duq" if self.weight_on == "next" else "duq-current") if self.duq else "original"
+        return Path(self.out_dir) / env / f"{self.algo}-{reward}" / f"seed{self.seed}"
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -225,6 +231,7 @@ class TrainConfig:
             for k in mine
             if k not in self.RESUMABLE_FIELDS
             and self.algo in self.ALGO_FIELDS.get(k, (self.algo,))
+            and (self.duq or saved.get("duq") or k not in self.DUQ_FIELDS)
             and saved.get(k) != mine[k]
         }
         if diff:
