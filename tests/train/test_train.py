@@ -266,6 +266,24 @@ def test_run_lock_is_held_by_one_opener_at_a_time(tmp_path):
         assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
 
 
+def test_a_resumed_run_refuses_changed_algorithm_defaults(tmp_path, hopper_data, monkeypatch):
+    # BCQ's target samples are a factory default, not a config field: a run that started with
+    # 100 must not resume with 10 (the defaults changed between sessions once)
+    import torchrl_duq.train.factories as factories
+
+    cfg = tiny(tmp_path, "bcq", steps=15, checkpoint_interval=5)
+    train(cfg, hopper_data)
+    saved = RunFiles(cfg.run_dir()).read_config()["loss_settings"]
+    assert saved == {"lmbda": 0.75, "num_samples": 100, "phi": 0.05, "eval_samples": 100, "vae_lr": "critic_lr"}
+    evals = RunFiles(cfg.run_dir()).read_evals()
+    monkeypatch.setattr(factories, "BCQ_SAMPLES", 10)
+    with pytest.raises(ConfigMismatchError, match="eval_samples: saved 100 vs now 10, num_samples: saved 100 vs now 10"):
+        train(tiny(tmp_path, "bcq", steps=30, checkpoint_interval=5), hopper_data)
+    assert RunFiles(cfg.run_dir()).read_evals() == evals  # nothing written
+    monkeypatch.undo()
+    assert train(tiny(tmp_path, "bcq", steps=30, checkpoint_interval=5), hopper_data)["steps"] == 30
+
+
 def test_resume_with_other_config_errors(tmp_path, hopper_data):
     train(tiny(tmp_path, steps=15), hopper_data)
     with pytest.raises(ConfigMismatchError, match="batch_size"):

@@ -8,7 +8,7 @@ loss keyword can be overridden through :attr:`TrainConfig.loss_kwargs`.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
@@ -36,6 +36,9 @@ class Agent:
         updater: the :class:`~torchrl.objectives.SoftUpdate` of the target networks.
         actor_every: the actor optimiser (and the target update) runs every this
             many steps (TD3+BC's policy delay); 1 elsewhere.
+        settings: the algorithm's settings that are not :class:`TrainConfig` fields
+            (the loss's keyword arguments, the temperature's learning rate...): run
+            files record them, and a run resumes only under the same ones.
 
     Examples:
         >>> from torchrl_duq.envs import make_env
@@ -51,6 +54,7 @@ class Agent:
     loss_keys: dict[str, tuple[str, ...]]
     updater: SoftUpdate
     actor_every: int = 1
+    settings: dict = field(default_factory=dict)
 
 
 def _params(*groups) -> list[nn.Parameter]:
@@ -76,6 +80,11 @@ def _mlp(in_features: int, out_features: int, cfg: TrainConfig) -> MLP:
         # In place: saves an allocation per layer; Linear's backward needs its input, not its output.
         activation_kwargs={"inplace": cfg.fast_kernels},
     )
+
+
+def _settings(kwargs: dict, **more) -> dict:
+    # what the run files record: the loss's arguments but the speed switch (the same arithmetic)
+    return {**{k: v for k, v in kwargs.items() if k != "deactivate_vmap"}, **more}
 
 
 def _no_vmap(cfg: TrainConfig) -> dict:
@@ -129,7 +138,8 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         temperature=1.0,
         deterministic_backup=True,
     )
-    loss = CQLLoss(actor, _qvalue(cfg, obs_dim, spec.shape[-1]), action_spec=spec, **{**kwargs, **cfg.loss_kwargs})
+    kwargs = {**kwargs, **cfg.loss_kwargs}
+    loss = CQLLoss(actor, _qvalue(cfg, obs_dim, spec.shape[-1]), action_spec=spec, **kwargs)
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
@@ -142,18 +152,15 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     if loss.with_lagrange:
         optimizers["alpha_prime"] = _adam(_params([loss.log_alpha_prime]), 1e-4, cfg)
         keys["alpha_prime"] = ("loss_alpha_prime",)
-    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
+    settings = _settings(kwargs, alpha_lr=1e-4, alpha_prime_lr=1e-4 if loss.with_lagrange else None)
+    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), settings=settings)
 
 
 def make_sac(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     """SAC (Haarnoja et al., 2018) trained offline, as in the paper: no behaviour regularisation."""
     actor = _tanh_normal_actor(cfg, spec, obs_dim)
-    loss = SACLoss(
-        actor,
-        _qvalue(cfg, obs_dim, spec.shape[-1]),
-        action_spec=spec,
-        **{**_no_vmap(cfg), "loss_function": "l2", "alpha_init": 1.0, **cfg.loss_kwargs},
-    )
+    kwargs = {**_no_vmap(cfg), "loss_function": "l2", "alpha_init": 1.0, **cfg.loss_kwargs}
+    loss = SACLoss(actor, _qvalue(cfg, obs_dim, spec.shape[-1]), action_spec=spec, **kwargs)
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
@@ -162,7 +169,8 @@ def make_sac(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         "alpha": _adam(_params([loss.log_alpha]), actor_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "alpha": ("loss_alpha",)}
-    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
+    settings = _settings(kwargs, alpha_lr="actor_lr")
+    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), settings=settings)
 
 
 def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
@@ -173,12 +181,8 @@ def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     """
     actor = _tanh_normal_actor(cfg, spec, obs_dim)
     value = ValueOperator(_mlp(obs_dim, 1, cfg), in_keys=["observation"])
-    loss = IQLLoss(
-        actor,
-        _qvalue(cfg, obs_dim, spec.shape[-1]),
-        value,
-        **{**_no_vmap(cfg), "loss_function": "l2", "expectile": 0.7, "temperature": 3.0, **cfg.loss_kwargs},
-    )
+    kwargs = {**_no_vmap(cfg), "loss_function": "l2", "expectile": 0.7, "temperature": 3.0, **cfg.loss_kwargs}
+    loss = IQLLoss(actor, _qvalue(cfg, obs_dim, spec.shape[-1]), value, **kwargs)
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
@@ -186,7 +190,7 @@ def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         "critic": _adam(_params(loss.qvalue_network_params, loss.value_network_params), critic_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue", "loss_value")}
-    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
+    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), settings=_settings(kwargs))
 
 
 def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
@@ -200,12 +204,8 @@ def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         TensorDictModule(_mlp(obs_dim, act_dim, cfg), in_keys=["observation"], out_keys=["param"]),
         TanhModule(in_keys=["param"], out_keys=["action"], spec=spec),
     )
-    loss = TD3BCLoss(
-        actor,
-        _qvalue(cfg, obs_dim, act_dim),
-        action_spec=spec,
-        **{**_no_vmap(cfg), "loss_function": "l2", "alpha": 2.5, "policy_noise": 0.2, "noise_clip": 0.5, **cfg.loss_kwargs},
-    )
+    kwargs = {**_no_vmap(cfg), "loss_function": "l2", "alpha": 2.5, "policy_noise": 0.2, "noise_clip": 0.5, **cfg.loss_kwargs}
+    loss = TD3BCLoss(actor, _qvalue(cfg, obs_dim, act_dim), action_spec=spec, **kwargs)
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
@@ -213,7 +213,9 @@ def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         "critic": _adam(_params(loss.qvalue_network_params), critic_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",)}
-    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), actor_every=2)
+    return Agent(
+        loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), actor_every=2, settings=_settings(kwargs, actor_every=2)
+    )
 
 
 def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
@@ -227,6 +229,7 @@ def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     """
     act_dim = spec.shape[-1]
     kwargs = {**_no_vmap(cfg), "phi": 0.05, "lmbda": 0.75, "num_samples": BCQ_SAMPLES, **cfg.loss_kwargs}
+    settings = _settings(kwargs, eval_samples=BCQ_SAMPLES, vae_lr="critic_lr")
     bounds = (spec.space.low, spec.space.high)
     actor = TensorDictModule(
         BCQPerturbation(obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, bounds=bounds),
@@ -244,7 +247,7 @@ def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "vae": ("loss_vae",)}
     policy = loss.make_policy(num_samples=BCQ_SAMPLES)
-    return Agent(loss, policy, optimizers, keys, SoftUpdate(loss, tau=cfg.tau))
+    return Agent(loss, policy, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), settings=settings)
 
 
 FACTORIES: dict[str, Callable[[TrainConfig, TensorSpec, int], Agent]] = {

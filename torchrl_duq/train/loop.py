@@ -35,7 +35,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
-from torchrl_duq.train.config import TrainConfig
+from torchrl_duq.train.config import ConfigMismatchError, TrainConfig
 from torchrl_duq.train.factories import Agent, make_agent
 
 __all__ = [
@@ -494,6 +494,18 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env)
     agent = make_agent(cfg, env.action_spec, info.obs_dim)
+    settings = json.loads(json.dumps(agent.settings))
+    saved_settings = (files.read_config() or {}).get("loss_settings")
+    if ckpt is not None and saved_settings is not None and saved_settings != settings:
+        diff = ", ".join(
+            f"{k}: saved {saved_settings.get(k)!r} vs now {settings.get(k)!r}"
+            for k in sorted(set(saved_settings) | set(settings)) if saved_settings.get(k) != settings.get(k)
+        )
+        raise ConfigMismatchError(
+            f"{files.dir} was trained with other algorithm settings than this code's ({diff}): the "
+            "defaults changed since it started. Finish it with the code it started with "
+            "(config.json's code_version), or delete the run directory to train it anew."
+        )
     update = make_update(agent, bf16=cfg.bf16)
     duq, duq_fit = _apply_duq(cfg, replay_buffer, ckpt and ckpt.get("duq")) if cfg.duq else (None, None)
 
@@ -516,6 +528,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 **cfg.to_dict(),
                 "dataset_size": dataset_size,
                 "dataset_metadata": _dataset_metadata(replay_buffer),
+                "loss_settings": settings,
                 "code_version": code_version(),
             },
         )
