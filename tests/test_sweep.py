@@ -41,10 +41,18 @@ class TestExpand:
             expand_grid({"grid": {"algo": ["dqn"]}})
         with pytest.raises(ValueError, match="share the run directory .*n_clusters: 256 vs 4096"):
             expand_grid({"grid": {"duq": [True], "n_clusters": [256, 4096]}})
+        with pytest.raises(ValueError, match="share the run directory .*steps: 10 vs 20"):
+            expand_grid({"grid": {"steps": [10, 20]}})
         with pytest.raises(ValueError, match="non-empty list"):
             expand_grid({"grid": {"seed": 3}})
         with pytest.raises(ValueError, match="Unknown grid section"):
             expand_grid({"runs": {}})
+
+    def test_weight_on_against_the_original_reward(self):
+        # the original reward reads no DUQ field: one run, beside the two readings of DUQ
+        runs = expand_grid({"grid": {"duq": [False, True], "weight_on": ["next", "current"]}})
+        assert sorted(str(c.run_dir()) for c in runs) == [
+            "runs/hopper/cql-duq-current/seed0", "runs/hopper/cql-duq/seed0", "runs/hopper/cql-original/seed0"]
 
     def test_override_on_a_derived_field(self):
         spec = {"grid": {"dataset": ["hopper-medium", "ant-medium"]}, "overrides": [{"match": {"env": "ant"}, "set": {"n_clusters": 4096}}]}

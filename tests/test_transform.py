@@ -443,7 +443,7 @@ class TestReplayBuffers:
         rb.append_transform(duq)
         batch = rb.sample()
         rb.append_transform(duq.clone())
-        with pytest.raises(ValueError, match=r"already holds \('next', 'reward_original'\).*Append the transform once"):
+        with pytest.raises(ValueError, match=r"already holds \('next', 'reward_original'\).*Append the transform once.*restore the original reward"):
             rb.sample()
         # a shaped batch passed through again: refused before anything is written
         again = batch.clone()
@@ -563,6 +563,25 @@ class TestEnvs:
         assert (td["next", "reward_original"] == 1.0).all()
         w = duq.weight(td["next", "observation"]).unsqueeze(-1)
         torch.testing.assert_close(td["next", "reward"], w)
+
+    def test_duq_appended_twice_to_an_env_is_refused(self):
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+        env = TransformedEnv(ContinuousActionVecMockEnv(), with_reward(duq))
+        env.rollout(2)
+        env.append_transform(duq.clone())
+        with pytest.raises(RuntimeError, match="applies DUQ twice.*Append the transform once"):
+            env.rollout(2)
+        # inside nested Composes too; another original_reward_key is a deliberate second DUQ
+        # (not first in a nested Compose: TorchRL 0.15's parent fails there, for its own RewardSum too)
+        inner = Compose(RewardScaling(loc=0.0, scale=1.0), duq.clone())
+        nested = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq.clone()), inner))
+        with pytest.raises(RuntimeError, match="applies DUQ twice"):
+            nested.rollout(2)
+        second = DUQTransform(n_clusters=64, original_reward_key=("next", "reward_duq1"))
+        second.load_state_dict(duq.state_dict())
+        td = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq.clone()), second)).rollout(2)
+        w = duq.weight(td["next", "observation"]).unsqueeze(-1)
+        torch.testing.assert_close(td["next", "reward"], w * w)
 
     def test_unfitted_env_step(self):
         env = TransformedEnv(ContinuousActionVecMockEnv(), DUQTransform(n_clusters=4))

@@ -217,6 +217,8 @@ def _mixed_settings(finished: list[dict]) -> str:
             if key in ("n_clusters", "sigmoid_range", "weight_on") and not cfg["duq"]:
                 continue
             values[key].add(json.dumps(cfg.get(key)))
+        if cfg.get("loss_settings") is not None:  # recorded by runs started since it exists
+            values["loss_settings"].add(json.dumps(cfg["loss_settings"], sort_keys=True))
     lines = []
     for (algo, reward, env), values in sorted(cells.items()):
         mixed = {k: sorted(map(str, v)) for k, v in values.items() if len(v) > 1}

@@ -115,7 +115,8 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
                 fields.update(rule["set"])
         cfg = TrainConfig.from_dict(fields).validate()
         run_dir = str(cfg.run_dir())
-        if run_dir in seen and seen[run_dir] != cfg:
+        # one run where the grid varies a field the run does not read (weight_on of the original reward)
+        if run_dir in seen and seen[run_dir].differences(cfg.to_dict(), resumable=True):
             raise ValueError(
                 f"Two different runs of the grid share the run directory {run_dir} "
                 f"({_diff(seen[run_dir], cfg)}); give one of them another out_dir."
@@ -178,8 +179,7 @@ def _jsonable(value):
 
 
 def _diff(a: TrainConfig, b: TrainConfig) -> str:
-    da, db = dataclasses.asdict(a), dataclasses.asdict(b)
-    return ", ".join(f"{k}: {da[k]!r} vs {db[k]!r}" for k in da if da[k] != db[k])
+    return ", ".join(f"{k}: {mine!r} vs {theirs!r}" for k, (theirs, mine) in a.differences(b.to_dict(), resumable=True).items())
 
 
 def _status(cfg: TrainConfig) -> str:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import secrets
 import warnings
+import weakref
 from typing import Any, Sequence
 
 import torch
@@ -691,12 +692,14 @@ class DUQTransform(Transform):
         self._check_fitted()
         reward = _get(tensordict, self.reward_key)  # a missing reward fails before anything is written
         if self.original_reward_key is not None and tensordict.get(self.original_reward_key, None) is not None:
+            key = self.original_reward_key
             raise ValueError(
-                f"The batch already holds {self.original_reward_key!r}: its reward was shaped before "
-                "(this transform appended twice, or data stored after shaping), and weighing it again "
-                "would compound the weights and overwrite the kept original. Append the transform "
-                f"once, or drop the entry from the data (td.exclude({self.original_reward_key!r})), "
-                "or give this transform another original_reward_key."
+                f"The batch already holds {key!r}: its reward {self.reward_key!r} was shaped before "
+                "(this transform appended twice, or data stored after shaping, e.g. rollouts of an env "
+                "with DUQ), and weighing it again would compound the weights and overwrite the kept "
+                "original. Append the transform once; sample already shaped data without DUQ; or "
+                f"restore the original reward before storing it (td.set({self.reward_key!r}, "
+                f"td.get({key!r})), then td.exclude({key!r}))."
             )
         weights = self._weights_for(tensordict)
         return self._reshape_reward(tensordict, reward, self.reward_key, self.original_reward_key, weights)
@@ -732,8 +735,36 @@ class DUQTransform(Transform):
             )
         return self._weigh_step(next_tensordict, next_tensordict)
 
+    def _check_once_in_env(self) -> None:
+        # In an env the step's output has no mark of an earlier shaping (TorchRL copies the
+        # input's "next" entries into it): look for another DUQ before this one instead,
+        # up the Composes that hold it (a few list scans per step).
+        from torchrl.envs.transforms import Compose
+
+        key = self._env_key(self.original_reward_key)
+        node = self
+        while True:
+            container = node.__dict__.get("_container")  # the holder itself (.container is the env)
+            if isinstance(container, weakref.ref):
+                container = container()
+            if not isinstance(container, Compose):
+                return
+            for sibling in container:
+                if sibling is node:
+                    break
+                for t in _walk(sibling):
+                    if isinstance(t, DUQTransform) and t._env_key(t.original_reward_key) == key:
+                        raise RuntimeError(
+                            "This env applies DUQ twice (two DUQTransforms writing the original reward "
+                            f"to {key!r}): each step's reward would be weighed twice. Append the "
+                            "transform once, or give a deliberately second DUQTransform another "
+                            "original_reward_key."
+                        )
+            node = container
+
     def _weigh_step(self, source: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         self._check_fitted()
+        self._check_once_in_env()
         features = self._features(source, self.state_key)
         weights = self.weights_[self._assign(features)]
         reward_key = self._env_key(self.reward_key)
@@ -757,6 +788,18 @@ class DUQTransform(Transform):
             reward_spec = output_spec["full_reward_spec"][self._env_key(self.reward_key)]
             output_spec["full_observation_spec"][key] = reward_spec.clone()
         return output_spec
+
+
+def _walk(transform):
+    # a transform and, through Composes, everything inside it
+    from torchrl.envs.transforms import Compose
+
+    if transform is None:
+        return
+    yield transform
+    if isinstance(transform, Compose):
+        for t in transform:
+            yield from _walk(t)
 
 
 def _check_float_reward(reward: torch.Tensor, key: NestedKey) -> None:

@@ -111,7 +111,7 @@ class TrainConfig:
     eval_episodes: int = 10
     # Step limit of an evaluation episode (1000 as in D4RL's MuJoCo tasks).
     eval_max_steps: int = 1000
-    # Root folder of run directories: <out_dir>/<env>/<algo>-<duq|original>/seed<seed>.
+    # Root folder of run directories: <out_dir>/<env>/<algo>-<duq|duq-current|original>/seed<seed>.
     out_dir: str = "runs"
     # Continue from the run directory's checkpoint when there is one (False: error if one exists).
     resume: bool = True
@@ -218,22 +218,36 @@ class TrainConfig:
         """
         return {**cls().to_dict(), **saved}
 
+    def differences(self, other: dict[str, Any], *, resumable: bool = False) -> dict[str, tuple]:
+        """``{field: (other's, mine)}`` for the fields that make ``other`` another run.
+
+        Fields the run does not read are left out (another algorithm's ``vae_hidden``,
+        the DUQ fields of two runs of the original reward), and so are
+        :attr:`RESUMABLE_FIELDS` unless ``resumable``.
+
+        Examples:
+            >>> a = TrainConfig(algo="sac", n_clusters=256)
+            >>> a.differences(TrainConfig(algo="sac", n_clusters=4096, seed=1).to_dict())
+            {'seed': (1, 0)}
+        """
+        mine = self.to_dict()
+        other = self.with_defaults(other)
+        return {
+            k: (other.get(k), mine[k])
+            for k in mine
+            if (resumable or k not in self.RESUMABLE_FIELDS)
+            and self.algo in self.ALGO_FIELDS.get(k, (self.algo,))
+            and (self.duq or other.get("duq") or k not in self.DUQ_FIELDS)
+            and other.get(k) != mine[k]
+        }
+
     def check_same_run(self, saved: dict[str, Any], where: str | Path) -> None:
         """Raises :class:`ConfigMismatchError` if ``saved`` is another run's configuration.
 
         A field missing from ``saved`` (added to TrainConfig after that run started) is
         read as its default: the run ran with what the default now names.
         """
-        mine = self.to_dict()
-        saved = self.with_defaults(saved)
-        diff = {
-            k: (saved.get(k), mine[k])
-            for k in mine
-            if k not in self.RESUMABLE_FIELDS
-            and self.algo in self.ALGO_FIELDS.get(k, (self.algo,))
-            and (self.duq or saved.get("duq") or k not in self.DUQ_FIELDS)
-            and saved.get(k) != mine[k]
-        }
+        diff = self.differences(saved)
         if diff:
             lines = ", ".join(f"{k}: saved {a!r} vs now {b!r}" for k, (a, b) in sorted(diff.items()))
             raise ConfigMismatchError(

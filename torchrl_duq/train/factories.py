@@ -117,6 +117,8 @@ def _tanh_normal_actor(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Prob
 # d3rlpy's BCQ (n_action_samples=100) samples 100 VAE actions per state both for the
 # target and for the evaluation action; Fujimoto's reference code uses 10 in the target.
 BCQ_SAMPLES = 100
+# d3rlpy's CQL: learning rate of the temperature and of the Lagrange multiplier.
+CQL_ALPHA_LR = 1e-4
 
 
 def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
@@ -146,13 +148,13 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         "actor": _adam(_params(loss.actor_network_params), actor_lr, cfg),
         "critic": _adam(_params(loss.qvalue_network_params), critic_lr, cfg),
         # d3rlpy's temperature and alpha learning rates.
-        "alpha": _adam(_params([loss.log_alpha]), 1e-4, cfg),
+        "alpha": _adam(_params([loss.log_alpha]), CQL_ALPHA_LR, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue", "loss_cql"), "alpha": ("loss_alpha",)}
     if loss.with_lagrange:
-        optimizers["alpha_prime"] = _adam(_params([loss.log_alpha_prime]), 1e-4, cfg)
+        optimizers["alpha_prime"] = _adam(_params([loss.log_alpha_prime]), CQL_ALPHA_LR, cfg)
         keys["alpha_prime"] = ("loss_alpha_prime",)
-    settings = _settings(kwargs, alpha_lr=1e-4, alpha_prime_lr=1e-4 if loss.with_lagrange else None)
+    settings = _settings(kwargs, alpha_lr=CQL_ALPHA_LR, alpha_prime_lr=CQL_ALPHA_LR if loss.with_lagrange else None)
     return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), settings=settings)
 
 
