@@ -73,6 +73,21 @@ def test_a_cell_of_mixed_settings_is_flagged(tmp_path):
     )
 
 
+def test_a_cell_whose_seeds_recorded_other_algorithm_settings_is_flagged(tmp_path):
+    import json
+
+    for seed, samples in ((0, 100), (1, 10), (2, None)):  # seed 2: a run from before the record
+        fake_run(tmp_path, "hopper", "bcq", False, seed, [1.0], steps=10)
+        path = tmp_path / "hopper" / "bcq-original" / f"seed{seed}" / "config.json"
+        cfg = json.loads(path.read_text())
+        if samples is not None:
+            cfg["loss_settings"] = {"num_samples": samples}
+        path.write_text(json.dumps(cfg))
+    assert table1(collect_runs(tmp_path)).endswith(
+        '\nWarning: the seeds of BCQ original on hopper differ in loss_settings {"num_samples": 100} / {"num_samples": 10}.\n'
+    )
+
+
 def test_moving_average_window_one_is_identity():
     assert moving_average([3.0, 1.0], 1).tolist() == [3.0, 1.0]
 
