@@ -577,7 +577,7 @@ class TestEnvs:
         nested = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq.clone()), inner))
         with pytest.raises(RuntimeError, match="applies DUQ twice"):
             nested.rollout(2)
-        second = DUQTransform(n_clusters=64, original_reward_key=("next", "reward_duq1"))
+        second = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), original_reward_key=("next", "reward_duq1"))
         second.load_state_dict(duq.state_dict())
         td = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq.clone()), second)).rollout(2)
         w = duq.weight(td["next", "observation"]).unsqueeze(-1)
