@@ -230,6 +230,23 @@ def test_policy_in_env_rollout():
     assert env.action_spec.is_in(td["action"])
 
 
+@pytest.mark.parametrize("target_rows", [7, 64])
+def test_the_target_in_blocks_is_the_target_in_one_pass(target_rows):
+    # blocks of states keep the [states x samples, hidden] activations small (speed); the
+    # latents are drawn for the whole batch, so every state's target is the one-pass one
+    data = make_data()
+    outs = []
+    for rows in (10**9, target_rows):
+        torch.manual_seed(0)
+        loss = make_loss(num_samples=10)
+        loss.target_rows = rows
+        loss.make_value_estimator(gamma=0.99)
+        torch.manual_seed(1)
+        outs.append(loss(data.clone()))
+    torch.testing.assert_close(outs[1]["target_value"], outs[0]["target_value"])
+    torch.testing.assert_close(outs[1]["loss_qvalue"], outs[0]["loss_qvalue"])
+
+
 def test_deactivate_vmap_gives_the_same_losses():
     data = make_data()
     outs = []

@@ -110,12 +110,16 @@ class BCQVAE(nn.Module):
             out_features=2 * self.latent_dim,
             num_cells=list(num_cells),
             activation_class=nn.ReLU,
+            # in place: Linear's backward needs its input, not its output; one allocation less per layer
+            activation_kwargs={"inplace": True},
         )
         self.decoder = MLP(
             in_features=observation_dim + self.latent_dim,
             out_features=action_dim,
             num_cells=list(num_cells),
             activation_class=nn.ReLU,
+            # in place: Linear's backward needs its input, not its output; one allocation less per layer
+            activation_kwargs={"inplace": True},
         )
         low, high = (torch.as_tensor(b, dtype=torch.float32).expand(action_dim) for b in bounds)
         self.register_buffer("action_center", (high + low) / 2)
@@ -182,6 +186,8 @@ class BCQPerturbation(nn.Module):
             out_features=action_dim,
             num_cells=list(num_cells),
             activation_class=nn.ReLU,
+            # in place: Linear's backward needs its input, not its output; one allocation less per layer
+            activation_kwargs={"inplace": True},
         )
         low, high = (torch.as_tensor(b, dtype=torch.float32).expand(action_dim) for b in bounds)
         self.register_buffer("action_low", low.clone())
@@ -425,6 +431,22 @@ class BCQLoss(LossModule):
         with params[0].to_module(self.qvalue_network, preserve_module_state=False):
             return self.qvalue_network(td).get(self.tensor_keys.state_action_value).squeeze(-1)
 
+    #: rows (states x sampled actions) per forward pass of the target. 256 states x 100
+    #: actions in one pass make [25600, 256] activations, 26 MB each, mapped afresh and
+    #: page-faulted at every update: blocks of ~4k rows stay in the allocator's cache
+    #: (benchmarks/README.md). Each state's value is the same either way.
+    target_rows: int = 4096
+
+    def _next_value(self, next_obs: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+        # [n, D] next states (and [n, num_samples, latent] latents) -> [n]: the soft
+        # clipped double-Q maximised over the sampled actions
+        rep = next_obs.unsqueeze(-2).expand(next_obs.shape[0], self.num_samples, next_obs.shape[-1])
+        sampled = self.vae_network.decode(rep) if z is None else self.vae_network.decode(rep, z)
+        next_action = self._perturb(rep, sampled, self.target_actor_network_params)
+        next_q = self._qvalues(rep, next_action, self.target_qvalue_network_params)
+        next_q = self.lmbda * next_q.min(0).values + (1 - self.lmbda) * next_q.max(0).values
+        return next_q.max(-1).values
+
     def vae_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """The VAE's reconstruction + ``kl_weight`` * KL loss and its two parts."""
         obs = tensordict.get(self.tensor_keys.observation)
@@ -440,11 +462,20 @@ class BCQLoss(LossModule):
         batch = tensordict.batch_size
         with torch.no_grad():
             next_obs = tensordict.get(("next", obs_key))
-            next_obs = next_obs.unsqueeze(-2).expand(*batch, self.num_samples, next_obs.shape[-1])
-            next_action = self._perturb(next_obs, self.vae_network.decode(next_obs), self.target_actor_network_params)
-            next_q = self._qvalues(next_obs, next_action, self.target_qvalue_network_params)
-            next_q = self.lmbda * next_q.min(0).values + (1 - self.lmbda) * next_q.max(0).values
-            next_value = next_q.max(-1).values.unsqueeze(-1)
+            flat = next_obs.reshape(-1, next_obs.shape[-1])
+            latent_dim = getattr(self.vae_network, "latent_dim", None)
+            z = None
+            if latent_dim is not None:
+                # drawn for the whole batch: the same draws as one pass, whatever the blocks
+                z = torch.randn(
+                    flat.shape[0], self.num_samples, latent_dim, device=flat.device, dtype=flat.dtype
+                ).clamp(-0.5, 0.5)
+            step = max(1, self.target_rows // self.num_samples)
+            next_value = torch.cat([
+                self._next_value(flat[i : i + step], None if z is None else z[i : i + step])
+                for i in range(0, flat.shape[0], step)
+            ])
+            next_value = next_value.reshape(*batch, 1)
             target_td = tensordict.select("next", strict=False).clone(False)
             target_td.set(("next", self.tensor_keys.state_action_value), next_value)
             target_value = self.value_estimator.value_estimate(target_td).squeeze(-1)
