@@ -241,19 +241,19 @@ class DUQTransform(Transform):
     def sigmoid_range(self) -> tuple[float, float]:
         return self.__dict__["_sigmoid_range"]
 
-    def __setstate__(self, state: dict) -> None:
-        # modules pickled before sigmoid_range became a property kept it as a plain attribute
-        if "sigmoid_range" in state:
-            state = {**state, "_sigmoid_range": _check_range(state["sigmoid_range"])}
-            del state["sigmoid_range"]
-        super().__setstate__(state)
-
     @sigmoid_range.setter
     def sigmoid_range(self, sigmoid_range: Sequence[float]) -> None:
         low_high = _check_range(sigmoid_range)
         self.__dict__["_sigmoid_range"] = low_high
         if "_buffers" in self.__dict__ and self.is_fitted:
             self.weights_ = counts_to_weights(self.counts_, low_high).to(self.counts_.device)
+
+    def __setstate__(self, state: dict) -> None:
+        # modules pickled before sigmoid_range became a property kept it as a plain attribute
+        if "sigmoid_range" in state:
+            state = {**state, "_sigmoid_range": _check_range(state["sigmoid_range"])}
+            del state["sigmoid_range"]
+        super().__setstate__(state)
 
     @property
     def is_fitted(self) -> bool:
