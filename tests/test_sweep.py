@@ -101,10 +101,12 @@ class TestSelect:
 
         grid = tmp_path / "grid.yaml"
         grid.write_text(f"out_dir: {tmp_path}\ngrid:\n  algo: [cql, sac]\n  seed: [0, 1]\n")
+        # seed 1's run files came without their checkpoint (a fresh clone of committed results)
+        RunFiles(tmp_path / "hopper/sac-original/seed1").write_evals([{"step": 10, "score_mean": 1.0}])
         assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac"]) == 0
         lines = capsys.readouterr().out.splitlines()
         assert lines == [f"new          {tmp_path}/hopper/sac-original/seed0",
-                         f"new          {tmp_path}/hopper/sac-original/seed1", "2 runs"]
+                         f"restart      {tmp_path}/hopper/sac-original/seed1", "2 runs"]
         with pytest.raises(ValueError, match="No run of .* matches --only algo=iql"):
             main(["sweep", str(grid), "--dry-run", "--only", "algo=iql"])
 

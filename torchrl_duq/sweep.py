@@ -18,7 +18,9 @@ A grid is a YAML (or JSON) file::
 Each run is one :func:`torchrl_duq.train.train` call in its own process, with
 its own share of the CPU threads. Finished runs (a ``result.json`` at the
 configured number of steps) are skipped, interrupted ones resume from their
-checkpoint, and one run's failure does not stop the others. A run being
+checkpoint (``--dry-run`` lists a run whose evaluation rows came without their
+checkpoint as ``restart``: it trains again from step 0 and checks the rows it
+re-does against the earlier ones), and one run's failure does not stop the others. A run being
 trained by another process (its ``.lock``) is left to it, so two sweeps over
 one grid share the work instead of colliding. ``--backend ray``
 sends the same runs to a Ray cluster (``ray.init(address=...)``) instead of

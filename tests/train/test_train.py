@@ -182,6 +182,56 @@ def test_killed_run_keeps_finished_evaluations(tmp_path, hopper_data, monkeypatc
     assert result["n_evals"] == 3 and files.status() == "finished"
 
 
+def lose_checkpoint(cfg, keep_rows):
+    """The run directory as a copy without its checkpoint (e.g. committed run files on a fresh machine)."""
+    files = RunFiles(cfg.run_dir())
+    rows = files.read_evals()
+    files.checkpoint.unlink()
+    files.result.unlink()
+    files.write_evals(rows[:keep_rows])
+    return files, rows
+
+
+def without_timing(rows):
+    return [{k: v for k, v in row.items() if k != "updates_per_s"} for row in rows]
+
+
+def test_run_restarted_without_checkpoint_reproduces_and_keeps_its_earlier_evaluations(tmp_path, hopper_data):
+    cfg = tiny(tmp_path, steps=45)
+    train(cfg, hopper_data)
+    files, whole = lose_checkpoint(cfg, keep_rows=2)
+    assert files.status() == "restart"
+
+    steps_seen = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loop, "make_update", counting_updates(steps_seen, die_after=20))
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg, hopper_data)
+    # killed after re-doing one of the two rows: the earlier training's rows are all still there
+    assert without_timing(files.read_previous()) == without_timing(whole[:2])
+    assert without_timing(files.read_evals()) == without_timing(whole[:1])
+
+    result = train(cfg, hopper_data)  # resumes the restart from its checkpoint at step 20
+    assert without_timing(files.read_evals()) == without_timing(whole)
+    assert result["previous_evals"] == {"rows": 2, "reproduced": 2}
+    assert not files.previous.exists()  # all re-done, all the same: nothing was lost
+    assert files.status() == "finished"
+
+
+def test_restart_that_does_not_reproduce_warns_and_keeps_the_earlier_rows(tmp_path, hopper_data):
+    cfg = tiny(tmp_path, steps=30)
+    train(cfg, hopper_data)
+    files, whole = lose_checkpoint(cfg, keep_rows=2)
+    tampered = [dict(whole[0]), dict(whole[1], score_mean=whole[1]["score_mean"] + 1.0)]
+    files.write_evals(tampered)
+
+    with pytest.warns(RuntimeWarning, match=r"re-done at step 30 .* differs .*evals\.previous\.jsonl"):
+        result = train(cfg, hopper_data)
+    assert result["previous_evals"] == {"rows": 2, "reproduced": 1}
+    assert files.read_previous() == tampered
+    assert without_timing(files.read_evals()) == without_timing(whole)
+
+
 def test_run_killed_between_evaluations_resumes_from_its_last_checkpoint(tmp_path, hopper_data, monkeypatch):
     # The uninterrupted run, for comparison.
     whole = tiny(tmp_path / "whole", steps=45, checkpoint_interval=5)

@@ -8,13 +8,20 @@ A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
     evals.jsonl      one JSON row per evaluation (rewritten atomically each time)
     checkpoint.pt    networks, optimisers, RNG, evaluation history (atomic), at every
                      evaluation and every ``checkpoint_interval`` steps between them
+    evals.previous.jsonl
+                     a run restarted without its checkpoint (a directory copied or
+                     committed without it) keeps its earlier rows here until the
+                     restart has re-done them all, each compared as it comes
     result.json      the final summary, written when the run finishes
     logs/            the TorchRL logger's output (CSV by default)
 
 A run with a ``result.json`` for at least its ``steps`` is finished and is not
 run again; a run with a ``checkpoint.pt`` resumes from it. The checkpoint is
 saved before the evaluation rows are rewritten from it, so a run killed at any
-point keeps every finished evaluation.
+point keeps every finished evaluation. A run with evaluation rows but no checkpoint
+trains again from step 0: training is deterministic for a seed on one machine, so the
+restart reproduces the rows it re-does; one that differs (another torch build, BLAS or
+thread count) raises a warning, and the earlier rows then stay in ``evals.previous.jsonl``.
 """
 from __future__ import annotations
 
@@ -196,8 +203,8 @@ class RunFiles:
         >>> files.write_evals([{"step": 10, "score_mean": 1.0}])
         >>> files.read_evals()
         [{'step': 10, 'score_mean': 1.0}]
-        >>> files.status()
-        'new'
+        >>> files.status()  # rows but no checkpoint: trains again from step 0
+        'restart'
     """
 
     def __init__(self, run_dir: str | Path) -> None:
@@ -206,6 +213,7 @@ class RunFiles:
         self.evals = self.dir / "evals.jsonl"
         self.checkpoint = self.dir / "checkpoint.pt"
         self.result = self.dir / "result.json"
+        self.previous = self.dir / "evals.previous.jsonl"
 
     @staticmethod
     def _read_json(path: Path) -> dict | None:
@@ -223,33 +231,46 @@ class RunFiles:
         result = self.read_result()
         return result if result is not None and result.get("steps", 0) >= steps else None
 
-    def read_evals(self) -> list[dict]:
-        if not self.evals.exists():
+    @staticmethod
+    def _read_rows(path: Path) -> list[dict]:
+        if not path.exists():
             return []
-        return [json.loads(line) for line in self.evals.read_text().splitlines() if line.strip()]
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+    def read_evals(self) -> list[dict]:
+        return self._read_rows(self.evals)
+
+    def read_previous(self) -> list[dict]:
+        """The rows of an earlier training of this run that a restart has not re-done yet (see :meth:`status`)."""
+        return self._read_rows(self.previous)
 
     def write_json(self, path: Path, data: dict) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         _atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2) + "\n"))
 
-    def write_evals(self, rows: list[dict]) -> None:
+    def write_evals(self, rows: list[dict], path: Path | None = None) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         text = "".join(json.dumps(row) + "\n" for row in rows)
-        _atomic_write(self.evals, lambda tmp: tmp.write_text(text))
+        _atomic_write(path or self.evals, lambda tmp: tmp.write_text(text))
 
     def save_checkpoint(self, state: dict) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         _atomic_write(self.checkpoint, lambda tmp: torch.save(state, tmp))
 
     def status(self) -> str:
-        """``"finished"`` (a ``result.json``), ``"interrupted"`` (a checkpoint only) or ``"new"``.
+        """``"finished"`` (a ``result.json``), ``"interrupted"`` (a checkpoint),
+        ``"restart"`` (evaluation rows but no checkpoint) or ``"new"``.
 
-        A sweep runner skips finished runs and calls :func:`train` again on
-        interrupted ones, which resumes them.
+        A sweep runner skips finished runs and calls :func:`train` again on the
+        others: an interrupted run resumes from its checkpoint; a restarted one
+        (its directory copied without the checkpoint) trains again from step 0,
+        keeping its earlier rows in ``evals.previous.jsonl`` until it has re-done them.
         """
         if self.result.exists():
             return "finished"
-        return "interrupted" if self.checkpoint.exists() else "new"
+        if self.checkpoint.exists():
+            return "interrupted"
+        return "restart" if self.read_evals() or self.read_previous() else "new"
 
     def load_checkpoint(self) -> dict | None:
         if not self.checkpoint.exists():
@@ -522,6 +543,10 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         sums, count, interval_s = ckpt.get("sums"), ckpt.get("count", 0), ckpt.get("interval_s", 0.0)
         files.write_evals(evals)
     else:
+        earlier = files.read_evals()
+        if earlier and not files.previous.exists():
+            # restarted without a checkpoint: keep the earlier training's rows until re-done
+            files.write_evals(earlier, files.previous)
         files.write_json(
             files.config,
             {
@@ -589,6 +614,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 **{k: float(v) / count for k, v in sums.items()},
             }
             evals.append(row)
+            _compare_with_previous(files, row)
             if logger is not None:
                 for key, value in row.items():
                     if key not in ("step", "returns"):
@@ -624,8 +650,41 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         "duq_fit": duq_fit,
         "code_version": code_version(),
     }
+    previous = files.read_previous()
+    if previous:
+        redone = {row["step"]: row for row in evals}
+        same = [p["step"] in redone and _same_row(p, redone[p["step"]]) for p in previous]
+        # a restart without checkpoint: how many of the earlier training's rows it reproduced
+        result["previous_evals"] = {"rows": len(previous), "reproduced": sum(same)}
+        if all(same):
+            files.previous.unlink()
     files.write_json(files.result, result)
     return result
+
+
+#: evaluation-row entries that differ between two trainings of the same run (timing)
+_TIMING_KEYS = ("updates_per_s",)
+
+
+def _same_row(a: dict, b: dict) -> bool:
+    strip = lambda row: {k: v for k, v in json.loads(json.dumps(row)).items() if k not in _TIMING_KEYS}  # noqa: E731
+    return strip(a) == strip(b)
+
+
+def _compare_with_previous(files: RunFiles, row: dict) -> None:
+    previous = {p["step"]: p for p in files.read_previous()}
+    before = previous.get(row["step"])
+    if before is not None and not _same_row(before, row):
+        import warnings
+
+        warnings.warn(
+            f"{files.dir}: the evaluation re-done at step {row['step']} after a restart without checkpoint "
+            f"differs from the earlier training's (score {before.get('score_mean')!r} then, "
+            f"{row['score_mean']!r} now): training is not bit-for-bit reproducible here (another torch "
+            f"build, BLAS or thread count?). The earlier rows stay in {files.previous.name}.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
 
 
 def _make_logger(cfg: TrainConfig, files: RunFiles, state: dict | None):
