@@ -680,8 +680,9 @@ def _compare_with_previous(files: RunFiles, row: dict) -> None:
         warnings.warn(
             f"{files.dir}: the evaluation re-done at step {row['step']} after a restart without checkpoint "
             f"differs from the earlier training's (score {before.get('score_mean')!r} then, "
-            f"{row['score_mean']!r} now): training is not bit-for-bit reproducible here (another torch "
-            f"build, BLAS or thread count?). The earlier rows stay in {files.previous.name}.",
+            f"{row['score_mean']!r} now): the two trainings differ (other code than config.json's "
+            f"code_version, or another torch build, BLAS or thread count?). The earlier rows stay in "
+            f"{files.previous.name}.",
             RuntimeWarning,
             stacklevel=2,
         )
