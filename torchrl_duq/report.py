@@ -299,27 +299,31 @@ def grid_status(grid_path: str | Path) -> dict:
     """Where a sweep grid stands, from its run files (checkpoints are not needed).
 
     Returns:
-        ``{"grid", "runs", "finished", "in_progress": [(run_dir, step, steps)], "not_started", "plan",
-        "steps_left"}``; a run is in progress when it has evaluations but no ``result.json`` at its
-        steps; ``plan`` says in words how many runs of each algorithm and budget the grid holds;
+        ``{"grid", "runs", "finished", "in_progress": [(run_dir, step, steps)], "restarted",
+        "not_started", "plan", "steps_left"}``; a run is in progress when it has evaluations but no
+        ``result.json`` at its steps; ``restarted`` maps the in-progress runs that train again
+        without their checkpoint to the earlier training's ``(rows, last step)``
+        (``evals.previous.jsonl``); ``plan`` says in words how many runs of each algorithm and budget the grid holds;
         ``steps_left`` maps each algorithm to the gradient steps its unfinished runs still need
         (counted from their last evaluation, as a resumed run may redo the steps after it).
     """
     from torchrl_duq.sweep import expand_grid, load_grid
 
     configs = expand_grid(load_grid(grid_path))
-    finished, in_progress, new = 0, [], 0
+    finished, in_progress, restarted, new = 0, [], {}, 0
     steps_left = defaultdict(int)
     for cfg in configs:
         files = RunFiles(cfg.run_dir())
         if files.finished_result(cfg.steps) is not None:
             finished += 1
             continue
-        evals = files.read_evals()
-        if evals:
-            in_progress.append((str(cfg.run_dir()), evals[-1]["step"], cfg.steps))
+        evals, previous = files.read_evals(), files.read_previous()
+        if evals or previous:
+            in_progress.append((str(cfg.run_dir()), evals[-1]["step"] if evals else 0, cfg.steps))
         else:
             new += 1
+        if previous:
+            restarted[str(cfg.run_dir())] = (len(previous), previous[-1]["step"])
         steps_left[cfg.algo] += cfg.steps - (evals[-1]["step"] if evals else 0)
     plan = defaultdict(int)
     for cfg in configs:
@@ -329,7 +333,7 @@ def grid_status(grid_path: str | Path) -> dict:
         for (algo, steps, batch, every, episodes), n in plan.items()
     )
     return {"grid": str(grid_path), "runs": len(configs), "finished": finished, "in_progress": in_progress,
-            "not_started": new, "plan": plan_text, "steps_left": dict(steps_left)}
+            "restarted": restarted, "not_started": new, "plan": plan_text, "steps_left": dict(steps_left)}
 
 
 def update_speeds(runs: list[dict]) -> dict[str, float]:
@@ -662,9 +666,16 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
         parts.append("| grid | runs | finished | in progress | not started |\n|---|---|---|---|---|")
         parts += [f"| `{st['grid']}` | {st['runs']} | {st['finished']} | {len(st['in_progress'])} | {st['not_started']} |" for st in statuses]
         progress = [row for st in statuses for row in st["in_progress"]]
+        restarted = {k: v for st in statuses for k, v in st["restarted"].items()}
         if progress:
             parts.append("\nIn progress (last evaluation / steps):\n")
-            parts += [f"- `{run_dir}`: {step} / {steps}" for run_dir, step, steps in progress]
+            for run_dir, step, steps in progress:
+                line = f"- `{run_dir}`: {step} / {steps}"
+                if run_dir in restarted:
+                    n_earlier, last = restarted[run_dir]
+                    line += (f" (training again from step 0 without its checkpoint: the earlier training's "
+                             f"{n_earlier} evaluations, to step {last}, wait in `evals.previous.jsonl`)")
+                parts.append(line)
         parts.append("")
     if versions:
         parts.append("Code versions (git commit: runs): " + ", ".join(f"`{k}`: {v}" for k, v in sorted(versions.items())) + "\n")
