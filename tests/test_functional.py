@@ -37,6 +37,22 @@ class TestCountsToWeights:
         with pytest.raises(ValueError, match="sigmoid_range"):
             F.counts_to_weights(torch.tensor([1, 2]), bad)
 
+    @pytest.mark.parametrize(
+        "bad, match",
+        [
+            (torch.tensor([1.0, float("nan"), 3.0]), "finite and non-negative"),
+            (torch.tensor([-5, 0, 3]), "finite and non-negative.*min -5.0"),
+            (torch.tensor([1.0, float("inf")]), "finite and non-negative"),
+            (torch.tensor([[1, 2], [3, 4]]), r"1-D tensor \[K\].*got \(2, 2\)"),
+            (torch.tensor([], dtype=torch.long), r"non-empty 1-D.*got \(0,\)"),
+            ([1, 2, 3], "1-D tensor.*got list"),
+        ],
+    )
+    def test_bad_counts(self, bad, match):
+        # NaN counts gave all-NaN weights, negative ones weights near 0 and 1, a 2-D input was shaped elementwise
+        with pytest.raises(ValueError, match=match):
+            F.counts_to_weights(bad)
+
 
 class TestStandardization:
     def test_matches_population_std(self):

@@ -3,7 +3,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_duq.cli import main
 from torchrl_duq.envs import make_env
-from torchrl_duq.report import PAPER_TABLE1, collect_runs, grid_status, moving_average, paper_table1, table1, write_report
+from torchrl_duq.report import PAPER_TABLE1, TABLE1_CAPTION, collect_runs, grid_status, moving_average, paper_table1, table1, write_report
 from torchrl_duq.train import RunFiles, TrainConfig, train
 
 
@@ -33,13 +33,14 @@ def test_table_and_curves_from_run_files(tmp_path):
     lines = table.splitlines()
     assert lines[0] == "| Algorithm | Reward | hopper-medium | walker2d-medium |"
     assert "| CQL | original | 15.00 ± 5.00 (n=2) | – |" in lines
-    assert "| CQL | DUQ | **30.00 ± 0.00 (n=1)** | – |" in lines
+    assert "| CQL | DUQ | **30.00 (n=1)** | – |" in lines
     # The unfinished seed is left out of the table.
-    assert "| BCQ | DUQ | – | 7.00 ± 0.00 (n=1) |" in lines
+    assert "| BCQ | DUQ | – | 7.00 (n=1) |" in lines
     report = write_report(tmp_path, tmp_path / "out", window=2)
     assert [p.name for p in report["plots"]] == ["curves_hopper.png", "curves_walker2d.png"]
     assert all(p.stat().st_size > 10_000 for p in report["plots"])
-    assert (tmp_path / "out" / "table1.md").read_text() == table
+    written = (tmp_path / "out" / "table1.md").read_text()
+    assert written == TABLE1_CAPTION + table and "ddof = 0" in written
 
 
 def test_only_a_runs_last_result_at_the_grids_budget_counts(tmp_path):
@@ -165,7 +166,7 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert f"| CQL | +27.00 / {paper_hopper:+.2f} | – / +5.62 |" in lines
     assert "| BCQ | – / -44.23 | +0.00 (within seed SD) / +2.62 |" in lines
     # The settings sweep: one row per cluster count.
-    assert "| 256 | 30.00 ± 0.00 (n=1) |" in lines and "| 1024 | 35.00 ± 0.00 (n=1) |" in lines
+    assert "| 256 | 30.00 (n=1) |" in lines and "| 1024 | 35.00 (n=1) |" in lines
     # The reward DUQ keeps: CQL on hopper, seeds at 0.5 and 0.6 (BCQ's runs recorded no fit);
     # in the sweep, only the 256-cluster run recorded one.
     kept = page[page.index("## How much reward DUQ keeps"):page.index("## DUQ settings")].splitlines()
@@ -250,9 +251,26 @@ def test_sweep_given_as_a_grid_shares_table1_runs(tmp_path, monkeypatch):
     )
     page = write_report("runs", "out", sweep_dir=str(grid))["readme_path"].read_text()
     lines = page.splitlines()
-    assert "| 256 | 8.00 ± 0.00 (n=1) |" in lines and "| 1024 | 20.00 ± 0.00 (n=1) |" in lines
+    assert "| 256 | 8.00 (n=1) |" in lines and "| 1024 | 20.00 (n=1) |" in lines
     assert not any(line.startswith("| 64 |") for line in lines)
-    assert "The original reward on the same data: 5.00 ± 0.00 (n=1)." in lines
+    assert "The original reward on the same data: 5.00 (n=1)." in lines
+    # The 1024 setting's run is Table 1's: counted once in the header, the budget and the reading.
+    assert "from the run files (3 runs, 3 finished)" in lines[2]
+    assert any(line.startswith("| CQL | 3 | 20 |") for line in lines)
+    assert "- Which state's weight: all 2 DUQ runs weigh" in page
     # A folder still works, and reads every run under it.
     page = write_report("runs", "out", sweep_dir="sweep")["readme_path"].read_text()
-    assert "| 64 | 1.00 ± 0.00 (n=1) |" in page.splitlines() and "| 1024 |" not in page
+    assert "| 64 | 1.00 (n=1) |" in page.splitlines() and "| 1024 |" not in page
+
+
+def test_sweep_mixing_algorithms_environments_or_weighted_states_is_flagged(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    fake_run("sweep/a", "hopper", "cql", True, 0, [10.0], steps=10)
+    fake_run("sweep/b", "walker2d", "cql", True, 0, [50.0], steps=10)
+    fake_run("sweep/c", "hopper", "cql", True, 1, [30.0], steps=10, weight_on="current")
+    page = write_report("sweep", "out", sweep_dir="sweep")["readme_path"].read_text()
+    assert ("Warning: the sweep's DUQ runs mix CQL on hopper (weight on current), CQL on hopper (weight on next), "
+            "CQL on walker2d (weight on next); each cell above pools them by clusters and range.") in page
+    fake_run("alone", "hopper", "cql", True, 0, [10.0], steps=10)
+    page = write_report("sweep", "out", sweep_dir="alone")["readme_path"].read_text()
+    assert "Warning: the sweep" not in page

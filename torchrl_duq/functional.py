@@ -210,12 +210,16 @@ def counts_to_weights(
     well known as any other, and every :math:`W_i = 1`.
 
     Args:
-        counts (Tensor): ``[K]`` counts (any numeric dtype).
+        counts (Tensor): ``[K]`` counts (any numeric dtype): finite, non-negative.
         sigmoid_range (pair of float, optional): ``(low, high)``, ``low < high``.
             Default: ``(-10.0, 25.0)``, the paper's Table 2.
 
     Returns:
         a float32 tensor ``[K]``.
+
+    Raises:
+        ValueError: ``counts`` is not one-dimensional and non-empty, or holds a NaN, an
+            infinity or a negative number (a count of states is none of these).
 
     Examples:
         >>> counts_to_weights(torch.tensor([0, 50, 100]), (-2.0, 2.0))
@@ -224,7 +228,15 @@ def counts_to_weights(
         tensor([1., 1.])
     """
     low, high = _check_range(sigmoid_range)
+    if not isinstance(counts, torch.Tensor) or counts.ndim != 1 or counts.numel() == 0:
+        got = tuple(counts.shape) if isinstance(counts, torch.Tensor) else type(counts).__name__
+        raise ValueError(f"counts must be a non-empty 1-D tensor [K] of per-cluster counts, got {got}.")
     c = counts.to(torch.float64)
+    if not torch.isfinite(c).all() or (c < 0).any():
+        raise ValueError(
+            f"counts must be finite and non-negative (states per cluster), got min {c.min().item()!r}, "
+            f"max {c.max().item()!r}; pass the counts of a k-means fit, e.g. torch.bincount(labels)."
+        )
     c_min, c_max = c.min(), c.max()
     if c_max == c_min:
         return torch.ones_like(c, dtype=torch.float32)

@@ -5,8 +5,10 @@ Reads every run directory under ``RUNS_DIR`` (a ``config.json`` with an
 
 - ``table1.md``: mean ± SD over seeds of the final D4RL normalised score, one
   row per algorithm and reward (original, DUQ), one column per environment;
-  the better reward of each algorithm and environment in bold, as in the paper.
-  Only finished runs (with a ``result.json``) enter the table.
+  the better reward of each algorithm and environment in bold (the paper bolds
+  only the cells where DUQ is better). SDs are population SDs (ddof = 0); a cell
+  with one seed shows no SD. Only finished runs (with a ``result.json``) enter
+  the table.
 - ``curves_<env>.png``: the normalised score against epochs, averaged over
   seeds (a band of ± SD where there are several) and smoothed with a moving
   average, original (dashed) vs DUQ (solid) for each algorithm (the paper's
@@ -187,8 +189,23 @@ def _markdown_table1(cells: dict, envs: list[str], header: list[str], fmt) -> st
 
 
 def _mean_sd(values) -> tuple[float, str]:
+    """``(mean, "mean ± SD (n=N)")``, the SD over seeds with ddof = 0; one seed has no SD to show.
+
+    Examples:
+        >>> _mean_sd([1.0, 3.0])[1], _mean_sd([5.0])[1]
+        ('2.00 ± 1.00 (n=2)', '5.00 (n=1)')
+    """
     mean = float(np.mean(values))
+    if len(values) < 2:
+        return mean, f"{mean:.2f} (n={len(values)})"
     return mean, f"{mean:.2f} ± {float(np.std(values)):.2f} (n={len(values)})"
+
+
+#: the caption line of table1.md (the results page gives its own, longer one)
+TABLE1_CAPTION = (
+    "Final normalised score: mean ± SD over finished seeds (ddof = 0; no SD for one seed) of the last "
+    "evaluation's mean over its episodes; the better reward per algorithm and environment in bold.\n\n"
+)
 
 
 def table1(runs: list[dict]) -> str:
@@ -416,6 +433,18 @@ def _by_setting(runs: list[dict], value: str) -> dict[tuple, list[float]]:
             v = run["result"]["final_score"] if value == "score" else _kept_share(run)
             cells[cfg["n_clusters"], tuple(cfg["sigmoid_range"])] += [] if v is None else [v]
     return dict(cells)
+
+
+def _mixed_sweep(runs: list[dict]) -> str:
+    """A warning line when a sweep's DUQ runs are not all one algorithm, environment and weighted state:
+    its cells pool runs by (clusters, range) only."""
+    kinds = sorted({(r["config"]["algo"], r["config"]["env"], r["config"].get("weight_on", "next"))
+                    for r in runs if r["config"]["duq"]})
+    if len(kinds) < 2:
+        return ""
+    names = ", ".join(f"{ALGO_NAMES.get(a, a)} on {e} (weight on {w})" for a, e, w in kinds)
+    return (f"Warning: the sweep's DUQ runs mix {names}; each cell above pools them by clusters and range. "
+            "Give each its own sweep directory or grid.\n")
 
 
 def sweep_table(runs: list[dict], value: str = "score") -> str:
@@ -650,7 +679,8 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
     envs = _envs(finished)
     scores = final_scores(finished)
     diff_table, rows = _differences(scores, envs)
-    all_runs = list(runs) + list(sweep_runs)
+    # a sweep setting may point at Table 1's own runs (grid_clusters.yaml): count each run once
+    all_runs = list({Path(run["dir"]).resolve(): run for run in [*runs, *sweep_runs]}.values())
     versions = defaultdict(int)
     for run in all_runs:
         version = run["config"].get("code_version") or {}
@@ -693,15 +723,16 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
     parts.append(_datasets(all_runs) if all_runs else "No runs yet.\n")
     parts += [
         "## Table 1: final normalised score (ours)\n",
-        "Mean ± SD over finished seeds (ddof = 0) of the last evaluation's mean over its episodes; "
-        "the better reward per algorithm and environment in bold.\n",
+        "Mean ± SD over finished seeds (ddof = 0; no SD for one seed) of the last evaluation's mean over "
+        "its episodes; the better reward per algorithm and environment in bold (the paper bolds only "
+        "the cells where DUQ is better).\n",
         table1(runs) if finished else "No finished runs yet.\n",
         "## Table 1 in the paper\n",
         "D4RL's datasets, 2 seeds, 400 epochs (SAC 250; on ant 250 for every algorithm).\n",
         paper_table1(),
         "## DUQ − original\n",
         "Mean difference of the final score; \"within seed SD\" when it is no larger than the sum of the two SDs "
-        "(or a reward has a single seed).\n",
+        "(ddof = 0) or a reward has a single seed.\n",
         diff_table if envs else "No cell has finished runs yet.\n",
     ]
     kept = kept_share_table(runs)
@@ -716,8 +747,9 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
         cfg = sweep_runs[0]["config"]
         parts += [
             f"## DUQ settings: {ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}\n",
-            "Final normalised score, mean ± SD (n) over finished seeds.\n",
+            "Final normalised score, mean ± SD (ddof = 0) (n) over finished seeds.\n",
             sweep_table(sweep_runs),
+            _mixed_sweep(sweep_runs),
         ]
         if any(_kept_share(run) is not None for run in sweep_runs):
             parts += ["Mean DUQ weight per dataset state of the fits (the share of the reward kept), mean (n).\n",
@@ -761,7 +793,7 @@ def write_report(
     out_dir.mkdir(parents=True, exist_ok=True)
     table = table1(runs)
     table_path = out_dir / "table1.md"
-    table_path.write_text(table)
+    table_path.write_text(TABLE1_CAPTION + table)
     plots = plot_curves(runs, out_dir, window=window)
     readme_path = out_dir / "README.md"
     page = readme(runs, sweep_runs=sweep_runs, grids=grids, command=command or f"torchrl-duq report {runs_dir}")

@@ -39,8 +39,9 @@ resumption. Here we write the loop out, the way TorchRL's
 # 50k-transition dataset: minutes on a GPU, longer on a laptop CPU; far too
 # short for a meaningful score, but enough to see the loop work.
 # ``TORCHRL_DUQ_TUTORIAL_FULL=1`` (or ``FULL_RUN = True`` below) switches to
-# the paper's setting: a 1M-transition dataset, 1M gradient steps, 10
-# evaluation episodes every 10k steps, which takes many hours even on a GPU.
+# the paper's setting: a 1M-transition dataset, 400 epochs of it (its
+# Table 2: 1,562,500 gradient steps of 256 transitions), 10 evaluation
+# episodes every 10k steps, which takes many hours even on a GPU.
 # ``TORCHRL_DUQ_TUTORIAL_FAST=1`` (what the test suite sets) shrinks
 # everything to a smoke test.
 
@@ -62,7 +63,8 @@ if FULL_RUN:
     # the paper's 1024 regions; check the mean weight printed below (see
     # the clusters tutorial: with short episodes, many regions starve the reward)
     DATASET_SIZE, N_CLUSTERS, HIDDEN = 1_000_000, 1024, (256, 256)
-    TOTAL_STEPS, EVAL_EVERY, EVAL_EPISODES, EVAL_MAX_STEPS = 1_000_000, 10_000, 10, 1000
+    # 400 epochs (the paper's Table 2) of 1M transitions in batches of 256
+    TOTAL_STEPS, EVAL_EVERY, EVAL_EPISODES, EVAL_MAX_STEPS = 400 * 1_000_000 // 256, 10_000, 10, 1000
 elif FAST:
     DATASET_SIZE, N_CLUSTERS, HIDDEN = 10_000, 64, (64, 64)
     TOTAL_STEPS, EVAL_EVERY, EVAL_EPISODES, EVAL_MAX_STEPS = 100, 50, 1, 100
@@ -280,7 +282,7 @@ histories = {"original reward": train(rb_original, "CQL"), "DUQ reward": train(r
 #
 # The learning curves of both runs, with the score of the policy that
 # collected the dataset for reference. At the default length the scores say
-# little (the paper trains for 1M steps and averages two seeds); set
+# little (the paper trains for 400 epochs, 1.56M steps, and averages two seeds); set
 # ``FULL_RUN = True`` for the real comparison. Note that DUQ shrinks the
 # rewards (a mean weight below 1), so the Q values, and with them the
 # critic's loss, live on a smaller scale: compare the runs by score, not by
