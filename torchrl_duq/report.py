@@ -749,8 +749,8 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
             f"## DUQ settings: {ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}\n",
             "Final normalised score, mean ± SD (ddof = 0) (n) over finished seeds.\n",
             sweep_table(sweep_runs),
-            _mixed_sweep(sweep_runs),
         ]
+        parts += [_mixed_sweep(sweep_runs)] if _mixed_sweep(sweep_runs) else []
         if any(_kept_share(run) is not None for run in sweep_runs):
             parts += ["Mean DUQ weight per dataset state of the fits (the share of the reward kept), mean (n).\n",
                       sweep_table(sweep_runs, "kept")]

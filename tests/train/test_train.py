@@ -201,6 +201,13 @@ def test_run_restarted_without_checkpoint_reproduces_and_keeps_its_earlier_evalu
     train(cfg, hopper_data)
     files, whole = lose_checkpoint(cfg, keep_rows=2)
     assert files.status() == "restart"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loop, "make_update", counting_updates([], die_after=10))
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg, hopper_data)
+    # killed before its first evaluation: evals.jsonl holds only the restart's rows (none yet)
+    assert files.read_evals() == [] and without_timing(files.read_previous()) == without_timing(whole[:2])
+    assert not files.checkpoint.exists() and files.status() == "restart"  # the earlier rows still mark it
 
     steps_seen = []
     with pytest.MonkeyPatch.context() as mp:

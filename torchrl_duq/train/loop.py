@@ -544,9 +544,12 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         files.write_evals(evals)
     else:
         earlier = files.read_evals()
-        if earlier and not files.previous.exists():
-            # restarted without a checkpoint: keep the earlier training's rows until re-done
-            files.write_evals(earlier, files.previous)
+        if earlier:
+            # restarted without a checkpoint: keep the earlier training's rows until re-done;
+            # evals.jsonl holds this training's rows only
+            if not files.previous.exists():
+                files.write_evals(earlier, files.previous)
+            files.write_evals([])
         files.write_json(
             files.config,
             {
