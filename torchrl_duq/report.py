@@ -728,7 +728,8 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
         "the cells where DUQ is better).\n",
         table1(runs) if finished else "No finished runs yet.\n",
         "## Table 1 in the paper\n",
-        "D4RL's datasets, 2 seeds, 400 epochs (SAC 250; on ant 250 for every algorithm).\n",
+        "D4RL's datasets, 2 seeds, 400 epochs (SAC 250; on ant 250 for the DUQ rows, Table 2 gives none for "
+        "ant's original rows); bold: the better reward, as in our table.\n",
         paper_table1(),
         "## DUQ − original\n",
         "Mean difference of the final score; \"within seed SD\" when it is no larger than the sum of the two SDs "
