@@ -142,6 +142,14 @@ class TestRun:
         run_sweep(expand_grid(spec), parallel=1, threads=1, progress=False)
         spec["base"]["steps"] = 30
         (cfg,) = expand_grid(spec)
+        from torchrl_duq.sweep import _status
+
+        assert _status(cfg) == "interrupted"  # finished at 20: continues from its checkpoint
+        ckpt = RunFiles(cfg.run_dir()).checkpoint
+        saved = ckpt.read_bytes()
+        ckpt.unlink()
+        assert _status(cfg) == "restart"  # without it, training starts again from step 0
+        ckpt.write_bytes(saved)
         (record,) = run_sweep([cfg], parallel=1, threads=1, progress=False)
         assert record["status"] == "done"
         assert [row["step"] for row in RunFiles(cfg.run_dir()).read_evals()] == [10, 20, 30]

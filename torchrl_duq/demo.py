@@ -14,11 +14,13 @@ import tempfile
 
 import torch
 
+from torchrl_duq.train.config import ALGOS
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default="hopper-medium", help="domain of the small dataset")
     parser.add_argument("--size", type=int, default=50_000, help="transitions to generate")
-    parser.add_argument("--algo", default="td3bc", help="cql, bcq, sac, iql or td3bc")
+    parser.add_argument("--algo", default="td3bc", choices=sorted(ALGOS), help="the offline algorithm")
     parser.add_argument("--steps", type=int, default=2_000, help="gradient steps")
     parser.add_argument("--n-clusters", type=int, default=256)
     parser.add_argument("--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0))

@@ -197,7 +197,9 @@ def _status(cfg: TrainConfig) -> str:
     if files.finished_result(cfg.steps) is not None:
         return "finished"
     # a run finished at a smaller budget continues from its checkpoint
-    return "interrupted" if files.read_result() is not None else files.status()
+    if files.read_result() is not None:
+        return "interrupted" if files.checkpoint.exists() else "restart"
+    return files.status()
 
 
 def _die_with_parent() -> None:

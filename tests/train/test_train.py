@@ -367,6 +367,50 @@ def test_learning_rates():
         TrainConfig(algo="cql", actor_lr=0.0).validate()
 
 
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("tau", 2.0, r"tau .* must be in \(0, 1\], got 2.0"),  # SoftUpdate said "eps = -1.0"
+        ("tau", 0.0, r"tau .* must be in \(0, 1\]"),
+        ("gamma", 1.5, r"gamma .* must be in \[0, 1\], got 1.5"),  # was accepted
+        ("hidden", (0,), r"hidden must be positive layer widths"),  # "min(): Expected reduction dim"
+        ("vae_hidden", (256, -1), r"vae_hidden must be positive layer widths"),
+        ("loss_kwargs", [1], r"loss_kwargs must be a mapping"),  # "'list' object is not a mapping"
+        ("logger", "mlfow", r"logger must be one of \['', 'csv', .*got 'mlfow'"),
+    ],
+)
+def test_bad_values_are_named_before_anything_runs(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(algo="cql", **{field: value}).validate()
+
+
+def test_demo_refuses_an_unknown_algorithm_before_making_data(capsys):
+    from torchrl_duq.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["demo", "--algo", "foo"])
+    assert "invalid choice: 'foo'" in capsys.readouterr().err
+
+
+def test_a_resumed_run_passes_its_logger_state_only_to_the_same_resumable_logger(tmp_path, hopper_data, monkeypatch):
+    import torchrl.record.loggers as loggers
+
+    real, calls = loggers.get_logger, []
+
+    def get_logger(logger_type, *args, state_dict=None, **kwargs):
+        calls.append((logger_type, state_dict is not None))
+        if logger_type == "mlflow" and state_dict is None:  # no mlflow here: log to CSV instead
+            return real("csv", *args, **kwargs)
+        # TorchRL's own check: a saved state for mlflow raises "Checkpoint resume is unsupported"
+        return real(logger_type, *args, state_dict=state_dict, **kwargs)
+
+    monkeypatch.setattr(loggers, "get_logger", get_logger)
+    for steps, logger in ((15, "csv"), (30, "mlflow"), (45, "csv"), (60, "csv")):
+        assert train(tiny(tmp_path, steps=steps, logger=logger), hopper_data)["steps"] == steps
+    # the csv state goes to the csv logger only, never to mlflow nor across a logger change
+    assert calls == [("csv", False), ("mlflow", False), ("csv", False), ("csv", True)]
+
+
 def test_unknown_algorithm_and_environment():
     with pytest.raises(ValueError, match="Unknown algorithm 'dqn'"):
         TrainConfig(algo="dqn").validate()

@@ -52,6 +52,12 @@ class ConfigMismatchError(ValueError):
     """
 
 
+#: TorchRL's logger types (torchrl.record.loggers.get_logger), "" for none
+LOGGERS = frozenset({"", "csv", "tensorboard", "wandb", "mlflow", "trackio"})
+#: the loggers whose state a resumed run can continue (get_logger's state_dict)
+RESUMABLE_LOGGERS = frozenset({"csv", "tensorboard", "wandb"})
+
+
 @dataclass
 class TrainConfig:
     """Everything that defines one offline training run; saved as ``config.json`` beside its results.
@@ -115,7 +121,8 @@ class TrainConfig:
     out_dir: str = "runs"
     # Continue from the run directory's checkpoint when there is one (False: error if one exists).
     resume: bool = True
-    # TorchRL logger: "csv", "tensorboard", "wandb", "mlflow" or "" for none.
+    # TorchRL logger: "csv", "tensorboard", "wandb", "mlflow", "trackio" or "" for none (a
+    # resumed run continues its csv, tensorboard or wandb log; the others start a new one).
     logger: str = "csv"
     # CPU speed-ups that keep the arithmetic: fused Adam, a loop over the Q networks
     # instead of vmap, in-place ReLU (measured in benchmarks/bench_train.py).
@@ -156,6 +163,21 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and not value > 0:
                 raise ValueError(f"TrainConfig.{name} must be positive (or None: the algorithm's default), got {value}.")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"TrainConfig.tau (the target networks' Polyak factor) must be in (0, 1], got {self.tau}.")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"TrainConfig.gamma (the discount) must be in [0, 1], got {self.gamma}.")
+        for name in ("hidden", "vae_hidden"):
+            sizes = getattr(self, name)
+            if isinstance(sizes, (str, bytes)) or not all(isinstance(n, int) and n > 0 for n in sizes):
+                raise ValueError(f"TrainConfig.{name} must be positive layer widths, e.g. (256, 256); got {sizes!r}.")
+        if not isinstance(self.loss_kwargs, dict):
+            raise ValueError(
+                f"TrainConfig.loss_kwargs must be a mapping of the loss's keyword arguments, e.g. "
+                f"{{\"min_q_weight\": 10.0}}; got {self.loss_kwargs!r}."
+            )
+        if self.logger not in LOGGERS:
+            raise ValueError(f"TrainConfig.logger must be one of {sorted(LOGGERS)} ('' for none), got {self.logger!r}.")
         if self.checkpoint_interval < 0:
             raise ValueError(
                 f"TrainConfig.checkpoint_interval must be >= 0 (0: at evaluations only), got {self.checkpoint_interval}."

@@ -30,7 +30,9 @@ class Agent:
 
     Attributes:
         loss: the TorchRL loss module.
-        policy: a deterministic policy for evaluation, sharing the loss's parameters.
+        policy: the evaluation policy, sharing the loss's parameters: deterministic under
+            ``ExplorationType.DETERMINISTIC`` except BCQ's, which picks the best of
+            decoded VAE samples (Fujimoto's select_action) and so draws random latents.
         optimizers: one optimiser per parameter group.
         loss_keys: for each optimiser, the ``loss_*`` entries whose sum it minimises.
         updater: the :class:`~torchrl.objectives.SoftUpdate` of the target networks.

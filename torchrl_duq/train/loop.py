@@ -42,7 +42,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
-from torchrl_duq.train.config import ConfigMismatchError, TrainConfig
+from torchrl_duq.train.config import RESUMABLE_LOGGERS, ConfigMismatchError, TrainConfig
 from torchrl_duq.train.factories import Agent, make_agent
 
 __all__ = [
@@ -540,6 +540,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         agent.updater.load_state_dict(ckpt["updater"])
         torch.set_rng_state(ckpt["rng"])
         step, evals, logger_state = ckpt["step"], ckpt["evals"], ckpt["logger"]
+        if cfg.logger not in RESUMABLE_LOGGERS or ckpt.get("logger_type", cfg.logger) != cfg.logger:
+            logger_state = None  # TorchRL resumes only these loggers, each from its own state
         sums, count, interval_s = ckpt.get("sums"), ckpt.get("count", 0), ckpt.get("interval_s", 0.0)
         files.write_evals(evals)
     else:
@@ -573,6 +575,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 "rng": torch.get_rng_state(),
                 "evals": evals,
                 "logger": None if logger is None else logger.state_dict(),
+                "logger_type": cfg.logger,
                 "sums": sums,
                 "count": count,
                 "interval_s": interval_s + time.perf_counter() - tic,
