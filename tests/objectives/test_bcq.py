@@ -258,3 +258,63 @@ def test_deactivate_vmap_gives_the_same_losses():
         outs.append(loss(data.clone()))
     for key in ("loss_actor", "loss_qvalue", "loss_vae"):
         torch.testing.assert_close(outs[0][key], outs[1][key])
+
+
+def losses(loss, data, seed=0):
+    torch.manual_seed(seed)  # the same VAE draws for every call
+    return loss(data.clone())
+
+
+def test_n_step_data_discounts_by_gamma_to_the_n():
+    # MultiStep data carries steps_to_next_obs; the target used gamma whatever it held
+    data = make_data()
+    loss = make_loss()
+    loss.make_value_estimator(gamma=0.9)
+    plain = losses(loss, data)["loss_qvalue"]
+    three = losses(loss, data.set("steps_to_next_obs", torch.full((64, 1), 3)))["loss_qvalue"]
+    loss.make_value_estimator(gamma=0.9**3)
+    want = losses(loss, data.exclude("steps_to_next_obs"))["loss_qvalue"]
+    torch.testing.assert_close(three, want)
+    assert not torch.allclose(three, plain)
+
+
+def test_priority_weights_weigh_each_sample_and_reduction_none_gives_them():
+    data = make_data()
+    weighted = make_loss()
+    weighted.make_value_estimator(gamma=0.99)
+    each = make_loss(reduction="none")
+    each.load_state_dict(weighted.state_dict())
+    each.make_value_estimator(gamma=0.99)
+    per_sample = losses(each, data)
+    mean = losses(weighted, data)
+    for key in ("loss_qvalue", "loss_actor", "loss_vae"):
+        assert per_sample[key].shape == (64,)
+        torch.testing.assert_close(per_sample[key].mean(), mean[key])
+    w = torch.linspace(0.0, 2.0, 64)
+    got = losses(weighted, data.set("priority_weight", w))
+    for key in ("loss_qvalue", "loss_actor", "loss_vae"):
+        torch.testing.assert_close(got[key], (per_sample[key] * w).sum() / w.sum())
+    with pytest.raises(ValueError, match="reduction must be 'mean', 'sum' or 'none', got 'max'"):
+        make_loss(reduction="max")
+
+
+def test_td_error_is_the_largest_absolute_error_over_the_q_networks():
+    # |Q_j - y| as TorchRL's SAC and TD3 write it for a prioritised buffer (it was squared)
+    data = make_data()
+    loss = make_loss()
+    loss.make_value_estimator(gamma=0.99)
+    loss.value_estimator.value_estimate = lambda td, **kwargs: torch.zeros(64, 1)  # y = 0
+    loss(data)
+    pred = loss._qvalues(data["observation"], data["action"], loss.qvalue_network_params)
+    assert pred.shape == (2, 64)
+    torch.testing.assert_close(data["td_error"], pred.abs().max(0).values.detach())
+
+
+def test_reset_parameters_recursive_resets_the_vae_too():
+    loss = make_loss()
+    before = {k: v.clone() for k, v in loss.vae_network.state_dict().items()}
+    actor_before = parameters_of(loss.actor_network_params)[0].detach().clone()
+    loss.reset_parameters_recursive()
+    assert not torch.equal(parameters_of(loss.actor_network_params)[0], actor_before)
+    changed = [k for k, v in loss.vae_network.state_dict().items() if not torch.equal(v, before[k])]
+    assert changed and all(k.endswith(("weight", "bias")) for k in changed)

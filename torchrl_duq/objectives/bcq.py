@@ -254,6 +254,15 @@ class BCQLoss(LossModule):
         delay_qvalue (bool, optional): keep target Q parameters. Default: ``True``.
         deactivate_vmap (bool, optional): loop over the Q networks instead of
             ``vmap``-ing them (faster on CPU). Default: ``False``.
+        reduction (str, optional): ``"mean"``, ``"sum"`` or ``"none"`` (per-sample
+            losses), as in TorchRL's losses. Default: ``"mean"``.
+
+    As TorchRL's losses do, the per-sample losses are weighted by a prioritised
+    replay buffer's ``"priority_weight"`` entry when the batch holds one, the
+    target discounts by :math:`\gamma^n` when it holds ``"steps_to_next_obs"``
+    (n-step data from :class:`~torchrl.data.postprocs.MultiStep`), and
+    ``"td_error"`` (:math:`|Q_j - y|`, the largest over the Q networks) is written
+    back for the buffer's priorities.
 
     Examples:
         >>> from tensordict.nn import TensorDictModule
@@ -295,6 +304,8 @@ class BCQLoss(LossModule):
             state_action_value (NestedKey): written by the Q network.
                 Default: ``"state_action_value"``.
             priority (NestedKey): where the TD error is written. Default: ``"td_error"``.
+            priority_weight (NestedKey): a prioritised buffer's importance weights.
+                Default: ``"priority_weight"``.
             reward (NestedKey): the reward, under ``"next"``. Default: ``"reward"``.
             done (NestedKey): the done flag, under ``"next"``. Default: ``"done"``.
             terminated (NestedKey): the terminated flag, under ``"next"``.
@@ -305,6 +316,7 @@ class BCQLoss(LossModule):
         action: NestedKey = "action"
         state_action_value: NestedKey = "state_action_value"
         priority: NestedKey = "td_error"
+        priority_weight: NestedKey = "priority_weight"
         reward: NestedKey = "reward"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
@@ -347,8 +359,13 @@ class BCQLoss(LossModule):
         delay_actor: bool = True,
         delay_qvalue: bool = True,
         deactivate_vmap: bool = False,
+        reduction: str | None = None,
     ) -> None:
         super().__init__()
+        reduction = "mean" if reduction is None else reduction
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
+        self.reduction = reduction
         self._in_keys = None
         low, high = _bounds(action_spec, bounds, self.tensor_keys.action)
         _check_module_bounds((actor_network, vae_network), low, high)
@@ -447,14 +464,24 @@ class BCQLoss(LossModule):
         next_q = self.lmbda * next_q.min(0).values + (1 - self.lmbda) * next_q.max(0).values
         return next_q.max(-1).values
 
+    def reset_parameters_recursive(self) -> None:
+        """Resets the actor's and Q networks' parameters (and targets) and the VAE's."""
+        super().reset_parameters_recursive()
+        for module in self.vae_network.modules():
+            if module is not self.vae_network and hasattr(module, "reset_parameters"):
+                module.reset_parameters()
+
     def vae_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """The VAE's reconstruction + ``kl_weight`` * KL loss and its two parts."""
         obs = tensordict.get(self.tensor_keys.observation)
         action = tensordict.get(self.tensor_keys.action)
         recon, mean, std = self.vae_network(obs, action)
-        recon_loss = (recon - action).pow(2).mean()
-        kl = (-0.5 * (1 + (std.pow(2)).log() - mean.pow(2) - std.pow(2))).mean()
-        return recon_loss + self.kl_weight * kl, {"vae_recon": recon_loss.detach(), "vae_kl": kl.detach()}
+        # per sample: the mean over the action (and latent) dimensions
+        recon_loss = (recon - action).pow(2).mean(-1)
+        kl = (-0.5 * (1 + (std.pow(2)).log() - mean.pow(2) - std.pow(2))).mean(-1)
+        weights = self._maybe_get_priority_weight(tensordict)
+        loss = self._reduce_loss(recon_loss + self.kl_weight * kl, tensordict=tensordict, weights=weights)
+        return loss, {"vae_recon": recon_loss.detach().mean(), "vae_kl": kl.detach().mean()}
 
     def qvalue_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """The Q regression on the soft clipped double-Q target."""
@@ -476,14 +503,17 @@ class BCQLoss(LossModule):
                 for i in range(0, flat.shape[0], step)
             ])
             next_value = next_value.reshape(*batch, 1)
-            target_td = tensordict.select("next", strict=False).clone(False)
+            # steps_to_next_obs (n-step data): the estimator discounts by gamma ** n
+            steps_key = self.value_estimator.tensor_keys.steps_to_next_obs
+            target_td = tensordict.select("next", steps_key, strict=False).clone(False)
             target_td.set(("next", self.tensor_keys.state_action_value), next_value)
             target_value = self.value_estimator.value_estimate(target_td).squeeze(-1)
         pred = self._qvalues(
             tensordict.get(obs_key), tensordict.get(self.tensor_keys.action), self.qvalue_network_params
         )
-        loss = distance_loss(pred, target_value.expand_as(pred), loss_function=self.loss_function).sum(0).mean()
-        td_error = (pred - target_value).pow(2).detach().max(0).values
+        loss = distance_loss(pred, target_value.expand_as(pred), loss_function=self.loss_function).sum(0)
+        loss = self._reduce_loss(loss, tensordict=tensordict, weights=self._maybe_get_priority_weight(tensordict))
+        td_error = (pred - target_value).abs().detach().max(0).values
         return loss, {"td_error": td_error, "pred_value": pred.detach().mean(), "target_value": target_value.mean()}
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
@@ -493,7 +523,7 @@ class BCQLoss(LossModule):
             sampled = self.vae_network.decode(obs)
         action = self._perturb(obs, sampled, self.actor_network_params)
         q = self._first_qvalue(obs, action, self._cached_detached_qvalue_params)
-        return -q.mean(), {}
+        return self._reduce_loss(-q, tensordict=tensordict, weights=self._maybe_get_priority_weight(tensordict)), {}
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
