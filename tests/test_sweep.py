@@ -109,6 +109,12 @@ class TestSelect:
                          f"restart      {tmp_path}/hopper/sac-original/seed1", "2 runs"]
         with pytest.raises(ValueError, match="No run of .* matches --only algo=iql"):
             main(["sweep", str(grid), "--dry-run", "--only", "algo=iql"])
+        # --device moves the runs, not their directories (a run's device is not part of it)
+        assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac", "--device", "cpu"]) == 0
+        assert capsys.readouterr().out.splitlines() == lines
+        if not torch.cuda.is_available():
+            with pytest.raises(ValueError, match="sees no CUDA device"):
+                main(["sweep", str(grid), "--dry-run", "--device", "cuda"])
 
 
 class TestRun:

@@ -378,10 +378,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--only", action="append", default=[], metavar="FIELD=VALUE[,VALUE]",
         help="run only the grid's runs with these values (repeatable; e.g. --only algo=cql on a GPU machine)",
     )
+    parser.add_argument(
+        "--device", default=None,
+        help="train every selected run on this device (e.g. cuda), over the grid's; a run's device is not "
+        "part of its identity, so a CPU-started run resumes on the GPU",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     configs = select(expand_grid(load_grid(args.grid)), parse_only(args.only))
+    if getattr(args, "device", None):
+        configs = [dataclasses.replace(cfg, device=args.device).validate() for cfg in configs]
     if not configs:
         raise ValueError(f"No run of {args.grid} matches --only {' '.join(args.only)}; see --dry-run for the grid's runs.")
     if args.dry_run:

@@ -384,6 +384,31 @@ def test_bad_values_are_named_before_anything_runs(field, value, match):
         TrainConfig(algo="cql", **{field: value}).validate()
 
 
+def test_device_is_checked_and_is_not_part_of_the_run():
+    with pytest.raises(ValueError, match="device must be 'cpu' or a CUDA device such as 'cuda:0', got 'tpu'"):
+        TrainConfig(device="tpu").validate()
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match=r"device='cuda' but this torch build sees no CUDA device.*device='cpu'"):
+            TrainConfig(device="cuda").validate()
+    # a run may resume on another device (a CPU-started run finished on a GPU)
+    assert TrainConfig(device="cuda:1").differences(TrainConfig().to_dict()) == {}
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("algo", ["cql", "bcq"])
+def test_a_cuda_run_trains_there_and_resumes_exactly(tmp_path, hopper_data, algo):
+    whole = tiny(tmp_path / "whole", algo=algo, steps=30, device="cuda")
+    train(whole, hopper_data)
+    cfg = tiny(tmp_path / "split", algo=algo, steps=15, device="cuda")
+    train(cfg, hopper_data)
+    train(tiny(tmp_path / "split", algo=algo, steps=30, device="cuda"), hopper_data)
+    ckpt = torch.load(RunFiles(cfg.run_dir()).checkpoint, weights_only=False)
+    assert ckpt["cuda_rng"] is not None
+    got = RunFiles(cfg.run_dir()).read_evals()
+    want = RunFiles(whole.run_dir()).read_evals()
+    assert [r["returns"] for r in got] == [r["returns"] for r in want]
+
+
 def test_demo_refuses_an_unknown_algorithm_before_making_data(capsys):
     from torchrl_duq.cli import main
 

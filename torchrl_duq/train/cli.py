@@ -54,9 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-max-steps", type=int, default=defaults.eval_max_steps)
     parser.add_argument("--out-dir", default=defaults.out_dir, help="root of run directories")
     parser.add_argument("--resume", action=argparse.BooleanOptionalAction, default=defaults.resume)
-    parser.add_argument("--logger", default=defaults.logger, help="csv, tensorboard, wandb, mlflow or ''")
+    parser.add_argument("--logger", default=defaults.logger, help="csv, tensorboard, wandb, mlflow, trackio or ''")
     parser.add_argument("--fast-kernels", action=argparse.BooleanOptionalAction, default=defaults.fast_kernels)
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=defaults.bf16)
+    parser.add_argument(
+        "--device", default=defaults.device, help="where the networks train: cpu (default) or cuda, cuda:1, ..."
+    )
     parser.add_argument(
         "--num-threads", type=int, default=defaults.num_threads, help="torch CPU threads; 0: torch's default"
     )

@@ -130,6 +130,11 @@ class TrainConfig:
     # Run the losses' forward under CPU bfloat16 autocast (AMX matmuls): 2-2.5x for CQL and BCQ, but
     # losses move by ~1% relative (bf16 rounding), so off by default (benchmarks/bench_train.py).
     bf16: bool = False
+    # Where the networks train and the evaluation env steps: "cpu" or a CUDA device ("cuda",
+    # "cuda:1"). Batches are sampled on the buffer's device (CPU) and moved; the DUQ fit stays
+    # on the CPU. A run may resume on another device; its numbers are then not bit-identical
+    # to an uninterrupted run's.
+    device: str = "cpu"
     # CPU threads for torch (None or 0: torch's default, one per core). 1 by default: these
     # 256-wide networks gain little from intra-op threads, and with the cores shared
     # (other jobs, a sweep's parallel runs) 2 threads ran 4-5x slower than 1 here.
@@ -139,7 +144,7 @@ class TrainConfig:
 
     #: fields that may change between a run and its resumption
     RESUMABLE_FIELDS = frozenset(
-        {"steps", "resume", "logger", "num_threads", "progress", "out_dir", "checkpoint_interval"}
+        {"steps", "resume", "logger", "num_threads", "progress", "out_dir", "checkpoint_interval", "device"}
     )
     #: fields only some algorithms read: another algorithm's run is the same run whatever they hold
     ALGO_FIELDS = {"vae_hidden": frozenset({"bcq"})}
@@ -178,6 +183,7 @@ class TrainConfig:
             )
         if self.logger not in LOGGERS:
             raise ValueError(f"TrainConfig.logger must be one of {sorted(LOGGERS)} ('' for none), got {self.logger!r}.")
+        _check_device(self.device)
         if self.checkpoint_interval < 0:
             raise ValueError(
                 f"TrainConfig.checkpoint_interval must be >= 0 (0: at evaluations only), got {self.checkpoint_interval}."
@@ -276,3 +282,20 @@ class TrainConfig:
                 f"{where} holds a run of a different configuration ({lines}). "
                 f"Use another out_dir or delete that run directory."
             )
+
+
+def _check_device(device: str) -> None:
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"TrainConfig.device must be 'cpu' or a CUDA device such as 'cuda:0', got {device!r} ({err}).") from None
+    if parsed.type not in ("cpu", "cuda"):
+        raise ValueError(f"TrainConfig.device must be 'cpu' or a CUDA device such as 'cuda:0', got {device!r}.")
+    if parsed.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            f"TrainConfig.device={device!r} but this torch build sees no CUDA device "
+            f"(torch {torch.__version__}, torch.cuda.is_available() is False): install a CUDA build of "
+            "torch on a GPU machine, or train with device='cpu'."
+        )

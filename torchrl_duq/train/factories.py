@@ -77,6 +77,7 @@ def _mlp(in_features: int, out_features: int, cfg: TrainConfig) -> MLP:
     return MLP(
         in_features=in_features,
         out_features=out_features,
+        device=cfg.device,
         num_cells=list(cfg.hidden),
         activation_class=nn.ReLU,
         # In place: saves an allocation per layer; Linear's backward needs its input, not its output.
@@ -236,11 +237,11 @@ def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     settings = _settings(kwargs, eval_samples=BCQ_SAMPLES, vae_lr="critic_lr")
     bounds = (spec.space.low, spec.space.high)
     actor = TensorDictModule(
-        BCQPerturbation(obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, bounds=bounds),
+        BCQPerturbation(obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, bounds=bounds).to(cfg.device),
         in_keys=["observation", "action"],
         out_keys=["action"],
     )
-    vae = BCQVAE(obs_dim, act_dim, num_cells=cfg.vae_hidden, bounds=bounds)
+    vae = BCQVAE(obs_dim, act_dim, num_cells=cfg.vae_hidden, bounds=bounds).to(cfg.device)
     loss = BCQLoss(actor, _qvalue(cfg, obs_dim, act_dim), vae, action_spec=spec, **kwargs)
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
@@ -264,7 +265,11 @@ FACTORIES: dict[str, Callable[[TrainConfig, TensorSpec, int], Agent]] = {
 
 
 def make_agent(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
-    """The :class:`Agent` of ``cfg.algo``.
+    """The :class:`Agent` of ``cfg.algo``, its networks built on ``cfg.device``.
+
+    The networks are made on the device before the loss takes their parameters
+    (TorchRL's losses put their own tensors, e.g. CQL's temperature, beside them),
+    and the optimisers after, so nothing is moved under a loss or an optimiser.
 
     Examples:
         >>> from torchrl.data import Bounded
@@ -273,4 +278,4 @@ def make_agent(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         >>> sorted(agent.optimizers), agent.actor_every
         (['actor', 'critic'], 2)
     """
-    return FACTORIES[cfg.algo](cfg, spec, obs_dim)
+    return FACTORIES[cfg.algo](cfg, spec.to(cfg.device), obs_dim)

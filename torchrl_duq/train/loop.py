@@ -327,8 +327,9 @@ def make_update(
     The losses of all optimisers are summed and back-propagated once (TorchRL's
     losses detach what each optimiser must not move), then every optimiser steps.
     On steps with ``update_actor=False`` the actor's loss and optimiser are left out.
-    With ``bf16`` the loss's forward runs under CPU bfloat16 autocast (weights,
-    gradients and optimiser state stay float32).
+    With ``bf16`` the loss's forward runs under bfloat16 autocast on the loss's
+    device (weights, gradients and optimiser state stay float32). A batch on
+    another device than the loss's (a CPU buffer, a GPU run) is moved to it.
 
     Examples:
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -345,9 +346,12 @@ def make_update(
     """
     groups = {True: list(agent.optimizers), False: [n for n in agent.optimizers if n != "actor"]}
     loss_names = sorted({k for keys in agent.loss_keys.values() for k in keys})
+    device = next(agent.loss.parameters()).device
 
     def update(batch: TensorDictBase, update_actor: bool) -> TensorDictBase:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        if device.type != "cpu" and batch.device != device:  # a CPU buffer feeding a GPU run
+            batch = batch.to(device, non_blocking=True)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             out = agent.loss(batch)
         names = groups[update_actor]
         total = sum(out.get(k).float() for n in names for k in agent.loss_keys[n])
@@ -513,7 +517,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    env = make_env(cfg.env)
+    env = make_env(cfg.env, device=cfg.device)
     agent = make_agent(cfg, env.action_spec, info.obs_dim)
     settings = json.loads(json.dumps(agent.settings))
     saved_settings = (files.read_config() or {}).get("loss_settings")
@@ -539,6 +543,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             opt.load_state_dict(ckpt["optimizers"][name])
         agent.updater.load_state_dict(ckpt["updater"])
         torch.set_rng_state(ckpt["rng"])
+        if ckpt.get("cuda_rng") is not None and torch.device(cfg.device).type == "cuda":
+            torch.cuda.set_rng_state(ckpt["cuda_rng"], cfg.device)  # CQL's and BCQ's draws on the GPU
         step, evals, logger_state = ckpt["step"], ckpt["evals"], ckpt["logger"]
         if cfg.logger not in RESUMABLE_LOGGERS or ckpt.get("logger_type", cfg.logger) != cfg.logger:
             logger_state = None  # TorchRL resumes only these loggers, each from its own state
@@ -573,6 +579,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 "optimizers": {n: o.state_dict() for n, o in agent.optimizers.items()},
                 "updater": agent.updater.state_dict(),
                 "rng": torch.get_rng_state(),
+                "cuda_rng": torch.cuda.get_rng_state(cfg.device) if torch.device(cfg.device).type == "cuda" else None,
                 "evals": evals,
                 "logger": None if logger is None else logger.state_dict(),
                 "logger_type": cfg.logger,
