@@ -751,7 +751,8 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
             "Final normalised score, mean ± SD (ddof = 0) (n) over finished seeds.\n",
             sweep_table(sweep_runs),
         ]
-        parts += [_mixed_sweep(sweep_runs)] if _mixed_sweep(sweep_runs) else []
+        mixed = _mixed_sweep(sweep_runs)
+        parts += [mixed] if mixed else []
         if any(_kept_share(run) is not None for run in sweep_runs):
             parts += ["Mean DUQ weight per dataset state of the fits (the share of the reward kept), mean (n).\n",
                       sweep_table(sweep_runs, "kept")]
