@@ -608,6 +608,6 @@ class BCQPolicy(TensorDictModuleBase):
         action = loss._perturb(rep, loss.vae_network.decode(rep), loss.actor_network_params)
         q = loss._first_qvalue(rep, action, loss.qvalue_network_params)
         best = q.argmax(-1)
-        chosen = action[torch.arange(flat.shape[0]), best]
+        chosen = action[torch.arange(flat.shape[0], device=best.device), best]
         tensordict.set(loss.tensor_keys.action, chosen.reshape(*obs.shape[:-1], chosen.shape[-1]))
         return tensordict
