@@ -144,7 +144,32 @@ class TestMiniBatch:
         assert sorted(km.counts_.tolist()) == [30, 70]
 
 
+    def test_dead_centres_restart_even_when_the_first_epoch_barely_moves(self):
+        # three far-apart starts, one of them near all the data: the tol stop came before the
+        # end of the first epoch, where dead centres restart, and two centres never got a point
+        x = torch.randn(100_000, 2, generator=torch.Generator().manual_seed(0))
+        init = torch.tensor([[0.0, 0.0], [50.0, 50.0], [-50.0, 50.0]])
+        km = KMeans(3, init=init, algorithm="minibatch", batch_size=4096, seed=0).fit(x)
+        assert km.n_iter_ >= 25  # one epoch is ceil(100000 / 4096) = 25 steps
+        assert (km.counts_ > 0).all()
+
+
 class TestErrors:
+    def test_predict_refuses_nan_and_init_is_checked(self):
+        km = KMeans(2, seed=0).fit(torch.randn(20, 2))
+        with pytest.raises(ValueError, match="2 of 2 points contain NaN or inf"):
+            km.predict(torch.tensor([[float("nan"), 0.0], [float("inf"), 0.0]]))  # labelled [0, 1] before
+        with pytest.raises(ValueError, match="1 of 2 init centres contain NaN or inf"):
+            KMeans(2, init=torch.tensor([[float("nan"), 0.0], [0.0, 0.0]])).fit(torch.randn(20, 2))
+        # numpy centres and numpy integers, as scikit-learn takes them
+        x, _ = blobs([30, 70], d=2)
+        start = x[[0, 99]].numpy()
+        km = KMeans(np.int64(2), init=start, seed=0).fit(x)
+        assert km.n_clusters == 2 and sorted(km.counts_.tolist()) == [30, 70]
+        with pytest.raises(ValueError, match="n_clusters must be a positive int, got True"):
+            KMeans(True).fit(x)
+
+
     def test_not_fitted(self):
         km = KMeans(3)
         assert not hasattr(km, "cluster_centers_")

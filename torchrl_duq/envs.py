@@ -60,17 +60,21 @@ def env_info(name: str) -> EnvInfo:
 
     Args:
         name (str): ``"hopper"``, ``"hopper-medium"``, ``"Hopper-v5"`` and the
-            like; case-insensitive.
+            like, D4RL's file names too (``"hopper_medium-v2.hdf5"``); case-insensitive.
 
     Examples:
         >>> env_info("walker2d-medium").gym_id
         'Walker2d-v5'
+        >>> env_info("halfcheetah_medium-v2.hdf5").name
+        'halfcheetah'
     """
+    import re
+
     key = name.lower()
     for info in ENVS.values():
         if key == info.gym_id.lower():
             return info
-    key = key.split("-")[0]
+    key = re.split(r"[-_.]", key)[0]
     if key not in ENVS:
         raise ValueError(
             f"Unknown environment {name!r}. Known domains: {sorted(ENVS)} "

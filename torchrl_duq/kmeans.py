@@ -11,6 +11,7 @@ from __future__ import annotations
 import inspect
 
 import math
+import numbers
 import warnings
 from typing import Any
 
@@ -65,7 +66,7 @@ def check_finite(x: torch.Tensor, what: str = "points") -> None:
     if bad:
         raise ValueError(
             f"{bad} of {x.shape[0]} {what} contain NaN or inf (first at row {first}); "
-            "drop or repair those transitions before fitting."
+            "drop or repair those rows (transitions) first."
         )
 
 
@@ -311,8 +312,10 @@ class KMeans:
         device: str | torch.device | None = None,
         verbose: bool = False,
     ):
-        self.n_clusters = n_clusters
-        self.init = init
+        # any integer type counts (numpy's too, as in scikit-learn); a bool does not
+        integral = isinstance(n_clusters, numbers.Integral) and not isinstance(n_clusters, bool)
+        self.n_clusters = int(n_clusters) if integral else n_clusters
+        self.init = torch.from_numpy(init) if isinstance(init, np.ndarray) else init
         self.algorithm = algorithm
         self.max_iter = max_iter
         self.tol = tol
@@ -337,7 +340,7 @@ class KMeans:
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def _check_params(self, n: int, d: int) -> None:
-        if not isinstance(self.n_clusters, int) or self.n_clusters < 1:
+        if not isinstance(self.n_clusters, int) or isinstance(self.n_clusters, bool) or self.n_clusters < 1:
             raise ValueError(f"n_clusters must be a positive int, got {self.n_clusters!r}.")
         if self.n_clusters > n:
             raise ValueError(
@@ -363,6 +366,7 @@ class KMeans:
                     f"init has shape {tuple(self.init.shape)}, expected (n_clusters, D) = "
                     f"{(self.n_clusters, d)}."
                 )
+            check_finite(self.init, "init centres")
         elif self.init != "k-means++":
             raise ValueError(f"init must be 'k-means++' or a tensor of centres, got {self.init!r}.")
 
@@ -443,7 +447,8 @@ class KMeans:
         if n_distinct < k:
             warnings.warn(
                 f"Only {n_distinct} distinct clusters were found out of n_clusters={k} "
-                "(the data hold fewer distinct points than clusters); the empty ones get count 0.",
+                "(the data hold fewer distinct points than clusters, or some centres ended nearest to no "
+                "point); the empty ones get count 0.",
                 DegenerateFitWarning,
                 stacklevel=2,
             )
@@ -552,7 +557,8 @@ class KMeans:
             ewa = batch_inertia if ewa is None else ewa * (1 - alpha) + batch_inertia * alpha
             if self.verbose:
                 print(f"step {step}: batch inertia {batch_inertia:.6g}, smoothed {ewa:.6g}")
-            if tol and shift <= tol:
+            # not before the first epoch: its end restarts the dead centres
+            if tol and shift <= tol and step >= steps_per_epoch:
                 break
             if ewa < best:
                 best, stale = ewa, 0
@@ -570,6 +576,7 @@ class KMeans:
             raise ValueError(
                 f"Points have {x.shape[1]} features but the model was fitted on {centers.shape[1]}."
             )
+        check_finite(x)  # as scikit-learn's predict: a NaN row has no nearest centre
         return self._assign(x, (centers - self._shift.to(centers.dtype)).float(), centers.device)[0]
 
     def fit_predict(self, x) -> torch.Tensor:

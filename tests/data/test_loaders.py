@@ -254,6 +254,23 @@ def test_d4rl_without_next_observations(tmp_path):
     # kept: 0 (next=1), 1 (terminal), 2, 3 ; dropped: 4 (timeout, next unknown), 5 (last row)
     assert td["next", "reward"][:, 0].tolist() == [0, 1, 2, 3]
     assert td["next", "observation"][:, 0].tolist() == [1, 2, 3, 4]
+    # row 3 now ends its episode (the timeout row after it is gone): cut there, so the episodes stay apart
+    assert td["next", "terminated"][:, 0].tolist() == [False, True, False, False]
+    assert td["next", "truncated"][:, 0].tolist() == [False, False, False, True]
+    assert td["next", "done"][:, 0].tolist() == [False, True, False, True]
+
+
+def test_d4rl_own_file_names_name_the_environment(tmp_path):
+    # D4RL and TorchRL save hopper_medium-v2.hdf5, walker2d_medium_replay-v2.hdf5 (underscores)
+    n = 6
+    for name, obs_dim, act_dim, env in (("hopper_medium-v2.hdf5", OBS, ACT, "hopper"),
+                                        ("walker2d_medium_replay-v2.hdf5", 17, 6, "walker2d")):
+        tr = dict(
+            observations=np.random.randn(n, obs_dim), actions=np.zeros((n, act_dim)), rewards=np.ones(n),
+            terminals=np.zeros(n, bool), timeouts=np.eye(n, dtype=bool)[-1], next_observations=np.random.randn(n, obs_dim),
+        )
+        rb = load_dataset(write_d4rl(tmp_path / name, tr))
+        assert rb.metadata["env"] == env and len(rb) == n
 
 
 def test_no_overwrite_without_flag(tmp_path, d4rl_file):
@@ -329,3 +346,77 @@ def test_small_dataset_cached(tmp_path):
     torch.testing.assert_close(rb2[:]["observation"], rb[:]["observation"])
     small_dataset(size=300, seed=1, root=tmp_path, num_envs=3, progress=False)
     assert len(list((tmp_path / "small").rglob("*.hdf5"))) == 2
+
+
+def test_writers_refuse_what_their_readers_would_and_keep_the_old_file(tmp_path, d4rl_file, episodes):
+    from torchrl_duq.data.formats import read_minari
+
+    tr = episodes_to_transitions(episodes)
+    before = d4rl_file.read_bytes()
+    short = dict(tr, actions=tr["actions"][:-1])
+    with pytest.raises(DatasetError, match="different lengths .*'actions': 15.* Nothing was written"):
+        write_d4rl(d4rl_file, short)
+    with pytest.raises(DatasetError, match=r"lack \['timeouts'\]"):
+        write_d4rl(d4rl_file, {k: v for k, v in tr.items() if k != "timeouts"})
+    assert d4rl_file.read_bytes() == before and not list(tmp_path.glob("*.tmp"))
+    # float flags are stored as D4RL's bool
+    flags = dict(tr, terminals=tr["terminals"].astype(np.float32))
+    with h5py.File(write_d4rl(tmp_path / "flags.hdf5", flags), "r") as f:
+        assert f["terminals"].dtype == bool and f["terminals"][()].tolist() == tr["terminals"].tolist()
+
+    folder = tmp_path / "minari" / "bad-v0"
+    bad = [dict(episodes[0], observations=episodes[0]["observations"][:-1])]
+    with pytest.raises(DatasetError, match="episode 0 has 5 observations for 5 steps.*T \\+ 1"):
+        write_minari(folder, bad, dataset_id="bad-v0", observation_space=_box(OBS), action_space=_box(ACT))
+    bad = [dict(episodes[1], truncations=episodes[1]["truncations"][:-1])]
+    with pytest.raises(DatasetError, match="episode 0 has 7 rewards but \\{'truncations': 6\\}"):
+        write_minari(folder, bad, dataset_id="bad-v0", observation_space=_box(OBS), action_space=_box(ACT))
+    assert not folder.exists() or not list(folder.rglob("*.hdf5")) and not list(folder.rglob("*.tmp"))
+    with pytest.raises(FileNotFoundError):
+        read_minari(folder)
+
+
+def test_read_minari_names_what_is_wrong(tmp_path, d4rl_file, minari_dir):
+    from torchrl_duq.data.formats import minari_data_file, read_minari
+
+    def minari_with(edit):
+        folder = tmp_path / f"case{len(list(tmp_path.glob('case*')))}"
+        data = minari_data_file(folder)
+        data.parent.mkdir(parents=True)
+        data.write_bytes(minari_data_file(minari_dir).read_bytes())
+        with h5py.File(data, "a") as f:
+            edit(f)
+        return folder
+
+    d4rl_as_minari = tmp_path / "wrong"
+    minari_data_file(d4rl_as_minari).parent.mkdir(parents=True)
+    minari_data_file(d4rl_as_minari).write_bytes(d4rl_file.read_bytes())
+    with pytest.raises(DatasetError, match="is a D4RL file .*read it with read_d4rl"):
+        read_minari(d4rl_as_minari)  # was "invalid literal for int() with base 10: 'actions'"
+    with pytest.raises(DatasetError, match=r"episode_<N> groups only; found \['extra'\]"):
+        read_minari(minari_with(lambda f: f.create_group("extra")))
+
+    def drop(name, what):
+        def edit(f):
+            del f[name][what]
+        return edit
+
+    def shorten(name, what):
+        def edit(f):
+            value = f[name][what][()]
+            del f[name][what]
+            f[name][what] = value[:-1]
+        return edit
+
+    with pytest.raises(DatasetError, match=r"episode_0 lacks \['truncations'\]"):
+        read_minari(minari_with(drop("episode_0", "truncations")))
+    with pytest.raises(DatasetError, match=r"episode_1 has 7 rewards but \{'actions': 6\}"):
+        read_minari(minari_with(shorten("episode_1", "actions")))
+    with pytest.raises(DatasetError, match=r"episode_2 has 4 rewards but \{'terminations': 3\}"):
+        read_minari(minari_with(shorten("episode_2", "terminations")))
+
+
+def test_column_rewards_are_squeezed_as_d4rl_does(tmp_path, episodes):
+    tr = episodes_to_transitions(episodes)
+    rb = load_dataset(write_d4rl(tmp_path / "col.hdf5", dict(tr, rewards=tr["rewards"][:, None]), {"env": "hopper"}))
+    torch.testing.assert_close(_storage(rb)["next", "reward"][:, 0], torch.from_numpy(tr["rewards"]).float())

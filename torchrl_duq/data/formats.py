@@ -18,6 +18,7 @@ TorchRL's layout from either.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -134,16 +135,32 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
     import h5py
 
     path = Path(path)
+    # checked before anything is written: a file its reader would refuse never replaces a good one
+    missing = [k for k in TRANSITION_KEYS if k not in transitions]
+    if missing:
+        raise DatasetError(f"write_d4rl({path}): the transitions lack {missing}; D4RL's keys are {list(TRANSITION_KEYS)}.")
+    arrays = {k: np.asarray(transitions[k]) for k in (*TRANSITION_KEYS, "episode") if k in transitions}
+    lengths = {k: len(v) for k, v in arrays.items()}
+    if len(set(lengths.values())) != 1:
+        raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths) + " Nothing was written.")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    with h5py.File(tmp, "w") as f:
-        for key in TRANSITION_KEYS:
-            value = transitions[key]
-            f.create_dataset(key, data=value.astype(np.float32) if value.dtype.kind == "f" else value)
-        if "episode" in transitions:
-            f.create_dataset("episode", data=transitions["episode"])
-        if metadata is not None:
-            f.attrs["torchrl_duq"] = json.dumps(metadata)
+    try:
+        with h5py.File(tmp, "w") as f:
+            for key in TRANSITION_KEYS:
+                value = arrays[key]
+                if key in ("terminals", "timeouts"):
+                    value = value.astype(bool)  # D4RL's flags are bool
+                elif value.dtype.kind == "f":
+                    value = value.astype(np.float32)
+                f.create_dataset(key, data=value)
+            if "episode" in arrays:
+                f.create_dataset("episode", data=arrays["episode"])
+            if metadata is not None:
+                f.attrs["torchrl_duq"] = json.dumps(metadata)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     tmp.replace(path)  # a crash mid-write never leaves a half file under the real name
     return path
 
@@ -153,7 +170,9 @@ def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
 
     Files without ``next_observations`` (D4RL's v0 files) get them from the
     next row within an episode; each episode's last transition, whose next
-    state is unknown, is dropped, as D4RL's ``qlearning_dataset`` does.
+    state is unknown, is dropped, as D4RL's ``qlearning_dataset`` does, and the
+    row before it, now the episode's last, is marked as a timeout (truncated),
+    so that the episode still ends in the data.
     Files with them (v2, ours) keep every row: a timeout's transition keeps its
     true next state and comes out truncated, not terminated (TorchRL's losses
     bootstrap through it), where ``qlearning_dataset`` drops it and d3rlpy
@@ -204,6 +223,9 @@ def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
         keep = same_episode | out["terminals"]  # a terminal's next state is never bootstrapped from
         out["next_observations"] = nxt
         out = {k: v[keep] for k, v in out.items()}
+        # the kept rows that now end their episode (the dropped row was its last) are cut there
+        ends_here = np.append(out["episode"][1:] != out["episode"][:-1], True)
+        out["timeouts"] = out["timeouts"] | (ends_here & ~out["terminals"])
     return out, metadata
 
 
@@ -260,22 +282,30 @@ def write_minari(
     import h5py
 
     data_dir = Path(dataset_dir) / "data"
+    for i, ep in enumerate(episodes):  # before anything is written
+        _check_episode(ep, f"write_minari({dataset_dir}): episode {i}")
+    if not episodes:
+        raise DatasetError(f"write_minari({dataset_dir}): no episodes to write.")
     data_dir.mkdir(parents=True, exist_ok=True)
     h5_path = data_dir / "main_data.hdf5"
     tmp = h5_path.with_suffix(".tmp")
-    with h5py.File(tmp, "w", track_order=True) as f:
-        for i, ep in enumerate(episodes):
-            g = f.create_group(f"episode_{i}")
-            g.attrs["id"] = i
-            g.attrs["total_steps"] = len(ep["rewards"])
-            if ep.get("seed") is not None:
-                g.attrs["seed"] = ep["seed"]
-            g.create_dataset("observations", data=ep["observations"])
-            g.create_dataset("actions", data=ep["actions"])
-            g.create_dataset("rewards", data=ep["rewards"])
-            g.create_dataset("terminations", data=np.asarray(ep["terminations"], dtype=bool))
-            g.create_dataset("truncations", data=np.asarray(ep["truncations"], dtype=bool))
-            g.create_group("infos")
+    try:
+        with h5py.File(tmp, "w", track_order=True) as f:
+            for i, ep in enumerate(episodes):
+                g = f.create_group(f"episode_{i}")
+                g.attrs["id"] = i
+                g.attrs["total_steps"] = len(ep["rewards"])
+                if ep.get("seed") is not None:
+                    g.attrs["seed"] = ep["seed"]
+                g.create_dataset("observations", data=ep["observations"])
+                g.create_dataset("actions", data=ep["actions"])
+                g.create_dataset("rewards", data=ep["rewards"])
+                g.create_dataset("terminations", data=np.asarray(ep["terminations"], dtype=bool))
+                g.create_dataset("truncations", data=np.asarray(ep["truncations"], dtype=bool))
+                g.create_group("infos")
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     tmp.replace(h5_path)
     meta = {
         "dataset_id": dataset_id,
@@ -329,7 +359,16 @@ def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     meta_path = h5_path.parent / "metadata.json"
     metadata = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     with _open(h5_path) as f:
-        keys = sorted(f.keys(), key=lambda k: int(k.split("_")[-1]))
+        names = list(f.keys())
+        if names and set(TRANSITION_KEYS[:5]) <= set(names):
+            raise DatasetError(
+                f"{h5_path} is a D4RL file (observations, actions, ... at its root), not a Minari one: "
+                "read it with read_d4rl, or pass the file itself to load_dataset."
+            )
+        other = [k for k in names if not re.fullmatch(r"episode_\d+", k)]
+        if other:
+            raise DatasetError(f"{h5_path}: Minari's data file holds episode_<N> groups only; found {sorted(other)[:5]}.")
+        keys = sorted(names, key=lambda k: int(k.split("_")[-1]))
         episodes = []
         for k in keys:
             g = f[k]
@@ -339,16 +378,31 @@ def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
                     f"{h5_path}: {k}/{nested[0]} is a group (a dict or tuple space); torchrl_duq reads "
                     "Box observations and actions only: flatten the space into one array first."
                 )
-            ep = {n: _read(h5_path, g[n]) for n in ("observations", "actions", "rewards", "terminations", "truncations")}
-            if len(ep["observations"]) != len(ep["rewards"]) + 1:
-                raise DatasetError(
-                    f"{h5_path}: {k} has {len(ep['observations'])} observations for {len(ep['rewards'])} steps; "
-                    f"Minari stores T + 1 observations per episode."
-                )
+            absent = [n for n in _EPISODE_KEYS if n not in g]
+            if absent:
+                raise DatasetError(f"{h5_path}: {k} lacks {absent}; a Minari episode holds {list(_EPISODE_KEYS)}.")
+            ep = {n: _read(h5_path, g[n]) for n in _EPISODE_KEYS}
+            _check_episode(ep, f"{h5_path}: {k}")
             episodes.append(ep)
     if not episodes:
         raise DatasetError(f"{h5_path} holds no episode_* groups.")
     return episodes_to_transitions(episodes), metadata
+
+
+_EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
+
+
+def _check_episode(ep: dict, where: str) -> None:
+    # Minari's layout: T + 1 observations, T of everything else
+    steps = len(ep["rewards"])
+    if len(ep["observations"]) != steps + 1:
+        raise DatasetError(
+            f"{where} has {len(ep['observations'])} observations for {steps} steps; "
+            f"Minari stores T + 1 observations per episode."
+        )
+    wrong = {n: len(ep[n]) for n in ("actions", "terminations", "truncations") if len(ep[n]) != steps}
+    if wrong:
+        raise DatasetError(f"{where} has {steps} rewards but {wrong}: every step needs one of each.")
 
 
 def validate_transitions(transitions: dict[str, np.ndarray], env: str, source: str | Path) -> dict[str, np.ndarray]:
@@ -360,6 +414,8 @@ def validate_transitions(transitions: dict[str, np.ndarray], env: str, source: s
     from torchrl_duq.envs import env_info
 
     info = env_info(env)
+    if transitions["rewards"].ndim == 2 and transitions["rewards"].shape[1] == 1:
+        transitions["rewards"] = transitions["rewards"][:, 0]  # as D4RL's get_dataset squeezes [N, 1] rewards
     obs = transitions["observations"]
     if info.name == "ant" and obs.ndim == 2 and obs.shape[1] == 111:
         for k in ("observations", "next_observations"):
@@ -385,8 +441,10 @@ def validate_transitions(transitions: dict[str, np.ndarray], env: str, source: s
 def transitions_to_tensordict(transitions: dict[str, np.ndarray]):
     """TorchRL's offline layout of the transitions, all floats float32.
 
-    Root ``done``/``terminated``/``truncated`` are all ``False`` (no state in a
-    dataset is reached after a done), as in TorchRL's D4RL and Minari buffers.
+    Root ``done``/``terminated``/``truncated`` are all ``False``: no state in a
+    dataset is reached after a done, and each row's own episode end is under
+    ``"next"`` (TorchRL's Minari buffers do the same; its D4RL buffers copy the
+    previous row's flags to the root, which no loss reads).
 
     Examples:
         >>> n = 4

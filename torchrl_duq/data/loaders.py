@@ -83,7 +83,7 @@ def _env_of(metadata: dict, name_or_path, env: str | None) -> str:
         return metadata["torchrl_duq"]["env"]
     if "env_spec" in metadata:
         return json.loads(metadata["env_spec"])["id"]
-    # D4RL's own files carry no metadata; their names do ("hopper-medium-v2.hdf5").
+    # D4RL's own files carry no metadata; their names do ("hopper_medium-v2.hdf5").
     return Path(str(name_or_path)).name
 
 
