@@ -274,3 +274,19 @@ def test_sweep_mixing_algorithms_environments_or_weighted_states_is_flagged(tmp_
     fake_run("alone", "hopper", "cql", True, 0, [10.0], steps=10)
     page = write_report("sweep", "out", sweep_dir="alone")["readme_path"].read_text()
     assert "Warning: the sweep" not in page
+
+
+def test_reading_reports_how_restarted_runs_reproduced(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    fake_run("runs", "hopper", "cql", False, 0, [1.0, 2.0], steps=20)
+    fake_run("runs", "hopper", "cql", True, 0, [1.0, 3.0], steps=20)
+    page = write_report("runs", "out")["readme_path"].read_text()
+    assert "- Restarts:" not in page
+    for dir_, reproduced in (("runs/hopper/cql-original/seed0", 2), ("runs/hopper/cql-duq/seed0", 1)):
+        files = RunFiles(dir_)
+        files.write_json(files.result, {**files.read_result(), "previous_evals": {"rows": 2, "reproduced": reproduced}})
+    page = write_report("runs", "out")["readme_path"].read_text()
+    assert ("- Restarts: 2 finished runs trained again from step 0 after losing their checkpoints "
+            "(`runs/hopper/cql-duq/seed0`, `runs/hopper/cql-original/seed0`); 3 of the earlier training's 4 "
+            "evaluations came out identical (every return and loss): the rest differ: see each run's "
+            "`evals.previous.jsonl`.") in page

@@ -548,6 +548,22 @@ def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
     return "\n".join(lines) + "\n", rows
 
 
+def _restart_reading(runs: list[dict]) -> list[str]:
+    """How the finished runs that trained again without their checkpoint compare with their earlier training."""
+    redone = [(run, run["result"]["previous_evals"]) for run in runs
+              if run["result"] is not None and run["result"].get("previous_evals")]
+    if not redone:
+        return []
+    rows = sum(p["rows"] for _, p in redone)
+    same = sum(p["reproduced"] for _, p in redone)
+    names = ", ".join(f"`{run['dir']}`" for run, _ in redone)
+    verdict = ("training is bit-for-bit reproducible from its seed here" if same == rows
+               else "the rest differ: see each run's `evals.previous.jsonl`")
+    return [f"- Restarts: {len(redone)} finished run{'s' if len(redone) > 1 else ''} trained again from step 0 "
+            f"after losing {'their checkpoints' if len(redone) > 1 else 'its checkpoint'} ({names}); "
+            f"{same} of the earlier training's {rows} evaluations came out identical (every return and loss): {verdict}."]
+
+
 def _level_reading(runs: list[dict], scores: dict) -> list[str]:
     """Per algorithm: its best cell against the behaviour policy's score on that dataset, and its spread."""
     behaviour = {}
@@ -763,7 +779,7 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
     if curve_envs:
         parts.append("## Learning curves\n")
         parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
-    extra = _level_reading(finished, scores) + _sweep_reading(list(sweep_runs), scores)
+    extra = _level_reading(finished, scores) + _sweep_reading(list(sweep_runs), scores) + _restart_reading(all_runs)
     parts += ["## Reading\n", _reading(rows, statuses, all_runs, extra)]
     return "\n".join(parts)
 
