@@ -583,6 +583,22 @@ class TestEnvs:
         w = duq.weight(td["next", "observation"]).unsqueeze(-1)
         torch.testing.assert_close(td["next", "reward"], w * w)
 
+    @pytest.mark.parametrize("inner", ["transformed_env", "serial_env"])
+    def test_duq_already_applied_by_the_wrapped_env_is_refused(self, inner):
+        # the Compose walk cannot see a DUQ in an inner TransformedEnv (auto_unwrap=False) or in a
+        # batched env's workers: the reward came out weighed twice and "reward_original" once-shaped
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+
+        def make():
+            return TransformedEnv(ContinuousActionVecMockEnv(), with_reward(duq.clone()), auto_unwrap=False)
+
+        base = make() if inner == "transformed_env" else SerialEnv(2, make)
+        try:
+            with pytest.raises(RuntimeError, match="applies DUQ twice: before this transform, the original reward"):
+                TransformedEnv(base, duq.clone(), auto_unwrap=False).rollout(2)
+        finally:
+            base.close()
+
     def test_unfitted_env_step(self):
         env = TransformedEnv(ContinuousActionVecMockEnv(), DUQTransform(n_clusters=4))
         with pytest.raises(NotFittedError):
@@ -590,6 +606,61 @@ class TestEnvs:
 
 
 class TestErrors:
+    def test_original_reward_key_may_not_be_the_reward(self):
+        with pytest.raises(ValueError, match="original_reward_key=\\('next', 'reward'\\) is the reward's own key"):
+            DUQTransform(3, original_reward_key=("next", "reward"))
+
+    @pytest.mark.parametrize("name", ["done", "reward", "observation", "episode", "reward_original"])
+    def test_cache_key_may_not_name_a_dataset_entry(self, name):
+        # cache_key="done" replaced the stored done flags with int64 codes
+        with pytest.raises(ValueError, match=f"cache_key='{name}' names one of the dataset's own entries"):
+            DUQTransform(3, cache_key=name)
+
+    def test_a_stored_entry_under_the_cache_key_is_not_overwritten(self):
+        td, _, _ = hand_built()
+        td["next", "duq_cluster"] = torch.ones(100, 1)  # the user's own column, by chance under that name
+        rb = full_buffer(td)
+        before = rb.storage._storage.clone()
+        duq = DUQTransform(n_clusters=3, seed=0)
+        with pytest.raises(ValueError, match="already holds \\('next', 'duq_cluster'\\) \\(torch.float32.*another cache_key"):
+            duq.fit(rb)
+        assert not duq.is_fitted and (rb.storage._storage == before).all()
+        fitted = DUQTransform(n_clusters=3, seed=0).fit(full_buffer(hand_built()[0]))
+        rb.append_transform(fitted.clone())
+        with pytest.raises(ValueError, match="already holds"):
+            rb.extend(td[:5])  # the inverse pass would write the column into these rows
+        assert (rb.storage._storage == before).all()
+
+    def test_fit_on_a_buffer_whose_transforms_change_the_states_fits_what_sampling_gives(self):
+        from torchrl.envs import ObservationNorm
+
+        # fit read the stored states, sampling weighed the normalised ones: 81% of the rows of a
+        # review's example got another region's weight
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        rb.append_transform(ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")]))
+        stored = rb.storage._storage.clone()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        assert (rb.storage._storage == stored).all()  # nothing written: no column for other states
+        torch.testing.assert_close(duq.loc_, (td["observation"] * 2.0 + 5.0).mean(0))
+        rb.append_transform(duq)
+        batch = rb.sample()
+        ratio = (batch["next", "reward"] / batch["next", "reward_original"]).squeeze(1)
+        torch.testing.assert_close(ratio, expected_weight(next_group[batch["index"]]))
+        # a transform that leaves the states alone keeps the stored-state fit and its column
+        plain = full_buffer(hand_built()[0])
+        plain.append_transform(RewardScaling(loc=0.0, scale=2.0, in_keys=[("next", "reward")]))
+        DUQTransform(n_clusters=3, seed=0).fit(plain)
+        assert ("next", "duq_cluster") in plain.storage._storage.keys(True)
+
+    def test_two_duqs_keeping_no_original_on_one_buffer_are_refused(self):
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0, original_reward_key=None).fit(td)
+        rb = full_buffer(td)
+        rb.append_transform(duq)
+        rb.append_transform(duq.clone())
+        with pytest.raises(RuntimeError, match="applies DUQ twice"):
+            rb.sample()  # the reward came out weighed twice
     def test_not_fitted(self):
         duq = DUQTransform(n_clusters=3)
         assert not hasattr(duq, "weights_")

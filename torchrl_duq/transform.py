@@ -199,7 +199,22 @@ class DUQTransform(Transform):
         self.original_reward_key = (
             unravel_key(original_reward_key) if original_reward_key is not None else None
         )
+        if self.original_reward_key is not None and self.original_reward_key == self.reward_key:
+            raise ValueError(
+                f"original_reward_key={original_reward_key!r} is the reward's own key: the kept original "
+                "would be overwritten by the shaped reward. Pass another key (the default "
+                "('next', 'reward_original')), or None to keep no copy."
+            )
         self.cache_key = cache_key
+        if cache_key is not None:
+            taken = {self.state_key, self.action_key, self.reward_key, self.original_reward_key}
+            taken |= {unravel_key(("next", k)) for k in taken if k is not None}
+            taken |= {k for name in _TORCHRL_ENTRIES for k in (name, ("next", name))}
+            if unravel_key(cache_key) in taken or self._cache_entry() in taken:
+                raise ValueError(
+                    f"cache_key={cache_key!r} names one of the dataset's own entries: the cluster column "
+                    "would overwrite it. Pass another name (the default 'duq_cluster'), or None for no column."
+                )
         self.normalize = normalize
         self.backend = backend
         self.algorithm = algorithm
@@ -362,6 +377,9 @@ class DUQTransform(Transform):
 
         storage_td = None
         if isinstance(data, ReplayBuffer):
+            if len(data.transform) and self._transforms_change_states(data):
+                # fit on what sampling will weigh; no cluster column: the stored states are not those
+                return self._transformed_features(data), None
             data = data.storage
         if isinstance(data, Storage):
             if not isinstance(data, TensorStorage) or not getattr(data, "initialized", False):
@@ -411,6 +429,7 @@ class DUQTransform(Transform):
         transform or in the data, before every check has passed.
         """
         x, storage_td = self._fit_features(data)
+        self._check_cache_target(storage_td)
         if x.shape[0] == 0:
             raise ValueError("The dataset is empty: fit needs at least n_clusters states.")
         if x.dtype == torch.bool or x.is_complex():
@@ -475,6 +494,50 @@ class DUQTransform(Transform):
             storage_td.set(self._cache_entry(), codes)
         return self
 
+    def _transforms_change_states(self, rb) -> bool:
+        # On sampling this transform sees the states after the buffer's other transforms: do
+        # they change them (ObservationNorm, ...)? Probe a few stored rows, on a copy.
+        others = [t for t in _walk(rb.transform) if t is not rb.transform and not isinstance(t, DUQTransform)]
+        if not others or len(rb) == 0:
+            return False
+        stored = rb.storage[: min(len(rb), 64)]
+        seen = rb.transform(stored.clone())
+        keys = [self._feature_key(self.state_key), self.state_key]
+        if self.features == "state_action":
+            keys.append(self.action_key)
+        for key in dict.fromkeys(keys):
+            before, after = stored.get(key, None), seen.get(key, None)
+            if before is not None and (
+                after is None or after.shape != before.shape
+                or not torch.equal(after.to(torch.float32), before.to(torch.float32))
+            ):
+                return True
+        return False
+
+    def _transformed_features(self, rb) -> torch.Tensor:
+        # the states as sampling gives them: the buffer's transforms run on copies of the stored
+        # rows, in chunks (indexing rb[:] would hand TorchRL 0.15's in-place transforms, such as
+        # ObservationNorm, the storage itself, and change it)
+        stored = rb.storage._storage
+        n = len(rb)
+        chunks = []
+        for start in range(0, n, _TRANSFORM_CHUNK):
+            out = rb.transform(stored[start : min(n, start + _TRANSFORM_CHUNK)].clone())
+            chunks.append(self._features(out, self.state_key))
+        return torch.cat(chunks)
+
+    def _check_cache_target(self, storage_td) -> None:
+        # the cluster column may replace its own earlier column, nothing of the user's
+        if storage_td is None or self.cache_key is None:
+            return
+        existing = storage_td.get(self._cache_entry(), None)
+        if existing is not None and (existing.dtype != torch.int64 or tuple(existing.shape) != tuple(storage_td.shape)):
+            raise ValueError(
+                f"The storage already holds {self._cache_entry()!r} ({existing.dtype}, shape "
+                f"{tuple(existing.shape)}), which is not a DUQ cluster column: writing the column would "
+                f"overwrite it. Pass another cache_key (now {self.cache_key!r}), or cache_key=None."
+            )
+
     def _check_reward_dtype(self, data) -> None:
         # A buffer's stored integer rewards would fail on its first sample: say so at fit.
         # Only for a buffer without transforms (one may cast the rewards); a TensorDict or
@@ -507,6 +570,7 @@ class DUQTransform(Transform):
         """
         self._check_fitted()
         x, storage_td = self._fit_features(data)
+        self._check_cache_target(storage_td)
         features = self._column_features(x, storage_td)
         if features is None:
             return self
@@ -701,6 +765,8 @@ class DUQTransform(Transform):
                 f"restore the original reward before storing it (td.set({self.reward_key!r}, "
                 f"td.get({key!r})), then td.exclude({key!r}))."
             )
+        if self.original_reward_key is None:
+            self._check_once(None)  # no column marks a shaped batch: look for another DUQ before this one
         weights = self._weights_for(tensordict)
         return self._reshape_reward(tensordict, reward, self.reward_key, self.original_reward_key, weights)
 
@@ -709,6 +775,7 @@ class DUQTransform(Transform):
         # that sampling them stays a look-up. In an env the inverse pass
         # carries actions in, and there is nothing to label.
         if self.is_fitted and self.cache_key is not None and self.parent is None:
+            self._check_cache_target(tensordict)
             features = self._features(tensordict, self._feature_key(self.state_key))
             tensordict.set(self._cache_entry(), self._codes(features, self._assign(features), self._token()))
         return tensordict
@@ -739,9 +806,13 @@ class DUQTransform(Transform):
         # In an env the step's output has no mark of an earlier shaping (TorchRL copies the
         # input's "next" entries into it): look for another DUQ before this one instead,
         # up the Composes that hold it (a few list scans per step).
+        self._check_once(self._env_key(self.original_reward_key))
+
+    def _check_once(self, key) -> None:
+        # another DUQTransform writing the original reward to ``key`` (None: any DUQ that keeps
+        # none) earlier in the Composes holding this one
         from torchrl.envs.transforms import Compose
 
-        key = self._env_key(self.original_reward_key)
         node = self
         while True:
             container = node.__dict__.get("_container")  # the holder itself (.container is the env)
@@ -785,9 +856,24 @@ class DUQTransform(Transform):
         # look for our replay-buffer ("next", ...) keys in the env's specs.
         key = self._env_key(self.original_reward_key)
         if key is not None:
+            if key in output_spec["full_observation_spec"].keys(True, True):
+                raise RuntimeError(
+                    f"This env applies DUQ twice: before this transform, the original reward already goes "
+                    f"to {key!r} (another DUQTransform earlier in the env, in an inner TransformedEnv or "
+                    "in a batched env's workers), so each step's reward would be weighed twice. Append "
+                    "the transform once, or give a deliberately second DUQTransform another "
+                    "original_reward_key."
+                )
             reward_spec = output_spec["full_reward_spec"][self._env_key(self.reward_key)]
             output_spec["full_observation_spec"][key] = reward_spec.clone()
         return output_spec
+
+
+#: rows per pass of a buffer's transforms when fit reads the states they give
+_TRANSFORM_CHUNK = 65_536
+#: entries of TorchRL's offline layout a cluster column may never take the name of
+_TORCHRL_ENTRIES = ("observation", "action", "reward", "done", "terminated", "truncated", "episode",
+                    "index", "priority", "td_error", "collector", "steps_to_next_obs")
 
 
 def _walk(transform):
