@@ -599,6 +599,15 @@ class TestEnvs:
         finally:
             base.close()
 
+    def test_spec_api_called_directly_names_the_original_reward(self):
+        # TorchRL's idiom env.transform.transform_observation_spec(env.base_env.observation_spec)
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+        env = TransformedEnv(ContinuousActionVecMockEnv(), duq)
+        spec = env.transform.transform_observation_spec(env.base_env.observation_spec.clone())
+        assert spec["reward_original"] == env.base_env.full_reward_spec["reward"]
+        assert "reward_original" in env.observation_spec.keys()
+        check_env_specs(env)
+
     def test_unfitted_env_step(self):
         env = TransformedEnv(ContinuousActionVecMockEnv(), DUQTransform(n_clusters=4))
         with pytest.raises(NotFittedError):

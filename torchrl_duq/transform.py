@@ -851,6 +851,18 @@ class DUQTransform(Transform):
             tensordict_reset.set(key, spec.zero())
         return tensordict_reset
 
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Adds the kept original reward, as the env's reward spec (what TorchRL's RewardSum does).
+
+        For code that calls the spec API directly; a :class:`~torchrl.envs.TransformedEnv`
+        builds its specs through :meth:`transform_output_spec`.
+        """
+        key = self._env_key(self.original_reward_key)
+        if key is None or self.parent is None or key in observation_spec.keys(True, True):
+            return observation_spec
+        observation_spec[key] = self.parent.full_reward_spec[self._env_key(self.reward_key)].clone()
+        return observation_spec
+
     def transform_output_spec(self, output_spec: Composite) -> Composite:
         # Only the kept original reward is new; the base class's check would
         # look for our replay-buffer ("next", ...) keys in the env's specs.
