@@ -290,3 +290,32 @@ def test_reading_reports_how_restarted_runs_reproduced(tmp_path, monkeypatch):
             "(`runs/hopper/cql-duq/seed0`, `runs/hopper/cql-original/seed0`); 3 of the earlier training's 4 "
             "evaluations came out identical (every return and loss): the rest differ: see each run's "
             "`evals.previous.jsonl`.") in page
+
+
+def test_curves_keep_settings_apart_and_match_seeds_by_step(tmp_path, monkeypatch):
+    from torchrl_duq.report import _curve_key, _mean_curve, collect_runs, plot_curves
+
+    monkeypatch.chdir(tmp_path)
+    fake_run("runs", "hopper", "sac", True, 0, [10.0, 20.0], steps=20)
+    fake_run("runs", "hopper", "sac", True, 0, [50.0, 60.0], steps=20, weight_on="current")
+    fake_run("runs", "hopper", "sac", True, 1, [12.0, 22.0], steps=20)
+    runs = collect_runs("runs")
+    # weight_on="current" runs were drawn into the same "DUQ" curve as the others
+    assert len({_curve_key(r) for r in runs}) == 2
+    # seeds evaluated at other intervals meet where their steps do (rows 0..n averaged step 10 with 20)
+    a, b = runs[0], dict(runs[0], evals=[{"step": 20, "epoch": 2.0, "score_mean": 40.0}])
+    epochs, mean, sd = _mean_curve([a, b])
+    assert epochs.tolist() == [2.0] and mean.tolist() == [(a["evals"][1]["score_mean"] + 40.0) / 2]
+    import matplotlib.pyplot as plt
+
+    drawn = []
+    monkeypatch.setattr(plt.Axes, "plot", lambda self, *args, **kw: drawn.append(kw) or [])
+    monkeypatch.setattr(plt.Axes, "legend", lambda self, *args, **kw: None)
+    plot_curves([b], tmp_path / "out")
+    assert drawn[0]["marker"] == "o"  # one evaluation: a point, where a line drew nothing
+    plot_curves(runs, tmp_path / "out")
+    labels = sorted(kw["label"] for kw in drawn[1:])
+    assert labels == ["SAC – DUQ [-10,25] – 1024 clusters (2 seeds)", "SAC – DUQ [-10,25] – 1024 clusters – W(s) (1 seed)"]
+    with pytest.raises(ValueError, match="window must be a positive number of evaluations, got 0"):
+        write_report("runs", "report", window=0)
+    assert not (tmp_path / "report").exists()

@@ -58,6 +58,20 @@ class TestExpand:
         spec = {"grid": {"dataset": ["hopper-medium", "ant-medium"]}, "overrides": [{"match": {"env": "ant"}, "set": {"n_clusters": 4096}}]}
         assert [(c.env, c.n_clusters) for c in expand_grid(spec)] == [("hopper", 1024), ("ant", 4096)]
 
+    def test_override_match_reads_values_as_only_does(self, tmp_path):
+        # YAML 1.1 reads 1e-4 as a string: the match compared it raw and never fired
+        path = tmp_path / "grid.yaml"
+        path.write_text(
+            "base: {duq: true}\ngrid:\n  actor_lr: [1e-4, 3e-4]\n"
+            "overrides:\n  - {match: {actor_lr: 1e-4}, set: {out_dir: lr-a}}\n"
+            "  - {match: {actor_lr: 3e-4}, set: {out_dir: lr-b, n_clusters: 512}}\n"
+        )
+        runs = expand_grid(load_grid(path))
+        assert [(c.actor_lr, c.out_dir, c.n_clusters) for c in runs] == [(1e-4, "lr-a", 1024), (3e-4, "lr-b", 512)]
+        # a flag is not a number: {seed: true} matched seed 1
+        runs = expand_grid({"grid": {"seed": [0, 1]}, "overrides": [{"match": {"seed": True}, "set": {"n_clusters": 512}}]})
+        assert [c.n_clusters for c in runs] == [1024, 1024]
+
     def test_yaml_file(self, tmp_path):
         path = tmp_path / "grid.yaml"
         path.write_text("base:\n  steps: 10\ngrid:\n  algo: [sac, iql]\n")

@@ -152,6 +152,8 @@ def moving_average(values, window: int) -> np.ndarray:
         >>> moving_average([0.0, 2.0, 4.0, 6.0], 2)
         array([0., 1., 3., 5.])
     """
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+        raise ValueError(f"The moving-average window must be a positive number of evaluations, got {window!r}.")
     values = np.asarray(values, dtype=float)
     cumsum = np.concatenate([[0.0], np.cumsum(values)])
     idx = np.arange(1, len(values) + 1)
@@ -255,11 +257,23 @@ def paper_table1(envs: list[str] | None = None) -> str:
 
 
 def _mean_curve(group: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean and SD of the score over seeds at the evaluation points all of them reached."""
-    n = min(len(run["evals"]) for run in group)
-    epochs = np.array([row["epoch"] for row in group[0]["evals"][:n]])
-    scores = np.array([[row["score_mean"] for row in run["evals"][:n]] for run in group])
+    """Mean and SD of the score over seeds at the evaluation steps all of them reached.
+
+    Seeds are matched by gradient step (not by row: seeds evaluated at other intervals
+    meet only where their steps do); the x axis is the first seed's epochs at those steps.
+    """
+    by_step = [{row["step"]: row for row in run["evals"]} for run in group]
+    steps = sorted(set.intersection(*(set(rows) for rows in by_step)))
+    epochs = np.array([by_step[0][s]["epoch"] for s in steps])
+    scores = np.array([[rows[s]["score_mean"] for s in steps] for rows in by_step])
     return epochs, scores.mean(0), scores.std(0)
+
+
+def _curve_key(run: dict) -> tuple:
+    """What makes a curve: runs of one algorithm and reward with the same DUQ settings and dataset."""
+    cfg = run["config"]
+    duq = (cfg.get("weight_on", "next"), cfg["n_clusters"], tuple(cfg["sigmoid_range"])) if cfg["duq"] else ()
+    return (cfg["algo"], _reward(run), duq, str(cfg["dataset"]))
 
 
 def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> list[Path]:
@@ -275,24 +289,27 @@ def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> li
     for env in _envs(runs):
         groups = defaultdict(list)
         for run in runs:
-            cfg = run["config"]
-            if cfg["env"] == env:
-                groups[cfg["algo"], _reward(run)].append(run)
+            if run["config"]["env"] == env:
+                groups[_curve_key(run)].append(run)
+        datasets = {key[3] for key in groups}
         fig, ax = plt.subplots(figsize=(7, 4.5))
         colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-        for (algo, reward), group in sorted(groups.items(), key=lambda kv: (ALGO_ORDER.index(kv[0][0]), kv[0][1])):
+        for key, group in sorted(groups.items(), key=lambda kv: (ALGO_ORDER.index(kv[0][0]), kv[0][1:])):
+            algo, reward, duq, dataset = key
             epochs, scores, spread = _mean_curve(group)
-            cfg = group[0]["config"]
             color = colors[ALGO_ORDER.index(algo) % len(colors)]
             label = f"{ALGO_NAMES[algo]} – {reward}"
-            if reward == "DUQ":
-                low, high = cfg["sigmoid_range"]
-                label += f" [{low:g},{high:g}] – {cfg['n_clusters']} clusters"
+            if duq:
+                weight_on, n_clusters, (low, high) = duq
+                label += f" [{low:g},{high:g}] – {n_clusters} clusters"
+                label += " – W(s)" if weight_on == "current" else ""
+            label += f" – {Path(dataset).name}" if len(datasets) > 1 else ""
             mean = moving_average(scores, window)
             ax.plot(
                 epochs,
                 mean,
                 linestyle="-" if reward == "DUQ" else "--",
+                marker="o" if len(epochs) == 1 else None,  # one evaluation is a point, not a line
                 color=color,
                 label=f"{label} ({len(group)} seed{'s' if len(group) > 1 else ''})",
             )
@@ -800,6 +817,7 @@ def write_report(
     Returns:
         ``{"table": markdown, "table_path": Path, "readme_path": Path, "plots": [Path, ...], "runs": int}``.
     """
+    moving_average([], window)  # a bad window is refused before anything is written
     runs = collect_runs(runs_dir)
     sweep_runs = _sweep_runs(sweep_dir)
     if not runs and not sweep_runs and not grids:
@@ -822,7 +840,7 @@ def write_report(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs_dir", help="root of the run directories (train's --out-dir)")
     parser.add_argument("--out", default=None, help="output folder; default: RUNS_DIR/report")
-    parser.add_argument("--window", type=int, default=5, help="moving-average window, in evaluations")
+    parser.add_argument("--window", type=int, default=5, help="moving-average window, in evaluations (>= 1)")
     parser.add_argument(
         "--sweep", default=None,
         help="the DUQ-settings sweep: its grid file (its runs, wherever they are) or the root of its run directories",

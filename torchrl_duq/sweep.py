@@ -113,7 +113,8 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
         # match on the validated config, so derived fields (env from the dataset) match too
         resolved = TrainConfig.from_dict(fields).validate().to_dict()
         for rule in overrides:
-            if all(resolved[k] == _jsonable(v) for k, v in rule["match"].items()):
+            # the values as --only reads them: YAML's 1e-4 is a number, true is not 1
+            if all(_same(resolved[k], _jsonable(yaml_number(v))) for k, v in rule["match"].items()):
                 fields.update(rule["set"])
         cfg = TrainConfig.from_dict(fields).validate()
         run_dir = str(cfg.run_dir())
