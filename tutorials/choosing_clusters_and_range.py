@@ -17,8 +17,8 @@ Choosing the number of clusters and the sigmoid range
 
       * :doc:`duq_in_five_minutes`.
 
-DUQ has two knobs of its own, and the paper tunes both per task
-(its Table 2: 512 to 4096 regions, ranges such as ``(-10, 25)``):
+DUQ has two knobs of its own; the paper tunes the first per task and keeps
+the second (its Table 2: 512 to 4096 regions, the range ``(-10, 25)`` throughout):
 
 * ``n_clusters``, the number of Voronoi regions. Too few, and every region
   holds many states, so the counts say little about where the data is thin;
@@ -330,8 +330,9 @@ fig.savefig(OUT / "state_vs_state_action.png", dpi=120)
 #   reward there, each for its own reason.
 #
 # Whether they do depends on ``n_clusters`` and on the data (in the default
-# run of this tutorial the two agree almost everywhere; in the fast run the
-# first steps part sharply), so look at the numbers for your own fit.
+# run of this tutorial the first steps part sharply, a mean W(s) near 0
+# against a mean W(s') near 1; in the fast run far less), so look at the
+# numbers printed below for your own fit.
 
 duq_current = DUQTransform(n_clusters=N_CLUSTERS, weight_on="current", seed=SEED).fit(data)
 torch.testing.assert_close(duq_current.cluster_centers_, duq.cluster_centers_)  # the same clustering
@@ -372,7 +373,7 @@ fig.savefig(OUT / "weight_on.png", dpi=120)
 #
 # * Pick ``n_clusters`` near the elbow of the distortion curve, with enough
 #   states per region that the sparse tail is not noise (the paper's 512 to
-#   4096 regions for 1M transitions are a few hundred states per region),
+#   4096 regions for 1M transitions hold 244 to 1,953 states on average),
 #   and check that no single region (such as the initial states) dwarfs the
 #   others: the weights are scaled by the largest count.
 # * The range's ``low`` sets how much of the data is penalised, its ``high``

@@ -200,10 +200,13 @@ fig.savefig(OUT / "duq_counts.png", dpi=120)
 # :func:`torchrl_duq.functional.counts_to_weights`, the one definition of the
 # formula that the transform itself uses. With ``(-10, 25)`` the sigmoid
 # crosses 0.5 at :math:`10/35 \approx 29\%` of the way from the smallest to
-# the largest count, so most regions keep (nearly) their full reward and only
-# the sparsest are cut; with ``(-25, 10)`` the crossing moves to 71%, and most
-# regions are penalised. The negative end sets how many regions go to 0, the
-# positive end how many stay at 1.
+# the largest count; with ``(-25, 10)`` the crossing moves to 71%. How many
+# regions fall below the crossing depends on how the counts spread between
+# the smallest and the largest: with a few very large regions (here the
+# episodes' start), most regions sit low on the scale and are cut even at
+# ``(-10, 25)``. The script prints the shares for the fit you made; the
+# negative end sets how many regions go to 0, the positive end how many stay
+# at 1.
 
 from torchrl_duq.functional import counts_to_weights
 
@@ -215,6 +218,8 @@ for ax, sigmoid_range in zip(axes, ranges):
     w = counts_to_weights(counts, sigmoid_range)
     ax.bar(range(N_CLUSTERS), w.numpy(), width=1.0, color="tab:green")
     kept = float((w * counts).sum() / counts.sum())  # mean weight over the dataset's states
+    print(f"range {sigmoid_range}: {int((w < 0.5).sum())} of {N_CLUSTERS} regions below 0.5, "
+          f"{int((w > 0.95).sum())} above 0.95; mean weight per state {kept:.2f}")
     ax.set_title(f"sigmoid range {sigmoid_range}\nmean weight per state: {kept:.2f}")
     ax.set_xlabel("region (sorted by count)")
     ax.set_xlim(-0.5, N_CLUSTERS - 0.5)
