@@ -319,3 +319,17 @@ def test_curves_keep_settings_apart_and_match_seeds_by_step(tmp_path, monkeypatc
     with pytest.raises(ValueError, match="window must be a positive number of evaluations, got 0"):
         write_report("runs", "report", window=0)
     assert not (tmp_path / "report").exists()
+
+
+def test_datasets_table_names_the_generator_and_flags_mixed_seeds(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    fake_run("runs", "hopper", "cql", False, 0, [1.0, 2.0], steps=20)  # recorded no generator: v1
+    fake_run("runs", "hopper", "cql", False, 1, [1.0, 4.0], steps=20)
+    files = RunFiles("runs/hopper/cql-original/seed1")
+    config = files.read_config()
+    files.write_json(files.config, {**config, "dataset_metadata": {**config["dataset_metadata"], "generator_version": 2}})
+    page = write_report("runs", "out")["readme_path"].read_text()
+    lines = page.splitlines()
+    assert "| hopper | – | – | – | 40.0 | 44.0 | v1 | 1 |" in lines and "| hopper | – | – | – | 40.0 | 44.0 | v2 | 1 |" in lines
+    assert "Generator v1 (datasets made before the fix)" in page
+    assert "Warning: the seeds of CQL original on hopper differ in dataset generator v1 / v2." in page

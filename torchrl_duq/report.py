@@ -238,6 +238,7 @@ def _mixed_settings(finished: list[dict]) -> str:
             values[key].add(json.dumps(cfg.get(key)))
         if cfg.get("loss_settings") is not None:  # recorded by runs started since it exists
             values["loss_settings"].add(json.dumps(cfg["loss_settings"], sort_keys=True))
+        values["dataset generator"].add(f"v{_generator_version(run)}")
     lines = []
     for (algo, reward, env), values in sorted(cells.items()):
         mixed = {k: sorted(map(str, v)) for k, v in values.items() if len(v) > 1}
@@ -516,23 +517,39 @@ def _budget(runs: list[dict], speeds: dict[str, float]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _generator_version(run: dict) -> int:
+    """The dataset generator that made a run's data (1 for files made before it was recorded)."""
+    meta = run["config"].get("dataset_metadata") or {}
+    return int(meta.get("generator_version", 1))
+
+
 def _datasets(runs: list[dict]) -> str:
-    seen = {}
+    seen, counts = {}, defaultdict(int)
     for run in runs:
         meta = run["config"].get("dataset_metadata") or {}
-        key = (run["config"]["env"], meta.get("policy_sha256"), meta.get("size"), meta.get("seed"))
+        key = (run["config"]["env"], meta.get("policy_sha256"), meta.get("size"), meta.get("seed"), _generator_version(run))
         seen.setdefault(key, meta)
+        counts[key] += 1
     lines = [
-        "| dataset | transitions | seed | behaviour policy (sha256) | normalised score | D4RL's medium |",
-        "|---|---|---|---|---|---|",
+        "| dataset | transitions | seed | behaviour policy (sha256) | normalised score | D4RL's medium | generator | runs |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     order = list(ENVS)
-    for (env, sha, size, seed), meta in sorted(seen.items(), key=lambda kv: order.index(kv[0][0]) if kv[0][0] in order else len(order)):
+    for key, meta in sorted(seen.items(), key=lambda kv: (order.index(kv[0][0]) if kv[0][0] in order else len(order), kv[0][4])):
+        env, sha, size, seed, version = key
         score = meta.get("normalized_score")
         lines.append(
             f"| {meta.get('name', env)} | {size if size is not None else '–'} | {seed if seed is not None else '–'} | "
             f"{sha[:12] if sha else '–'} | {f'{score:.1f}' if score is not None else '–'} | "
-            f"{D4RL_MEDIUM_SCORES.get(env, '–')} |"
+            f"{D4RL_MEDIUM_SCORES.get(env, '–')} | v{version} | {counts[key]} |"
+        )
+    if any(key[4] < 2 for key in seen):
+        lines.append(
+            "\nGenerator v1 (datasets made before the fix): each rollout env's first episode stored the "
+            "episode's second-to-last state as its first state, so the first transition of 16 episodes "
+            "per dataset (16 of 1,000,000 with 16 envs) starts from a wrong state; rewards, actions and "
+            "every other state are those of v2. Regenerate with `torchrl-duq dataset make NAME --size "
+            "1000000 --seed 0 --overwrite`."
         )
     return "\n".join(lines) + "\n"
 

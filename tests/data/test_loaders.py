@@ -420,3 +420,35 @@ def test_column_rewards_are_squeezed_as_d4rl_does(tmp_path, episodes):
     tr = episodes_to_transitions(episodes)
     rb = load_dataset(write_d4rl(tmp_path / "col.hdf5", dict(tr, rewards=tr["rewards"][:, None]), {"env": "hopper"}))
     torch.testing.assert_close(_storage(rb)["next", "reward"][:, 0], torch.from_numpy(tr["rewards"]).float())
+
+
+def test_rollout_episodes_start_from_their_reset_state():
+    # generator v1 kept views of the stepped observation rows: each env's first episode
+    # stored its second-to-last state as its first one
+    import gymnasium as gym
+
+    from torchrl_duq.data import make_actor, rollout
+
+    episodes = rollout(make_actor(OBS, ACT), "hopper", size=90, seed=3, num_envs=3, progress=False)
+    seeded = [ep for ep in episodes if ep["seed"] is not None]
+    assert len(seeded) == 3
+    for ep in seeded:
+        reset, _ = gym.make("Hopper-v5").reset(seed=ep["seed"])
+        np.testing.assert_array_equal(ep["observations"][0], reset)
+
+
+def test_make_dataset_records_its_generator_and_checks_the_policy_first(tmp_path):
+    from torchrl_duq.data.behaviour import policy_path
+    from torchrl_duq.data.generate import GENERATOR_VERSION
+
+    path = make_dataset("hopper-medium", size=30, root=tmp_path, format="d4rl", num_envs=16, progress=False)
+    meta = json.loads(h5py.File(path, "r").attrs["torchrl_duq"])
+    assert meta["generator_version"] == GENERATOR_VERSION == 2
+    assert load_dataset(path).metadata["generator_version"] == 2
+    # a policy of another domain is refused before anything is rolled out or written
+    with pytest.raises(ValueError, match="is a halfcheetah policy; pass one of walker2d"):
+        make_dataset("walker2d-medium", size=30, root=tmp_path / "w", policy=policy_path("halfcheetah-medium"), progress=False)
+    assert not (tmp_path / "w").exists()
+    # a policy given by name, as load_policy takes it
+    by_name = make_dataset("hopper-medium", size=30, root=tmp_path / "n", format="d4rl", policy="hopper-medium", progress=False)
+    assert json.loads(h5py.File(by_name, "r").attrs["torchrl_duq"])["policy_file"] == "hopper-medium.pt"

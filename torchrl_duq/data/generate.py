@@ -39,6 +39,9 @@ __all__ = [
 ]
 
 #: Environment variable that overrides the default dataset root.
+#: what made a dataset's rows, recorded in its metadata (files without it are version 1):
+#: 2 fixed each rollout env's first episode, whose first state was stored as the second-to-last
+GENERATOR_VERSION = 2
 DATASETS_ENV_VAR = "TORCHRL_DUQ_DATASETS"
 _LEVELS = ("medium",)
 
@@ -120,7 +123,9 @@ def rollout(
     gen = torch.Generator().manual_seed(seed * 1_000 + worker)
     seeds = [seed * 10_000 + worker * num_envs + i for i in range(num_envs)]
     obs = np.stack([env.reset(seed=s)[0] for s, env in zip(seeds, envs)])
-    bufs = [{"obs": [o], "act": [], "rew": [], "term": [], "trunc": []} for o in obs]
+    # copies: the rows of obs are overwritten at every step (views kept the second-to-last
+    # state as each env's first reset state: generator version 1)
+    bufs = [{"obs": [o.copy()], "act": [], "rew": [], "term": [], "trunc": []} for o in obs]
     used = [0] * num_envs
     episodes = []
     active = list(range(num_envs))
@@ -237,7 +242,14 @@ def make_dataset(
     if existing and not overwrite:
         raise FileExistsError(f"Dataset {name!r} already exists at {existing}; pass overwrite=True (--overwrite) to replace it.")
     policy_file = Path(policy) if policy is not None else policy_path(name)
-    load_policy(policy_file)  # fail here, before any worker starts
+    if policy_file.suffix != ".pt":  # a name, as load_policy takes it
+        policy_file = policy_path(str(policy))
+    _, policy_meta = load_policy(policy_file)  # fail here, before any worker starts
+    if policy_meta.get("env") not in (None, domain):
+        raise ValueError(
+            f"make_dataset({name!r}): the policy {policy_file} is a {policy_meta['env']} policy; pass one "
+            f"of {domain} (--policy), or leave it out for the committed {policy_path(name).name}."
+        )
     info = env_info(name)
 
     t0 = time.time()
@@ -283,8 +295,9 @@ def make_dataset(
         "policy_sampling": "stochastic",
         "seed": seed,
         "size": size,
-        "num_envs": num_envs,
+        "num_envs": max(1, min(num_envs, min(shares))),
         "workers": workers,
+        "generator_version": GENERATOR_VERSION,
         "episodes": len(episodes),
         "complete_episodes": int(sum(e["complete"] for e in episodes)),
         "terminated_episodes": int(sum(bool(e["terminations"][-1]) for e in episodes)),

@@ -394,7 +394,10 @@ def _resolve_dataset(cfg: TrainConfig, replay_buffer):
 
 
 #: the dataset provenance a run records (from load_dataset's ``metadata``, when there is one)
-_DATASET_FIELDS = ("name", "path", "format", "gym_id", "policy_sha256", "seed", "size", "return_mean", "normalized_score")
+_DATASET_FIELDS = (
+    "name", "path", "format", "gym_id", "policy_sha256", "seed", "size", "return_mean", "normalized_score",
+    "generator_version",
+)
 
 
 def _dataset_metadata(replay_buffer) -> dict[str, Any] | None:
