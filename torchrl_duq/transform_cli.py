@@ -12,11 +12,14 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
+
+from torchrl_duq._argtypes import positive_int
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", help="dataset name (hopper-medium) or path to a D4RL/Minari file")
-    parser.add_argument("--n-clusters", type=int, default=1024)
+    parser.add_argument("--n-clusters", type=positive_int, default=1024)
     parser.add_argument("--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0), metavar=("LOW", "HIGH"))
     parser.add_argument("--weight-on", choices=("next", "current"), default=None)
     parser.add_argument("--features", choices=("state", "state_action"), default="state")
@@ -26,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="save the fitted state_dict here")
     parser.add_argument(
-        "--threads", type=int, default=1,
+        "--threads", type=positive_int, default=1,
         help="torch CPU threads (default 1: with the cores shared, more threads ran many times slower)",
     )
 
@@ -37,6 +40,8 @@ def run(args: argparse.Namespace) -> int:
     from torchrl_duq import DUQTransform
     from torchrl_duq.data import load_dataset
 
+    if args.out is not None and not Path(args.out).resolve().parent.is_dir():
+        raise FileNotFoundError(f"--out {args.out}: its folder {Path(args.out).resolve().parent} does not exist; create it first.")
     torch.set_num_threads(args.threads)
     rb = load_dataset(args.dataset)
     duq = DUQTransform(

@@ -90,3 +90,23 @@ def test_resume_and_export(tmp_path, monkeypatch):
 def test_missing_policy_message(tmp_path):
     with pytest.raises(FileNotFoundError, match="train-policy"):
         load_policy(tmp_path / "walker2d-medium.pt")
+
+
+def test_resume_refuses_other_settings_and_export_keeps_a_confirmed_policy(tmp_path, monkeypatch):
+    monkeypatch.setitem(behaviour.MEDIUM_BANDS, "hopper", (1e6, 1e6 + 1))  # unreachable
+    assert train_behaviour_policy(_config(tmp_path)) is None  # checkpoint at step 400
+    # another seed resumed the checkpoint's networks and data, then recorded seed 1
+    with pytest.raises(ValueError, match="a run with other settings \\(seed: saved 0, now 1\\).*--run-dir"):
+        train_behaviour_policy(_config(tmp_path, seed=1, max_steps=600))
+    with pytest.raises(ValueError, match="already at step 400; --max-steps 200 leaves nothing to train"):
+        train_behaviour_policy(_config(tmp_path, max_steps=200))
+    # the budget and the confirmation rule may change on resume
+    assert train_behaviour_policy(_config(tmp_path, max_steps=600, confirm_episodes=2)) is None
+    # a confirmed policy in out_dir is not replaced by the checkpoint's provisional one
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    (out / "hopper-medium.json").write_text(json.dumps({"provisional": False}))
+    (out / "hopper-medium.pt").write_bytes(b"confirmed")
+    with pytest.raises(FileExistsError, match="is a confirmed policy .*Pass another --out-dir"):
+        export_checkpoint_policy(_config(tmp_path))
+    assert (out / "hopper-medium.pt").read_bytes() == b"confirmed"

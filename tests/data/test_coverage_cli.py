@@ -49,3 +49,28 @@ def test_cli_info_and_coverage(tmp_path, hopper_file, capsys):
 def test_cli_make_refuses_overwrite(tmp_path, hopper_file):
     with pytest.raises(FileExistsError, match="--overwrite"):
         main(["dataset", "make", "hopper-medium", "--size", "10", "--root", str(tmp_path), "--format", "d4rl"])
+
+
+def test_cli_numbers_are_checked_by_flag(capsys):
+    from torchrl_duq.cli import main
+
+    for argv, flag in ((["dataset", "make", "hopper-medium", "--seed", "-1"], "--seed"),
+                       (["dataset", "coverage", "hopper-medium", "--samples", "0"], "--samples"),
+                       (["fit", "hopper-medium", "--threads", "0"], "--threads")):
+        with pytest.raises(SystemExit):
+            main(argv)
+        assert f"argument {flag}: must be" in capsys.readouterr().err
+
+
+def test_fit_out_folder_is_checked_before_fitting(tmp_path):
+    from torchrl_duq.cli import main
+
+    with pytest.raises(FileNotFoundError, match="--out .*does not exist; create it first"):
+        main(["fit", "no-such-dataset-medium", "--out", str(tmp_path / "missing" / "duq.pt")])
+
+
+def test_coverage_out_without_suffix_returns_the_file_written(tmp_path, hopper_file):
+    path = plot_coverage(hopper_file, out=tmp_path / "fig", samples=50)
+    assert path == tmp_path / "fig.png" and path.exists()  # printed tmp_path/fig, wrote fig.png
+    with pytest.raises(ValueError, match="t-SNE's perplexity \\(30\\) needs more than 30 points; --samples 10"):
+        plot_coverage(hopper_file, out=tmp_path / "t.png", samples=10, method="tsne")

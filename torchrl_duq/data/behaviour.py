@@ -178,6 +178,9 @@ class BehaviourConfig:
     out_dir: str = field(default_factory=lambda: str(POLICY_DIR))  # where the final actor is written
     num_threads: int = 1  # torch intra-op threads; the machine is shared
 
+    #: fields a resumed run may change (the budget, the confirmation rule, where files go)
+    RESUMABLE = frozenset({"max_steps", "confirm_episodes", "eval_episodes", "run_dir", "out_dir", "num_threads"})
+
     @property
     def band(self) -> tuple[float, float]:
         return MEDIUM_BANDS[env_info(self.env).name]
@@ -277,8 +280,20 @@ def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) 
     step, evals, history = 0, 0, []
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ck["config"] != asdict(config):
-            log.info("checkpoint config differs from this run's; resuming with the checkpoint's networks anyway")
+        saved = ck["config"]
+        diff = {k: (saved.get(k), v) for k, v in asdict(config).items()
+                if k not in BehaviourConfig.RESUMABLE and saved.get(k) != v}
+        if diff:
+            # the run would go on with the checkpoint's networks and data, and record these values
+            raise ValueError(
+                f"{ckpt_path} is a run with other settings ({', '.join(f'{k}: saved {a!r}, now {b!r}' for k, (a, b) in diff.items())}); "
+                "resume it with its own settings, or start another run with --run-dir DIR."
+            )
+        if config.max_steps <= ck["step"]:
+            raise ValueError(
+                f"{ckpt_path} is already at step {ck['step']}; --max-steps {config.max_steps} leaves nothing to "
+                "train: raise it to go on."
+            )
         loss.load_state_dict(ck["loss"])
         opt_actor.load_state_dict(ck["opt_actor"])
         opt_q.load_state_dict(ck["opt_q"])
@@ -409,6 +424,12 @@ def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None
         raise FileNotFoundError(f"No checkpoint at {ckpt_path}; start the run with `torchrl-duq dataset train-policy {name}`.")
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     cfg = BehaviourConfig(**{**ck["config"], "out_dir": config.out_dir})
+    existing = (Path(config.out_dir) / f"{name}.pt").with_suffix(".json")
+    if existing.exists() and not json.loads(existing.read_text()).get("provisional", True):
+        raise FileExistsError(
+            f"{existing} is a confirmed policy (provisional: false); exporting the checkpoint at step "
+            f"{ck['step']} would replace it with a provisional one. Pass another --out-dir."
+        )
     actor = make_actor(info.obs_dim, info.action_dim, cfg.hidden, cfg.depth)
     prefix = "actor_network_params."
     actor_state = {k[len(prefix):]: v for k, v in ck["loss"].items() if k.startswith(prefix)}

@@ -6,15 +6,17 @@ import json
 import shlex
 import sys
 
+from torchrl_duq._argtypes import non_negative_int, positive_int
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
 
     p = sub.add_parser("train-policy", help="train a medium-level SAC behaviour policy (resumes from its checkpoint)")
     p.add_argument("env", help="domain or dataset name, e.g. hopper or hopper-medium")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=1_000_000)
-    p.add_argument("--eval-every", type=int, default=2_500)
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--max-steps", type=positive_int, default=1_000_000)
+    p.add_argument("--eval-every", type=positive_int, default=2_500)
     p.add_argument("--run-dir", default="runs/behaviour", help="checkpoints and log (default: runs/behaviour)")
     p.add_argument("--out-dir", default=None, help="where the actor is saved (default: the package's policies/)")
     p.add_argument(
@@ -24,12 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     p = sub.add_parser("make", help="roll a behaviour policy out and write a dataset")
     p.add_argument("name", help="dataset name, e.g. hopper-medium")
-    p.add_argument("--size", type=int, default=1_000_000, help="number of transitions (default: 1M)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=positive_int, default=1_000_000, help="number of transitions (default: 1M)")
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
     p.add_argument("--format", default="both", choices=["d4rl", "minari", "both"])
-    p.add_argument("--num-envs", type=int, default=16, help="envs stepped side by side, per worker")
-    p.add_argument("--workers", type=int, default=1, help="rollout processes (up to the free cores)")
+    p.add_argument("--num-envs", type=positive_int, default=16, help="envs stepped side by side, per worker")
+    p.add_argument("--workers", type=positive_int, default=1, help="rollout processes (up to the free cores)")
     p.add_argument("--policy", default=None, help="a .pt policy file (default: the committed one)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
 
@@ -40,11 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("coverage", help="PNG of dataset states vs random-exploration states, in 2D (paper Fig. 1)")
     p.add_argument("name", help="dataset name, .hdf5 file or Minari dataset dir/id")
     p.add_argument("--root", default=None)
-    p.add_argument("--out", default=None, help="PNG path (default: <name>-coverage.png)")
+    p.add_argument("--out", default=None, help="PNG path (default: <name>-coverage.png; .png added if it has no suffix)")
     p.add_argument("--dim", type=int, default=0, help="state dimension used as colour (default: 0)")
     p.add_argument("--method", default="pca", choices=["pca", "tsne"])
-    p.add_argument("--samples", type=int, default=5_000, help="points drawn from each source")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--samples", type=positive_int, default=5_000, help="points drawn from each source")
+    p.add_argument("--seed", type=non_negative_int, default=0)
 
 
 def run(args: argparse.Namespace) -> int:

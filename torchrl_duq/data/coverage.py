@@ -107,6 +107,13 @@ def plot_coverage(
 
     from torchrl_duq.data.loaders import load_transitions
 
+    if samples < 1:
+        raise ValueError(f"plot_coverage: samples (--samples) must be positive, got {samples}.")
+    if method == "tsne" and 2 * samples <= 30:
+        raise ValueError(
+            f"plot_coverage: t-SNE's perplexity (30) needs more than 30 points; --samples {samples} gives "
+            f"{2 * samples} (dataset and random states): use --samples 16 or more, or --method pca."
+        )
     tr, metadata, env_name = load_transitions(name_or_path, root=root, env=env)
     obs = tr["observations"].astype(np.float64)
     if not 0 <= dim < obs.shape[1]:
@@ -118,6 +125,8 @@ def plot_coverage(
 
     label = Path(str(name_or_path)).stem if out is None else Path(out).stem
     out = Path(out) if out is not None else Path(f"{label}-coverage.png")
+    if not out.suffix:
+        out = out.with_suffix(".png")  # savefig would add it, and the path returned would not exist
     out.parent.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6), sharex=True, sharey=True)
     axes[0].scatter(*xy_r.T, s=3, alpha=0.4, c="tab:orange", label=f"random exploration ({len(rand)})")
