@@ -126,9 +126,9 @@ class TestSelect:
         # --device moves the runs, not their directories (a run's device is not part of it)
         assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac", "--device", "cpu"]) == 0
         assert capsys.readouterr().out.splitlines() == lines
-        if not torch.cuda.is_available():
-            with pytest.raises(ValueError, match="sees no CUDA device"):
-                main(["sweep", str(grid), "--dry-run", "--device", "cuda"])
+        # a CPU machine may list a grid's GPU runs (it refuses to train them: see test_train)
+        assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac", "--device", "cuda"]) == 0
+        assert capsys.readouterr().out.splitlines() == lines
 
 
 class TestRun:

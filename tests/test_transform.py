@@ -662,6 +662,25 @@ class TestErrors:
         DUQTransform(n_clusters=3, seed=0).fit(plain)
         assert ("next", "duq_cluster") in plain.storage._storage.keys(True)
 
+    def test_fit_probes_only_the_transforms_before_it(self):
+        from torchrl.envs import ObservationNorm
+
+        td, _, next_group = hand_built()
+        # appended (unfitted) beside another transform, then fitted: the probe ran it and raised NotFittedError
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0)
+        rb.append_transform(duq)
+        rb.append_transform(RewardScaling(loc=0.0, scale=2.0, in_keys=[("next", "reward")]))
+        duq.fit(rb)
+        torch.testing.assert_close(duq.loc_, td["observation"].mean(0))
+        # a state-changing transform after it does not change what it is fitted on
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0)
+        rb.append_transform(duq)
+        rb.append_transform(ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")]))
+        duq.fit(rb)
+        torch.testing.assert_close(duq.loc_, td["observation"].mean(0))  # raw states, as it sees them
+
     def test_two_duqs_keeping_no_original_on_one_buffer_are_refused(self):
         td, _, _ = hand_built()
         duq = DUQTransform(n_clusters=3, seed=0, original_reward_key=None).fit(td)

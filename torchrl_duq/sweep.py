@@ -353,8 +353,13 @@ def run_sweep(
         if not ray.is_initialized():
             ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
         threads = threads or 1
-        remote = ray.remote(num_cpus=threads)(_run_one)
-        pending = {remote.remote(c.to_dict(), threads): c for c in todo}
+
+        def remote(cfg: TrainConfig):
+            # a GPU run asks Ray for a GPU, so that Ray places it on a node that has one
+            gpus = 1 if cfg.device.startswith("cuda") else 0
+            return ray.remote(num_cpus=threads, num_gpus=gpus)(_run_one)
+
+        pending = {remote(c).remote(c.to_dict(), threads): c for c in todo}
         while pending:
             (done,), _ = ray.wait(list(pending), num_returns=1)
             records.append(_collect(lambda: ray.get(done), pending.pop(done)))

@@ -494,14 +494,30 @@ class DUQTransform(Transform):
             storage_td.set(self._cache_entry(), codes)
         return self
 
+    def _preceding(self, rb) -> list:
+        # the buffer's transforms that run before this one on sampling (all of them if it is not
+        # appended yet), other DUQTransforms left out: what shapes the states this one will see
+        out = []
+        for t in rb.transform:
+            if any(inner is self for inner in _walk(t)):
+                break
+            if not any(isinstance(inner, DUQTransform) for inner in _walk(t)):
+                out.append(t)
+        return out
+
+    def _through(self, transforms: list, td: TensorDictBase) -> TensorDictBase:
+        for t in transforms:
+            td = t(td)
+        return td
+
     def _transforms_change_states(self, rb) -> bool:
-        # On sampling this transform sees the states after the buffer's other transforms: do
+        # On sampling this transform sees the states after the buffer's transforms before it: do
         # they change them (ObservationNorm, ...)? Probe a few stored rows, on a copy.
-        others = [t for t in _walk(rb.transform) if t is not rb.transform and not isinstance(t, DUQTransform)]
-        if not others or len(rb) == 0:
+        before_me = self._preceding(rb)
+        if not before_me or len(rb) == 0:
             return False
         stored = rb.storage[: min(len(rb), 64)]
-        seen = rb.transform(stored.clone())
+        seen = self._through(before_me, stored.clone())
         keys = [self._feature_key(self.state_key), self.state_key]
         if self.features == "state_action":
             keys.append(self.action_key)
@@ -520,9 +536,10 @@ class DUQTransform(Transform):
         # ObservationNorm, the storage itself, and change it)
         stored = rb.storage._storage
         n = len(rb)
+        before_me = self._preceding(rb)
         chunks = []
         for start in range(0, n, _TRANSFORM_CHUNK):
-            out = rb.transform(stored[start : min(n, start + _TRANSFORM_CHUNK)].clone())
+            out = self._through(before_me, stored[start : min(n, start + _TRANSFORM_CHUNK)].clone())
             chunks.append(self._features(out, self.state_key))
         return torch.cat(chunks)
 

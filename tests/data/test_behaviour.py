@@ -100,8 +100,8 @@ def test_resume_refuses_other_settings_and_export_keeps_a_confirmed_policy(tmp_p
         train_behaviour_policy(_config(tmp_path, seed=1, max_steps=600))
     with pytest.raises(ValueError, match="already at step 400; --max-steps 200 leaves nothing to train"):
         train_behaviour_policy(_config(tmp_path, max_steps=200))
-    # the budget and the confirmation rule may change on resume
-    assert train_behaviour_policy(_config(tmp_path, max_steps=600, confirm_episodes=2)) is None
+    # the budget and the confirmation rule may change on resume, and the env's other name is the same run
+    assert train_behaviour_policy(_config(tmp_path, env="hopper-medium", max_steps=600, confirm_episodes=2)) is None
     # a confirmed policy in out_dir is not replaced by the checkpoint's provisional one
     out = tmp_path / "out"
     out.mkdir(exist_ok=True)

@@ -217,11 +217,12 @@ def test_run_restarted_without_checkpoint_reproduces_and_keeps_its_earlier_evalu
     # killed after re-doing one of the two rows: the earlier training's rows are all still there
     assert without_timing(files.read_previous()) == without_timing(whole[:2])
     assert without_timing(files.read_evals()) == without_timing(whole[:1])
+    assert json.loads(files.previous_config.read_text())["code_version"]  # the config that made them
 
     result = train(cfg, hopper_data)  # resumes the restart from its checkpoint at step 20
     assert without_timing(files.read_evals()) == without_timing(whole)
     assert result["previous_evals"] == {"rows": 2, "reproduced": 2}
-    assert not files.previous.exists()  # all re-done, all the same: nothing was lost
+    assert not files.previous.exists() and not files.previous_config.exists()  # all re-done, all the same
     assert files.status() == "finished"
 
 
@@ -235,7 +236,7 @@ def test_restart_that_does_not_reproduce_warns_and_keeps_the_earlier_rows(tmp_pa
     with pytest.warns(RuntimeWarning, match=r"re-done at step 30 .* differs .*evals\.previous\.jsonl"):
         result = train(cfg, hopper_data)
     assert result["previous_evals"] == {"rows": 2, "reproduced": 1}
-    assert files.read_previous() == tampered
+    assert files.read_previous() == tampered and files.previous_config.exists()
     assert without_timing(files.read_evals()) == without_timing(whole)
 
 
@@ -387,9 +388,12 @@ def test_bad_values_are_named_before_anything_runs(field, value, match):
 def test_device_is_checked_and_is_not_part_of_the_run():
     with pytest.raises(ValueError, match="device must be 'cpu' or a CUDA device such as 'cuda:0', got 'tpu'"):
         TrainConfig(device="tpu").validate()
+    # a CPU machine may read, list and report GPU runs; it refuses to train one, before any file
+    assert TrainConfig(device="cuda").validate().device == "cuda"
     if not torch.cuda.is_available():
+        cfg = TrainConfig(algo="td3bc", dataset="hopper-random", device="cuda", out_dir="/nonexistent/runs")
         with pytest.raises(ValueError, match=r"device='cuda' but this torch build sees no CUDA device.*device='cpu'"):
-            TrainConfig(device="cuda").validate()
+            train(cfg)
     # a run may resume on another device (a CPU-started run finished on a GPU)
     assert TrainConfig(device="cuda:1").differences(TrainConfig().to_dict()) == {}
 
@@ -407,6 +411,27 @@ def test_a_cuda_run_trains_there_and_resumes_exactly(tmp_path, hopper_data, algo
     got = RunFiles(cfg.run_dir()).read_evals()
     want = RunFiles(whole.run_dir()).read_evals()
     assert [r["returns"] for r in got] == [r["returns"] for r in want]
+
+
+def test_a_resumed_run_refuses_other_data(tmp_path, hopper_data):
+    # a regenerated dataset (another generator, seed or size) is other data: the checkpoint's
+    # networks, DUQ fit and evaluations belong to the data the run started on
+    cfg = tiny(tmp_path, steps=15, checkpoint_interval=5)
+    hopper_data.metadata = {"name": "hopper-random", "seed": 0, "size": N, "policy_sha256": "abc"}
+    try:
+        train(cfg, hopper_data)
+        RunFiles(cfg.run_dir()).result.unlink()  # as if interrupted after its checkpoint
+        hopper_data.metadata = {**hopper_data.metadata, "generator_version": 2}
+        with pytest.raises(ConfigMismatchError, match="started on other data .*generator_version: then None, now 2"):
+            train(tiny(tmp_path, steps=30), hopper_data)
+        with pytest.raises(ConfigMismatchError, match="transitions: then 400, now 300"):
+            train(tiny(tmp_path, steps=30), rollout_buffer(n=300))
+    finally:
+        del hopper_data.metadata
+
+
+def test_logger_none_means_no_logger():
+    assert TrainConfig(logger=None).validate().logger == ""
 
 
 def test_demo_refuses_an_unknown_algorithm_before_making_data(capsys):

@@ -281,8 +281,9 @@ def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) 
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         saved = ck["config"]
-        diff = {k: (saved.get(k), v) for k, v in asdict(config).items()
-                if k not in BehaviourConfig.RESUMABLE and saved.get(k) != v}
+        now = {**asdict(config), "env": info.name}  # "hopper" and "hopper-medium" are one run
+        was = {**saved, "env": env_info(saved.get("env", info.name)).name}
+        diff = {k: (was.get(k), v) for k, v in now.items() if k not in BehaviourConfig.RESUMABLE and was.get(k) != v}
         if diff:
             # the run would go on with the checkpoint's networks and data, and record these values
             raise ValueError(

@@ -38,10 +38,10 @@ __all__ = [
     "rollout",
 ]
 
-#: Environment variable that overrides the default dataset root.
 #: what made a dataset's rows, recorded in its metadata (files without it are version 1):
 #: 2 fixed each rollout env's first episode, whose first state was stored as the second-to-last
 GENERATOR_VERSION = 2
+#: Environment variable that overrides the default dataset root.
 DATASETS_ENV_VAR = "TORCHRL_DUQ_DATASETS"
 _LEVELS = ("medium",)
 

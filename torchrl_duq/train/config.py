@@ -181,6 +181,8 @@ class TrainConfig:
                 f"TrainConfig.loss_kwargs must be a mapping of the loss's keyword arguments, e.g. "
                 f"{{\"min_q_weight\": 10.0}}; got {self.loss_kwargs!r}."
             )
+        if self.logger is None:  # TorchRL's get_logger reads None as no logger, as ""
+            self = dataclasses.replace(self, logger="")
         if self.logger not in LOGGERS:
             raise ValueError(f"TrainConfig.logger must be one of {sorted(LOGGERS)} ('' for none), got {self.logger!r}.")
         _check_device(self.device)
@@ -293,7 +295,14 @@ def _check_device(device: str) -> None:
         raise ValueError(f"TrainConfig.device must be 'cpu' or a CUDA device such as 'cuda:0', got {device!r} ({err}).") from None
     if parsed.type not in ("cpu", "cuda"):
         raise ValueError(f"TrainConfig.device must be 'cpu' or a CUDA device such as 'cuda:0', got {device!r}.")
-    if parsed.type == "cuda" and not torch.cuda.is_available():
+
+
+def check_device_available(device: str) -> None:
+    """Raises if ``device`` is a CUDA device this torch build cannot use (checked when a run
+    trains, not when a grid is read: a CPU machine may plan, list and report GPU runs)."""
+    import torch
+
+    if torch.device(device).type == "cuda" and not torch.cuda.is_available():
         raise ValueError(
             f"TrainConfig.device={device!r} but this torch build sees no CUDA device "
             f"(torch {torch.__version__}, torch.cuda.is_available() is False): install a CUDA build of "

@@ -42,7 +42,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
-from torchrl_duq.train.config import RESUMABLE_LOGGERS, ConfigMismatchError, TrainConfig
+from torchrl_duq.train.config import RESUMABLE_LOGGERS, ConfigMismatchError, TrainConfig, check_device_available
 from torchrl_duq.train.factories import Agent, make_agent
 
 __all__ = [
@@ -214,6 +214,7 @@ class RunFiles:
         self.checkpoint = self.dir / "checkpoint.pt"
         self.result = self.dir / "result.json"
         self.previous = self.dir / "evals.previous.jsonl"
+        self.previous_config = self.dir / "config.previous.json"
 
     @staticmethod
     def _read_json(path: Path) -> dict | None:
@@ -411,6 +412,28 @@ def _jsonable(value):
     return value if isinstance(value, (str, int, float, bool, type(None))) else str(value)
 
 
+#: what identifies a run's data (not where the file lies: the path differs from machine to machine)
+_DATA_IDENTITY = ("name", "format", "gym_id", "policy_sha256", "seed", "size", "return_mean", "generator_version")
+
+
+def _check_same_data(files: RunFiles, replay_buffer, dataset_size: int) -> None:
+    """A resumed run goes on with the data it started on (a regenerated dataset is other data)."""
+    saved = files.read_config() or {}
+    before, now = saved.get("dataset_metadata"), _dataset_metadata(replay_buffer)
+    diff = {}
+    if saved.get("dataset_size") not in (None, dataset_size):
+        diff["transitions"] = (saved["dataset_size"], dataset_size)
+    if before is not None and now is not None:
+        diff.update({k: (before.get(k), now.get(k)) for k in _DATA_IDENTITY if before.get(k) != now.get(k)})
+    if diff:
+        raise ConfigMismatchError(
+            f"{files.dir} started on other data than this buffer holds ("
+            + ", ".join(f"{k}: then {a!r}, now {b!r}" for k, (a, b) in diff.items())
+            + "): resume it on the dataset it started on, or delete its checkpoint.pt to train it "
+            "again from step 0 on this one (its evaluations are kept and compared)."
+        )
+
+
 def _all_transforms(transform):
     # Compose nests: a DUQ inside a user's Compose counts too (else rewards would be shaped twice)
     from torchrl.envs.transforms import Compose
@@ -495,6 +518,7 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
     """
     cfg = config.validate()
     env_info(cfg.env)  # an unknown environment errors here, before anything is written
+    check_device_available(cfg.device)  # and a GPU run on a machine without one
     files = RunFiles(cfg.run_dir())
     saved = files.read_config()
     if saved is not None:
@@ -517,6 +541,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
 
     replay_buffer = _resolve_dataset(cfg, replay_buffer)
     dataset_size = check_dataset(replay_buffer, info)
+    if ckpt is not None:
+        _check_same_data(files, replay_buffer, dataset_size)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
@@ -556,10 +582,12 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     else:
         earlier = files.read_evals()
         if earlier:
-            # restarted without a checkpoint: keep the earlier training's rows until re-done;
-            # evals.jsonl holds this training's rows only
+            # restarted without a checkpoint: keep the earlier training's rows (and the config
+            # that made them) until re-done; evals.jsonl holds this training's rows only
             if not files.previous.exists():
                 files.write_evals(earlier, files.previous)
+                if files.config.exists():
+                    files.write_json(files.previous_config, files.read_config())
             files.write_evals([])
         files.write_json(
             files.config,
@@ -674,6 +702,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         result["previous_evals"] = {"rows": len(previous), "reproduced": sum(same)}
         if all(same):
             files.previous.unlink()
+            files.previous_config.unlink(missing_ok=True)
     files.write_json(files.result, result)
     return result
 
@@ -696,9 +725,9 @@ def _compare_with_previous(files: RunFiles, row: dict) -> None:
         warnings.warn(
             f"{files.dir}: the evaluation re-done at step {row['step']} after a restart without checkpoint "
             f"differs from the earlier training's (score {before.get('score_mean')!r} then, "
-            f"{row['score_mean']!r} now): the two trainings differ (other code than config.json's "
-            f"code_version, or another torch build, BLAS or thread count?). The earlier rows stay in "
-            f"{files.previous.name}.",
+            f"{row['score_mean']!r} now): the two trainings differ (other code, compare the code_version "
+            f"of {files.previous_config.name} with config.json's, or another torch build, BLAS or thread "
+            f"count?). The earlier rows stay in {files.previous.name}.",
             RuntimeWarning,
             stacklevel=2,
         )
