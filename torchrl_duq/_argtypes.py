@@ -4,27 +4,18 @@ from __future__ import annotations
 import argparse
 
 
-def positive_int(text: str) -> int:
-    """An int >= 1.
+def _int_at_least(low: int, words: str):
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be {words}, got {value}")
+        return value
 
-    Examples:
-        >>> positive_int("3")
-        3
-    """
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
+    parse.__name__ = f"int >= {low}"  # argparse names the type in "invalid ... value"
+    return parse
 
 
-def non_negative_int(text: str) -> int:
-    """An int >= 0 (seeds).
-
-    Examples:
-        >>> non_negative_int("0")
-        0
-    """
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
+#: an int >= 1 (sizes, counts, threads)
+positive_int = _int_at_least(1, "a positive integer")
+#: an int >= 0 (seeds)
+non_negative_int = _int_at_least(0, "0 or more")
