@@ -1,6 +1,7 @@
 """DUQTransform: exact values on hand-built data, and TorchRL's transform test matrix."""
 import copy
 import math
+import warnings
 
 import pytest
 import torch
@@ -12,6 +13,7 @@ from torchrl.envs.utils import check_env_specs
 from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 
 from torchrl_duq import DUQTransform, NotFittedError
+from torchrl_duq.functional import counts_to_weights
 
 
 def sigmoid(v):
@@ -227,7 +229,8 @@ class TestCache:
         other["next", "observation"] = other["next", "observation"].flip(0)
         rb.extend(other)  # the buffer is full: overwrites every row
         rb.append_transform(duq)
-        batch = rb.sample()
+        with pytest.warns(UserWarning, match="None of the 100 sampled rows.*If the stored data were replaced, the weights are right"):
+            batch = rb.sample()
         expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(1)
         torch.testing.assert_close(batch["next", "reward"], expected)
         assert not torch.equal(duq.weight(batch), duq.weight(td[batch["index"]]))
@@ -337,8 +340,9 @@ class TestStateDict:
             if isinstance(v, torch.Tensor):
                 assert torch.equal(v, before[k])  # nothing was half-loaded
         ranged = DUQTransform(n_clusters=3, seed=0, sigmoid_range=(-1.0, 1.0))
-        with pytest.warns(UserWarning, match=r"sigmoid_range \(-10.0, 25.0\) replaces this transform's \(-1.0, 1.0\)"):
+        with pytest.warns(UserWarning, match=r"sigmoid_range \(-10.0, 25.0\) replaces this transform's \(-1.0, 1.0\)") as record:
             ranged.load_state_dict(duq.state_dict())
+        assert record[0].filename == __file__  # the user's call, not torch's module.py
         assert ranged.sigmoid_range == (-10.0, 25.0)  # the loaded weights' range
         torch.testing.assert_close(ranged.weights_, duq.weights_, rtol=0, atol=0)
 
@@ -381,6 +385,9 @@ class TestStateDict:
         doubled = copy.deepcopy(duq).double()
         assert doubled.cluster_centers_.dtype == torch.float64
         torch.testing.assert_close(doubled.weight(td).float(), expected)
+        doubled.sigmoid_range = (-1.0, 1.0)  # re-shaped weights keep the module's dtype (were float32)
+        assert doubled.weights_.dtype == torch.float64
+        torch.testing.assert_close(doubled.weights_, counts_to_weights(duq.counts_, (-1.0, 1.0)).double())
 
     def test_load_keeps_a_fitted_modules_dtype_and_old_pickles_load(self):
         td, _, _ = hand_built()
@@ -462,6 +469,78 @@ class TestReplayBuffers:
             rb.sample()
         torch.testing.assert_close(rb.storage._storage["next", "reward"], td["next", "reward"])
 
+    @pytest.mark.parametrize("original_reward_key", [("next", "reward_original"), None])
+    def test_indexing_a_full_buffer_leaves_the_storage_alone(self, original_reward_key):
+        # TorchRL 0.15's rb[:] on a full buffer hands the transforms the storage's own TensorDict:
+        # shaping it in place rewrote the stored rewards (every later sample then refused as shaped
+        # before, or, keeping no original, weighed W^k after k looks)
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        rb.append_transform(DUQTransform(n_clusters=3, seed=0, original_reward_key=original_reward_key).fit(rb))
+        stored = rb.storage._storage
+        before = stored.clone()
+        for _ in range(3):
+            out = rb[:]
+            torch.testing.assert_close(out["next", "reward"].squeeze(1), td["next", "reward"].squeeze(1) * expected_weight(next_group))
+        assert (stored == before).all() and ("next", "reward_original") not in stored.keys(True)
+        batch = rb.sample()  # and sampling still works
+        expected = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+
+    def test_fit_on_states_the_buffers_transforms_make(self):
+        # a state key made by the buffer's transforms (RenameTransform, CatTensors) is not in the
+        # storage: fit read the storage and refused the key that sampling shows
+        from torchrl.envs import RenameTransform
+
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        rb.append_transform(RenameTransform(["observation", ("next", "observation")], ["obs", ("next", "obs")]))
+        duq = DUQTransform(n_clusters=3, seed=0, state_key="obs").fit(rb)
+        torch.testing.assert_close(duq.loc_, td["observation"].mean(0))
+        rb.append_transform(duq)
+        batch = rb.sample()
+        torch.testing.assert_close((batch["next", "reward"] / batch["next", "reward_original"]).squeeze(1),
+                                   expected_weight(next_group[batch["index"]]))
+
+    def test_a_state_changing_transform_added_after_fit_warns_once(self):
+        from torchrl.envs import ObservationNorm
+
+        td, _, _ = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            Compose(duq.clone())(rb.sample())  # the column matches the stored states: no warning
+        rb.append_transform(ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")]))
+        rb.append_transform(duq)
+        with pytest.warns(UserWarning, match="None of the 100 sampled rows has the states its cluster column was written for.*fit again after adding it") as record:
+            rb.sample()
+        assert record[0].filename == __file__
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            rb.sample()  # once per transform
+
+    def test_keyword_call_as_torchrl_transforms(self):
+        # TorchRL's Transform.forward dispatches keyword tensors named after its keys
+        td, _, next_group = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        shaped, original = duq(next_observation=td["next", "observation"], next_reward=td["next", "reward"])
+        torch.testing.assert_close(shaped.squeeze(1), td["next", "reward"].squeeze(1) * expected_weight(next_group))
+        torch.testing.assert_close(original, td["next", "reward"])
+
+    def test_a_batch_cast_as_a_whole_is_searched(self):
+        # td.double() casts the int64 cluster column too: it is no column then (was an internal error)
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        sampled = rb.sample()
+        idx, batch = sampled["index"], sampled.double()
+        assert batch["next", "duq_cluster"].dtype == torch.float64
+        out = duq(batch)
+        assert out["next", "reward"].dtype == torch.float64
+        torch.testing.assert_close(out["next", "reward"].squeeze(1),
+                                   batch["next", "reward"].squeeze(1) * expected_weight(next_group[idx]).double())
+
     def test_inverse(self):
         # The inverse pass labels data on extend; it never changes stored values.
         td, _, _ = hand_built()
@@ -487,10 +566,11 @@ def with_reward(duq):
 class TestEnvs:
     def _check_rollout(self, env, duq):
         seen = set()
+        weighed = ("next", "observation") if duq.weight_on == "next" else "observation"
         for _ in range(8):  # each reset starts somewhere else
             td = env.rollout(16, break_when_any_done=False)
             # expected weights from an independent nearest-centroid search (float64 cdist)
-            z = (td["next", "observation"].double() - duq.loc_.double()) / duq.scale_.double()
+            z = (td[weighed].double() - duq.loc_.double()) / duq.scale_.double()
             nearest = torch.cdist(z.reshape(-1, z.shape[-1]), duq.cluster_centers_.double()).argmin(1)
             w = duq.weights_[nearest].reshape(td.shape).unsqueeze(-1)
             assert (td["next", "reward_original"] != 0).all()
@@ -504,6 +584,29 @@ class TestEnvs:
         check_env_specs(env)
         assert "reward_original" in env.observation_spec.keys()
         self._check_rollout(env, duq)
+
+    def test_weight_on_the_current_state(self):
+        # each step's reward weighed by the state it was taken in (the paper's Algorithm 2)
+        states = torch.randn(4000, 7, generator=torch.Generator().manual_seed(0))
+        duq = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), weight_on="current", seed=0).fit(states)
+        env = TransformedEnv(ContinuousActionVecMockEnv(), with_reward(duq))
+        check_env_specs(env)
+        self._check_rollout(env, duq)
+
+    def test_a_bounded_reward_spec_takes_the_shaped_range(self):
+        # r * W with W in (0, 1) lies between min(low, 0) and max(high, 0): a spec bounded away from 0
+        # widens to it (check_env_specs failed: 0.5 * W < 0.5); one holding 0 stays as it is
+        from torchrl.envs import RewardClipping
+
+        duq = fitted_on_mock(ContinuousActionVecMockEnv())
+        for (low, high), expected in [((0.5, 1.0), (0.0, 1.0)), ((-2.0, -1.0), (-2.0, 0.0)), ((-1.0, 2.0), (-1.0, 2.0))]:
+            env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardClipping(low, high), duq.clone()))
+            space = env.reward_spec.space
+            assert (space.low.item(), space.high.item()) == expected
+            check_env_specs(env)
+            # the kept original keeps the clipped range
+            kept = env.observation_spec["reward_original"].space
+            assert (kept.low.item(), kept.high.item()) == (low, high)
 
     def test_serial_env(self):
         duq = fitted_on_mock(ContinuousActionVecMockEnv())
@@ -687,7 +790,7 @@ class TestErrors:
         rb = full_buffer(td)
         rb.append_transform(duq)
         rb.append_transform(duq.clone())
-        with pytest.raises(RuntimeError, match="applies DUQ twice"):
+        with pytest.raises(RuntimeError, match=r"This replay buffer applies DUQ twice \(two DUQTransforms that keep no original reward\): each sampled reward"):
             rb.sample()  # the reward came out weighed twice
     def test_not_fitted(self):
         duq = DUQTransform(n_clusters=3)
@@ -752,8 +855,16 @@ class TestErrors:
             DUQTransform(features="state_action", weight_on="next")
         with pytest.raises(ValueError, match="weight_on"):
             DUQTransform(weight_on="previous")
-        with pytest.raises(ValueError, match="n_clusters"):
+        with pytest.raises(ValueError, match="n_clusters must be a positive int, got 0"):
             DUQTransform(n_clusters=0)
+        with pytest.raises(ValueError, match="n_clusters must be a positive int, got True"):
+            DUQTransform(n_clusters=True)
+        with pytest.raises(ValueError, match="features must be 'state' or 'state_action', got 'pixels'"):
+            DUQTransform(features="pixels")
+        import numpy as np
+
+        duq = DUQTransform(n_clusters=np.int64(3))  # a value from a numpy grid or a config
+        assert duq.n_clusters == 3 and type(duq.n_clusters) is int
 
     def test_kmeans_kwargs_cannot_take_the_transforms_own_arguments(self):
         with pytest.raises(ValueError, match=r"may not set \['device', 'seed'\].*DUQTransform\(device=..., seed=...\)"):

@@ -1,6 +1,7 @@
 """DUQTransform: DUQ reward shaping as a TorchRL transform."""
 from __future__ import annotations
 
+import numbers
 import secrets
 import warnings
 import weakref
@@ -8,8 +9,9 @@ from typing import Any, Sequence
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import dispatch
 from tensordict.utils import NestedKey, unravel_key
-from torchrl.data import Composite
+from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
@@ -179,8 +181,9 @@ class DUQTransform(Transform):
                 "transition holds no action for s'; use weight_on='current' (the default for "
                 "state-action features)."
             )
-        if not isinstance(n_clusters, int) or isinstance(n_clusters, bool) or n_clusters < 1:
+        if not isinstance(n_clusters, numbers.Integral) or isinstance(n_clusters, bool) or n_clusters < 1:
             raise ValueError(f"n_clusters must be a positive int, got {n_clusters!r}.")
+        n_clusters = int(n_clusters)  # numpy integers from a config or a grid
         key = unravel_key(state_key)
         if key == "next" or (isinstance(key, tuple) and key[0] == "next"):
             own = key[1:] if isinstance(key, tuple) else ()
@@ -261,7 +264,8 @@ class DUQTransform(Transform):
         low_high = _check_range(sigmoid_range)
         self.__dict__["_sigmoid_range"] = low_high
         if "_buffers" in self.__dict__ and self.is_fitted:
-            self.weights_ = counts_to_weights(self.counts_, low_high).to(self.counts_.device)
+            old = self.weights_  # keeps its device and dtype (after .double(), say)
+            self.weights_ = counts_to_weights(self.counts_, low_high).to(device=old.device, dtype=old.dtype)
 
     def __setstate__(self, state: dict) -> None:
         # modules pickled before sigmoid_range became a property kept it as a plain attribute
@@ -300,7 +304,7 @@ class DUQTransform(Transform):
                 f"{self.sigmoid_range}; set transform.sigmoid_range after loading to re-shape "
                 "the loaded counts with another range.",
                 UserWarning,
-                stacklevel=2,
+                stacklevel=_user_stacklevel(),
             )
         self.__dict__["_sigmoid_range"] = loaded
 
@@ -523,7 +527,10 @@ class DUQTransform(Transform):
             keys.append(self.action_key)
         for key in dict.fromkeys(keys):
             before, after = stored.get(key, None), seen.get(key, None)
-            if before is not None and (
+            if before is None:
+                if after is not None:
+                    return True  # made by the transforms (RenameTransform, CatTensors, ...)
+            elif (
                 after is None or after.shape != before.shape
                 or not torch.equal(after.to(torch.float32), before.to(torch.float32))
             ):
@@ -688,14 +695,29 @@ class DUQTransform(Transform):
         if self.cache_key is None:
             return None, None
         codes = td.get(self._cache_entry(), None)
-        if codes is None:
-            return None, None
+        if codes is None or codes.dtype != torch.int64:
+            return None, None  # a batch cast as a whole (td.double()) cast its column too: search it
         fp = self._fingerprint(features, self._token())
         labels = codes.sub(fp.to(codes.device), alpha=self.n_clusters)
         valid = (labels >= 0) & (labels < self.n_clusters)
         if bool(valid.all()):
             return labels, None
         return labels, valid
+
+    def _column_of_other_states(self, codes: torch.Tensor, features: torch.Tensor) -> bool:
+        # Whether a column no row of which matches was written for other states (rather than by
+        # another fit of these states: a loaded clone, a refit), checked once per transform. A fit
+        # adds the same number to every fingerprint of its column, so that the column's
+        # fingerprints less these features' own differ by one number per fit when the states are
+        # those it was written for, and at random when they are not.
+        if self.__dict__.get("_warned_stale"):
+            return False
+        mask = (1 << (62 - self.n_clusters.bit_length())) - 1
+        own = self._fingerprint(features, 0).to(codes.device)
+        offsets = (codes.div(self.n_clusters, rounding_mode="floor") - own).bitwise_and(mask)
+        stale = offsets.unique().numel() > offsets.numel() // 2
+        self.__dict__["_warned_stale"] = stale
+        return stale
 
     def _aug(self) -> torch.Tensor:
         return self._derived("_aug_cache", self.cluster_centers_, augment_centers)
@@ -747,10 +769,23 @@ class DUQTransform(Transform):
         weights = self.weights_
         features = self._features(td, self._feature_key(self.state_key))
         labels, valid = self._cached_labels(td, features)
+        codes = td.get(self._cache_entry(), None) if valid is not None else None
         if labels is None:
             return weights[self._assign(features).to(weights.device)]
         if valid is not None:
             # rows without a fresh code for these very features: search them
+            if valid.numel() >= _STALE_BATCH and not bool(valid.any()) and self._column_of_other_states(codes, features):
+                warnings.warn(
+                    f"None of the {valid.numel()} sampled rows has the states its cluster column was "
+                    "written for. If a transform that changes states (ObservationNorm, ...) was added "
+                    "before this DUQTransform after its fit, the weights are those of transformed states "
+                    "measured against centroids of the stored ones: fit again after adding it (fit(rb) "
+                    "clusters the states as the buffer's transforms give them). If the stored data were "
+                    "replaced, the weights are right (every row is searched), and label(rb) restores "
+                    "the look-up.",
+                    UserWarning,
+                    stacklevel=_user_stacklevel(),
+                )
             labels = labels.clone()
             labels[~valid] = self._assign(features[~valid.to(features.device)]).to(labels.device)
         return weights[labels.to(weights.device)]
@@ -768,8 +803,14 @@ class DUQTransform(Transform):
         return td
 
     # ---------------------------------------------------------- replay buffer
+    @dispatch(source="in_keys", dest="out_keys")
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Rewrites the reward of a sampled batch (replay-buffer use)."""
+        """Rewrites the reward of a sampled batch (replay-buffer use).
+
+        Returns a new TensorDict (of the same tensors but the reward): the input is not written to.
+        TorchRL 0.15's ``rb[:]`` on a full buffer hands the transforms the storage's own TensorDict,
+        and shaping it in place would change the stored rewards.
+        """
         self._check_fitted()
         reward = _get(tensordict, self.reward_key)  # a missing reward fails before anything is written
         if self.original_reward_key is not None and tensordict.get(self.original_reward_key, None) is not None:
@@ -783,9 +824,9 @@ class DUQTransform(Transform):
                 f"td.get({key!r})), then td.exclude({key!r}))."
             )
         if self.original_reward_key is None:
-            self._check_once(None)  # no column marks a shaped batch: look for another DUQ before this one
+            self._check_once(None, "replay buffer")  # no column marks a shaped batch: look for another DUQ before this one
         weights = self._weights_for(tensordict)
-        return self._reshape_reward(tensordict, reward, self.reward_key, self.original_reward_key, weights)
+        return self._reshape_reward(tensordict.copy(), reward, self.reward_key, self.original_reward_key, weights)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         # Data written to a buffer after the fit get their cluster column, so
@@ -825,9 +866,9 @@ class DUQTransform(Transform):
         # up the Composes that hold it (a few list scans per step).
         self._check_once(self._env_key(self.original_reward_key))
 
-    def _check_once(self, key) -> None:
+    def _check_once(self, key, where: str = "env") -> None:
         # another DUQTransform writing the original reward to ``key`` (None: any DUQ that keeps
-        # none) earlier in the Composes holding this one
+        # none) earlier in the Composes holding this one (of an env or a replay buffer)
         from torchrl.envs.transforms import Compose
 
         node = self
@@ -842,11 +883,17 @@ class DUQTransform(Transform):
                     break
                 for t in _walk(sibling):
                     if isinstance(t, DUQTransform) and t._env_key(t.original_reward_key) == key:
+                        if key is None:
+                            what = "two DUQTransforms that keep no original reward"
+                            fix = ("keep the original (original_reward_key=('next', 'reward_original'), the "
+                                   "default) on a deliberately second one, which then refuses shaped data")
+                        else:
+                            what = f"two DUQTransforms writing the original reward to {key!r}"
+                            fix = "give a deliberately second DUQTransform another original_reward_key"
+                        unit = "step's" if where == "env" else "sampled"
                         raise RuntimeError(
-                            "This env applies DUQ twice (two DUQTransforms writing the original reward "
-                            f"to {key!r}): each step's reward would be weighed twice. Append the "
-                            "transform once, or give a deliberately second DUQTransform another "
-                            "original_reward_key."
+                            f"This {where} applies DUQ twice ({what}): each {unit} reward would be "
+                            f"weighed twice. Append the transform once, or {fix}."
                         )
             node = container
 
@@ -895,14 +942,43 @@ class DUQTransform(Transform):
                 )
             reward_spec = output_spec["full_reward_spec"][self._env_key(self.reward_key)]
             output_spec["full_observation_spec"][key] = reward_spec.clone()
+        reward_key = self._env_key(self.reward_key)
+        reward_spec = output_spec["full_reward_spec"].get(reward_key, None)
+        if isinstance(reward_spec, Bounded):
+            # r * W with W in (0, 1) lies between min(low, 0) and max(high, 0)
+            output_spec["full_reward_spec"][reward_key] = Bounded(
+                low=reward_spec.space.low.clamp(max=0), high=reward_spec.space.high.clamp(min=0),
+                shape=reward_spec.shape, device=reward_spec.device, dtype=reward_spec.dtype,
+            )
         return output_spec
 
 
+#: sampled rows from which a cluster column matching none of them is warned about
+_STALE_BATCH = 16
 #: rows per pass of a buffer's transforms when fit reads the states they give
 _TRANSFORM_CHUNK = 65_536
 #: entries of TorchRL's offline layout a cluster column may never take the name of
 _TORCHRL_ENTRIES = ("observation", "action", "reward", "done", "terminated", "truncated", "episode",
                     "index", "priority", "td_error", "collector", "steps_to_next_obs")
+
+
+def _user_stacklevel() -> int:
+    # the stacklevel of the first caller outside torch, torchrl, tensordict and this package
+    # (a warning raised inside load_state_dict points at the user's call)
+    import os
+    import sys
+
+    import tensordict as _tensordict
+    import torchrl as _torchrl
+
+    roots = tuple(
+        os.path.dirname(m.__file__) + os.sep
+        for m in (torch, _torchrl, _tensordict, sys.modules[__name__.split(".")[0]])
+    )
+    frame, level = sys._getframe(1), 1
+    while frame is not None and frame.f_code.co_filename.startswith(roots):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _walk(transform):
