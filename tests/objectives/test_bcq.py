@@ -318,3 +318,85 @@ def test_reset_parameters_recursive_resets_the_vae_too():
     assert not torch.equal(parameters_of(loss.actor_network_params)[0], actor_before)
     changed = [k for k, v in loss.vae_network.state_dict().items() if not torch.equal(v, before[k])]
     assert changed and all(k.endswith(("weight", "bias")) for k in changed)
+
+
+class _FixedVAE(torch.nn.Module):
+    """A behaviour model with known outputs: ``decode`` proposes the same candidate actions for
+    every state (candidate 0 alone without a sample dimension); ``forward`` gives a fixed
+    reconstruction and latent Gaussian."""
+
+    latent_dim = 1
+
+    def __init__(self, candidates, recon, mean, std):
+        super().__init__()
+        self.candidates, self.recon, self.mean, self.std = candidates, recon, mean, std
+
+    def decode(self, observation, z=None):
+        if observation.ndim == 3:  # [n, num_samples, D]: one candidate per sample
+            return self.candidates.expand(observation.shape[0], *self.candidates.shape).clone()
+        return self.candidates[0].expand(*observation.shape[:-1], self.candidates.shape[-1]).clone()
+
+    def forward(self, observation, action):
+        return self.recon, self.mean, self.std
+
+
+def test_losses_and_policy_against_a_hand_computation():
+    # Linear Q networks of known weights, the identity perturbation (phi = 0) and fixed VAE
+    # candidates: the target, the three losses, the TD error and the chosen action, each computed
+    # here from Fujimoto et al.'s formulas in float64, over a batch half of whose rows terminate.
+    n_obs, n_act, n, k = 2, 1, 6, 3
+    g = torch.Generator().manual_seed(0)
+    candidates = torch.tensor([[-0.5], [0.2], [0.9]])
+    recon, mean, std = torch.rand(n, n_act, generator=g), torch.randn(n, 1, generator=g), torch.rand(n, 1, generator=g) + 0.5
+    vae = _FixedVAE(candidates, recon, mean, std)
+    actor = TensorDictModule(BCQPerturbation(n_obs, n_act, phi=0.0, num_cells=(4,)),
+                             in_keys=["observation", "action"], out_keys=["action"])
+    qvalue = ValueOperator(MLP(n_obs + n_act, 1, num_cells=[]), in_keys=["observation", "action"])
+    loss = BCQLoss(actor, qvalue, vae, bounds=(-1.0, 1.0), num_samples=k, lmbda=0.75, reduction="none")
+    loss.make_value_estimator(gamma=0.9)
+    # Q_j(s, a) = w_j . [s, a] + b_j; the two nets cross over within the data (min and max swap)
+    w = torch.tensor([[[1.0, -2.0, 3.0]], [[-1.0, 0.5, -2.0]]])
+    b = torch.tensor([[0.1], [-0.2]])
+    w_target, b_target = w * 0.5 + 0.25, b - 0.3
+    with torch.no_grad():
+        loss.qvalue_network_params["module", "0", "weight"].copy_(w)
+        loss.qvalue_network_params["module", "0", "bias"].copy_(b)
+        loss.target_qvalue_network_params["module", "0", "weight"].copy_(w_target)
+        loss.target_qvalue_network_params["module", "0", "bias"].copy_(b_target)
+    obs, next_obs = torch.randn(n, n_obs, generator=g), torch.randn(n, n_obs, generator=g)
+    action, reward = torch.rand(n, n_act, generator=g) * 2 - 1, torch.randn(n, 1, generator=g)
+    terminated = torch.tensor([[True], [False]] * (n // 2))
+    data = TensorDict({"observation": obs, "action": action,
+                       ("next", "observation"): next_obs, ("next", "reward"): reward,
+                       ("next", "done"): terminated.clone(), ("next", "terminated"): terminated}, [n])
+    out = loss(data)
+
+    def q(weights, bias, s, a):  # [2] values of the two nets
+        x = torch.cat([s, a]).double()
+        return torch.stack([weights[j, 0].double() @ x + bias[j, 0].double() for j in range(2)])
+
+    y = torch.zeros(n, dtype=torch.float64)
+    loss_q = torch.zeros(n, dtype=torch.float64)
+    td_error = torch.zeros(n, dtype=torch.float64)
+    for i in range(n):
+        soft = [0.75 * q(w_target, b_target, next_obs[i], c).min() + 0.25 * q(w_target, b_target, next_obs[i], c).max()
+                for c in candidates]
+        y[i] = reward[i, 0].double() + 0.9 * (1 - float(terminated[i, 0])) * max(soft)
+        pred = q(w, b, obs[i], action[i])
+        loss_q[i] = ((pred - y[i]) ** 2).sum()
+        td_error[i] = (pred - y[i]).abs().max()
+    torch.testing.assert_close(out["loss_qvalue"].double(), loss_q, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out["target_value"].double(), y.mean(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(data["td_error"].double(), td_error, rtol=1e-5, atol=1e-5)
+    # the actor's loss: -Q_1(s, xi(s, G(s))) with G(s) the first candidate and xi the identity
+    actor_expected = torch.stack([-q(w, b, obs[i], candidates[0])[0] for i in range(n)])
+    torch.testing.assert_close(out["loss_actor"].double(), actor_expected, rtol=1e-5, atol=1e-5)
+    # the VAE's: the squared reconstruction error plus half the KL of N(mean, std) to N(0, 1)
+    kl = 0.5 * (mean.double() ** 2 + std.double() ** 2 - 1 - torch.log(std.double() ** 2))
+    vae_expected = ((recon.double() - action.double()) ** 2).mean(-1) + 0.5 * kl.mean(-1)
+    torch.testing.assert_close(out["loss_vae"].double(), vae_expected, rtol=1e-5, atol=1e-5)
+    # the policy: the candidate of the largest Q_1 (Q_1 grows with the action: the last one)
+    chosen = loss.make_policy()(TensorDict({"observation": obs}, [n]))["action"]
+    best = torch.stack([torch.stack([q(w, b, obs[i], c)[0] for c in candidates]).argmax() for i in range(n)])
+    assert torch.equal(chosen, candidates[best])
+    assert torch.equal(best, torch.full((n,), 2))
