@@ -108,6 +108,92 @@ def test_update_trains_each_parameter_group(hopper_data):
     assert not all(torch.equal(a, p) for a, p in zip(actor, agent.optimizers["actor"].param_groups[0]["params"]))
 
 
+LOSS_KEYS = {
+    "bcq": {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "vae": ("loss_vae",)},
+    # TorchRL's loss_actor_bc is the behaviour-cloning warm-up of its example; d3rlpy's CQL has none
+    "cql": {"actor": ("loss_actor",), "critic": ("loss_qvalue", "loss_cql"), "alpha": ("loss_alpha",),
+            "alpha_prime": ("loss_alpha_prime",)},
+    "iql": {"actor": ("loss_actor",), "critic": ("loss_qvalue", "loss_value")},
+    "sac": {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "alpha": ("loss_alpha",)},
+    "td3bc": {"actor": ("loss_actor",), "critic": ("loss_qvalue",)},
+}
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_each_optimiser_minimises_the_loss_terms_of_its_parameters(hopper_data, algo):
+    # dropping a term (CQL trained without loss_cql) or giving a group another's parameters
+    # trained another algorithm without any test noticing
+    torch.manual_seed(0)
+    agent = make_agent(tiny(".", algo).validate(), make_env("hopper").action_spec, 11)
+    assert agent.loss_keys == LOSS_KEYS[algo]
+    out = agent.loss(hopper_data.storage[:64].clone())
+    terms = sorted(k for k in out.keys() if k.startswith("loss_") and k != "loss_actor_bc")
+    assert sorted(k for keys in agent.loss_keys.values() for k in keys) == terms  # each term once
+    groups = {n: [p for g in opt.param_groups for p in g["params"]] for n, opt in agent.optimizers.items()}
+    ids = [id(p) for params in groups.values() for p in params]
+    assert len(ids) == len(set(ids))  # disjoint groups...
+    assert set(ids) == {id(p) for p in agent.loss.parameters() if p.requires_grad}  # ...covering every parameter
+    # one backward of the summed terms moves each group as its own terms alone would
+    total = sum(out[k] for keys in agent.loss_keys.values() for k in keys)
+    for name, params in groups.items():
+        own = sum(out[k] for k in agent.loss_keys[name])
+        for a, b in zip(torch.autograd.grad(total, params, retain_graph=True),
+                        torch.autograd.grad(own, params, retain_graph=True)):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_evaluation_rows_hold_the_intervals_numbers(tmp_path, hopper_data, monkeypatch):
+    # what Table 1 is made of: each row's epoch, returns, scores and interval-mean losses
+    from torchrl_duq.envs import normalized_score
+
+    seen, original = [], loop.make_update
+
+    def recording(agent, **kwargs):
+        inner = original(agent, **kwargs)
+
+        def update(batch, update_actor):
+            out = inner(batch, update_actor)
+            seen.append({k: float(v) for k, v in out.items()})
+            return out
+
+        return update
+
+    monkeypatch.setattr(loop, "make_update", recording)
+    cfg = tiny(tmp_path, "sac")
+    train(cfg, hopper_data)
+    evals = RunFiles(cfg.run_dir()).read_evals()
+    assert [row["step"] for row in evals] == [15, 30] and len(seen) == 30
+    for i, row in enumerate(evals):
+        assert row["epoch"] == row["step"] * 32 / N
+        returns = torch.tensor(row["returns"], dtype=torch.float64)
+        assert row["return_mean"] == pytest.approx(float(returns.mean()), rel=1e-6)
+        assert row["return_std"] == pytest.approx(float(returns.std(unbiased=False)), rel=1e-5, abs=1e-6)
+        scores = normalized_score("hopper", row["returns"])
+        assert row["score_mean"] == pytest.approx(float(torch.as_tensor(scores).double().mean()), rel=1e-6)
+        interval = seen[15 * i : 15 * (i + 1)]
+        for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+            assert row[key] == pytest.approx(np.mean([u[key] for u in interval]), rel=1e-5)
+
+
+def test_evaluation_is_deterministic_and_seeded():
+    from torchrl.envs.utils import ExplorationType, exploration_type
+
+    from torchrl_duq.train.loop import evaluate
+
+    env = make_env("hopper")
+    agent = make_agent(TrainConfig(algo="sac", hidden=(16,)).validate(), env.action_spec, 11)
+    modes = []
+
+    def policy(td):
+        modes.append(exploration_type())
+        return agent.policy(td)
+
+    first = evaluate(policy, env, episodes=2, max_steps=30, seed=7)
+    assert set(modes) == {ExplorationType.DETERMINISTIC}
+    assert evaluate(agent.policy, env, episodes=2, max_steps=30, seed=7) == first
+    assert evaluate(agent.policy, env, episodes=2, max_steps=30, seed=8) != first
+
+
 def cql_qvalue_loss(data, log_alpha, **loss_kwargs):
     torch.manual_seed(0)
     cfg = TrainConfig(algo="cql", hidden=(16,), loss_kwargs=loss_kwargs).validate()
