@@ -129,6 +129,21 @@ class TestLloyd:
         assert sorted(km.counts_.tolist()) == [50, 50, 50]
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_kmeans_plusplus_keeps_the_best_candidate(seed):
+    # greedy k-means++: of the drawn candidates, the one of the lowest potential. With far more
+    # trials than points every point of non-zero D^2 is drawn, so the second centre must be the
+    # brute-force best one given the first
+    from torchrl_duq.kmeans import kmeans_plusplus
+
+    x = torch.cat([torch.arange(9.0) / 10, 10 + torch.arange(9.0) / 10 * 3]).unsqueeze(1)  # odd groups: one best
+    c = kmeans_plusplus(x, 2, torch.Generator().manual_seed(seed), n_local_trials=2000)
+    d0 = (x[:, 0] - c[0, 0]).square()
+    potential = torch.stack([torch.minimum(d0, (x[:, 0] - p).square()).sum() for p in x[:, 0]])
+    assert c[1, 0] == x[int(potential.argmin()), 0]
+    assert c[0, 0] in x[:, 0]
+
+
 class TestMiniBatch:
     def test_memmap_input(self, tmp_path):
         x, truth = blobs([500, 1500], d=4)
@@ -210,9 +225,10 @@ class TestErrors:
         from sklearn.cluster import KMeans as SkKMeans
 
         x, _ = blobs([10, 20], d=2)
-        centers, labels, _, _ = fit_centers(x, 2, backend=SkKMeans(2, n_init=3, random_state=0))
+        estimator = SkKMeans(2, n_init=3, random_state=0)
+        centers, labels, _, _ = fit_centers(x, 2, backend=estimator)
         assert sorted(torch.bincount(labels).tolist()) == [10, 20]
-        assert isinstance(np.asarray(centers), np.ndarray)
+        np.testing.assert_allclose(np.asarray(centers), estimator.cluster_centers_, rtol=1e-6)  # its own centres
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")

@@ -87,9 +87,24 @@ class TestExactValues:
         )
         assert summary["weight_below_0.5"] == 1  # sigmoid(-10) only
         assert (summary["n_clusters"], summary["sigmoid_range"]) == (3, [-10.0, 25.0])
-        assert summary["inertia"] == pytest.approx(float(duq.inertia_))
+        # the inertia: squared distances of the standardised states to their nearest centroid
+        z = (td["observation"].double() - td["observation"].double().mean(0)) / td["observation"].double().std(0, unbiased=False)
+        expected = torch.cdist(z, duq.cluster_centers_.double()).min(1).values.square().sum()
+        assert summary["inertia"] == pytest.approx(float(expected), rel=1e-4)
+        assert summary["inertia"] == float(duq.inertia_)
         with pytest.raises(NotFittedError):
             DUQTransform(n_clusters=3).fit_summary()
+
+    def test_empty_clusters_warn_and_take_the_lowest_weight(self):
+        from torchrl_duq import DegenerateFitWarning
+
+        # 2 distinct states for 3 clusters: one region holds none, and its count 0 sets c_min
+        with pytest.warns(DegenerateFitWarning, match="1 of n_clusters=3 clusters hold no state"):
+            duq = DUQTransform(n_clusters=3, sigmoid_range=(-1.0, 1.0), seed=0).fit(torch.tensor([[0.0], [0.0], [0.0], [5.0]]))
+        assert sorted(duq.counts_.tolist()) == [0, 1, 3]
+        expected = {0: sigmoid(-1.0), 1: sigmoid(-1.0 + 1 / 3 * 2.0), 3: sigmoid(1.0)}
+        for c, w in zip(duq.counts_.tolist(), duq.weights_.tolist()):
+            assert w == pytest.approx(expected[c], rel=1e-6)
 
     def test_standardisation_statistics(self):
         td, _, _ = hand_built()
