@@ -321,6 +321,27 @@ def test_curves_keep_settings_apart_and_match_seeds_by_step(tmp_path, monkeypatc
     assert not (tmp_path / "report").exists()
 
 
+def test_curves_draw_the_moving_averages_of_the_seeds_mean_and_sd(tmp_path, monkeypatch):
+    # the values drawn, by hand: seeds [10, 20, 30] and [30, 40, 70] -> mean [20, 30, 50], SD (ddof 0)
+    # [10, 10, 20]; trailing averages of 2: mean [20, 25, 40], SD [10, 10, 15]
+    import matplotlib.pyplot as plt
+
+    from torchrl_duq.report import collect_runs, plot_curves
+
+    monkeypatch.chdir(tmp_path)
+    fake_run("runs", "hopper", "cql", False, 0, [10.0, 20.0, 30.0])
+    fake_run("runs", "hopper", "cql", False, 1, [30.0, 40.0, 70.0])
+    lines, bands = [], []
+    monkeypatch.setattr(plt.Axes, "plot", lambda self, *args, **kw: lines.append(args) or [])
+    monkeypatch.setattr(plt.Axes, "fill_between", lambda self, *args, **kw: bands.append(args))
+    monkeypatch.setattr(plt.Axes, "legend", lambda self, *args, **kw: None)
+    plot_curves(collect_runs("runs"), tmp_path / "out", window=2)
+    (x, y), = lines
+    assert list(x) == [1.0, 2.0, 3.0] and list(y) == [20.0, 25.0, 40.0]
+    (bx, low, high), = bands
+    assert list(bx) == [1.0, 2.0, 3.0] and list(low) == [10.0, 15.0, 25.0] and list(high) == [30.0, 35.0, 55.0]
+
+
 def test_datasets_table_names_the_generator_and_flags_mixed_seeds(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     fake_run("runs", "hopper", "cql", False, 0, [1.0, 2.0], steps=20)  # recorded no generator: v1

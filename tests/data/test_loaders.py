@@ -317,6 +317,18 @@ def test_make_dataset_records_whether_it_is_in_the_medium_band(tmp_path, monkeyp
     meta_b = json.loads(h5py.File(path, "r").attrs["torchrl_duq"])
     assert meta_b["in_band"] is False and meta_b["normalized_score"] == meta["normalized_score"]  # same seed, same data
     assert meta["complete_episodes"] > 0
+    # the recorded score, recomputed from the file: the mean return of the episodes that ended on
+    # their own (terminated, or at the 1000-step limit), normalised with D4RL's references
+    with h5py.File(path, "r") as f:
+        rewards, terminals, timeouts = (np.asarray(f[k]) for k in ("rewards", "terminals", "timeouts"))
+    ends = np.flatnonzero(terminals | timeouts)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    complete = [rewards[a : b + 1].sum() for a, b in zip(starts, ends) if terminals[b] or b + 1 - a == 1000]
+    assert ends[-1] == len(rewards) - 1 and len(complete) == meta["complete_episodes"]
+    assert meta["return_mean"] == pytest.approx(float(np.mean(complete)), rel=1e-5)
+    expected = 100 * (np.mean(complete) - meta["ref_min_score"]) / (meta["ref_max_score"] - meta["ref_min_score"])
+    assert meta["normalized_score"] == pytest.approx(float(expected), rel=1e-5)
+    assert (meta["ref_min_score"], meta["ref_max_score"]) == (-20.272305, 3234.3)  # D4RL's hopper
     # Too few transitions to finish an episode: no band is judged, and nothing warns.
     with warnings.catch_warnings():
         warnings.simplefilter("error")
