@@ -26,7 +26,7 @@ class TestCountsToWeights:
         assert F.counts_to_weights(torch.tensor([7, 7, 7])).tolist() == [1.0, 1.0, 1.0]
 
     def test_monotone(self):
-        counts = torch.randint(0, 3000, (1024,))
+        counts = torch.randint(0, 3000, (1024,), generator=torch.Generator().manual_seed(0))
         w = F.counts_to_weights(counts)
         order = counts.argsort()
         assert (w[order].diff() >= 0).all()

@@ -299,6 +299,20 @@ class TestCache:
         with pytest.raises(NotFittedError):
             DUQTransform(n_clusters=3).label(fresh_rb)
 
+    def test_fingerprint_of_the_cpu_matrix_product_is_the_wrapped_sum_cuda_takes(self):
+        # the CPU path hashes with torch.mv, CUDA (no integer matmul) with a product and a sum: the
+        # same wrapped int64 arithmetic, so a column written on one device is read on the other
+        duq = DUQTransform(n_clusters=1024)
+        features = torch.randn(500, 17, generator=torch.Generator().manual_seed(0)) * 100
+        token = 123456789
+        got = duq._fingerprint(features, token)
+        bits = features.contiguous().view(torch.int32).to(torch.int64)
+        mult = duq.__dict__["_fp_mult"]
+        mask = (1 << (62 - 1024 .bit_length())) - 1
+        expected = (bits * mult).sum(-1).add(token * 0x9E3779B97F4A7C15 % 2**62).bitwise_and(mask)
+        assert torch.equal(got, expected)
+        assert got.unique().numel() == 500 and int(got.max()) * 1024 + 1023 < 2**63  # codes fit in int64
+
     def test_memmap_storage_is_left_untouched(self, tmp_path):
         td, _, next_group = hand_built()
         rb = full_buffer(td, storage=LazyMemmapStorage(100, scratch_dir=tmp_path))

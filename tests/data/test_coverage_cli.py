@@ -27,6 +27,25 @@ def test_coverage_png(tmp_path, hopper_file):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_project_2d_pca_standardises_both_sets_with_the_datasets_statistics():
+    # against a PCA by SVD here: both sets standardised with the dataset's mean and SD, so that a
+    # set shifted away from the dataset shows as far (standardised with its own mean it would not)
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200, 4)) * [3.0, 1.0, 0.5, 2.0] + [5.0, -1.0, 0.0, 2.0]
+    other = x[:50] + [10.0, 0.0, 0.0, 0.0]
+    a, b = project_2d(x, other)
+    mean, sd = x.mean(0), x.std(0) + 1e-6
+    z = (x - mean) / sd
+    _, _, vt = np.linalg.svd(z - z.mean(0), full_matrices=False)
+    expect_a = (z - z.mean(0)) @ vt[:2].T
+    expect_b = ((other - mean) / sd - z.mean(0)) @ vt[:2].T
+    signs = np.sign((a * expect_a).sum(0))  # a component's sign is arbitrary
+    np.testing.assert_allclose(a, expect_a * signs, atol=1e-8)
+    np.testing.assert_allclose(b, expect_b * signs, atol=1e-8)
+    shift = b - a[:50]  # the same offset for every row: the projected 10 / sd_0 along dimension 0
+    np.testing.assert_allclose(shift, np.broadcast_to(vt[:2, 0] * signs * 10.0 / sd[0], shift.shape), atol=1e-8)
+
+
 def test_project_2d_tsne():
     a, b = project_2d(np.random.randn(40, 5), np.random.randn(40, 5), method="tsne")
     assert a.shape == (40, 2) and b.shape == (40, 2)

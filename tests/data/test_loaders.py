@@ -131,8 +131,13 @@ def test_torchrl_minari_reader_on_our_layout(tmp_path, minari_dir, monkeypatch):
     ours = _storage(load_dataset(minari_dir))
     assert theirs.shape == ours.shape
     assert theirs["observation"].dtype == torch.float64  # not cast: losses would need float32
-    if not theirs["observation"].any():  # the bug: every value is zero
-        assert ours["observation"].abs().sum() > 0
+    import torchrl
+
+    assert ours["observation"].abs().sum() > 0
+    if torchrl.__version__.startswith("0.15."):
+        # the bug the README warns of, pinned: a TorchRL that fixes it fails here (compare the
+        # values below then, and drop the README's warning)
+        assert not theirs["observation"].any() and not theirs["next", "observation"].any()
         return
     torch.testing.assert_close(theirs["observation"].float(), ours["observation"])
     assert theirs["next", "truncated"].tolist() == ours["next", "truncated"].tolist()

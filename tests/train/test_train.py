@@ -565,7 +565,6 @@ def test_dataset_shape_mismatch_errors_before_training(tmp_path, hopper_data, mo
 
 
 def test_duq_run(tmp_path, hopper_data):
-    pytest.importorskip("torchrl_duq.transform")
     rb = rollout_buffer()
     result = train(tiny(tmp_path, "iql", duq=True, n_clusters=8), rb)
     assert result["duq"] and result["all_finite"]
@@ -576,6 +575,9 @@ def test_duq_run(tmp_path, hopper_data):
     from torchrl_duq.transform import DUQTransform
 
     (duq,) = [t for t in rb.transform if isinstance(t, DUQTransform)]
+    # what the run trained on: each sampled reward times its next state's weight
+    torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1))
+    assert duq.n_clusters == 8 and duq.sigmoid_range == (-10.0, 25.0)
     fit = result["duq_fit"]
     assert fit["fit_seconds"] > 0
     assert {k: v for k, v in fit.items() if k != "fit_seconds"} == duq.fit_summary()
