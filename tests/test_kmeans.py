@@ -217,6 +217,27 @@ class TestErrors:
             km = KMeans(4, seed=0).fit(x)
         assert sorted(km.counts_.tolist()) == [0, 1, 2, 2]
 
+    def test_input_and_backend_errors_name_the_fix(self, monkeypatch):
+        import torchrl_duq.kmeans as km
+        from sklearn.cluster import KMeans as SkKMeans
+
+        with pytest.raises(TypeError, match="Expected a tensor or numpy array of points, got list"):
+            KMeans(2).fit([[0.0], [1.0]])
+        with pytest.raises(TypeError, match="Expected real-valued points, got dtype torch.bool"):
+            KMeans(2).fit(torch.zeros(4, 1, dtype=torch.bool))
+        with pytest.raises(ValueError, match="init must be 'k-means\\+\\+' or a tensor of centres, got 'random'"):
+            KMeans(2, init="random").fit(torch.randn(8, 1))
+        with pytest.raises(TypeError, match="backend object has no fit\\(\\); pass 'torch', 'sklearn' or an estimator"):
+            fit_centers(torch.randn(8, 1), 2, backend=object())
+        with pytest.raises(TypeError, match="were given with an estimator object, which would ignore them"):
+            fit_centers(torch.randn(8, 1), 2, backend=SkKMeans(2), max_iter=3)
+        with pytest.raises(ValueError, match=r"centres of shape \(3, 1\), expected \(2, 1\): build the estimator with n_clusters=2"):
+            fit_centers(torch.randn(8, 1), 2, backend=SkKMeans(3, n_init=1, random_state=0))
+        monkeypatch.setattr(km, "_IN_MEMORY_BYTES", 64)
+        with pytest.raises(MemoryError, match="use algorithm='minibatch'"):
+            KMeans(2).fit(torch.randn(100, 2))
+        assert KMeans(2, algorithm="minibatch", batch_size=32, seed=0).fit(torch.randn(100, 2)).cluster_centers_.shape == (2, 2)
+
     def test_unknown_backend(self):
         with pytest.raises(ValueError, match="Unknown k-means backend 'faiss'"):
             fit_centers(torch.zeros(4, 1), 2, backend="faiss")

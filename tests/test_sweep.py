@@ -47,6 +47,16 @@ class TestExpand:
             expand_grid({"grid": {"seed": 3}})
         with pytest.raises(ValueError, match="Unknown grid section"):
             expand_grid({"runs": {}})
+        with pytest.raises(ValueError, match=r"overrides\[0\] must have exactly the keys 'match' and 'set', got \['match'\]"):
+            expand_grid({"grid": {"seed": [0]}, "overrides": [{"match": {"seed": 0}}]})
+
+    def test_a_missing_grid_file_and_an_unknown_backend(self, tmp_path):
+        with pytest.raises(FileNotFoundError, match="No grid file at .*nowhere.yaml"):
+            load_grid(tmp_path / "nowhere.yaml")
+        configs = expand_grid({"out_dir": str(tmp_path), "grid": {"seed": [0]}})
+        with pytest.raises(ValueError, match="Unknown sweep backend 'slurm': use 'local' or 'ray'"):
+            run_sweep(configs, backend="slurm", progress=False)
+        assert not any(tmp_path.iterdir())  # nothing ran
 
     def test_weight_on_against_the_original_reward(self):
         # the original reward reads no DUQ field: one run, beside the two readings of DUQ
@@ -173,6 +183,23 @@ class TestRun:
         (record,) = run_sweep([cfg], parallel=1, threads=1, progress=False)
         assert record["status"] == "done"
         assert [row["step"] for row in RunFiles(cfg.run_dir()).read_evals()] == [10, 20, 30]
+
+    def test_cli_prints_the_summary_and_fails_when_a_run_failed(self, tmp_path, hopper_file, capsys):
+        import yaml
+
+        from torchrl_duq.cli import main
+
+        grid = tmp_path / "grid.yaml"
+        grid.write_text(yaml.safe_dump(tiny_grid(tmp_path / "runs", hopper_file, algo=["td3bc"], env=["hopper", "walker2d"])))
+        assert main(["sweep", str(grid), "--parallel", "2", "--threads", "2"]) == 1  # walker2d cannot read hopper data
+        out = capsys.readouterr().out.splitlines()
+        assert "1 done, 0 already finished, 0 being trained by another process, 1 failed" in out
+        assert [line.split(":")[0] for line in out if line.startswith("FAILED")] == [f"FAILED {tmp_path}/runs/walker2d/td3bc-original/seed0"]
+        # each run trained with the threads it was given (the config's default is 1)
+        assert RunFiles(tmp_path / "runs/hopper/td3bc-original/seed0").read_config()["num_threads"] == 2
+        grid.write_text(yaml.safe_dump(tiny_grid(tmp_path / "runs", hopper_file, algo=["td3bc"])))
+        assert main(["sweep", str(grid)]) == 0
+        assert "0 done, 1 already finished, 0 being trained by another process, 0 failed" in capsys.readouterr().out
 
     def test_a_failed_run_does_not_stop_the_others(self, tmp_path, hopper_file):
         spec = tiny_grid(tmp_path, hopper_file, algo=["td3bc"], env=["hopper", "walker2d"])

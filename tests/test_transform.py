@@ -874,6 +874,36 @@ class TestErrors:
         with pytest.raises(ValueError, match="n_clusters=3 is larger than the number of states \\(2\\)"):
             DUQTransform(n_clusters=3).fit(torch.zeros(2, 2))
 
+    def test_fit_inputs_it_cannot_read_are_named(self):
+        from torchrl.data import ListStorage
+
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3)
+        with pytest.raises(TypeError, match="Cannot read the states of a ListStorage: fit needs a tensor storage"):
+            duq.fit(ListStorage(10))
+        with pytest.raises(TypeError, match="Cannot read the states of a LazyTensorStorage"):
+            duq.fit(LazyTensorStorage(10))  # nothing stored yet
+        plain = LazyTensorStorage(10)
+        plain.set(range(4), torch.zeros(4, 2))
+        with pytest.raises(TypeError, match="fit needs a storage of TensorDicts, not of plain tensors"):
+            duq.fit(plain)
+        two_dims = LazyTensorStorage(100, ndim=2)
+        two_dims.set(range(4), td[:20].reshape(4, 5))
+        with pytest.raises(ValueError, match=r"storages of one batch dimension; this one has shape .*Pass its data as a TensorDict \(storage\[:\]\)"):
+            duq.fit(two_dims)
+        with pytest.raises(ValueError, match=r"must be \[N, D\] features, got shape \(4,\)"):
+            duq.fit(torch.zeros(4))
+        with pytest.raises(TypeError, match="fit expects a replay buffer, a storage, a TensorDict or a \\[N, D\\] tensor, got str"):
+            duq.fit("hopper-medium")
+        with pytest.raises(TypeError, match="States must be real numbers, got dtype torch.bool"):
+            duq.fit(torch.zeros(8, 2, dtype=torch.bool))
+        assert not duq.is_fitted
+        fitted = DUQTransform(n_clusters=3, seed=0).fit(td)
+        state = fitted.state_dict()
+        state["counts_"] = state["counts_"][:2]
+        with pytest.raises(ValueError, match=r"state_dict entry counts_ has shape \(2,\), expected \(3,\)"):
+            DUQTransform(n_clusters=3).load_state_dict(state)
+
     @pytest.mark.parametrize("bad", [(25.0, -10.0), (1.0, 1.0)])
     def test_bad_sigmoid_range(self, bad):
         with pytest.raises(ValueError, match="low < high"):

@@ -684,7 +684,8 @@ def fit_centers(
     if centers.shape != (n_clusters, x.shape[1]):
         raise ValueError(
             f"The backend returned centres of shape {tuple(centers.shape)}, expected "
-            f"{(n_clusters, x.shape[1])}."
+            f"{(n_clusters, x.shape[1])}: build the estimator with n_clusters={n_clusters} (the "
+            "transform's own), and give it the points' features unchanged."
         )
     centers = centers.to(out_device)
     labels, dist = nearest_center(

@@ -558,6 +558,9 @@ def test_dataset_shape_mismatch_errors_before_training(tmp_path, hopper_data, mo
     monkeypatch.setattr(loop, "make_agent", lambda *a: pytest.fail("training started"))
     with pytest.raises(DatasetMismatchError, match=r"Walker2d-v5 needs \(17,\)"):
         train(tiny(tmp_path, env="walker2d"), hopper_data)
+    with pytest.raises(DatasetMismatchError, match="The replay buffer is empty: extend it with the offline dataset"):
+        train(tiny(tmp_path), TensorDictReplayBuffer(storage=LazyTensorStorage(10)))
+    assert RunFiles(tiny(tmp_path).run_dir()).status() == "new"  # refused before any run file was written
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
     rb.extend(hopper_data[:10].exclude(("next", "terminated")))
     with pytest.raises(DatasetMismatchError, match="terminated"):

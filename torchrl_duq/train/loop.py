@@ -294,7 +294,10 @@ def check_dataset(replay_buffer, info: EnvInfo) -> int:
         5
     """
     if len(replay_buffer) == 0:
-        raise DatasetMismatchError("The replay buffer is empty.")
+        raise DatasetMismatchError(
+            "The replay buffer is empty: extend it with the offline dataset's transitions first, or "
+            "pass none and let the config's dataset (a name or a file) be loaded."
+        )
     sample = replay_buffer[:2]
     expected = {
         "observation": info.obs_dim,
