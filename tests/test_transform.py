@@ -229,7 +229,9 @@ class TestCache:
         codes = rb.storage._storage["next", "duq_cluster"][:100]
         fingerprint = duq._fingerprint(td["next", "observation"], duq._token())
         assert (codes[:50] == 0).all()
-        assert torch.equal(codes[50:], fingerprint[50:] * 3 + duq.predict(td[50:]))
+        # the multiple of 3 just below 2**62 marks the column as DUQ's; code % 3 is the cluster
+        assert torch.equal(codes[50:], (2**62 // 3 * 3) + fingerprint[50:] * 3 + duq.predict(td[50:]))
+        assert torch.equal(codes[50:] % 3, duq.predict(td[50:]))
         batch = rb.sample(100)
         expected = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
         torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
@@ -311,7 +313,7 @@ class TestCache:
         mask = (1 << (62 - 1024 .bit_length())) - 1
         expected = (bits * mult).sum(-1).add(token * 0x9E3779B97F4A7C15 % 2**62).bitwise_and(mask)
         assert torch.equal(got, expected)
-        assert got.unique().numel() == 500 and int(got.max()) * 1024 + 1023 < 2**63  # codes fit in int64
+        assert got.unique().numel() == 500 and 2**62 + int(got.max()) * 1024 + 1023 < 2**63  # codes fit in int64
 
     def test_memmap_storage_is_left_untouched(self, tmp_path):
         td, _, next_group = hand_built()
@@ -771,6 +773,21 @@ class TestErrors:
         with pytest.raises(ValueError, match="already holds"):
             rb.extend(td[:5])  # the inverse pass would write the column into these rows
         assert (rb.storage._storage == before).all()
+
+    def test_an_integer_column_of_the_users_under_the_cache_key_is_not_overwritten(self):
+        # an int64 entry of the storage's shape was taken for an earlier cluster column and replaced;
+        # DUQ's own codes carry a mark, so only its own column is replaced (a refit of another K too)
+        td, _, _ = hand_built()
+        td["next", "my_id"] = torch.arange(100)
+        rb = full_buffer(td)
+        with pytest.raises(ValueError, match="already holds \\('next', 'my_id'\\) \\(torch.int64, shape \\(100,\\)\\), which is not a DUQ cluster column"):
+            DUQTransform(n_clusters=3, seed=0, cache_key="my_id").fit(rb)
+        assert torch.equal(rb.storage._storage["next", "my_id"], torch.arange(100))
+        DUQTransform(n_clusters=3, seed=0).fit(rb)
+        first = rb.storage._storage["next", "duq_cluster"].clone()
+        refit = DUQTransform(n_clusters=4, seed=1).fit(rb)  # its own earlier column: replaced
+        assert not torch.equal(rb.storage._storage["next", "duq_cluster"], first)
+        torch.testing.assert_close(rb.storage._storage["next", "duq_cluster"] % 4, refit.predict(td))
 
     def test_fit_on_a_buffer_whose_transforms_change_the_states_fits_what_sampling_gives(self):
         from torchrl.envs import ObservationNorm

@@ -458,7 +458,8 @@ class DUQTransform(Transform):
         kwargs = dict(self.kmeans_kwargs)
         if isinstance(self.backend, str) and self.backend == "torch" and self.algorithm == "lloyd":
             # 20 Lloyd iterations on the subsample, then 20 on all states: within
-            # 0.4% of scikit-learn's converged inertia at 1/20 of its time
+            # 1% of scikit-learn's converged inertia at 1/20 of its time (+0.34% on
+            # synthetic data, +0.88% on hopper-medium's states)
             # (benchmarks/README.md); counts barely move after that.
             kwargs.setdefault("max_iter", 20)
         with warnings.catch_warnings():
@@ -551,11 +552,16 @@ class DUQTransform(Transform):
         return torch.cat(chunks)
 
     def _check_cache_target(self, storage_td) -> None:
-        # the cluster column may replace its own earlier column, nothing of the user's
+        # the cluster column may replace its own earlier column, nothing of the user's: a DUQ
+        # column is int64 of the storage's shape, each written code carrying bit 62, and 0 in
+        # the rows never written
         if storage_td is None or self.cache_key is None:
             return
         existing = storage_td.get(self._cache_entry(), None)
-        if existing is not None and (existing.dtype != torch.int64 or tuple(existing.shape) != tuple(storage_td.shape)):
+        if existing is not None and (
+            existing.dtype != torch.int64 or tuple(existing.shape) != tuple(storage_td.shape)
+            or not _is_code_column(existing)
+        ):
             raise ValueError(
                 f"The storage already holds {self._cache_entry()!r} ({existing.dtype}, shape "
                 f"{tuple(existing.shape)}), which is not a DUQ cluster column: writing the column would "
@@ -648,12 +654,17 @@ class DUQTransform(Transform):
         return self
 
     # ----------------------------------------------------------------- cache
-    # The cluster column holds, per stored transition, code = h * K + cluster,
+    # The cluster column holds, per stored transition, code = M + h * K + cluster,
     # where h is a fingerprint (about 50 bits) of the transition's own features
-    # and of the fit (fit_token_). On sampling, h is recomputed from the sampled
-    # features: a row overwritten without the inverse pass, a row of another fit
-    # or of another transform fails the check and is searched exactly, so a
-    # stale column can cost time but not give a wrong weight.
+    # and of the fit (fit_token_), and M the multiple of K just below 2**62, which
+    # marks the column as DUQ's (an int64 entry of the user's under the same name
+    # lacks it, and is never overwritten); code % K is the cluster. On sampling, h is
+    # recomputed from the sampled features: a row overwritten without the inverse pass,
+    # a row of another fit or of another transform fails the check and is searched
+    # exactly, so a stale column can cost time but not give a wrong weight.
+    def _code_mark(self) -> int:
+        return _CODE_MARK // self.n_clusters * self.n_clusters
+
     def _cache_entry(self) -> NestedKey:
         return unravel_key(("next", self.cache_key)) if self.weight_on == "next" else self.cache_key
 
@@ -675,7 +686,7 @@ class DUQTransform(Transform):
 
     def _codes(self, features: torch.Tensor, labels: torch.Tensor, token: int) -> torch.Tensor:
         fp = self._fingerprint(features, token)
-        return fp * self.n_clusters + labels.to(fp.device)
+        return (fp * self.n_clusters + labels.to(fp.device)).add_(self._code_mark())
 
     def _derived(self, name: str, source: torch.Tensor, make):
         # Small values derived from a buffer, recomputed when the buffer is
@@ -698,7 +709,7 @@ class DUQTransform(Transform):
         if codes is None or codes.dtype != torch.int64:
             return None, None  # a batch cast as a whole (td.double()) cast its column too: search it
         fp = self._fingerprint(features, self._token())
-        labels = codes.sub(fp.to(codes.device), alpha=self.n_clusters)
+        labels = codes.sub(fp.to(codes.device), alpha=self.n_clusters).sub_(self._code_mark())
         valid = (labels >= 0) & (labels < self.n_clusters)
         if bool(valid.all()):
             return labels, None
@@ -714,7 +725,7 @@ class DUQTransform(Transform):
             return False
         mask = (1 << (62 - self.n_clusters.bit_length())) - 1
         own = self._fingerprint(features, 0).to(codes.device)
-        offsets = (codes.div(self.n_clusters, rounding_mode="floor") - own).bitwise_and(mask)
+        offsets = ((codes - self._code_mark()).div(self.n_clusters, rounding_mode="floor") - own).bitwise_and(mask)
         stale = offsets.unique().numel() > offsets.numel() // 2
         self.__dict__["_warned_stale"] = stale
         return stale
@@ -951,6 +962,17 @@ class DUQTransform(Transform):
                 shape=reward_spec.shape, device=reward_spec.device, dtype=reward_spec.dtype,
             )
         return output_spec
+
+
+#: a cluster column's codes are at least the multiple of K just below this (below it without the mark)
+_CODE_MARK = 1 << 62
+
+
+def _is_code_column(values: torch.Tensor) -> bool:
+    # written codes are at least the mark of their fit's K (any K < 2**32), rows never written
+    # are 0; at least one code was written
+    written = values != 0
+    return bool(written.any()) and bool((values[written] >= _CODE_MARK - (1 << 32)).all())
 
 
 #: sampled rows from which a cluster column matching none of them is warned about

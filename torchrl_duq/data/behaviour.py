@@ -4,13 +4,15 @@ D4RL's ``*-medium`` datasets were collected by a SAC policy stopped early, at
 about a third of expert performance. :func:`train_behaviour_policy` does the
 same with TorchRL's :class:`~torchrl.objectives.SACLoss` on the Gymnasium v5
 tasks: every ``eval_every`` steps it rolls the *stochastic* policy (the one a
-dataset is sampled from) for ``eval_episodes`` episodes, and stops as soon as
-their mean D4RL normalised score enters :data:`MEDIUM_BANDS`. The actor is
+dataset is sampled from) for ``eval_episodes`` episodes; when their mean D4RL
+normalised score enters :data:`MEDIUM_BANDS`, ``confirm_episodes`` fresh episodes
+must put the mean's ±2 standard errors inside the band too, and only then does
+training stop (one lucky evaluation is not a medium policy). The actor is
 then written to ``torchrl_duq/data/policies/<domain>-medium.pt`` with a JSON
 record and the training log.
 
 Training checkpoints (networks, optimisers, replay buffer, step counter and
-RNG states) go to ``<run_dir>/checkpoint.pt`` after each evaluation; running
+RNG states) go to ``<run_dir>/<domain>-medium/checkpoint.pt`` after each evaluation; running
 the same command again resumes from there (the episode in progress at the
 checkpoint is restarted).
 """
@@ -223,7 +225,10 @@ def _logger(path: Path) -> logging.Logger:
 
 
 def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) -> Path | None:
-    """Trains SAC online until the stochastic policy's score enters the medium band.
+    """Trains SAC online until the stochastic policy's score is confirmed inside the medium band.
+
+    An in-band evaluation is confirmed over ``config.confirm_episodes`` fresh episodes whose
+    mean score's ±2 standard errors must lie inside the band; otherwise training goes on.
 
     Args:
         config (BehaviourConfig): the run's configuration.

@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--max-steps", type=positive_int, default=1_000_000)
     p.add_argument("--eval-every", type=positive_int, default=2_500)
-    p.add_argument("--run-dir", default="runs/behaviour", help="checkpoints and log (default: runs/behaviour)")
+    p.add_argument("--run-dir", default="runs/behaviour", help="checkpoints and log, in RUN_DIR/<domain>-medium/ (default: runs/behaviour)")
     p.add_argument("--out-dir", default=None, help="where the actor is saved (default: the package's policies/)")
     p.add_argument(
         "--export-checkpoint", action="store_true",

@@ -137,7 +137,8 @@ class TrainConfig:
     device: str = "cpu"
     # CPU threads for torch (None or 0: torch's default, one per core). 1 by default: these
     # 256-wide networks gain little from intra-op threads, and with the cores shared
-    # (other jobs, a sweep's parallel runs) 2 threads ran 4-5x slower than 1 here.
+    # (other jobs, a sweep's parallel runs) TorchRL's plain loop at 2 threads ran 12-16x slower
+    # than ours at 1 here (benchmarks/README.md, train_plain_threads2.txt).
     num_threads: int | None = 1
     # Show a progress bar with the running score.
     progress: bool = True

@@ -12,6 +12,8 @@ A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
                      a run restarted without its checkpoint (a directory copied or
                      committed without it) keeps its earlier rows here until the
                      restart has re-done them all, each compared as it comes
+    config.previous.json
+                     the config that made those earlier rows, kept beside them
     result.json      the final summary, written when the run finishes
     logs/            the TorchRL logger's output (CSV by default)
 
