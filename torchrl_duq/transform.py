@@ -553,8 +553,8 @@ class DUQTransform(Transform):
 
     def _check_cache_target(self, storage_td) -> None:
         # the cluster column may replace its own earlier column, nothing of the user's: a DUQ
-        # column is int64 of the storage's shape, each written code carrying bit 62, and 0 in
-        # the rows never written
+        # column is int64 of the storage's shape, each written code at least the mark (see
+        # _code_mark), and 0 in the rows never written
         if storage_td is None or self.cache_key is None:
             return
         existing = storage_td.get(self._cache_entry(), None)
@@ -717,7 +717,7 @@ class DUQTransform(Transform):
 
     def _column_of_other_states(self, codes: torch.Tensor, features: torch.Tensor) -> bool:
         # Whether a column no row of which matches was written for other states (rather than by
-        # another fit of these states: a loaded clone, a refit), checked once per transform. A fit
+        # another fit of these states: a loaded clone, a refit); once it was, never again. A fit
         # adds the same number to every fingerprint of its column, so that the column's
         # fingerprints less these features' own differ by one number per fit when the states are
         # those it was written for, and at random when they are not.
@@ -818,7 +818,8 @@ class DUQTransform(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Rewrites the reward of a sampled batch (replay-buffer use).
 
-        Returns a new TensorDict (of the same tensors but the reward): the input is not written to.
+        Returns a new TensorDict holding the input's tensors, the shaped reward and the kept
+        original: the input is not written to.
         TorchRL 0.15's ``rb[:]`` on a full buffer hands the transforms the storage's own TensorDict,
         and shaping it in place would change the stored rewards.
         """
