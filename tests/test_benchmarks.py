@@ -1,0 +1,27 @@
+"""The prepared GPU check must still run when a GPU machine is lent (its smoke mode, on the CPU).
+
+No timing is asserted here (speed is measured in benchmarks/, never in tests): the script's steps
+run at toy sizes and its k-means rows must agree with scikit-learn's fit.
+"""
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_bench_gpu_smoke_runs_every_step():
+    out = subprocess.run(
+        [sys.executable, "benchmarks/bench_gpu.py", "--smoke"], cwd=ROOT, capture_output=True, text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}, timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    ours = [line for line in lines if line.startswith("| ours, Lloyd (cpu)")]
+    (row,) = ours
+    relative = float(re.search(r"\| ([+-]\d+\.\d+)% \|$", row).group(1))
+    assert abs(relative) < 10  # our inertia within 10% of scikit-learn's on the same points
+    trained = [line.split(" | ")[:2] for line in lines if line.startswith(("| cql |", "| bcq |"))]
+    assert trained == [["| cql", "cpu"], ["| bcq", "cpu"]]
