@@ -146,10 +146,12 @@ class TestRun:
         configs = expand_grid(tiny_grid(tmp_path, hopper_file))
         records = run_sweep(configs, parallel=2, threads=1, progress=False)
         assert sorted(r["status"] for r in records) == ["done", "done"]
+        by_run = {r["run"]: r for r in records}
         for cfg in configs:
             files = RunFiles(cfg.run_dir())
             result = files.read_result()
             assert result["steps"] == 20 and result["duq"] == cfg.duq
+            assert by_run[str(cfg.run_dir())]["final_score"] == result["final_score"] == files.read_evals()[-1]["score_mean"]
             assert [row["step"] for row in files.read_evals()] == [10, 20]
         stamps = [RunFiles(c.run_dir()).result.stat().st_mtime_ns for c in configs]
         again = run_sweep(configs, parallel=2, threads=1, progress=False)
