@@ -22,6 +22,7 @@ import time
 import torch
 
 from bench_train import synthetic_buffer
+from provenance import provenance
 from torchrl_duq.envs import make_env
 from torchrl_duq.train import TrainConfig, make_agent, make_update
 
@@ -48,6 +49,7 @@ def main() -> None:
     for name, (agent, _) in agents.items():
         torch.manual_seed(1)
         targets[name] = agent.loss(batch.clone())["target_value"].item()
+    print(provenance())
     print(f"num_samples={agents['one pass'][0].loss.num_samples}, threads={args.threads}")
     print("target_value on one batch:", {k: f"{v:.7f}" for k, v in targets.items()})
     speeds = {name: [] for name in agents}

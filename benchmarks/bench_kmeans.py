@@ -24,6 +24,8 @@ import time
 
 import torch
 
+from provenance import provenance
+
 
 def synthetic_states(n: int, d: int, seed: int) -> torch.Tensor:
     # Anisotropic blobs of very different sizes, like MuJoCo states: a few
@@ -32,7 +34,9 @@ def synthetic_states(n: int, d: int, seed: int) -> torch.Tensor:
     modes = 400
     means = torch.randn(modes, d, generator=g) * 3.0
     scales = torch.rand(modes, d, generator=g) * 1.5 + 0.2
-    weights = torch.distributions.Dirichlet(torch.full((modes,), 0.3)).sample()
+    with torch.random.fork_rng():  # Dirichlet draws from the global generator: seed it too
+        torch.manual_seed(seed)
+        weights = torch.distributions.Dirichlet(torch.full((modes,), 0.3)).sample()
     which = torch.multinomial(weights, n, replacement=True, generator=g)
     x = means[which] + torch.randn(n, d, generator=g) * scales[which]
     return ((x - x.mean(0)) / x.std(0)).float()
@@ -43,7 +47,7 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=1_000_000)
     parser.add_argument("--d", type=int, default=17)
     parser.add_argument("--k", type=int, default=1024)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--dataset", default=None, help="use the states of this dataset instead")
     parser.add_argument("--skip-sklearn", action="store_true", help="only our runs (no ratio)")
     parser.add_argument("--weights", action="store_true", help="compare the fits' per-state DUQ weights")
@@ -62,6 +66,7 @@ def main() -> None:
         states = (states - states.mean(0)) / states.std(0).clamp_min(1e-6)
     else:
         states = synthetic_states(args.n, args.d, seed=0)
+    print(provenance())
     print(f"data: {tuple(states.shape)}, k={args.k}, threads={args.threads}")
     rows = []
 

@@ -6,7 +6,7 @@ Four buffers share one dataset: no transform (the baseline); a transform
 that does nothing (what TorchRL's transform dispatch costs by itself); DUQ
 fitted on the buffer, which adds the cluster column (sampling is a table
 look-up); and DUQ with ``cache_key=None``, which searches the nearest of the
-1024 centroids for every sampled ``s'``. The rounds interleave the three so that drift on a
+1024 centroids for every sampled ``s'``. The rounds interleave the four so that drift on a
 shared machine hits each alike; the figures are medians over rounds.
 """
 from __future__ import annotations
@@ -19,6 +19,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
+
+from provenance import provenance
 
 
 def dataset(n: int, d: int, a: int) -> TensorDict:
@@ -82,7 +84,9 @@ def main() -> None:
                 rb.sample()
             times[name].append((time.perf_counter() - start) / args.samples)
     base = statistics.median(times["baseline"])
-    print(f"{args.n} transitions, batch {args.batch}, k={args.k}, threads={args.threads}")
+    print(provenance())
+    print(f"{args.n} transitions, batch {args.batch}, k={args.k}, threads={args.threads}, "
+          f"{args.rounds} rounds of {args.samples} samples")
     for name, values in times.items():
         med = statistics.median(values)
         print(f"{name:24s} {med * 1e6:8.1f} us per sample   {med / base:5.2f}x baseline")

@@ -34,6 +34,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from provenance import provenance
 from torchrl_duq.envs import env_info, make_env
 from torchrl_duq.train import TrainConfig, make_agent, make_update
 
@@ -57,17 +58,14 @@ def synthetic_buffer(n: int, obs_dim: int, act_dim: int, batch_size: int, seed: 
     return rb
 
 
-def plain_step(agent):
-    """The sota-implementations update: one summed backward, every optimiser steps."""
+def plain_update(agent):
+    """The sota-implementations update on one batch: one summed backward, every optimiser steps."""
     optimizers = {name: torch.optim.Adam(opt.param_groups[0]["params"], lr=opt.param_groups[0]["lr"])
                   for name, opt in agent.optimizers.items()}
     keys = [k for ks in agent.loss_keys.values() for k in ks]
-    step_count = [0]
 
-    def step(rb):
-        data = rb.sample()
+    def update(data, update_actor):
         loss_td = agent.loss(data)
-        update_actor = step_count[0] % agent.actor_every == 0
         total = sum(loss_td[k] for k in keys if update_actor or k != "loss_actor")
         for opt in optimizers.values():
             opt.zero_grad()
@@ -75,6 +73,19 @@ def plain_step(agent):
         for name, opt in optimizers.items():
             if update_actor or name != "actor":
                 opt.step()
+        return loss_td.select(*keys).detach()
+
+    return update
+
+
+def plain_step(agent):
+    """``plain_update`` on a fresh sample, then the target update (the timed plain loop)."""
+    update = plain_update(agent)
+    step_count = [0]
+
+    def step(rb):
+        update_actor = step_count[0] % agent.actor_every == 0
+        update(rb.sample(), update_actor)
         if update_actor:
             agent.updater.step()
         step_count[0] += 1
@@ -103,7 +114,8 @@ def equivalence(plain_cfg, cfg, spec, obs_dim, rb, steps: int, bf16: bool = Fals
     for c, fast in ((plain_cfg, False), (cfg, True)):
         torch.manual_seed(0)
         agent = make_agent(c, spec, obs_dim)
-        update = make_update(agent, bf16=bf16 and fast)
+        # the timed plain loop's own update against ours
+        update = make_update(agent, bf16=bf16) if fast else plain_update(agent)
         torch.manual_seed(1)
         rows = []
         for i, batch in enumerate(batches):
@@ -115,7 +127,7 @@ def equivalence(plain_cfg, cfg, spec, obs_dim, rb, steps: int, bf16: bool = Fals
     plain, ours = trajectories
     rel = ((ours - plain).abs() / plain.abs().clamp_min(1e-3)).amax(1)
     return (f"{steps} identical batches, max relative loss difference at step 1: {rel[0]:.1e}, "
-            f"median over steps: {rel.median():.1e}, at the last step: {rel[-1]:.1e}")
+            f"median over steps: {rel.median():.1e}, at the last step: {rel[-1]:.1e}, largest: {rel.max():.1e}")
 
 
 def duq_cost(rb, duq_rb, reps: int = 300) -> float:
@@ -169,6 +181,7 @@ def main() -> None:
 
         duq_rb = synthetic_buffer(100_000, info.obs_dim, info.action_dim, 256)
         duq_rb.append_transform(DUQTransform(n_clusters=args.n_clusters).fit(duq_rb))
+    print(provenance())
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"{args.threads} threads ({args.plain_threads} for plain), {args.env} shapes, batch 256")
     print("| algorithm | variant | updates/s (median of blocks) | × plain |")

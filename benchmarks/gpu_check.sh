@@ -4,7 +4,8 @@
 #   bash benchmarks/fetch_gpu_wheels.sh        (fills .whl/, ignored; the GPU machine reaches no registry)
 # then, with the device tool, from the repository root:
 #   run(command="bash benchmarks/gpu_check.sh", carry=[".whl"], timeout_s=540)
-# Outputs land in $OUT (gpu.txt, cuda_tests.txt, bench_gpu.txt). About 5 minutes on an H100.
+# Outputs land in $OUT (gpu.txt, cuda_tests.txt, bench_gpu.txt). At most 8 minutes (pip, 180 s of
+# tests, 300 s of benchmark), so timeout_s=540 leaves the rest of the 15 device minutes for a rerun.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-/tmp/gpu_check}
@@ -17,6 +18,6 @@ print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'tensordict', 
       'mujoco', mujoco.__version__, 'gymnasium', gymnasium.__version__, 'sklearn', sklearn.__version__,
       'cuda', torch.cuda.is_available())"; } 2>&1 | tee "$out/gpu.txt"
 # the CUDA tests (skipped where there is no GPU), with the device checks of the training config
-timeout 240 python3 -m pytest -q -p no:cacheprovider -o addopts="" -rs \
+timeout 180 python3 -m pytest -q -p no:cacheprovider -o addopts="" -rs \
   tests/test_transform.py tests/test_kmeans.py tests/train/test_train.py -k "cuda or device" 2>&1 | tee "$out/cuda_tests.txt"
 timeout 300 python3 benchmarks/bench_gpu.py 2>&1 | tee "$out/bench_gpu.txt"

@@ -19,7 +19,7 @@ def test_bench_gpu_smoke_runs_every_step():
     )
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.splitlines()
-    ours = [line for line in lines if line.startswith("| ours, Lloyd (cpu)")]
+    ours = [line for line in lines if line.startswith("| ours, Lloyd (cpu,")]
     (row,) = ours
     relative = float(re.search(r"\| ([+-]\d+\.\d+)% \|$", row).group(1))
     assert abs(relative) < 10  # our inertia within 10% of scikit-learn's on the same points

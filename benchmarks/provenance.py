@@ -1,0 +1,48 @@
+"""The header every benchmark prints first: what ran, on which code, on which machine, how loaded."""
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git_commit() -> str:
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "torchrl_duq", "benchmarks"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return commit[:12] + (" (uncommitted changes)" if dirty else "")
+
+
+def provenance() -> str:
+    """``# python <argv>`` then the date, code version, CPU, core count, load average and torch.
+
+    Examples:
+        >>> provenance().splitlines()[0].startswith("# ")
+        True
+    """
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return (
+        f"# python {' '.join(sys.argv)}\n"
+        f"# {time.strftime('%Y-%m-%d %H:%M:%S %Z')}, code {_git_commit()}, {_cpu_model()} ({cores} cores), "
+        f"load average {load}, torch {torch.__version__}, {torch.get_num_threads()} torch threads"
+    )
