@@ -5,7 +5,8 @@
 # then, with the device tool, from the repository root:
 #   run(command="bash benchmarks/gpu_check.sh", carry=[".whl"], timeout_s=540)
 # Outputs land in $OUT (gpu.txt, cuda_tests.txt, bench_gpu.txt). At most 8 minutes (pip, 180 s of
-# tests, 300 s of benchmark), so timeout_s=540 leaves the rest of the 15 device minutes for a rerun.
+# tests, 300 s of benchmark): with the machine's start it fits the 15 device minutes once; a rerun
+# would not, so rerun only a part (e.g. python3 benchmarks/bench_gpu.py --steps 20 --repeats 1).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-/tmp/gpu_check}
