@@ -45,13 +45,17 @@ def main() -> None:
         agent.loss.target_rows = rows
         agents[name] = (agent, make_update(agent))
     batch = rb.sample()
-    targets = {}
+    targets, errors = {}, {}
     for name, (agent, _) in agents.items():
         torch.manual_seed(1)
-        targets[name] = agent.loss(batch.clone())["target_value"].item()
+        data = batch.clone()
+        targets[name] = agent.loss(data)["target_value"].item()
+        errors[name] = data["td_error"]  # |Q_j - y| per row: the same Q, so it differs where y does
     print(provenance())
     print(f"num_samples={agents['one pass'][0].loss.num_samples}, threads={args.threads}")
     print("target_value on one batch:", {k: f"{v:.7f}" for k, v in targets.items()})
+    print("largest per-row |td_error - one pass's| on it:",
+          {k: f"{float((v - errors['one pass']).abs().max()):.1e}" for k, v in errors.items() if k != "one pass"})
     speeds = {name: [] for name in agents}
     for block in range(args.blocks + 1):
         for name, (agent, update) in agents.items():
