@@ -222,8 +222,10 @@ def main() -> None:
         base = statistics.median(speeds["plain"])
         for name, values in speeds.items():
             med = statistics.median(values)
-            print(f"| {algo} | {name} | {med:.1f} ({', '.join(f'{v:.1f}' for v in values)}) | {med / base:.2f} |",
-                  flush=True)
+            # each block against the plain block timed just before it: drift that hits both cancels
+            paired = [v / p for v, p in zip(values, speeds["plain"])]
+            print(f"| {algo} | {name} | {med:.1f} ({', '.join(f'{v:.1f}' for v in values)}) | {med / base:.2f} "
+                  f"(paired blocks {min(paired):.2f}–{max(paired):.2f}) |", flush=True)
         if duq_rb is not None:
             extra = duq_cost(rb, duq_rb)
             update_ms = 1e3 / statistics.median(speeds["ours"])
