@@ -72,9 +72,10 @@ def main() -> None:
 
     weights = {}
 
-    def record(name, seconds, inertia, extra="", centers=None):
+    def record(name, seconds, inertia, extra="", centers=None, cpu=None):
         rows.append((name, seconds, inertia, extra))
-        print(f"{name:38s} {seconds:8.2f} s  inertia {inertia:.6g} {extra}", flush=True)
+        cpu_s = f" (CPU {cpu:.2f} s)" if cpu is not None else ""
+        print(f"{name:38s} {seconds:8.2f} s{cpu_s}  inertia {inertia:.6g} {extra}", flush=True)
         if args.weights and centers is not None:
             weights[name] = _state_weights(states, torch.as_tensor(centers, dtype=torch.float32), args.k)
 
@@ -84,26 +85,34 @@ def main() -> None:
     ]
     if args.weights:
         runs.append(("DUQTransform.fit (defaults, seed 1)", {}, 1))
-    for label, kwargs, seed in runs:
-        t0 = time.perf_counter()
+    def ours(label, kwargs, seed, compare_weights=True):
+        t0, c0 = time.perf_counter(), time.process_time()
         duq = DUQTransform(n_clusters=args.k, normalize=False, seed=seed, kmeans_kwargs=kwargs).fit(states)
-        record(label, time.perf_counter() - t0, float(duq.inertia_), f"n_iter={int(duq.n_iter_)}", duq.cluster_centers_)
+        record(label, time.perf_counter() - t0, float(duq.inertia_), f"n_iter={int(duq.n_iter_)}",
+               duq.cluster_centers_ if compare_weights else None, cpu=time.process_time() - c0)
+
+    for label, kwargs, seed in runs:
+        ours(label, kwargs, seed)
 
     if not args.skip_sklearn:
         x = states.numpy()
         with threadpool_limits(args.threads):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             mb = MiniBatchKMeans(n_clusters=args.k, random_state=0).fit(x)
-            record("sklearn MiniBatchKMeans (defaults)", time.perf_counter() - t0, _inertia(states, mb), "", mb.cluster_centers_)
-            t0 = time.perf_counter()
+            record("sklearn MiniBatchKMeans (defaults)", time.perf_counter() - t0, _inertia(states, mb), "",
+                   mb.cluster_centers_, cpu=time.process_time() - c0)
+            t0, c0 = time.perf_counter(), time.process_time()
             sk = SkKMeans(n_clusters=args.k, random_state=0).fit(x)
-            record("sklearn KMeans (defaults)", time.perf_counter() - t0, float(sk.inertia_), f"n_iter={sk.n_iter_}", sk.cluster_centers_)
+            record("sklearn KMeans (defaults)", time.perf_counter() - t0, float(sk.inertia_), f"n_iter={sk.n_iter_}",
+                   sk.cluster_centers_, cpu=time.process_time() - c0)
         base_t, base_i = rows[-1][1], rows[-1][2]
+        # ours once more after scikit-learn's long fit: the load may have moved meanwhile
+        ours("DUQTransform.fit (defaults, after)", {}, 0, compare_weights=False)
         print("\nmethod                                 speed-up vs sklearn KMeans   inertia vs sklearn KMeans")
         for name, seconds, inertia, _ in rows:
             print(f"{name:38s} {base_t / seconds:8.1f}x                   {100 * (inertia / base_i - 1):+.2f}%")
     if weights:
-        ref_name = rows[-1][0] if not args.skip_sklearn else "DUQTransform.fit (torch, max_iter=300)"
+        ref_name = "sklearn KMeans (defaults)" if not args.skip_sklearn else "DUQTransform.fit (torch, max_iter=300)"
         ref = weights[ref_name]
         print(f"\nper-state DUQ weight W(s), range (-10, 25), against {ref_name}:")
         print("method                                 mean W(s)   mean |W - W_ref|   states |W - W_ref| > 0.1")
