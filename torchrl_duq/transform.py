@@ -458,8 +458,8 @@ class DUQTransform(Transform):
         kwargs = dict(self.kmeans_kwargs)
         if isinstance(self.backend, str) and self.backend == "torch" and self.algorithm == "lloyd":
             # 20 Lloyd iterations on the subsample, then 20 on all states: within
-            # 1% of scikit-learn's converged inertia at 1/20 of its time (+0.34% on
-            # synthetic data, +0.88% on hopper-medium's states)
+            # 1% of scikit-learn's converged inertia at 1/20 to 1/30 of its time (+0.34% on
+            # synthetic data, +0.60% on hopper-medium's states at 32x)
             # (benchmarks/README.md); counts barely move after that.
             kwargs.setdefault("max_iter", 20)
         with warnings.catch_warnings():
