@@ -26,7 +26,7 @@ import time
 
 import torch
 
-from bench_train import synthetic_buffer
+from bench_train import loss_trajectory, relative_difference, synthetic_buffer
 from provenance import provenance
 from torchrl_duq import KMeans
 from torchrl_duq.envs import env_info, make_env
@@ -75,7 +75,7 @@ def train_rows(algos: list[str], device: str, steps: int, blocks: int, warmup: i
     rb = synthetic_buffer(100_000, info.obs_dim, info.action_dim, 256)
     rows = []
     for algo in algos:
-        if device != "cpu" and check:
+        if check:  # on a CPU-only run (--smoke) the CPU against itself: exactly equal
             rows.append(f"| {algo} | {device} vs cpu: {loss_check(algo, device, spec, info.obs_dim, rb, check)} | | |")
         variants = {"cpu": ("cpu", False)}
         if device != "cpu":
@@ -127,17 +127,8 @@ def loss_check(algo: str, device: str, spec, obs_dim: int, rb, steps: int) -> st
     for dev in ("cpu", device):
         torch.manual_seed(0)
         agent = make_agent(dataclasses.replace(TrainConfig(algo=algo), device=dev).validate(), spec.to(dev), obs_dim)
-        update = make_update(agent)
-        torch.manual_seed(1)
-        rows = []
-        for i, batch in enumerate(batches):
-            losses = update(batch.clone(), i % agent.actor_every == 0)
-            if i % agent.actor_every == 0:
-                agent.updater.step()
-            rows.append(torch.stack([losses[k].float().cpu() for k in sorted(losses.keys())]))
-        trajectories.append(torch.stack(rows))
-    cpu, other = trajectories
-    rel = ((other - cpu).abs() / cpu.abs().clamp_min(1e-3)).amax(1)
+        trajectories.append(loss_trajectory(agent, make_update(agent), batches))
+    rel = relative_difference(*trajectories)
     return f"{steps} identical batches, relative loss difference at step 1 {rel[0]:.1e}, max {rel.max():.1e}"
 
 
@@ -160,7 +151,7 @@ def main() -> None:
     cpu_threads = args.cpu_threads or (1 if args.smoke else len(os.sched_getaffinity(0)))
     torch.set_num_threads(cpu_threads)
     if args.smoke:
-        args.n, args.k, args.steps, args.blocks, args.warmup, args.repeats = 5_000, 16, 2, 1, 1, 1
+        args.n, args.k, args.steps, args.blocks, args.warmup, args.repeats, args.check = 5_000, 16, 2, 1, 1, 1, 2
         device = "cpu"
     else:
         if not torch.cuda.is_available():

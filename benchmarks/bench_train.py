@@ -107,6 +107,23 @@ def ours_step(agent, bf16: bool = False):
     return step
 
 
+def loss_trajectory(agent, update, batches) -> torch.Tensor:
+    """``[steps, losses]``: the losses of ``update`` over ``batches`` (seeded alike for every caller)."""
+    torch.manual_seed(1)
+    rows = []
+    for i, batch in enumerate(batches):
+        losses = update(batch.clone(), i % agent.actor_every == 0)
+        if i % agent.actor_every == 0:
+            agent.updater.step()
+        rows.append(torch.stack([losses[k].float().cpu() for k in sorted(losses.keys())]))
+    return torch.stack(rows)
+
+
+def relative_difference(reference: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """The largest relative difference of each step's losses."""
+    return ((other - reference).abs() / reference.abs().clamp_min(1e-3)).amax(1)
+
+
 def equivalence(plain_cfg, cfg, spec, obs_dim, rb, steps: int, bf16: bool = False) -> str:
     """Trains plain and ours from the same initialisation on the same batches; compares their losses."""
     batches = [rb.sample() for _ in range(steps)]
@@ -116,16 +133,8 @@ def equivalence(plain_cfg, cfg, spec, obs_dim, rb, steps: int, bf16: bool = Fals
         agent = make_agent(c, spec, obs_dim)
         # the timed plain loop's own update against ours
         update = make_update(agent, bf16=bf16) if fast else plain_update(agent)
-        torch.manual_seed(1)
-        rows = []
-        for i, batch in enumerate(batches):
-            losses = update(batch.clone(), i % agent.actor_every == 0)
-            if i % agent.actor_every == 0:
-                agent.updater.step()
-            rows.append(torch.stack([losses[k] for k in sorted(losses.keys())]))
-        trajectories.append(torch.stack(rows))
-    plain, ours = trajectories
-    rel = ((ours - plain).abs() / plain.abs().clamp_min(1e-3)).amax(1)
+        trajectories.append(loss_trajectory(agent, update, batches))
+    rel = relative_difference(*trajectories)
     return (f"{steps} identical batches, max relative loss difference at step 1: {rel[0]:.1e}, "
             f"median over steps: {rel.median():.1e}, at the last step: {rel[-1]:.1e}, largest: {rel.max():.1e}")
 

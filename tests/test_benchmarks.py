@@ -24,4 +24,7 @@ def test_bench_gpu_smoke_runs_every_step():
     relative = float(re.search(r"\| ([+-]\d+\.\d+)% \|$", row).group(1))
     assert abs(relative) < 10  # our inertia within 10% of scikit-learn's on the same points
     trained = [line.split(" | ")[:2] for line in lines if line.startswith(("| cql |", "| bcq |"))]
-    assert trained == [["| cql", "cpu"], ["| bcq", "cpu"]]
+    assert trained == [["| cql", "cpu vs cpu: 2 identical batches, relative loss difference at step 1 0.0e+00, max 0.0e+00"],
+                       ["| cql", "cpu"],
+                       ["| bcq", "cpu vs cpu: 2 identical batches, relative loss difference at step 1 0.0e+00, max 0.0e+00"],
+                       ["| bcq", "cpu"]]  # the loss check: the CPU against itself is exact
