@@ -677,12 +677,15 @@ class DUQTransform(Transform):
             self.__dict__["_fp_mult"] = mult
         bits = features.to(torch.float32).contiguous().view(torch.int32).to(torch.int64)
         # int64 products and sums wrap around: a multiplicative hash of the bits
-        mask = (1 << (62 - self.n_clusters.bit_length())) - 1
         rows = bits.reshape(-1, d)
         # the same wrapped sums: torch.mv is ~2.5x faster on CPU, and CUDA has no integer matmul
         flat = torch.mv(rows, mult) if rows.device.type == "cpu" else rows.mul_(mult).sum(-1)
         flat.add_(token * 0x9E3779B97F4A7C15 % 2**62)
-        return flat.bitwise_and_(mask).reshape(features.shape[:-1])
+        return flat.bitwise_and_(self._fp_mask()).reshape(features.shape[:-1])
+
+    def _fp_mask(self) -> int:
+        # fingerprints keep the bits that leave room for h * K + cluster below 2**62
+        return (1 << (62 - self.n_clusters.bit_length())) - 1
 
     def _codes(self, features: torch.Tensor, labels: torch.Tensor, token: int) -> torch.Tensor:
         fp = self._fingerprint(features, token)
@@ -713,22 +716,34 @@ class DUQTransform(Transform):
         valid = (labels >= 0) & (labels < self.n_clusters)
         if bool(valid.all()):
             return labels, None
+        if valid.numel() >= _STALE_BATCH and not bool(valid.any()):
+            self._warn_if_written_for_other_states(codes, fp.to(codes.device))
         return labels, valid
 
-    def _column_of_other_states(self, codes: torch.Tensor, features: torch.Tensor) -> bool:
-        # Whether a column no row of which matches was written for other states (rather than by
-        # another fit of these states: a loaded clone, a refit); once it was, never again. A fit
-        # adds the same number to every fingerprint of its column, so that the column's
-        # fingerprints less these features' own differ by one number per fit when the states are
-        # those it was written for, and at random when they are not.
+    def _warn_if_written_for_other_states(self, codes: torch.Tensor, fp: torch.Tensor) -> None:
+        # A column no row of which matches: written for other states, or by another fit of these
+        # states (a loaded clone, a refit)? A fit adds the same number to every fingerprint of its
+        # column, so that the column's fingerprints less these rows' own differ by one number per
+        # fit when the states are those it was written for, and at random when they are not.
+        # Warned about once per transform.
         if self.__dict__.get("_warned_stale"):
-            return False
-        mask = (1 << (62 - self.n_clusters.bit_length())) - 1
-        own = self._fingerprint(features, 0).to(codes.device)
-        offsets = ((codes - self._code_mark()).div(self.n_clusters, rounding_mode="floor") - own).bitwise_and(mask)
-        stale = offsets.unique().numel() > offsets.numel() // 2
-        self.__dict__["_warned_stale"] = stale
-        return stale
+            return
+        written = (codes - self._code_mark()).div(self.n_clusters, rounding_mode="floor")
+        offsets = (written - fp).bitwise_and(self._fp_mask())
+        if offsets.unique().numel() <= offsets.numel() // 2:
+            return
+        self.__dict__["_warned_stale"] = True
+        warnings.warn(
+            f"None of the {codes.numel()} sampled rows has the states its cluster column was "
+            "written for. If a transform that changes states (ObservationNorm, ...) was added "
+            "before this DUQTransform after its fit, the weights are those of transformed states "
+            "measured against centroids of the stored ones: fit again after adding it (fit(rb) "
+            "clusters the states as the buffer's transforms give them). If the stored data were "
+            "replaced, the weights are right (every row is searched), and label(rb) restores "
+            "the look-up.",
+            UserWarning,
+            stacklevel=_user_stacklevel(),
+        )
 
     def _aug(self) -> torch.Tensor:
         return self._derived("_aug_cache", self.cluster_centers_, augment_centers)
@@ -780,23 +795,10 @@ class DUQTransform(Transform):
         weights = self.weights_
         features = self._features(td, self._feature_key(self.state_key))
         labels, valid = self._cached_labels(td, features)
-        codes = td.get(self._cache_entry(), None) if valid is not None else None
         if labels is None:
             return weights[self._assign(features).to(weights.device)]
         if valid is not None:
             # rows without a fresh code for these very features: search them
-            if valid.numel() >= _STALE_BATCH and not bool(valid.any()) and self._column_of_other_states(codes, features):
-                warnings.warn(
-                    f"None of the {valid.numel()} sampled rows has the states its cluster column was "
-                    "written for. If a transform that changes states (ObservationNorm, ...) was added "
-                    "before this DUQTransform after its fit, the weights are those of transformed states "
-                    "measured against centroids of the stored ones: fit again after adding it (fit(rb) "
-                    "clusters the states as the buffer's transforms give them). If the stored data were "
-                    "replaced, the weights are right (every row is searched), and label(rb) restores "
-                    "the look-up.",
-                    UserWarning,
-                    stacklevel=_user_stacklevel(),
-                )
             labels = labels.clone()
             labels[~valid] = self._assign(features[~valid.to(features.device)]).to(labels.device)
         return weights[labels.to(weights.device)]
@@ -943,6 +945,7 @@ class DUQTransform(Transform):
         # Only the kept original reward is new; the base class's check would
         # look for our replay-buffer ("next", ...) keys in the env's specs.
         key = self._env_key(self.original_reward_key)
+        reward_key = self._env_key(self.reward_key)
         if key is not None:
             if key in output_spec["full_observation_spec"].keys(True, True):
                 raise RuntimeError(
@@ -952,9 +955,7 @@ class DUQTransform(Transform):
                     "the transform once, or give a deliberately second DUQTransform another "
                     "original_reward_key."
                 )
-            reward_spec = output_spec["full_reward_spec"][self._env_key(self.reward_key)]
-            output_spec["full_observation_spec"][key] = reward_spec.clone()
-        reward_key = self._env_key(self.reward_key)
+            output_spec["full_observation_spec"][key] = output_spec["full_reward_spec"][reward_key].clone()
         reward_spec = output_spec["full_reward_spec"].get(reward_key, None)
         if isinstance(reward_spec, Bounded):
             # r * W with W in (0, 1) lies between min(low, 0) and max(high, 0)
