@@ -26,7 +26,7 @@ import time
 
 import torch
 
-from bench_train import loss_trajectory, relative_difference, synthetic_buffer
+from bench_train import loss_trajectory, ours_step, relative_difference, synthetic_buffer
 from provenance import provenance
 from torchrl_duq import KMeans
 from torchrl_duq.envs import env_info, make_env
@@ -84,19 +84,9 @@ def train_rows(algos: list[str], device: str, steps: int, blocks: int, warmup: i
         for name, (dev, bf16) in variants.items():
             torch.manual_seed(0)
             cfg = dataclasses.replace(TrainConfig(algo=algo), device=dev).validate()
-            agent = make_agent(cfg, spec.to(dev), info.obs_dim)
-            update = make_update(agent, bf16=bf16)
-            count = [0]
-
-            def step(agent=agent, update=update, count=count):
-                actor = count[0] % agent.actor_every == 0
-                update(rb.sample(), actor)
-                if actor:
-                    agent.updater.step()
-                count[0] += 1
-
+            step = ours_step(make_agent(cfg, spec.to(dev), info.obs_dim), bf16=bf16)
             for _ in range(warmup):
-                step()
+                step(rb)
             _sync(dev)
             steps_of[name] = (step, dev)
         speeds = {name: [] for name in variants}
@@ -105,7 +95,7 @@ def train_rows(algos: list[str], device: str, steps: int, blocks: int, warmup: i
                 _sync(dev)
                 tic = time.perf_counter()
                 for _ in range(steps):
-                    step()
+                    step(rb)
                 _sync(dev)
                 speeds[name].append(steps / (time.perf_counter() - tic))
         base = statistics.median(speeds["cpu"])
