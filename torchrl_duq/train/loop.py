@@ -421,9 +421,11 @@ def _jsonable(value):
 _DATA_IDENTITY = ("name", "format", "gym_id", "policy_sha256", "seed", "size", "return_mean", "generator_version")
 
 
-def _check_same_data(files: RunFiles, replay_buffer, dataset_size: int) -> None:
-    """A resumed run goes on with the data it started on (a regenerated dataset is other data)."""
-    saved = files.read_config() or {}
+def _check_same_data(files: RunFiles, saved: dict, replay_buffer, dataset_size: int) -> None:
+    """A resumed run goes on with the data it started on (a regenerated dataset is other data).
+
+    ``saved`` is the run's config.json (``{}`` when it has none).
+    """
     before, now = saved.get("dataset_metadata"), _dataset_metadata(replay_buffer)
     diff = {}
     if saved.get("dataset_size") not in (None, dataset_size):
@@ -541,20 +543,21 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     if result is not None:
         return result
     ckpt = files.load_checkpoint()
+    saved = files.read_config() or {}  # read under the lock, as the checkpoint
     if ckpt is not None and not cfg.resume:
         raise FileExistsError(f"{files.checkpoint} exists and resume=False; use another out_dir or delete it.")
 
     replay_buffer = _resolve_dataset(cfg, replay_buffer)
     dataset_size = check_dataset(replay_buffer, info)
     if ckpt is not None:
-        _check_same_data(files, replay_buffer, dataset_size)
+        _check_same_data(files, saved, replay_buffer, dataset_size)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env, device=cfg.device)
     agent = make_agent(cfg, env.action_spec, info.obs_dim)
     settings = json.loads(json.dumps(agent.settings))
-    saved_settings = (files.read_config() or {}).get("loss_settings")
+    saved_settings = saved.get("loss_settings")
     if ckpt is not None and saved_settings is not None and saved_settings != settings:
         diff = ", ".join(
             f"{k}: saved {saved_settings.get(k)!r} vs now {settings.get(k)!r}"
@@ -591,8 +594,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             # that made them) until re-done; evals.jsonl holds this training's rows only
             if not files.previous.exists():
                 files.write_evals(earlier, files.previous)
-                if files.config.exists():
-                    files.write_json(files.previous_config, files.read_config())
+                if saved:
+                    files.write_json(files.previous_config, saved)
             files.write_evals([])
         files.write_json(
             files.config,
