@@ -354,12 +354,9 @@ def run_sweep(
             ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
         threads = threads or 1
 
-        def remote(cfg: TrainConfig):
-            # a GPU run asks Ray for a GPU, so that Ray places it on a node that has one
-            gpus = 1 if cfg.device.startswith("cuda") else 0
-            return ray.remote(num_cpus=threads, num_gpus=gpus)(_run_one)
-
-        pending = {remote(c).remote(c.to_dict(), threads): c for c in todo}
+        # a GPU run asks Ray for a GPU, so that Ray places it on a node that has one
+        remote = {gpus: ray.remote(num_cpus=threads, num_gpus=gpus)(_run_one) for gpus in (0, 1)}
+        pending = {remote[int(c.device.startswith("cuda"))].remote(c.to_dict(), threads): c for c in todo}
         while pending:
             (done,), _ = ray.wait(list(pending), num_returns=1)
             records.append(_collect(lambda: ray.get(done), pending.pop(done)))
