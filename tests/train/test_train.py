@@ -55,7 +55,7 @@ def tiny(tmp_path, algo="td3bc", **kwargs):
 
 
 def counting_updates(steps_seen, die_after=None, make_update=loop.make_update):
-    """A make_update that records each update in ``steps_seen`` and is killed after ``die_after`` of them."""
+    """A make_update that records each update's losses in ``steps_seen`` and is killed after ``die_after`` of them."""
 
     def wrapped(agent, **kwargs):
         inner = make_update(agent, **kwargs)
@@ -63,8 +63,9 @@ def counting_updates(steps_seen, die_after=None, make_update=loop.make_update):
         def update(batch, update_actor):
             if len(steps_seen) == die_after:
                 raise KeyboardInterrupt(f"killed after {die_after} updates")
-            steps_seen.append(1)
-            return inner(batch, update_actor)
+            out = inner(batch, update_actor)
+            steps_seen.append({k: float(v) for k, v in out.items()})
+            return out
 
         return update
 
@@ -146,19 +147,8 @@ def test_evaluation_rows_hold_the_intervals_numbers(tmp_path, hopper_data, monke
     # what Table 1 is made of: each row's epoch, returns, scores and interval-mean losses
     from torchrl_duq.envs import normalized_score
 
-    seen, original = [], loop.make_update
-
-    def recording(agent, **kwargs):
-        inner = original(agent, **kwargs)
-
-        def update(batch, update_actor):
-            out = inner(batch, update_actor)
-            seen.append({k: float(v) for k, v in out.items()})
-            return out
-
-        return update
-
-    monkeypatch.setattr(loop, "make_update", recording)
+    seen = []
+    monkeypatch.setattr(loop, "make_update", counting_updates(seen))
     cfg = tiny(tmp_path, "sac")
     train(cfg, hopper_data)
     evals = RunFiles(cfg.run_dir()).read_evals()
