@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -22,14 +21,13 @@ def _cpu_model() -> str:
 
 
 def _git_commit() -> str:
-    root = Path(__file__).resolve().parents[1]
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "torchrl_duq", "benchmarks"], cwd=root,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
+    from torchrl_duq.train.loop import CODE_PATHS, code_version
+
+    # the benchmark scripts are part of what a figure was made with
+    version = code_version(Path(__file__).resolve().parents[1], paths=(*CODE_PATHS, "benchmarks"))
+    if version["git_commit"] is None:
         return "unknown"
-    return commit[:12] + (" (uncommitted changes)" if dirty else "")
+    return version["git_commit"][:12] + (" (uncommitted changes)" if version["git_dirty"] else "")
 
 
 def provenance() -> str:

@@ -141,7 +141,7 @@ CODE_PATHS = ("torchrl_duq", "pyproject.toml")
 
 
 @functools.lru_cache(maxsize=8)  # per process: the code it imported does not change under it
-def code_version(root: str | Path | None = None) -> dict[str, Any]:
+def code_version(root: str | Path | None = None, paths: tuple[str, ...] = CODE_PATHS) -> dict[str, Any]:
     """The code a run was made with: the package version and, in a git checkout, the commit.
 
     ``git_dirty`` is True when the package's files (:data:`CODE_PATHS`) differ from
@@ -151,6 +151,8 @@ def code_version(root: str | Path | None = None) -> dict[str, Any]:
 
     Args:
         root (path, optional): the checkout; default: the one this package is imported from.
+        paths (tuple of str, optional): what counts as the code for ``git_dirty``;
+            default: :data:`CODE_PATHS`.
 
     Examples:
         >>> sorted(code_version())
@@ -170,7 +172,7 @@ def code_version(root: str | Path | None = None) -> dict[str, Any]:
     # only the checkout this package is imported from (not a repo around a site-packages)
     top = git("rev-parse", "--show-toplevel")
     commit = git("rev-parse", "HEAD") if top and Path(top).resolve() == root else None
-    dirty = None if commit is None else bool(git("status", "--porcelain", "--", *CODE_PATHS))
+    dirty = None if commit is None else bool(git("status", "--porcelain", "--", *paths))
     return {"torchrl_duq": __version__, "git_commit": commit, "git_dirty": dirty}
 
 
