@@ -141,6 +141,9 @@ print(eval_env)
 # (the library the paper used): a conservative weight of 5 with a Lagrange
 # threshold of 10, and a target without SAC's entropy term
 # (``deterministic_backup=True``, d3rlpy's ``soft_q_backup=False``).
+# TorchRL sums the penalty over the two Q networks where d3rlpy averages it,
+# so d3rlpy's weight and threshold are halved here: ``min_q_weight=2.5`` and
+# ``lagrange_thresh=5`` give each Q network d3rlpy's penalty.
 # :class:`~torchrl.objectives.SoftUpdate` keeps the target
 # Q networks as a Polyak average of the live ones.
 
@@ -172,9 +175,9 @@ def make_cql():
         qvalue,
         action_spec=action_spec,
         loss_function="l2",
-        min_q_weight=5.0,
+        min_q_weight=2.5,
         with_lagrange=True,
-        lagrange_thresh=10.0,
+        lagrange_thresh=5.0,
         num_random=10,
         temperature=1.0,
         deterministic_backup=True,

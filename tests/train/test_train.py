@@ -1,4 +1,5 @@
 import json
+import math
 import os
 from pathlib import Path
 
@@ -202,6 +203,35 @@ def test_cql_target_has_no_entropy_term(hopper_data):
     assert cql_qvalue_loss(data, 0.0, deterministic_backup=False) != cql_qvalue_loss(
         data, 3.0, deterministic_backup=False
     )
+
+
+def test_cql_penalty_is_d3rlpys(hopper_data):
+    # d3rlpy's CQL (weight 5, threshold 10) averages logsumexp_i - Q_i over the Q nets;
+    # TorchRL's CQLLoss sums them, so our defaults halve both to give d3rlpy's loss
+    torch.manual_seed(0)
+    cfg = TrainConfig(algo="cql", hidden=(16,)).validate()
+    agent = make_agent(cfg, make_env("hopper").action_spec, 11)
+    loss = agent.loss
+    with torch.no_grad():
+        loss.log_alpha_prime.fill_(math.log(0.7))
+    td = hopper_data.storage[:64].clone()
+    out = loss(td)
+    # per-state logsumexp - Q of each Q net, from TorchRL's own terms (weight times the gap)
+    gaps = torch.stack([td["cql_q1_loss"], td["cql_q2_loss"]]) / loss.min_q_weight
+    d3rlpy_gap = 5.0 * gaps.mean(0).mean() - 10.0
+    torch.testing.assert_close(out["loss_cql"], 0.7 * d3rlpy_gap.detach())
+    # the multiplier's loss is half of d3rlpy's -alpha' * gap: one Adam step moves it the same
+    steps = []
+    for objective in (lambda: out["loss_alpha_prime"], lambda: -loss.log_alpha_prime.exp() * d3rlpy_gap.detach()):
+        with torch.no_grad():
+            loss.log_alpha_prime.fill_(math.log(0.7))
+        adam = torch.optim.Adam([loss.log_alpha_prime], lr=1e-4)
+        adam.zero_grad()
+        objective().backward(retain_graph=True)
+        adam.step()
+        steps.append(loss.log_alpha_prime.item() - math.log(0.7))
+    assert steps[0] == pytest.approx(steps[1], rel=1e-6) and steps[0] != 0.0
+    assert agent.settings["min_q_weight"] == 2.5 and agent.settings["lagrange_thresh"] == 5.0
 
 
 def test_bcq_follows_d3rlpy():

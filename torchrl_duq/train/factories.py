@@ -120,25 +120,34 @@ def _tanh_normal_actor(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Prob
 # d3rlpy's BCQ (n_action_samples=100) samples 100 VAE actions per state both for the
 # target and for the evaluation action; Fujimoto's reference code uses 10 in the target.
 BCQ_SAMPLES = 100
-# d3rlpy's CQL: learning rate of the temperature and of the Lagrange multiplier.
+# d3rlpy's CQL: learning rate of the temperature and of the Lagrange multiplier, and its
+# conservative weight and Lagrange threshold (halved for TorchRL's CQLLoss, see make_cql).
 CQL_ALPHA_LR = 1e-4
+D3RLPY_CQL_WEIGHT = 5.0
+D3RLPY_CQL_THRESHOLD = 10.0
 
 
 def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     """CQL (Kumar et al., 2020) with d3rlpy's defaults (the library the paper used).
 
-    Conservative weight 5 with a Lagrange threshold of 10, 10 sampled actions per
-    state, and a target without the entropy term (d3rlpy's ``soft_q_backup=False``,
+    d3rlpy's conservative weight 5 with a Lagrange threshold of 10, 10 sampled actions
+    per state, and a target without the entropy term (d3rlpy's ``soft_q_backup=False``,
     as in the CQL authors' MuJoCo runs). d3rlpy takes the target action at the
     policy's mean, TorchRL's :class:`~torchrl.objectives.CQLLoss` samples it.
+
+    TorchRL's ``CQLLoss`` sums the penalty over the two Q nets, as the CQL authors' code
+    does, where d3rlpy averages it: at d3rlpy's weight and threshold it would press each
+    Q net twice as hard. ``min_q_weight=2.5`` with ``lagrange_thresh=5`` is d3rlpy's loss
+    exactly: the critic's penalty is ``alpha' * (5 * mean_i(logsumexp_i - Q_i) - 10)``, and
+    the multiplier's loss is half of d3rlpy's, which Adam steps the same.
     """
     actor = _tanh_normal_actor(cfg, spec, obs_dim)
     kwargs = dict(
         _no_vmap(cfg),
         loss_function="l2",
-        min_q_weight=5.0,
+        min_q_weight=D3RLPY_CQL_WEIGHT / 2,
         with_lagrange=True,
-        lagrange_thresh=10.0,
+        lagrange_thresh=D3RLPY_CQL_THRESHOLD / 2,
         num_random=10,
         temperature=1.0,
         deterministic_backup=True,
