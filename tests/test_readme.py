@@ -32,3 +32,15 @@ def test_cli_table_names_real_commands():
 
     named = set(re.findall(r"\| `torchrl-duq (\w+)", README))
     assert named == set(COMMANDS)
+
+
+def test_weight_caveat_quotes_the_results_page():
+    # the caveat's figures are the settings sweep's, as the report computed them from the run files
+    quoted = re.search(
+        r"falls from (\S+) with\s+256 clusters to (\S+) with 4096 at `\(-10, 25\)`, and is (\S+) to (\S+) at `\(-25, 10\)`",
+        README,
+    ).groups()
+    page = (ROOT / "results" / "README.md").read_text()
+    kept = page.split("Mean DUQ weight per dataset state of the fits")[1].split("\n\n")[1]
+    rows = {line.split("|")[1].strip(): [c.split()[0] for c in line.split("|")[2:4]] for line in kept.splitlines()[2:]}
+    assert quoted == (rows["256"][1], rows["4096"][1], rows["256"][0], rows["4096"][0])

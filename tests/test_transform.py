@@ -860,6 +860,45 @@ class TestErrors:
         with pytest.raises(KeyError, match="next.*reward"):
             duq(bad)
 
+    def test_in_and_out_keys_follow_the_named_keys(self):
+        duq = DUQTransform(n_clusters=3, state_key="obs", reward_key=("next", "rew"), seed=0)
+        assert duq.in_keys == [("next", "obs"), ("next", "rew")]
+        assert duq.out_keys == [("next", "rew"), ("next", "reward_original")]
+        current = DUQTransform(n_clusters=3, features="state_action", original_reward_key=None)
+        assert current.in_keys == ["observation", "action", ("next", "reward")]
+        assert current.out_keys == [("next", "reward")]
+        duq.in_keys = [("next", "obs"), ("next", "rew")]  # the same keys: accepted
+        # other keys would be ignored by the shaping (it reads state_key and reward_key): refused
+        with pytest.raises(AttributeError, match=r"in_keys are \[\('next', 'obs'\), \('next', 'rew'\)\], set by its state_key.*DUQTransform\(state_key="):
+            duq.in_keys = [("next", "observation"), ("next", "reward")]
+        with pytest.raises(AttributeError, match="out_keys are"):
+            duq.out_keys = ["reward"]
+        assert duq.in_keys == [("next", "obs"), ("next", "rew")]
+
+    def test_states_that_are_not_vectors_are_refused_before_any_change(self):
+        td, _, _ = hand_built()
+        # two agents per transition: states [100, 2 agents, 2] under a batch of [100]
+        agents = td.apply(lambda x: torch.stack([x, x + 1.0], 1), batch_size=[100])
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        before = duq.weights_.clone()
+        with pytest.raises(ValueError, match=r"one vector per transition, but 'observation' has shape \(2, 2\) per element of a batch of shape \(100,\).*FlattenObservation.*\[N, agents\]"):
+            duq.fit(agents)
+        rb = full_buffer(agents.clone())
+        with pytest.raises(ValueError, match="one vector per transition"):
+            duq.fit(rb)
+        assert ("next", "duq_cluster") not in rb.storage._storage.keys(True)
+        torch.testing.assert_close(duq.weights_, before, rtol=0, atol=0)
+        with pytest.raises(ValueError, match=r"\('next', 'observation'\) has shape \(2, 2\)"):
+            duq(agents[:4])
+        # the fix the message names: a batch of [N, agents] clusters each agent's state, the same
+        # fit as the flattened [2N] rows
+        per_agent = agents.clone()
+        per_agent.batch_size = [100, 2]
+        fitted = DUQTransform(n_clusters=3, seed=0).fit(per_agent)
+        flat = DUQTransform(n_clusters=3, seed=0).fit(per_agent.reshape(-1))
+        torch.testing.assert_close(fitted.weights_, flat.weights_, rtol=0, atol=0)
+        torch.testing.assert_close(fitted.weight(per_agent[:4]), flat.weight(per_agent[:4].reshape(-1)).view(4, 2), rtol=0, atol=0)
+
     def test_nan_states_change_nothing(self):
         td, _, _ = hand_built()
         rb = full_buffer(td)

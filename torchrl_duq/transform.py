@@ -61,6 +61,13 @@ class DUQTransform(Transform):
     weight. Locked or memory-mapped storages (such as
     TorchRL's dataset buffers) are left alone, and every batch is searched.
 
+    Called on a TensorDict (``duq(td)``), the transform returns a new one that
+    shares ``td``'s tensors except the shaped reward (and the kept original);
+    ``td`` itself is left as it was, as the stored rows are when TorchRL hands
+    a transform the storage's own TensorDict. Use the returned TensorDict.
+    ``in_keys`` and ``out_keys`` follow from ``state_key``, ``action_key``,
+    ``reward_key`` and ``original_reward_key``; set those instead.
+
     Args:
         n_clusters (int, optional): number of Voronoi regions. Default: ``1024``.
 
@@ -233,19 +240,54 @@ class DUQTransform(Transform):
         check_backend(backend, algorithm, self.kmeans_kwargs)
         self.seed = seed
         self.fit_device = device
-        in_keys = [self._feature_key(self.state_key)]
-        if features == "state_action":
-            in_keys.append(self.action_key)
-        in_keys.append(self.reward_key)
-        out_keys = [self.reward_key]
-        if self.original_reward_key is not None:
-            out_keys.append(self.original_reward_key)
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        super().__init__(in_keys=self._keys_in(), out_keys=self._keys_out())
         # Empty until fit: buffers (not attributes) so that state_dict, .to and
         # torch.save carry the fit, and an unfitted transform saves, copies and
         # loads like any module (a fitted buffer is never empty).
         for name in _FITTED:
             self.register_buffer(name, torch.empty(0))
+
+    # ------------------------------------------------------------------- keys
+    def _keys_in(self) -> list[NestedKey]:
+        keys = [self._feature_key(self.state_key)]
+        if self.features == "state_action":
+            keys.append(self.action_key)
+        return [*keys, self.reward_key]
+
+    def _keys_out(self) -> list[NestedKey]:
+        keys = [self.reward_key]
+        if self.original_reward_key is not None:
+            keys.append(self.original_reward_key)
+        return keys
+
+    # TorchRL's in_keys/out_keys, derived from the keys DUQ reads and writes, which are
+    # named by state_key, action_key, reward_key and original_reward_key: setting them to
+    # other keys would be silently ignored by the shaping, so it is refused instead.
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        return self._keys_in()
+
+    @in_keys.setter
+    def in_keys(self, value) -> None:
+        self._check_keys("in_keys", value, self._keys_in())
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        return self._keys_out()
+
+    @out_keys.setter
+    def out_keys(self, value) -> None:
+        self._check_keys("out_keys", value, self._keys_out())
+
+    @staticmethod
+    def _check_keys(name: str, value, keys: list[NestedKey]) -> None:
+        given = [value] if isinstance(value, (str, tuple)) else list(value or [])
+        if [unravel_key(k) for k in given] != keys:
+            raise AttributeError(
+                f"DUQTransform's {name} are {keys}, set by its state_key, action_key, reward_key and "
+                f"original_reward_key; got {given}. Build the transform with those instead, e.g. "
+                "DUQTransform(state_key='obs', reward_key=('next', 'rew'))."
+            )
 
     # ------------------------------------------------------------------ state
     def __getattr__(self, name: str):
@@ -368,9 +410,9 @@ class DUQTransform(Transform):
         return state_key
 
     def _features(self, td: TensorDictBase, state_key: NestedKey) -> torch.Tensor:
-        states = _get(td, state_key)
+        states = _vector(td, state_key, "state_key")
         if self.features == "state_action":
-            actions = _get(td, self.action_key)
+            actions = _vector(td, self.action_key, "action_key")
             return torch.cat([states.to(torch.float32), actions.to(torch.float32)], -1)
         return states
 
@@ -1033,6 +1075,21 @@ def _get(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
         raise KeyError(
             f"DUQTransform needs the entry {key!r}, which is not in the data (entries present: "
             f"{keys}). Pass the right state_key / action_key / reward_key to DUQTransform."
+        )
+    return value
+
+
+def _vector(td: TensorDictBase, key: NestedKey, argument: str) -> torch.Tensor:
+    """The entry at ``key``, one vector per element of ``td``'s batch; a clear error otherwise."""
+    value = _get(td, key)
+    if value.ndim != td.batch_dims + 1:
+        per_row = tuple(value.shape[td.batch_dims :])
+        raise ValueError(
+            f"DUQ clusters one vector per transition, but {key!r} has shape {per_row} per element "
+            f"of a batch of shape {tuple(td.batch_size)}. Flatten it to one vector per transition "
+            f"(TorchRL's FlattenObservation or CatTensors, before DUQ), give the TensorDict a batch "
+            f"size that leaves one vector per element (e.g. [N, agents] for per-agent states), or set "
+            f"{argument} to a vector entry."
         )
     return value
 

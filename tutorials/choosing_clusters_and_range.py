@@ -329,10 +329,11 @@ fig.savefig(OUT / "state_vs_state_action.png", dpi=120)
 #   :math:`s`, the hopper tipping over, is rare too; both variants cut the
 #   reward there, each for its own reason.
 #
-# Whether they do depends on ``n_clusters`` and on the data (in the default
-# run of this tutorial the first steps part sharply, a mean W(s) near 0
-# against a mean W(s') near 1; in the fast run far less), so look at the
-# numbers printed below for your own fit.
+# Whether they do depends on ``n_clusters``, on the data and on where the
+# k-means happens to cut the start area: regenerating this tutorial's data
+# with 16 of its 100k states corrected once turned a sharp split of the first
+# steps (a mean W(s) near 0 against a mean W(s') near 1) into none. So look
+# at the numbers printed below for your own fit.
 
 duq_current = DUQTransform(n_clusters=N_CLUSTERS, weight_on="current", seed=SEED).fit(data)
 torch.testing.assert_close(duq_current.cluster_centers_, duq.cluster_centers_)  # the same clustering

@@ -202,9 +202,8 @@ fig.savefig(OUT / "duq_counts.png", dpi=120)
 # crosses 0.5 at :math:`10/35 \approx 29\%` of the way from the smallest to
 # the largest count; with ``(-25, 10)`` the crossing moves to 71%. How many
 # regions fall below the crossing depends on how the counts spread between
-# the smallest and the largest: with a few very large regions (here the
-# episodes' start), most regions sit low on the scale and are cut even at
-# ``(-10, 25)``. The script prints the shares for the fit you made; the
+# the smallest and the largest: with a few very large regions, most regions
+# sit low on the scale and are cut even at ``(-10, 25)``. The script prints the shares for the fit you made; the
 # negative end sets how many regions go to 0, the positive end how many stay
 # at 1.
 
