@@ -18,14 +18,17 @@ from torchrl_duq.train.config import ALGOS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", default="hopper-medium", help="domain of the small dataset")
+    parser.add_argument("--dataset", default="hopper-medium", help="the small dataset to make, e.g. walker2d-medium")
     parser.add_argument("--size", type=int, default=50_000, help="transitions to generate")
     parser.add_argument("--algo", default="td3bc", choices=sorted(ALGOS), help="the offline algorithm")
     parser.add_argument("--steps", type=int, default=2_000, help="gradient steps")
-    parser.add_argument("--n-clusters", type=int, default=256)
-    parser.add_argument("--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0))
-    parser.add_argument("--eval-episodes", type=int, default=5)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--n-clusters", type=int, default=256, help="DUQ: k-means clusters")
+    parser.add_argument(
+        "--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0), metavar=("LOW", "HIGH"),
+        help="DUQ: input range of the sigmoid",
+    )
+    parser.add_argument("--eval-episodes", type=int, default=5, help="episodes of the final evaluation")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the dataset, the k-means and the training")
     parser.add_argument("--out-dir", default=None, help="run directory root (default: a temporary one)")
     parser.add_argument(
         "--threads", type=int, default=1,

@@ -19,14 +19,21 @@ from torchrl_duq._argtypes import positive_int
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", help="dataset name (hopper-medium) or path to a D4RL/Minari file")
-    parser.add_argument("--n-clusters", type=positive_int, default=1024)
-    parser.add_argument("--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0), metavar=("LOW", "HIGH"))
-    parser.add_argument("--weight-on", choices=("next", "current"), default=None)
-    parser.add_argument("--features", choices=("state", "state_action"), default="state")
-    parser.add_argument("--backend", choices=("torch", "sklearn"), default="torch")
-    parser.add_argument("--algorithm", choices=("lloyd", "minibatch"), default="lloyd")
+    parser.add_argument("--n-clusters", type=positive_int, default=1024, help="k-means clusters (Voronoi regions)")
+    parser.add_argument(
+        "--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0), metavar=("LOW", "HIGH"),
+        help="input range of the sigmoid",
+    )
+    parser.add_argument(
+        "--weight-on", choices=("next", "current"), default=None,
+        help="weigh by the next state s' (Eq. 7) or the state s (Algorithm 2); "
+        "default: next for state features, current for state-action",
+    )
+    parser.add_argument("--features", choices=("state", "state_action"), default="state", help="cluster states or state-action pairs")
+    parser.add_argument("--backend", choices=("torch", "sklearn"), default="torch", help="k-means: ours or scikit-learn's")
+    parser.add_argument("--algorithm", choices=("lloyd", "minibatch"), default="lloyd", help="full-batch or mini-batch k-means")
     parser.add_argument("--no-normalize", action="store_true", help="cluster raw states")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="k-means seed")
     parser.add_argument("--out", default=None, help="save the fitted state_dict here")
     parser.add_argument(
         "--threads", type=positive_int, default=1,

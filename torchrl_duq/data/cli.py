@@ -11,12 +11,13 @@ from torchrl_duq._argtypes import non_negative_int, positive_int
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    formatter = {"formatter_class": parser.formatter_class}
 
-    p = sub.add_parser("train-policy", help="train a medium-level SAC behaviour policy (resumes from its checkpoint)")
+    p = sub.add_parser("train-policy", **formatter, help="train a medium-level SAC behaviour policy (resumes from its checkpoint)")
     p.add_argument("env", help="domain or dataset name, e.g. hopper or hopper-medium")
-    p.add_argument("--seed", type=non_negative_int, default=0)
-    p.add_argument("--max-steps", type=positive_int, default=1_000_000)
-    p.add_argument("--eval-every", type=positive_int, default=2_500)
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the SAC training")
+    p.add_argument("--max-steps", type=positive_int, default=1_000_000, help="env steps at most")
+    p.add_argument("--eval-every", type=positive_int, default=2_500, help="env steps between evaluations")
     p.add_argument("--run-dir", default="runs/behaviour", help="checkpoints and log, in RUN_DIR/<domain>-medium/ (default: runs/behaviour)")
     p.add_argument("--out-dir", default=None, help="where the actor is saved (default: the package's policies/)")
     p.add_argument(
@@ -24,29 +25,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="do not train: save the latest checkpoint's actor as a provisional policy",
     )
 
-    p = sub.add_parser("make", help="roll a behaviour policy out and write a dataset")
+    p = sub.add_parser("make", **formatter, help="roll a behaviour policy out and write a dataset")
     p.add_argument("name", help="dataset name, e.g. hopper-medium")
     p.add_argument("--size", type=positive_int, default=1_000_000, help="number of transitions (default: 1M)")
-    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the rollouts")
     p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
-    p.add_argument("--format", default="both", choices=["d4rl", "minari", "both"])
+    p.add_argument("--format", default="both", choices=["d4rl", "minari", "both"], help="file format(s) to write")
     p.add_argument("--num-envs", type=positive_int, default=16, help="envs stepped side by side, per worker")
     p.add_argument("--workers", type=positive_int, default=1, help="rollout processes (up to the free cores)")
     p.add_argument("--policy", default=None, help="a .pt policy file (default: the committed one)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
 
-    p = sub.add_parser("info", help="print a dataset's metadata and statistics")
+    p = sub.add_parser("info", **formatter, help="print a dataset's metadata and statistics")
     p.add_argument("name", help="dataset name, .hdf5 file or Minari dataset dir/id")
-    p.add_argument("--root", default=None)
+    p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
 
-    p = sub.add_parser("coverage", help="PNG of dataset states vs random-exploration states, in 2D (paper Fig. 1)")
+    p = sub.add_parser("coverage", **formatter, help="PNG of dataset states vs random-exploration states, in 2D (paper Fig. 1)")
     p.add_argument("name", help="dataset name, .hdf5 file or Minari dataset dir/id")
-    p.add_argument("--root", default=None)
+    p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
     p.add_argument("--out", default=None, help="PNG path (default: <name>-coverage.png; .png added if it has no suffix)")
     p.add_argument("--dim", type=int, default=0, help="state dimension used as colour (default: 0)")
-    p.add_argument("--method", default="pca", choices=["pca", "tsne"])
+    p.add_argument("--method", default="pca", choices=["pca", "tsne"], help="2D projection")
     p.add_argument("--samples", type=positive_int, default=5_000, help="points drawn from each source")
-    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the samples and the random exploration")
 
 
 def run(args: argparse.Namespace) -> int:

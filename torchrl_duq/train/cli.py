@@ -33,13 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--weight-on", choices=("next", "current"), default=defaults.weight_on,
         help="DUQ: weigh a transition by its next state s' (Eq. 7) or its state s (Algorithm 2)",
     )
-    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of the networks, the sampling and DUQ's k-means")
     parser.add_argument("--steps", type=int, default=defaults.steps, help="gradient steps")
-    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="transitions per gradient step")
     parser.add_argument("--actor-lr", type=float, default=None, help="default: the paper's value per algorithm")
     parser.add_argument("--critic-lr", type=float, default=None, help="default: the paper's value per algorithm")
-    parser.add_argument("--gamma", type=float, default=defaults.gamma)
-    parser.add_argument("--tau", type=float, default=defaults.tau)
+    parser.add_argument("--gamma", type=float, default=defaults.gamma, help="discount")
+    parser.add_argument("--tau", type=float, default=defaults.tau, help="Polyak rate of the target networks")
     parser.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden), help="hidden sizes")
     parser.add_argument("--vae-hidden", type=int, nargs="+", default=list(defaults.vae_hidden), help="BCQ VAE sizes")
     parser.add_argument(
@@ -50,20 +50,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--checkpoint-interval", type=int, default=defaults.checkpoint_interval,
         help="steps between checkpoints between evaluations (0: at evaluations only)",
     )
-    parser.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
-    parser.add_argument("--eval-max-steps", type=int, default=defaults.eval_max_steps)
+    parser.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes, help="episodes per evaluation")
+    parser.add_argument("--eval-max-steps", type=int, default=defaults.eval_max_steps, help="steps per evaluation episode, at most")
     parser.add_argument("--out-dir", default=defaults.out_dir, help="root of run directories")
-    parser.add_argument("--resume", action=argparse.BooleanOptionalAction, default=defaults.resume)
+    parser.add_argument(
+        "--resume", action=argparse.BooleanOptionalAction, default=defaults.resume,
+        help="continue from the run's checkpoint (--no-resume: refuse to start over one)",
+    )
     parser.add_argument("--logger", default=defaults.logger, help="csv, tensorboard, wandb, mlflow, trackio or ''")
-    parser.add_argument("--fast-kernels", action=argparse.BooleanOptionalAction, default=defaults.fast_kernels)
-    parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=defaults.bf16)
+    parser.add_argument(
+        "--fast-kernels", action=argparse.BooleanOptionalAction, default=defaults.fast_kernels,
+        help="CPU speed-ups that keep the arithmetic (fused Adam, a loop over the Q nets, in-place ReLU)",
+    )
+    parser.add_argument(
+        "--bf16", action=argparse.BooleanOptionalAction, default=defaults.bf16,
+        help="losses' forward under CPU bfloat16 autocast: ~2.5x for CQL and BCQ, but the losses move",
+    )
     parser.add_argument(
         "--device", default=defaults.device, help="where the networks train: cpu (default) or cuda, cuda:1, ..."
     )
     parser.add_argument(
         "--num-threads", type=int, default=defaults.num_threads, help="torch CPU threads; 0: torch's default"
     )
-    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=defaults.progress)
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=defaults.progress, help="progress bar")
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:

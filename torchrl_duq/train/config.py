@@ -127,8 +127,9 @@ class TrainConfig:
     # CPU speed-ups that keep the arithmetic: fused Adam, a loop over the Q networks
     # instead of vmap, in-place ReLU (measured in benchmarks/bench_train.py).
     fast_kernels: bool = True
-    # Run the losses' forward under CPU bfloat16 autocast (AMX matmuls): 2-2.5x for CQL and BCQ, but
-    # losses move by ~1% relative (bf16 rounding), so off by default (benchmarks/bench_train.py).
+    # Run the losses' forward under CPU bfloat16 autocast (AMX matmuls): 2.4-2.7x for CQL and BCQ, but
+    # the losses move (up to 9.5% for BCQ over 20 updates; bf16 rounding), so off by default
+    # (benchmarks/README.md, bench_train.py).
     bf16: bool = False
     # Where the networks train and the evaluation env steps: "cpu" or a CUDA device ("cuda",
     # "cuda:1"). Batches are sampled on the buffer's device (CPU) and moved; the DUQ fit stays

@@ -1,0 +1,69 @@
+"""The console script: every option explained with its default, bad input in one line."""
+import argparse
+import importlib
+
+import pytest
+
+from torchrl_duq import cli
+
+
+def subcommand_parsers():
+    for name, (module, help_) in cli.COMMANDS.items():
+        parser = argparse.ArgumentParser(prog=f"torchrl-duq {name}", formatter_class=cli.HelpFormatter)
+        importlib.import_module(module).add_arguments(parser)
+        nested = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if nested:
+            for action, sub in nested[0].choices.items():
+                yield f"{name} {action}", sub
+        else:
+            yield name, parser
+
+
+@pytest.mark.parametrize("name,parser", list(subcommand_parsers()), ids=lambda v: v if isinstance(v, str) else "")
+def test_every_option_has_help(name, parser):
+    silent = [a.option_strings[0] for a in parser._actions if a.option_strings and not a.help]
+    assert not silent, f"torchrl-duq {name}: options without help: {silent}"
+
+
+def test_help_shows_defaults(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    # train with no options runs CQL for 1M steps without DUQ: the help says so
+    assert "--steps STEPS gradient steps (default: 1000000)" in text
+    assert "--algo {bcq,cql,iql,sac,td3bc} offline algorithm (default: cql)" in text
+    assert "--duq, --no-duq reshape the reward with DUQ (default: False)" in text
+    assert "--sigmoid-range LOW HIGH DUQ: input range of the sigmoid (default: -10.0 25.0)" in text
+    # a help that names its default is left alone; a plain flag shows none
+    assert "--actor-lr ACTOR_LR default: the paper's value per algorithm --critic-lr" in text
+    with pytest.raises(SystemExit):
+        cli.main(["dataset", "make", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--seed SEED seed of the rollouts (default: 0)" in text
+    assert "--overwrite replace an existing dataset --" in text or text.endswith("--overwrite replace an existing dataset")
+
+
+def test_console_reports_bad_input_in_one_line(capsys, monkeypatch):
+    monkeypatch.delenv("TORCHRL_DUQ_TRACEBACK", raising=False)
+    assert cli.console(["demo", "--dataset", "hopper", "--steps", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[0].startswith(
+        "torchrl-duq demo: error: ValueError: Unknown dataset name 'hopper': expected '<domain>-<level>'"
+    )
+    assert "Traceback" not in err and "TORCHRL_DUQ_TRACEBACK=1" in err
+    # main, the function, raises as before; the environment variable gives the traceback back
+    with pytest.raises(ValueError, match="Unknown dataset name 'hopper'"):
+        cli.main(["demo", "--dataset", "hopper"])
+    monkeypatch.setenv("TORCHRL_DUQ_TRACEBACK", "1")
+    with pytest.raises(ValueError, match="Unknown dataset name 'hopper'"):
+        cli.console(["demo", "--dataset", "hopper"])
+
+
+def test_console_lets_internal_errors_through(monkeypatch):
+    # a bug (here a RuntimeError) keeps its traceback: only a user's bad input is shortened
+    def broken(args):
+        raise RuntimeError("internal")
+
+    monkeypatch.setattr(importlib.import_module("torchrl_duq.report"), "run", broken)
+    with pytest.raises(RuntimeError, match="internal"):
+        cli.console(["report", "somewhere"])
