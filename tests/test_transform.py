@@ -930,6 +930,46 @@ class TestErrors:
         with pytest.raises(ValueError, match="n_clusters=3 is larger than the number of states \\(2\\)"):
             DUQTransform(n_clusters=3).fit(torch.zeros(2, 2))
 
+    @pytest.mark.parametrize("ndim", [1, 2])
+    def test_trajectory_storages_get_the_column(self, ndim):
+        from torchrl.data.replay_buffers.samplers import SliceSampler
+
+        # 8 trajectories of 10 steps of the hand-built transitions (80 of them), written 4 at a time;
+        # TorchRL's ndim=2 storage holds them as [steps, trajectories], ndim=1 as [trajectories, steps]
+        td, _, _ = hand_built()
+        traj = td[:80].reshape(8, 10)
+        traj["episode"] = torch.arange(8).repeat_interleave(10).view(8, 10)
+        # slices of trajectories from the ndim=2 storage; whole [10]-step elements from the other
+        sampler = {"sampler": SliceSampler(slice_len=5, traj_key="episode")} if ndim == 2 else {}
+        rb = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(200 if ndim == 2 else 20, ndim=ndim), batch_size=20 if ndim == 2 else 2, **sampler
+        )
+        rb.extend(traj[:4])
+        stored = rb.storage._storage
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        # the same fit as on the written transitions, read row after row
+        written = stored[:10] if ndim == 2 else stored[:4]
+        reference = DUQTransform(n_clusters=3, seed=0).fit(written.reshape(-1))
+        torch.testing.assert_close(duq.weights_, reference.weights_, rtol=0, atol=0)
+        torch.testing.assert_close(duq.cluster_centers_, reference.cluster_centers_, rtol=0, atol=0)
+        column = stored["next", "duq_cluster"]
+        assert column.shape == stored.shape and int((column != 0).sum()) == 40
+        n = len(duq.counts_)
+        expected = reference.predict(written)
+        assert torch.equal((column[: written.shape[0]] - duq._code_mark()) % n, expected)
+        rb.append_transform(duq)
+        rb.extend(traj[4:])  # the inverse pass writes the new rows' column
+        assert int((column != 0).sum()) == 80
+        searched = []
+        assign = duq._assign
+        duq._assign = lambda x: searched.append(x.shape[0]) or assign(x)
+        batch = rb.sample()
+        del duq._assign
+        assert searched == []  # every sampled row was looked up in the column
+        assert batch.shape == ((20,) if ndim == 2 else (2, 10))
+        expected_w = reference.weight(batch)
+        torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * expected_w.unsqueeze(-1))
+
     def test_fit_inputs_it_cannot_read_are_named(self):
         from torchrl.data import ListStorage
 
@@ -943,10 +983,6 @@ class TestErrors:
         plain.set(range(4), torch.zeros(4, 2))
         with pytest.raises(TypeError, match="fit needs a storage of TensorDicts, not of plain tensors"):
             duq.fit(plain)
-        two_dims = LazyTensorStorage(100, ndim=2)
-        two_dims.set(range(4), td[:20].reshape(4, 5))
-        with pytest.raises(ValueError, match=r"storages of one batch dimension; this one has shape .*Pass its data as a TensorDict \(storage\[:\]\)"):
-            duq.fit(two_dims)
         with pytest.raises(ValueError, match=r"must be \[N, D\] features, got shape \(4,\)"):
             duq.fit(torch.zeros(4))
         with pytest.raises(TypeError, match="fit expects a replay buffer, a storage, a TensorDict or a \\[N, D\\] tensor, got str"):

@@ -434,17 +434,12 @@ class DUQTransform(Transform):
                     "storage (LazyTensorStorage, LazyMemmapStorage, ...) that holds data."
                 )
             stored = data._storage
-            n = len(data)
             if not isinstance(stored, TensorDictBase):
                 raise TypeError("fit needs a storage of TensorDicts, not of plain tensors.")
-            if stored.batch_dims != 1 or getattr(data, "ndim", 1) != 1:
-                raise ValueError(
-                    f"fit reads storages of one batch dimension; this one has shape "
-                    f"{tuple(stored.shape)}. Pass its data as a TensorDict (storage[:]) instead."
-                )
+            rows = _written_rows(data)
             if not stored.is_locked and not stored.is_memmap():
                 storage_td = stored
-            data = stored[:n] if n < stored.shape[0] else stored
+            data = stored[:rows] if rows < stored.shape[0] else stored
         if isinstance(data, TensorDictBase):
             if data.batch_dims != 1:
                 data = data.reshape(-1)
@@ -526,8 +521,8 @@ class DUQTransform(Transform):
             cache_labels = labels if self.weight_on == "current" else nearest_center(
                 standardize(cache_features.to(device), loc, scale), augment_centers(centers)
             )
-            codes = torch.zeros(storage_td.shape[0], dtype=torch.int64, device=storage_td.device)
-            codes[: x.shape[0]] = self._codes(cache_features, cache_labels, int(token)).to(codes.device)
+            codes = torch.zeros(storage_td.shape, dtype=torch.int64, device=storage_td.device)
+            codes.view(-1)[: x.shape[0]] = self._codes(cache_features, cache_labels, int(token)).to(codes.device)
         # Everything is computed: only now are the transform and the storage changed.
         self.loc_ = loc
         self.scale_ = scale
@@ -563,7 +558,7 @@ class DUQTransform(Transform):
         before_me = self._preceding(rb)
         if not before_me or len(rb) == 0:
             return False
-        stored = rb.storage[: min(len(rb), 64)]
+        stored = rb.storage._storage[: min(_written_rows(rb.storage), 64)]
         seen = self._through(before_me, stored.clone())
         keys = [self._feature_key(self.state_key), self.state_key]
         if self.features == "state_action":
@@ -585,12 +580,12 @@ class DUQTransform(Transform):
         # rows, in chunks (indexing rb[:] would hand TorchRL 0.15's in-place transforms, such as
         # ObservationNorm, the storage itself, and change it)
         stored = rb.storage._storage
-        n = len(rb)
+        n = _written_rows(rb.storage)
         before_me = self._preceding(rb)
         chunks = []
         for start in range(0, n, _TRANSFORM_CHUNK):
             out = self._through(before_me, stored[start : min(n, start + _TRANSFORM_CHUNK)].clone())
-            chunks.append(self._features(out, self.state_key))
+            chunks.append(self._features(out.reshape(-1), self.state_key))
         return torch.cat(chunks)
 
     def _check_cache_target(self, storage_td) -> None:
@@ -628,7 +623,7 @@ class DUQTransform(Transform):
             return None
         if self.weight_on == "current":
             return x
-        features = self._features(storage_td[: x.shape[0]], self._feature_key(self.state_key))
+        features = self._features(_written(storage_td, x.shape[0]), self._feature_key(self.state_key))
         check_finite(features, "next states")
         return features
 
@@ -646,8 +641,8 @@ class DUQTransform(Transform):
         features = self._column_features(x, storage_td)
         if features is None:
             return self
-        codes = torch.zeros(storage_td.shape[0], dtype=torch.int64, device=storage_td.device)
-        codes[: x.shape[0]] = self._codes(features, self._assign(features), self._token()).to(codes.device)
+        codes = torch.zeros(storage_td.shape, dtype=torch.int64, device=storage_td.device)
+        codes.view(-1)[: x.shape[0]] = self._codes(features, self._assign(features), self._token()).to(codes.device)
         storage_td.set(self._cache_entry(), codes)
         return self
 
@@ -1078,6 +1073,17 @@ def _get(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
         )
     return value
 
+
+def _written_rows(storage) -> int:
+    """How many rows of a tensor storage's TensorDict hold data: a prefix along its first dimension
+    (a trajectory storage, ndim=2, fills rows of [steps, trajectories])."""
+    return len(storage) if getattr(storage, "ndim", 1) == 1 else storage.shape[0]
+
+def _written(storage_td: TensorDictBase, n: int) -> TensorDictBase:
+    """The first ``n`` stored transitions, row after row, as one batch dimension (a prefix of
+    whole rows along the first dimension for trajectory storages)."""
+    per_row = storage_td.shape[1:].numel()
+    return storage_td[: n // per_row].reshape(-1)
 
 def _vector(td: TensorDictBase, key: NestedKey, argument: str) -> torch.Tensor:
     """The entry at ``key``, one vector per element of ``td``'s batch; a clear error otherwise."""
