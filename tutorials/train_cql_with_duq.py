@@ -143,21 +143,27 @@ print(eval_env)
 # (``deterministic_backup=True``, d3rlpy's ``soft_q_backup=False``).
 # TorchRL sums the penalty over the two Q networks where d3rlpy averages it,
 # so d3rlpy's weight and threshold are halved here: ``min_q_weight=2.5`` and
-# ``lagrange_thresh=5`` give each Q network d3rlpy's penalty.
+# ``lagrange_thresh=5`` give each Q network d3rlpy's penalty. Two more pieces
+# make it d3rlpy's CQL: :class:`~torchrl_duq.objectives.MeanTargetCQLLoss`
+# (TorchRL's loss with the critic's target at the policy's mean action, where
+# TorchRL samples it) and :class:`~torchrl_duq.objectives.ClampedLogStd`
+# (d3rlpy's actor head: the log-std clamped to ``[-20, 2]``).
 # :class:`~torchrl.objectives.SoftUpdate` keeps the target
 # Q networks as a Polyak average of the live ones.
 
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import CQLLoss, SoftUpdate
+from torchrl.objectives import SoftUpdate
+
+from torchrl_duq.objectives import ClampedLogStd, MeanTargetCQLLoss
 
 
 def make_cql():
     torch.manual_seed(SEED)  # both runs start from the same networks
     actor_net = nn.Sequential(
         MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=list(HIDDEN), activation_class=nn.ReLU),
-        NormalParamExtractor(scale_mapping="biased_softplus_1.0"),
+        ClampedLogStd(-20.0, 2.0),
     )
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
@@ -170,7 +176,7 @@ def make_cql():
         MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(HIDDEN), activation_class=nn.ReLU),
         in_keys=["observation", "action"],
     )
-    loss = CQLLoss(
+    loss = MeanTargetCQLLoss(
         actor,
         qvalue,
         action_spec=action_spec,

@@ -234,6 +234,57 @@ def test_cql_penalty_is_d3rlpys(hopper_data):
     assert agent.settings["min_q_weight"] == 2.5 and agent.settings["lagrange_thresh"] == 5.0
 
 
+def test_cql_target_is_d3rlpys(hopper_data):
+    # d3rlpy (soft_q_backup=False): y = r + gamma (1 - terminated) min_j Q'_j(s', tanh(mu(s'))), the
+    # policy's mean, so the critic's loss is the same for any seed; TorchRL's CQLLoss samples a'
+    torch.manual_seed(0)
+    cfg = TrainConfig(algo="cql", hidden=(16,)).validate()
+    agent = make_agent(cfg, make_env("hopper").action_spec, 11)
+    loss = agent.loss
+    data = hopper_data.storage[:64].clone()
+    data["next", "terminated"][::3] = True  # a third of the rows end their episode
+    with torch.no_grad():
+        for p in loss.target_qvalue_network_params.values(True, True):
+            p.add_(0.1 * torch.randn_like(p))  # targets apart from the live nets
+    losses = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        td = data.clone()
+        losses.append(loss(td)["loss_qvalue"])
+    assert losses[0] == losses[1]
+    # by hand: the actor's mean action at s', both target Q nets, the min, the discount
+    nxt = data["next"]
+    with torch.no_grad():
+        with loss.actor_network_params.to_module(loss.actor_network):
+            loc, _ = loss.actor_network.module[0].module(nxt["observation"])
+        action = torch.tanh(loc)
+        qs = []
+        for i in range(2):
+            params = loss.target_qvalue_network_params[i]
+            with params.to_module(loss.qvalue_network):
+                qs.append(loss.qvalue_network(nxt.clone().set("action", action))["state_action_value"])
+        target = nxt["reward"] + cfg.gamma * (~nxt["terminated"]).float() * torch.minimum(*qs)
+    preds = torch.stack([td["pred_q1"], td["pred_q2"]])  # the live Q nets at (s, a), [2, 64, 1]
+    expected = ((preds - target) ** 2).sum(0).mean()
+    torch.testing.assert_close(losses[1], expected)
+    assert agent.settings["target_action"] == "mean"
+
+
+def test_cql_actor_head_is_d3rlpys():
+    # d3rlpy's squashed Gaussian: std = exp(clamp(log_std, -20, 2)); SAC keeps the biased softplus
+    # its runs were made with
+    spec = make_env("hopper").action_spec
+    cql = make_agent(TrainConfig(algo="cql", hidden=(16,)).validate(), spec, 11)
+    pre = torch.tensor([[0.0, 0.0, 0.0, -50.0, 0.0, 50.0]])  # loc 0, log-std pre-activations
+    _, scale = cql.loss.actor_network.module[0].module[1](pre)
+    torch.testing.assert_close(scale, torch.tensor([[math.exp(-20.0), 1.0, math.exp(2.0)]]))
+    assert cql.settings["actor_log_std_range"] == [-20.0, 2.0]
+    sac = make_agent(TrainConfig(algo="sac", hidden=(16,)).validate(), spec, 11)
+    _, scale = sac.loss.actor_network.module[0].module[1](pre)
+    assert scale[0, 0] == pytest.approx(0.01, abs=1e-4) and scale[0, 2] > 50  # no cap
+    assert "actor_log_std_range" not in sac.settings
+
+
 def test_bcq_follows_d3rlpy():
     # d3rlpy's BCQ (the paper's library): n_action_samples=100 in the target and for the
     # evaluation action, a 256x256 VAE (its default encoder)

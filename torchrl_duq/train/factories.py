@@ -3,8 +3,18 @@
 Each ``make_<algo>(config, action_spec, obs_dim)`` returns an :class:`Agent`: the
 loss module, a deterministic evaluation policy, one optimiser per group of
 parameters, the loss entries each optimiser minimises and the target updater.
-Defaults follow d3rlpy (which the paper used) and the algorithms' papers; every
-loss keyword can be overridden through :attr:`TrainConfig.loss_kwargs`.
+Defaults follow d3rlpy 1.x (which the paper used; its version is not stated) and the
+algorithms' papers; every loss keyword can be overridden through
+:attr:`TrainConfig.loss_kwargs`. Where we know we differ from d3rlpy:
+
+* every algorithm takes one step per batch: all losses from one forward pass, one
+  backward, each optimiser stepped on the same parameters. d3rlpy updates in turn
+  (temperature, multiplier, critic, then the actor through the updated critic; BCQ's
+  VAE before its critic), each on its own samples: a lag of one step;
+* SAC's and IQL's actors map the scale with TorchRL's biased softplus (no upper bound,
+  a floor of 0.01), where d3rlpy clamps the log-std to [-20, 2] (CQL's actor does);
+  IQL's d3rlpy actor is an unsquashed Gaussian with a state-independent log-std;
+* d3rlpy 2.5 and later changed CQL's penalty (per Q net, summed): we follow 1.x-2.4.
 """
 from __future__ import annotations
 
@@ -16,9 +26,9 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModu
 from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import MLP, ProbabilisticActor, TanhModule, TanhNormal, ValueOperator
-from torchrl.objectives import CQLLoss, IQLLoss, LossModule, SACLoss, SoftUpdate, TD3BCLoss
+from torchrl.objectives import IQLLoss, LossModule, SACLoss, SoftUpdate, TD3BCLoss
 
-from torchrl_duq.objectives import BCQLoss, BCQPerturbation, BCQVAE
+from torchrl_duq.objectives import BCQLoss, BCQPerturbation, BCQVAE, ClampedLogStd, MeanTargetCQLLoss
 from torchrl_duq.train.config import TrainConfig
 
 __all__ = ["FACTORIES", "Agent", "make_agent", "make_bcq", "make_cql", "make_iql", "make_sac", "make_td3bc"]
@@ -47,7 +57,7 @@ class Agent:
         >>> from torchrl_duq.train import TrainConfig, make_agent
         >>> agent = make_agent(TrainConfig(algo="cql", hidden=(16,)), make_env("hopper").action_spec, 11)
         >>> type(agent.loss).__name__, sorted(agent.optimizers), agent.actor_every
-        ('CQLLoss', ['actor', 'alpha', 'alpha_prime', 'critic'], 1)
+        ('MeanTargetCQLLoss', ['actor', 'alpha', 'alpha_prime', 'critic'], 1)
     """
 
     loss: LossModule
@@ -100,10 +110,15 @@ def _qvalue(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ValueOperator:
     return ValueOperator(_mlp(obs_dim + act_dim, 1, cfg), in_keys=["observation", "action"])
 
 
-def _tanh_normal_actor(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> ProbabilisticActor:
+def _tanh_normal_actor(
+    cfg: TrainConfig, spec: TensorSpec, obs_dim: int, log_std_range: tuple[float, float] | None = None
+) -> ProbabilisticActor:
+    # log_std_range: d3rlpy's head (the log-std clamped, then exponentiated); None: TorchRL's
+    # examples' biased softplus, which the SAC and IQL runs were made with
     act_dim = spec.shape[-1]
+    head = ClampedLogStd(*log_std_range) if log_std_range else NormalParamExtractor(scale_mapping="biased_softplus_1.0")
     module = TensorDictModule(
-        nn.Sequential(_mlp(obs_dim, 2 * act_dim, cfg), NormalParamExtractor(scale_mapping="biased_softplus_1.0")),
+        nn.Sequential(_mlp(obs_dim, 2 * act_dim, cfg), head),
         in_keys=["observation"],
         out_keys=["loc", "scale"],
     )
@@ -125,6 +140,8 @@ BCQ_SAMPLES = 100
 CQL_ALPHA_LR = 1e-4
 D3RLPY_CQL_WEIGHT = 5.0
 D3RLPY_CQL_THRESHOLD = 10.0
+# d3rlpy's squashed Gaussian policy: log-std clamped to [-20, 2] (create_squashed_normal_policy)
+D3RLPY_LOG_STD_RANGE = (-20.0, 2.0)
 
 
 def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
@@ -133,7 +150,9 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     d3rlpy's conservative weight 5 with a Lagrange threshold of 10, 10 sampled actions
     per state, and a target without the entropy term (d3rlpy's ``soft_q_backup=False``,
     as in the CQL authors' MuJoCo runs). d3rlpy takes the target action at the
-    policy's mean, TorchRL's :class:`~torchrl.objectives.CQLLoss` samples it.
+    policy's mean (:class:`~torchrl_duq.objectives.MeanTargetCQLLoss`), where TorchRL's
+    :class:`~torchrl.objectives.CQLLoss` samples it, and d3rlpy's actor head clamps the
+    log-std to ``[-20, 2]`` (:class:`~torchrl_duq.objectives.ClampedLogStd`).
 
     TorchRL's ``CQLLoss`` sums the penalty over the two Q nets, as the CQL authors' code
     does, where d3rlpy averages it: at d3rlpy's weight and threshold it would press each
@@ -141,7 +160,7 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     exactly: the critic's penalty is ``alpha' * (5 * mean_i(logsumexp_i - Q_i) - 10)``, and
     the multiplier's loss is half of d3rlpy's, which Adam steps the same.
     """
-    actor = _tanh_normal_actor(cfg, spec, obs_dim)
+    actor = _tanh_normal_actor(cfg, spec, obs_dim, D3RLPY_LOG_STD_RANGE)
     kwargs = dict(
         _no_vmap(cfg),
         loss_function="l2",
@@ -153,7 +172,7 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         deterministic_backup=True,
     )
     kwargs = {**kwargs, **cfg.loss_kwargs}
-    loss = CQLLoss(actor, _qvalue(cfg, obs_dim, spec.shape[-1]), action_spec=spec, **kwargs)
+    loss = MeanTargetCQLLoss(actor, _qvalue(cfg, obs_dim, spec.shape[-1]), action_spec=spec, **kwargs)
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
     optimizers = {
@@ -166,7 +185,11 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     if loss.with_lagrange:
         optimizers["alpha_prime"] = _adam(_params([loss.log_alpha_prime]), CQL_ALPHA_LR, cfg)
         keys["alpha_prime"] = ("loss_alpha_prime",)
-    settings = _settings(kwargs, alpha_lr=CQL_ALPHA_LR, alpha_prime_lr=CQL_ALPHA_LR if loss.with_lagrange else None)
+    settings = _settings(
+        kwargs, alpha_lr=CQL_ALPHA_LR, alpha_prime_lr=CQL_ALPHA_LR if loss.with_lagrange else None,
+        target_action="mean" if loss.deterministic_backup and not loss.max_q_backup else "sample",
+        actor_log_std_range=list(D3RLPY_LOG_STD_RANGE),
+    )
     return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), settings=settings)
 
 
