@@ -25,6 +25,7 @@ class MeanTargetCQLLoss(CQLLoss):
         >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
         >>> from torchrl.data import Bounded
         >>> from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+        >>> from torchrl.objectives import SoftUpdate
         >>> spec = Bounded(-1.0, 1.0, shape=(2,))
         >>> actor = ProbabilisticActor(
         ...     TensorDictModule(nn.Sequential(MLP(in_features=3, out_features=4, num_cells=[8]),
@@ -32,6 +33,7 @@ class MeanTargetCQLLoss(CQLLoss):
         ...     in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal)
         >>> qvalue = ValueOperator(MLP(in_features=5, out_features=1, num_cells=[8]), ["observation", "action"])
         >>> loss = MeanTargetCQLLoss(actor, qvalue, action_spec=spec, deterministic_backup=True)
+        >>> updater = SoftUpdate(loss, tau=0.005)  # the target Q nets' Polyak average
         >>> data = TensorDict({"observation": torch.randn(4, 3), "action": torch.rand(4, 2) * 2 - 1,
         ...     "next": {"observation": torch.randn(4, 3), "reward": torch.randn(4, 1),
         ...              "done": torch.zeros(4, 1, dtype=torch.bool),
