@@ -1,6 +1,7 @@
 """The console script: every option explained with its default, bad input in one line."""
 import argparse
 import importlib
+import re
 
 import pytest
 
@@ -50,7 +51,9 @@ def test_console_reports_bad_input_in_one_line(capsys, monkeypatch):
     assert err.splitlines()[0].startswith(
         "torchrl-duq demo: error: ValueError: Unknown dataset name 'hopper': expected '<domain>-<level>'"
     )
-    assert "Traceback" not in err and "TORCHRL_DUQ_TRACEBACK=1" in err
+    assert "Traceback" not in err and "TORCHRL_DUQ_TRACEBACK=1 shows the traceback" in err
+    # where it was raised, so a bug that raises a ValueError is not hidden either
+    assert re.search(r"\(raised in torchrl_duq/data/\w+\.py:\d+, \w+;", err.splitlines()[1])
     # main, the function, raises as before; the environment variable gives the traceback back
     with pytest.raises(ValueError, match="Unknown dataset name 'hopper'"):
         cli.main(["demo", "--dataset", "hopper"])
@@ -59,11 +62,33 @@ def test_console_reports_bad_input_in_one_line(capsys, monkeypatch):
         cli.console(["demo", "--dataset", "hopper"])
 
 
-def test_console_lets_internal_errors_through(monkeypatch):
+def test_console_lets_internal_errors_through(monkeypatch, capsys):
     # a bug (here a RuntimeError) keeps its traceback: only a user's bad input is shortened
     def broken(args):
         raise RuntimeError("internal")
 
-    monkeypatch.setattr(importlib.import_module("torchrl_duq.report"), "run", broken)
+    report = importlib.import_module("torchrl_duq.report")
+    monkeypatch.setattr(report, "run", broken)
     with pytest.raises(RuntimeError, match="internal"):
         cli.console(["report", "somewhere"])
+
+    # a KeyError from a bug is shortened, but names the line that raised it
+    def buggy(args):
+        return {}["final_score"]
+
+    monkeypatch.setattr(report, "run", buggy)
+    assert cli.console(["report", "somewhere"]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == "torchrl-duq report: error: KeyError: final_score"
+    assert lines[1].startswith("(raised in ") and "test_cli.py" in lines[1] and ", buggy;" in lines[1]
+
+
+def test_console_reports_a_locked_run_in_one_line(monkeypatch, capsys):
+    from torchrl_duq.train import RunLockedError
+
+    def locked(args):
+        raise RunLockedError("runs/x is being trained by another process (pid 1)")
+
+    monkeypatch.setattr(importlib.import_module("torchrl_duq.train.cli"), "run", locked)
+    assert cli.console(["train"]) == 2
+    assert capsys.readouterr().err.startswith("torchrl-duq train: error: RunLockedError: runs/x is being trained")

@@ -43,4 +43,8 @@ def test_weight_caveat_quotes_the_results_page():
     page = (ROOT / "results" / "README.md").read_text()
     kept = page.split("Mean DUQ weight per dataset state of the fits")[1].split("\n\n")[1]
     rows = {line.split("|")[1].strip(): [c.split()[0] for c in line.split("|")[2:4]] for line in kept.splitlines()[2:]}
-    assert quoted == (rows["256"][1], rows["4096"][1], rows["256"][0], rows["4096"][0])
+    page_figures = (rows["256"][1], rows["4096"][1], rows["256"][0], rows["4096"][0])
+    assert quoted == page_figures, (
+        f"README's many-clusters caveat quotes {quoted}, the regenerated results page gives {page_figures}: "
+        "update the README's figures"
+    )

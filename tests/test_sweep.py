@@ -249,6 +249,29 @@ class TestRun:
         (record,) = run_sweep([changed], parallel=1, threads=1, progress=False)
         assert record["status"] == "failed" and "ConfigMismatchError" in record["error"] and "batch_size" in record["error"]
 
+    def test_a_run_finished_under_other_algorithm_settings_is_not_counted(self, tmp_path, hopper_file):
+        import json
+
+        from torchrl_duq.sweep import _status
+        from torchrl_duq.train import ConfigMismatchError, RunFiles, train
+
+        spec = tiny_grid(tmp_path, hopper_file, algo=["td3bc"])
+        (cfg,) = expand_grid(spec)
+        run_sweep([cfg], parallel=1, threads=1, progress=False)
+        files = RunFiles(cfg.run_dir())
+        saved = files.read_config()
+        assert saved["loss_settings"]["alpha"] == 2.5 and _status(cfg) == "finished"
+        # the code's defaults changed after the run finished (as CQL's did): not this code's result
+        (files.dir / "config.json").write_text(json.dumps({**saved, "loss_settings": {**saved["loss_settings"], "alpha": 5.0}}))
+        assert _status(cfg) == "mismatch"
+        with pytest.raises(ConfigMismatchError, match=r"other algorithm settings than this code's \(alpha: saved 5.0 vs now 2.5\)"):
+            train(cfg)
+        (record,) = run_sweep([cfg], parallel=1, threads=1, progress=False)
+        assert record["status"] == "failed" and "alpha: saved 5.0 vs now 2.5" in record["error"]
+        # a run saved before settings were recorded cannot be compared: it stays finished
+        (files.dir / "config.json").write_text(json.dumps({k: v for k, v in saved.items() if k != "loss_settings"}))
+        assert _status(cfg) == "finished" and train(cfg)["steps"] == cfg.steps
+
     def test_a_dead_ray_worker_is_recorded_not_raised(self):
         from concurrent.futures.process import BrokenProcessPool
 

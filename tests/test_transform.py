@@ -860,6 +860,49 @@ class TestErrors:
         with pytest.raises(KeyError, match="next.*reward"):
             duq(bad)
 
+    def test_per_agent_states_of_a_nested_tensordict(self):
+        # TorchRL's multi-agent layout: the root of batch [N], the agents' group of batch [N, agents]
+        from torchrl.testing.mocking_classes import NestedCountingEnv
+
+        g = torch.Generator().manual_seed(0)
+        obs, next_obs = torch.randn(60, 3, 2, generator=g), torch.randn(60, 3, 2, generator=g)
+        agents = TensorDict({"observation": obs}, [60, 3])
+        nxt = TensorDict({"observation": next_obs, "reward": torch.rand(60, 3, 1, generator=g)}, [60, 3])
+        td = TensorDict({"agents": agents, "next": {"agents": nxt, "done": torch.zeros(60, 1, dtype=torch.bool)}}, [60])
+        keys = dict(
+            state_key=("agents", "observation"), reward_key=("next", "agents", "reward"),
+            original_reward_key=("next", "agents", "reward_original"),
+        )
+        # each agent's state is a row: the fit of the 180 states
+        flat = DUQTransform(n_clusters=4, seed=0).fit(obs.reshape(-1, 2))
+        duq = DUQTransform(n_clusters=4, seed=0, **keys).fit(td)
+        torch.testing.assert_close(duq.weights_, flat.weights_, rtol=0, atol=0)
+        out = duq(td)
+        expected = td["next", "agents", "reward"] * flat.weight(next_obs.reshape(-1, 2)).view(60, 3, 1)
+        torch.testing.assert_close(out["next", "agents", "reward"], expected)
+        # in a buffer: fitted the same, no cluster column (a stored row holds 3 agents), searched
+        rb = full_buffer(td.clone())
+        in_rb = DUQTransform(n_clusters=4, seed=0, **keys).fit(rb)
+        torch.testing.assert_close(in_rb.weights_, flat.weights_, rtol=0, atol=0)
+        rb.append_transform(in_rb)
+        rb.extend(td[:5].clone())
+        assert not any("duq_cluster" in str(k) for k in rb.storage._storage.keys(True, True))
+        batch = rb.sample(16)
+        weights = flat.weight(batch["next", "agents", "observation"]).unsqueeze(-1)
+        torch.testing.assert_close(batch["next", "agents", "reward"], batch["next", "agents", "reward_original"] * weights)
+        # and in an env whose observations and rewards are nested per agent
+        env = NestedCountingEnv(nest_obs_action=True, nest_reward=True, nested_dim=3)
+        rollout = env.rollout(8)
+        env_duq = DUQTransform(
+            n_clusters=2, seed=0, state_key=("data", "states"), reward_key=("next", "data", "reward"),
+            original_reward_key=("next", "data", "reward_original"),
+        ).fit(rollout)
+        shaped = TransformedEnv(env, env_duq).rollout(5)
+        torch.testing.assert_close(
+            shaped["next", "data", "reward"],
+            shaped["next", "data", "reward_original"] * env_duq.weight(shaped["next", "data", "states"]).unsqueeze(-1),
+        )
+
     def test_in_and_out_keys_follow_the_named_keys(self):
         duq = DUQTransform(n_clusters=3, state_key="obs", reward_key=("next", "rew"), seed=0)
         assert duq.in_keys == [("next", "obs"), ("next", "rew")]

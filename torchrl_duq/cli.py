@@ -10,6 +10,7 @@ import argparse
 import importlib
 import os
 import sys
+import traceback
 
 # name -> (module, one-line help)
 COMMANDS = {
@@ -38,8 +39,9 @@ class HelpFormatter(argparse.HelpFormatter):
         return f"{help_} (default: {str(default).replace('%', '%%')})"
 
 
-# What a user's bad input raises (a missing file, a bad value, a wrong type or key): the console
-# script prints the message, not a traceback (TORCHRL_DUQ_TRACEBACK=1 shows it).
+# What a user's bad input raises (a missing file, a bad value, a wrong type or key, a run that
+# another process trains): the console script prints the message and where it was raised, not
+# the traceback (TORCHRL_DUQ_TRACEBACK=1 shows it).
 USER_ERRORS = (ValueError, TypeError, KeyError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError)
 
 
@@ -70,17 +72,31 @@ def main(argv: list[str] | None = None) -> int:
 
 def console(argv: list[str] | None = None) -> int:
     """The console script: :func:`main`, with a user's bad input reported in one line (exit code 2)."""
+    from torchrl_duq.train import RunLockedError
+
     try:
         return main(argv)
-    except USER_ERRORS as err:
+    except (*USER_ERRORS, RunLockedError) as err:
         if os.environ.get("TORCHRL_DUQ_TRACEBACK"):
             raise
         argv = sys.argv[1:] if argv is None else list(argv)
         command = " ".join(["torchrl-duq", *argv[:1]])
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        frame = traceback.extract_tb(err.__traceback__)[-1]
         print(f"{command}: error: {type(err).__name__}: {message}", file=sys.stderr)
-        print("(set TORCHRL_DUQ_TRACEBACK=1 to see where it was raised)", file=sys.stderr)
+        print(
+            f"(raised in {_short_path(frame.filename)}:{frame.lineno}, {frame.name}; "
+            "TORCHRL_DUQ_TRACEBACK=1 shows the traceback)",
+            file=sys.stderr,
+        )
         return 2
+
+
+def _short_path(filename: str) -> str:
+    # the package's own files relative to its folder, others as they are
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.path.abspath(filename)
+    return os.path.relpath(path, root) if path.startswith(root + os.sep) else filename
 
 
 if __name__ == "__main__":

@@ -443,7 +443,12 @@ class DUQTransform(Transform):
         if isinstance(data, TensorDictBase):
             if data.batch_dims != 1:
                 data = data.reshape(-1)
-            return self._features(data, self.state_key), storage_td
+            x = self._features(data, self.state_key)
+            if x.ndim > 2:
+                # per-agent states of a nested TensorDict: one row per agent, and no column (the
+                # storage's rows hold several agents each)
+                return x.reshape(-1, x.shape[-1]), None
+            return x, storage_td
         if isinstance(data, torch.Tensor) or hasattr(data, "__array__"):
             x = torch.as_tensor(data)
             if x.ndim != 2:
@@ -585,7 +590,8 @@ class DUQTransform(Transform):
         chunks = []
         for start in range(0, n, _TRANSFORM_CHUNK):
             out = self._through(before_me, stored[start : min(n, start + _TRANSFORM_CHUNK)].clone())
-            chunks.append(self._features(out.reshape(-1), self.state_key))
+            features = self._features(out.reshape(-1), self.state_key)
+            chunks.append(features.reshape(-1, features.shape[-1]))  # per-agent states: a row each
         return torch.cat(chunks)
 
     def _check_cache_target(self, storage_td) -> None:
@@ -748,6 +754,8 @@ class DUQTransform(Transform):
         codes = td.get(self._cache_entry(), None)
         if codes is None or codes.dtype != torch.int64:
             return None, None  # a batch cast as a whole (td.double()) cast its column too: search it
+        if codes.shape != features.shape[:-1]:
+            return None, None  # one code per row, several states per row (per-agent): search them
         fp = self._fingerprint(features, self._token())
         labels = codes.sub(fp.to(codes.device), alpha=self.n_clusters).sub_(self._code_mark())
         valid = (labels >= 0) & (labels < self.n_clusters)
@@ -886,6 +894,8 @@ class DUQTransform(Transform):
         if self.is_fitted and self.cache_key is not None and self.parent is None:
             self._check_cache_target(tensordict)
             features = self._features(tensordict, self._feature_key(self.state_key))
+            if features.shape[:-1] != tensordict.batch_size:
+                return tensordict  # per-agent states (nested): no column, as fit writes none
             tensordict.set(self._cache_entry(), self._codes(features, self._assign(features), self._token()))
         return tensordict
 
@@ -1086,16 +1096,20 @@ def _written(storage_td: TensorDictBase, n: int) -> TensorDictBase:
     return storage_td[: n // per_row].reshape(-1)
 
 def _vector(td: TensorDictBase, key: NestedKey, argument: str) -> torch.Tensor:
-    """The entry at ``key``, one vector per element of ``td``'s batch; a clear error otherwise."""
+    """The entry at ``key``, one vector per element of the batch of the TensorDict holding it
+    (a nested one, as TorchRL's multi-agent ``("agents", ...)`` groups of batch [N, agents], may
+    have more dimensions than ``td``); a clear error otherwise."""
     value = _get(td, key)
-    if value.ndim != td.batch_dims + 1:
-        per_row = tuple(value.shape[td.batch_dims :])
+    holder = td.get(key[:-1]) if isinstance(key, tuple) and len(key) > 1 else td
+    batch = holder.batch_size if isinstance(holder, TensorDictBase) else td.batch_size
+    if value.ndim != len(batch) + 1:
+        per_row = tuple(value.shape[len(batch) :])
         raise ValueError(
             f"DUQ clusters one vector per transition, but {key!r} has shape {per_row} per element "
-            f"of a batch of shape {tuple(td.batch_size)}. Flatten it to one vector per transition "
-            f"(TorchRL's FlattenObservation or CatTensors, before DUQ), give the TensorDict a batch "
-            f"size that leaves one vector per element (e.g. [N, agents] for per-agent states), or set "
-            f"{argument} to a vector entry."
+            f"of a batch of shape {tuple(batch)}. Flatten it to one vector per transition "
+            f"(TorchRL's FlattenObservation or CatTensors, before DUQ), keep per-agent states in a "
+            f"TensorDict whose batch size counts the agents (e.g. [N, agents], as TorchRL's "
+            f"multi-agent envs nest them), or set {argument} to a vector entry."
         )
     return value
 

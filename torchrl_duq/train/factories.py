@@ -18,6 +18,8 @@ algorithms' papers; every loss keyword can be overridden through
 """
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -31,7 +33,7 @@ from torchrl.objectives import IQLLoss, LossModule, SACLoss, SoftUpdate, TD3BCLo
 from torchrl_duq.objectives import BCQLoss, BCQPerturbation, BCQVAE, ClampedLogStd, MeanTargetCQLLoss
 from torchrl_duq.train.config import TrainConfig
 
-__all__ = ["FACTORIES", "Agent", "make_agent", "make_bcq", "make_cql", "make_iql", "make_sac", "make_td3bc"]
+__all__ = ["FACTORIES", "Agent", "make_agent", "make_bcq", "make_cql", "make_iql", "make_sac", "make_td3bc", "settings_for"]
 
 
 @dataclass
@@ -294,6 +296,21 @@ FACTORIES: dict[str, Callable[[TrainConfig, TensorSpec, int], Agent]] = {
     "iql": make_iql,
     "td3bc": make_td3bc,
 }
+
+
+def settings_for(cfg: TrainConfig) -> dict:
+    """The algorithm settings a run of ``cfg`` records (``loss_settings``), as its JSON gives them back.
+
+    They do not depend on the environment's sizes: a tiny agent on the CPU gives them.
+
+    Examples:
+        >>> settings_for(TrainConfig(algo="cql"))["target_action"]
+        'mean'
+    """
+    from torchrl.data import Bounded
+
+    tiny = dataclasses.replace(cfg, device="cpu", hidden=(1,), vae_hidden=(1,))
+    return json.loads(json.dumps(make_agent(tiny, Bounded(-1.0, 1.0, shape=(1,)), 1).settings))
 
 
 def make_agent(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:

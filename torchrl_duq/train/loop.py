@@ -45,7 +45,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
 from torchrl_duq.train.config import RESUMABLE_LOGGERS, ConfigMismatchError, TrainConfig, check_device_available
-from torchrl_duq.train.factories import Agent, make_agent
+from torchrl_duq.train.factories import Agent, make_agent, settings_for
 
 __all__ = [
     "DatasetMismatchError",
@@ -498,6 +498,28 @@ def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     return transform, summary or {**transform.fit_summary(), "fit_seconds": None}
 
 
+def check_same_settings(saved: dict, settings: dict, run_dir) -> None:
+    """Refuses a run directory whose ``config.json`` recorded other algorithm settings (``loss_settings``).
+
+    A run saved before the settings were recorded passes (nothing to compare).
+
+    Raises:
+        ConfigMismatchError: naming each setting that differs.
+    """
+    saved_settings = saved.get("loss_settings")
+    if saved_settings is None or saved_settings == settings:
+        return
+    diff = ", ".join(
+        f"{k}: saved {saved_settings.get(k)!r} vs now {settings.get(k)!r}"
+        for k in sorted(set(saved_settings) | set(settings)) if saved_settings.get(k) != settings.get(k)
+    )
+    raise ConfigMismatchError(
+        f"{run_dir} was trained with other algorithm settings than this code's ({diff}): the "
+        "defaults changed since it started. Finish it with the code it started with "
+        "(config.json's code_version), or move the run directory away to train it anew."
+    )
+
+
 def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
     """Trains one offline run and returns its ``result.json`` content.
 
@@ -534,6 +556,8 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         cfg.check_same_run(saved, files.dir)
     result = files.finished_result(cfg.steps)
     if result is not None:
+        # a run finished under other algorithm settings is not this code's result
+        check_same_settings(saved or {}, settings_for(cfg), files.dir)
         return result
     with run_lock(files.dir):
         return _train(cfg, files, replay_buffer)
@@ -559,17 +583,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     env = make_env(cfg.env, device=cfg.device)
     agent = make_agent(cfg, env.action_spec, info.obs_dim)
     settings = json.loads(json.dumps(agent.settings))
-    saved_settings = saved.get("loss_settings")
-    if ckpt is not None and saved_settings is not None and saved_settings != settings:
-        diff = ", ".join(
-            f"{k}: saved {saved_settings.get(k)!r} vs now {settings.get(k)!r}"
-            for k in sorted(set(saved_settings) | set(settings)) if saved_settings.get(k) != settings.get(k)
-        )
-        raise ConfigMismatchError(
-            f"{files.dir} was trained with other algorithm settings than this code's ({diff}): the "
-            "defaults changed since it started. Finish it with the code it started with "
-            "(config.json's code_version), or delete the run directory to train it anew."
-        )
+    if ckpt is not None:
+        check_same_settings(saved, settings, files.dir)
     update = make_update(agent, bf16=cfg.bf16)
     duq, duq_fit = _apply_duq(cfg, replay_buffer, ckpt and ckpt.get("duq")) if cfg.duq else (None, None)
 
