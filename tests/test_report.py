@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
@@ -87,6 +89,36 @@ def test_a_cell_whose_seeds_recorded_other_algorithm_settings_is_flagged(tmp_pat
     assert table1(collect_runs(tmp_path)).endswith(
         '\nWarning: the seeds of BCQ original on hopper differ in loss_settings {"num_samples": 100} / {"num_samples": 10}.\n'
     )
+
+
+def test_runs_finished_under_other_algorithm_settings_are_left_out(tmp_path, monkeypatch):
+    import json
+
+    from torchrl_duq.train.factories import settings_for
+
+    monkeypatch.chdir(tmp_path)
+    now = settings_for(TrainConfig(algo="td3bc"))
+    for seed, score, settings in ((0, 10.0, now), (1, 30.0, {**now, "alpha": 5.0}), (2, 20.0, None)):
+        fake_run("runs", "hopper", "td3bc", False, seed, [1.0, score], steps=20)
+        path = Path("runs/hopper/td3bc-original") / f"seed{seed}" / "config.json"
+        cfg = json.loads(path.read_text())
+        if settings is not None:  # seed 2: a run from before settings were recorded, kept
+            cfg["loss_settings"] = settings
+        path.write_text(json.dumps(cfg))
+    grid = Path("grid.yaml")
+    grid.write_text("out_dir: runs\nbase: {steps: 20, dataset: hopper-medium, algo: td3bc}\ngrid:\n  seed: [0, 1, 2]\n")
+    status = grid_status(grid)
+    assert (status["finished"], status["not_started"], status["steps_left"]) == (2, 1, {"td3bc": 20})
+    assert status["stale"] == [("runs/hopper/td3bc-original/seed1", "alpha 5.0 (now 2.5)")]
+    report = write_report("runs", "out", grids=[grid])
+    assert "| TD3+BC | original | 15.00 ± 5.00 (n=2) |" in report["table"]  # seeds 0 and 2, not seed 1's 30
+    page = Path("out/README.md").read_text()
+    assert "Left out of every table" in page and "- `runs/hopper/td3bc-original/seed1`: alpha 5.0 (now 2.5)" in page
+    assert "| `grid.yaml` | 3 | 2 | 0 | 1 |" in page
+    # an archive of runs made under older defaults: every run counts
+    archive = write_report("runs", "archive", any_settings=True)
+    assert "| TD3+BC | original | 20.00 ± 8.16 (n=3) |" in archive["table"]
+    assert "Left out" not in Path("archive/README.md").read_text()
 
 
 def test_moving_average_window_one_is_identity():

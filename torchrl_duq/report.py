@@ -23,6 +23,7 @@ Reads every run directory under ``RUNS_DIR`` (a ``config.json`` with an
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -98,7 +99,30 @@ def _read_run(run_dir: str | Path, steps: int | None = None) -> dict | None:
     result = files.read_result()
     if result is not None and (evals[-1]["step"] != result["steps"] or (steps is not None and result["steps"] < steps)):
         result = None
-    return {"dir": files.dir, "config": TrainConfig.with_defaults(config), "evals": evals, "result": result}
+    return {"dir": files.dir, "config": TrainConfig.with_defaults(config), "evals": evals, "result": result,
+            "stale": _stale_settings(config)}
+
+
+def _is_stale(run: dict) -> bool:
+    return run["result"] is not None and bool(run.get("stale"))
+
+
+def _current(runs) -> list[dict]:
+    """The runs but those finished under other algorithm settings than this code's."""
+    return [run for run in runs if not _is_stale(run)]
+
+
+def _stale_settings(config: dict) -> str | None:
+    """How a run's recorded algorithm settings differ from this code's (None: they agree, or none recorded)."""
+    from torchrl_duq.train.factories import settings_for
+
+    saved = config.get("loss_settings")
+    if saved is None:
+        return None
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    now = settings_for(TrainConfig.from_dict({k: v for k, v in config.items() if k in names}))
+    diff = [f"{k} {saved.get(k)!r} (now {now.get(k)!r})" for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+    return ", ".join(diff) or None
 
 
 def collect_runs(runs_dir: str | Path) -> list[dict]:
@@ -340,17 +364,25 @@ def grid_status(grid_path: str | Path) -> dict:
         without their checkpoint to the earlier training's ``(rows, last step)``
         (``evals.previous.jsonl``); ``plan`` says in words how many runs of each algorithm and budget the grid holds;
         ``steps_left`` maps each algorithm to the gradient steps its unfinished runs still need
-        (counted from their last evaluation, as a resumed run may redo the steps after it).
+        (counted from their last evaluation, as a resumed run may redo the steps after it);
+        ``stale`` lists ``(run_dir, how)`` for the runs finished under other algorithm settings than
+        this code's (counted as not started: they train again from step 0 once moved away).
     """
     from torchrl_duq.sweep import expand_grid, load_grid
 
     configs = expand_grid(load_grid(grid_path))
-    finished, in_progress, restarted, new = 0, [], {}, 0
+    finished, in_progress, restarted, new, stale = 0, [], {}, 0, []
     steps_left = defaultdict(int)
     for cfg in configs:
         files = RunFiles(cfg.run_dir())
         if files.finished_result(cfg.steps) is not None:
-            finished += 1
+            why = _stale_settings(files.read_config() or {})
+            if why is None:
+                finished += 1
+                continue
+            stale.append((str(cfg.run_dir()), why))  # to train again, from step 0
+            new += 1
+            steps_left[cfg.algo] += cfg.steps
             continue
         evals, previous = files.read_evals(), files.read_previous()
         if evals or previous:
@@ -368,7 +400,8 @@ def grid_status(grid_path: str | Path) -> dict:
         for (algo, steps, batch, every, episodes), n in plan.items()
     )
     return {"grid": str(grid_path), "runs": len(configs), "finished": finished, "in_progress": in_progress,
-            "restarted": restarted, "not_started": new, "plan": plan_text, "steps_left": dict(steps_left)}
+            "restarted": restarted, "not_started": new, "plan": plan_text, "steps_left": dict(steps_left),
+            "stale": stale}
 
 
 def update_speeds(runs: list[dict]) -> dict[str, float]:
@@ -724,6 +757,8 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
 
 def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: str = "torchrl-duq report") -> str:
     """The results page (``README.md``) of ``runs`` (Table 1 runs) and ``sweep_runs`` (DUQ settings)."""
+    stale = list({Path(r["dir"]).resolve(): r for r in [*runs, *sweep_runs] if _is_stale(r)}.values())
+    runs, sweep_runs = _current(runs), _current(sweep_runs)
     finished = [run for run in runs if run["result"] is not None]
     statuses = [grid_status(grid) for grid in grids]
     envs = _envs(finished)
@@ -756,6 +791,14 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
                     line += (f" (training again from step 0 without its checkpoint: the earlier training's "
                              f"{n_earlier} evaluations, to step {last}, wait in `evals.previous.jsonl`)")
                 parts.append(line)
+        parts.append("")
+    if stale:
+        parts.append(
+            "Left out of every table: finished runs trained under other algorithm settings than this "
+            "code's (the defaults changed since); the grid counts them as not started. Move them away "
+            "to train them again:\n"
+        )
+        parts += [f"- `{run['dir']}`: {run['stale']}" for run in stale]
         parts.append("")
     if versions:
         parts.append("Code versions (git commit: runs): " + ", ".join(f"`{k}`: {v}" for k, v in sorted(versions.items())) + "\n")
@@ -819,7 +862,8 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
 
 
 def write_report(
-    runs_dir: str | Path, out_dir: str | Path, *, window: int = 5, sweep_dir=None, grids=(), command: str | None = None
+    runs_dir: str | Path, out_dir: str | Path, *, window: int = 5, sweep_dir=None, grids=(), command: str | None = None,
+    any_settings: bool = False,
 ) -> dict:
     """Writes ``table1.md``, ``README.md`` and the curve PNGs of ``runs_dir`` into ``out_dir``.
 
@@ -830,6 +874,8 @@ def write_report(
         sweep_dir (optional): the DUQ-settings sweep: its grid file, or the root of its run directories.
         grids (optional): grid files whose progress the page reports.
         command (str, optional): the command line printed at the top of the page.
+        any_settings (bool): tabulate runs finished under other algorithm settings than this code's
+            too (an archive of runs made under older defaults); by default they are listed and left out.
 
     Returns:
         ``{"table": markdown, "table_path": Path, "readme_path": Path, "plots": [Path, ...], "runs": int}``.
@@ -837,6 +883,9 @@ def write_report(
     moving_average([], window)  # a bad window is refused before anything is written
     runs = collect_runs(runs_dir)
     sweep_runs = _sweep_runs(sweep_dir)
+    if any_settings:
+        for run in [*runs, *sweep_runs]:
+            run["stale"] = None
     if not runs and not sweep_runs and not grids:
         raise FileNotFoundError(
             f"No run directories (config.json + evals.jsonl) under {runs_dir}; "
@@ -844,10 +893,10 @@ def write_report(
         )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    table = table1(runs)
+    table = table1(_current(runs))
     table_path = out_dir / "table1.md"
     table_path.write_text(TABLE1_CAPTION + table)
-    plots = plot_curves(runs, out_dir, window=window)
+    plots = plot_curves(_current(runs), out_dir, window=window)
     readme_path = out_dir / "README.md"
     page = readme(runs, sweep_runs=sweep_runs, grids=grids, command=command or f"torchrl-duq report {runs_dir}")
     readme_path.write_text(page)
@@ -865,6 +914,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--grid", action="append", default=[], help="a grid file whose progress to report (repeatable)"
     )
+    parser.add_argument(
+        "--any-settings", action="store_true",
+        help="tabulate runs finished under other algorithm settings than this code's too (an archive of runs "
+        "made under older defaults); by default they are listed and left out",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -876,8 +930,12 @@ def run(args: argparse.Namespace) -> int:
     for grid in args.grid:
         words += ["--grid", grid]
     words += ["--out", out] + (["--window", str(args.window)] if args.window != 5 else [])
+    words += ["--any-settings"] if args.any_settings else []
     command = " ".join(shlex.quote(w) for w in words)
-    report = write_report(args.runs_dir, out, window=args.window, sweep_dir=args.sweep, grids=args.grid, command=command)
+    report = write_report(
+        args.runs_dir, out, window=args.window, sweep_dir=args.sweep, grids=args.grid, command=command,
+        any_settings=args.any_settings,
+    )
     print(report["table"])
     print(json.dumps({"runs": report["runs"], "table": str(report["table_path"]), "readme": str(report["readme_path"]),
                       "plots": [str(p) for p in report["plots"]]}))
