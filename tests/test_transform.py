@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-from torchrl.envs import Compose, ParallelEnv, RewardScaling, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, ObservationNorm, ParallelEnv, RewardScaling, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 
@@ -890,6 +890,11 @@ class TestErrors:
         batch = rb.sample(16)
         weights = flat.weight(batch["next", "agents", "observation"]).unsqueeze(-1)
         torch.testing.assert_close(batch["next", "agents", "reward"], batch["next", "agents", "reward_original"] * weights)
+        # through a buffer transform that changes the states: the states as sampling gives them
+        normed = full_buffer(td.clone())
+        normed.append_transform(ObservationNorm(loc=1.0, scale=2.0, in_keys=[("agents", "observation"), ("next", "agents", "observation")]))
+        as_sampled = DUQTransform(n_clusters=4, seed=0).fit((obs * 2.0 + 1.0).reshape(-1, 2))
+        torch.testing.assert_close(DUQTransform(n_clusters=4, seed=0, **keys).fit(normed).weights_, as_sampled.weights_, rtol=0, atol=0)
         # and in an env whose observations and rewards are nested per agent
         env = NestedCountingEnv(nest_obs_action=True, nest_reward=True, nested_dim=3)
         rollout = env.rollout(8)
