@@ -921,7 +921,13 @@ class TestErrors:
             duq.in_keys = [("next", "observation"), ("next", "reward")]
         with pytest.raises(AttributeError, match="out_keys are"):
             duq.out_keys = ["reward"]
+        with pytest.raises(AttributeError, match="in_keys are .*cannot be changed in place"):
+            duq.in_keys.append(("next", "other"))
+        with pytest.raises(AttributeError, match="out_keys are .*cannot be changed in place"):
+            duq.out_keys[0] = ("next", "other")
         assert duq.in_keys == [("next", "obs"), ("next", "rew")]
+        # reading them as TorchRL does: new lists, copies and pickles are plain
+        assert duq.in_keys + ["x"] == [("next", "obs"), ("next", "rew"), "x"] and type(copy.copy(duq.in_keys)) is list
 
     def test_states_that_are_not_vectors_are_refused_before_any_change(self):
         td, _, _ = hand_built()

@@ -265,7 +265,7 @@ class DUQTransform(Transform):
     # other keys would be silently ignored by the shaping, so it is refused instead.
     @property
     def in_keys(self) -> list[NestedKey]:
-        return self._keys_in()
+        return _DerivedKeys("in_keys", self._keys_in())
 
     @in_keys.setter
     def in_keys(self, value) -> None:
@@ -273,7 +273,7 @@ class DUQTransform(Transform):
 
     @property
     def out_keys(self) -> list[NestedKey]:
-        return self._keys_out()
+        return _DerivedKeys("out_keys", self._keys_out())
 
     @out_keys.setter
     def out_keys(self, value) -> None:
@@ -282,12 +282,8 @@ class DUQTransform(Transform):
     @staticmethod
     def _check_keys(name: str, value, keys: list[NestedKey]) -> None:
         given = [value] if isinstance(value, (str, tuple)) else list(value or [])
-        if [unravel_key(k) for k in given] != keys:
-            raise AttributeError(
-                f"DUQTransform's {name} are {keys}, set by its state_key, action_key, reward_key and "
-                f"original_reward_key; got {given}. Build the transform with those instead, e.g. "
-                "DUQTransform(state_key='obs', reward_key=('next', 'rew'))."
-            )
+        if [unravel_key(k) for k in given] != list(keys):
+            raise AttributeError(_keys_message(name, list(keys), f"got {given}"))
 
     # ------------------------------------------------------------------ state
     def __getattr__(self, name: str):
@@ -1083,6 +1079,30 @@ def _get(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
         )
     return value
 
+
+def _keys_message(name: str, keys: list, what: str) -> str:
+    return (
+        f"DUQTransform's {name} are {keys}, set by its state_key, action_key, reward_key and "
+        f"original_reward_key; {what}. Build the transform with those instead, e.g. "
+        "DUQTransform(state_key='obs', reward_key=('next', 'rew'))."
+    )
+
+
+class _DerivedKeys(list):
+    """A transform's in_keys/out_keys as a list that refuses changes in place (they would be ignored)."""
+
+    def __init__(self, name: str, keys: list) -> None:
+        super().__init__(keys)
+        self._name = name
+
+    def _refuse(self, *args, **kwargs):
+        raise AttributeError(_keys_message(self._name, list(self), "they cannot be changed in place"))
+
+    append = extend = insert = remove = pop = clear = sort = reverse = _refuse
+    __setitem__ = __delitem__ = __iadd__ = __imul__ = _refuse
+
+    def __reduce__(self):  # pickles (and copies) as the plain list it is
+        return list, (list(self),)
 
 def _written_rows(storage) -> int:
     """How many rows of a tensor storage's TensorDict hold data: a prefix along its first dimension
