@@ -285,6 +285,30 @@ def test_cql_actor_head_is_d3rlpys():
     assert "actor_log_std_range" not in sac.settings
 
 
+def test_iql_actor_is_d3rlpys(hopper_data):
+    # d3rlpy's (and the IQL authors') actor: N(tanh(mu(s)), sigma) with one learned log-std per
+    # action dimension, in [-5, 2] by a sigmoid, no tanh on the samples: the actor loss scores
+    # dataset actions with the Gaussian's log-probability, finite at the bounds
+    torch.manual_seed(0)
+    agent = make_agent(TrainConfig(algo="iql", hidden=(16,)).validate(), make_env("hopper").action_spec, 11)
+    actor = agent.loss.actor_network
+    data = hopper_data.storage[:32].clone()
+    data["action"][0] = torch.tensor([1.0, -1.0, 1.0])  # at the bounds
+    with agent.loss.actor_network_params.to_module(actor):
+        mu = actor.module[0].module[0](data["observation"])
+        dist = actor.get_dist(data.clone())
+    sigma = math.exp(-5.0 + 0.5 * 7.0)  # the parameter starts at 0: halfway
+    expected = torch.distributions.Normal(torch.tanh(mu), sigma).log_prob(data["action"]).sum(-1)
+    torch.testing.assert_close(dist.log_prob(data["action"]), expected)
+    assert torch.isfinite(expected[0]) and expected[0] > -100
+    torch.testing.assert_close(dist.deterministic_sample, torch.tanh(mu))
+    with agent.loss.actor_network_params.to_module(actor):
+        actor.module[0].module[1].log_std.data.fill_(-100.0)  # the sigmoid's floor: exp(-5)
+        floor = actor.get_dist(data.clone()).base_dist.scale
+    torch.testing.assert_close(floor, torch.full_like(floor, math.exp(-5.0)))
+    assert agent.settings["actor_log_std_range"] == [-5.0, 2.0]
+
+
 def test_bcq_follows_d3rlpy():
     # d3rlpy's BCQ (the paper's library): n_action_samples=100 in the target and for the
     # evaluation action, a 256x256 VAE (its default encoder)

@@ -6,7 +6,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.objectives import CQLLoss
 
-__all__ = ["ClampedLogStd", "MeanTargetCQLLoss"]
+__all__ = ["MeanTargetCQLLoss"]
 
 
 class MeanTargetCQLLoss(CQLLoss):
@@ -63,33 +63,3 @@ class MeanTargetCQLLoss(CQLLoss):
         next_value = values.get(self.tensor_keys.state_action_value).min(0)[0]
         tensordict.set(("next", self.value_estimator.tensor_keys.value), next_value)
         return self.value_estimator.value_estimate(tensordict).squeeze(-1)
-
-
-class ClampedLogStd(nn.Module):
-    """d3rlpy's Gaussian head: splits the last dimension into a mean and a log-std, clamps the
-    log-std to ``[min_log_std, max_log_std]`` and returns ``(loc, exp(log_std))``.
-
-    TensorDict's :class:`~tensordict.nn.NormalParamExtractor` maps the scale with a biased
-    softplus instead: no upper bound, a floor of 0.01.
-
-    Examples:
-        >>> loc, scale = ClampedLogStd()(torch.tensor([0.5, -0.5, 0.0, -50.0, 0.0, 50.0]))
-        >>> loc
-        tensor([ 0.5000, -0.5000,  0.0000])
-        >>> scale  # exp(-20) at the floor, 1 at 0, exp(2) at the cap
-        tensor([2.0612e-09, 1.0000e+00, 7.3891e+00])
-    """
-
-    def __init__(self, min_log_std: float = -20.0, max_log_std: float = 2.0) -> None:
-        super().__init__()
-        if not min_log_std < max_log_std:
-            raise ValueError(f"min_log_std ({min_log_std}) must be below max_log_std ({max_log_std}).")
-        self.min_log_std = float(min_log_std)
-        self.max_log_std = float(max_log_std)
-
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc, log_std = x.chunk(2, -1)
-        return loc, log_std.clamp(self.min_log_std, self.max_log_std).exp()
-
-    def extra_repr(self) -> str:
-        return f"min_log_std={self.min_log_std}, max_log_std={self.max_log_std}"

@@ -11,9 +11,9 @@ algorithms' papers; every loss keyword can be overridden through
   backward, each optimiser stepped on the same parameters. d3rlpy updates in turn
   (temperature, multiplier, critic, then the actor through the updated critic; BCQ's
   VAE before its critic), each on its own samples: a lag of one step;
-* SAC's and IQL's actors map the scale with TorchRL's biased softplus (no upper bound,
-  a floor of 0.01), where d3rlpy clamps the log-std to [-20, 2] (CQL's actor does);
-  IQL's d3rlpy actor is an unsquashed Gaussian with a state-independent log-std;
+* SAC's actor maps the scale with TorchRL's biased softplus (no upper bound, a floor of
+  0.01), where d3rlpy clamps the log-std to [-20, 2] (CQL's actor does): the SAC runs
+  were made with it;
 * d3rlpy 2.5 and later changed CQL's penalty (per Q net, summed): we follow 1.x-2.4.
 """
 from __future__ import annotations
@@ -27,10 +27,10 @@ import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import TensorSpec
-from torchrl.modules import MLP, ProbabilisticActor, TanhModule, TanhNormal, ValueOperator
+from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, TanhModule, TanhNormal, ValueOperator
 from torchrl.objectives import IQLLoss, LossModule, SACLoss, SoftUpdate, TD3BCLoss
 
-from torchrl_duq.objectives import BCQLoss, BCQPerturbation, BCQVAE, ClampedLogStd, MeanTargetCQLLoss
+from torchrl_duq.objectives import BCQLoss, BCQPerturbation, BCQVAE, ClampedLogStd, MeanTargetCQLLoss, TanhMeanFixedStd
 from torchrl_duq.train.config import TrainConfig
 
 __all__ = ["FACTORIES", "Agent", "make_agent", "make_bcq", "make_cql", "make_iql", "make_sac", "make_td3bc", "settings_for"]
@@ -144,6 +144,8 @@ D3RLPY_CQL_WEIGHT = 5.0
 D3RLPY_CQL_THRESHOLD = 10.0
 # d3rlpy's squashed Gaussian policy: log-std clamped to [-20, 2] (create_squashed_normal_policy)
 D3RLPY_LOG_STD_RANGE = (-20.0, 2.0)
+# d3rlpy's IQL actor (create_non_squashed_normal_policy(min_logstd=-5, max_logstd=2, use_std_parameter=True))
+IQL_LOG_STD_RANGE = (-5.0, 2.0)
 
 
 def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
@@ -215,10 +217,25 @@ def make_sac(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
 def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     """IQL (Kostrikov et al., 2021) with the paper's MuJoCo values: expectile 0.7, temperature 3.
 
-    The paper also scales MuJoCo rewards by 1000 / (the dataset's return range);
-    this factory does not (append a reward scaling after DUQ to add it).
+    The actor is d3rlpy's and the IQL authors': a Gaussian whose mean is ``tanh`` of the
+    network's output, with a state-independent log-std in [-5, 2]
+    (:class:`~torchrl_duq.objectives.TanhMeanFixedStd`), unsquashed, so that the dataset
+    actions' log-probability takes no ``atanh``. The paper also scales MuJoCo rewards by
+    1000 / (the dataset's return range); this factory does not (append a reward scaling
+    after DUQ to add it).
     """
-    actor = _tanh_normal_actor(cfg, spec, obs_dim)
+    act_dim = spec.shape[-1]
+    actor = ProbabilisticActor(
+        TensorDictModule(
+            nn.Sequential(_mlp(obs_dim, act_dim, cfg), TanhMeanFixedStd(act_dim, *IQL_LOG_STD_RANGE)),
+            in_keys=["observation"],
+            out_keys=["loc", "scale"],
+        ),
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=IndependentNormal,
+        return_log_prob=False,
+    )
     value = ValueOperator(_mlp(obs_dim, 1, cfg), in_keys=["observation"])
     kwargs = {**_no_vmap(cfg), "loss_function": "l2", "expectile": 0.7, "temperature": 3.0, **cfg.loss_kwargs}
     loss = IQLLoss(actor, _qvalue(cfg, obs_dim, spec.shape[-1]), value, **kwargs)
@@ -229,7 +246,8 @@ def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         "critic": _adam(_params(loss.qvalue_network_params, loss.value_network_params), critic_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue", "loss_value")}
-    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), settings=_settings(kwargs))
+    settings = _settings(kwargs, actor="tanh-mean normal, state-independent log-std", actor_log_std_range=list(IQL_LOG_STD_RANGE))
+    return Agent(loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), settings=settings)
 
 
 def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
