@@ -112,25 +112,29 @@ def _qvalue(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ValueOperator:
     return ValueOperator(_mlp(obs_dim + act_dim, 1, cfg), in_keys=["observation", "action"])
 
 
-def _tanh_normal_actor(
-    cfg: TrainConfig, spec: TensorSpec, obs_dim: int, log_std_range: tuple[float, float] | None = None
+def _gaussian_actor(
+    cfg: TrainConfig, spec: TensorSpec, obs_dim: int, out_dim: int, head: nn.Module, distribution_class, **distribution_kwargs
 ) -> ProbabilisticActor:
-    # log_std_range: d3rlpy's head (the log-std clamped, then exponentiated); None: TorchRL's
-    # examples' biased softplus, which the SAC and IQL runs were made with
-    act_dim = spec.shape[-1]
-    head = ClampedLogStd(*log_std_range) if log_std_range else NormalParamExtractor(scale_mapping="biased_softplus_1.0")
-    module = TensorDictModule(
-        nn.Sequential(_mlp(obs_dim, 2 * act_dim, cfg), head),
-        in_keys=["observation"],
-        out_keys=["loc", "scale"],
-    )
+    # an MLP of out_dim outputs, a head mapping them to (loc, scale), and the distribution
+    module = TensorDictModule(nn.Sequential(_mlp(obs_dim, out_dim, cfg), head), in_keys=["observation"], out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
         spec=spec,
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": spec.space.low, "high": spec.space.high, "tanh_loc": False},
+        distribution_class=distribution_class,
+        distribution_kwargs=distribution_kwargs,
         return_log_prob=False,
+    )
+
+
+def _tanh_normal_actor(
+    cfg: TrainConfig, spec: TensorSpec, obs_dim: int, log_std_range: tuple[float, float] | None = None
+) -> ProbabilisticActor:
+    # log_std_range: d3rlpy's head (the log-std clamped, then exponentiated); None: TorchRL's
+    # examples' biased softplus, which the SAC runs were made with
+    head = ClampedLogStd(*log_std_range) if log_std_range else NormalParamExtractor(scale_mapping="biased_softplus_1.0")
+    return _gaussian_actor(
+        cfg, spec, obs_dim, 2 * spec.shape[-1], head, TanhNormal, low=spec.space.low, high=spec.space.high, tanh_loc=False
     )
 
 
@@ -225,17 +229,7 @@ def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     after DUQ to add it).
     """
     act_dim = spec.shape[-1]
-    actor = ProbabilisticActor(
-        TensorDictModule(
-            nn.Sequential(_mlp(obs_dim, act_dim, cfg), TanhMeanFixedStd(act_dim, *IQL_LOG_STD_RANGE)),
-            in_keys=["observation"],
-            out_keys=["loc", "scale"],
-        ),
-        in_keys=["loc", "scale"],
-        spec=spec,
-        distribution_class=IndependentNormal,
-        return_log_prob=False,
-    )
+    actor = _gaussian_actor(cfg, spec, obs_dim, act_dim, TanhMeanFixedStd(act_dim, *IQL_LOG_STD_RANGE), IndependentNormal)
     value = ValueOperator(_mlp(obs_dim, 1, cfg), in_keys=["observation"])
     kwargs = {**_no_vmap(cfg), "loss_function": "l2", "expectile": 0.7, "temperature": 3.0, **cfg.loss_kwargs}
     loss = IQLLoss(actor, _qvalue(cfg, obs_dim, spec.shape[-1]), value, **kwargs)
