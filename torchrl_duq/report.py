@@ -100,7 +100,7 @@ def _read_run(run_dir: str | Path, steps: int | None = None) -> dict | None:
     if result is not None and (evals[-1]["step"] != result["steps"] or (steps is not None and result["steps"] < steps)):
         result = None
     return {"dir": files.dir, "config": TrainConfig.with_defaults(config), "evals": evals, "result": result,
-            "stale": _stale_settings(config)}
+            "stale": _stale_settings(config) if result is not None else None}
 
 
 def _is_stale(run: dict) -> bool:
@@ -115,14 +115,13 @@ def _current(runs) -> list[dict]:
 def _stale_settings(config: dict) -> str | None:
     """How a run's recorded algorithm settings differ from this code's (None: they agree, or none recorded)."""
     from torchrl_duq.train.factories import settings_for
+    from torchrl_duq.train.loop import settings_differences
 
-    saved = config.get("loss_settings")
-    if saved is None:
-        return None
+    if config.get("loss_settings") is None:
+        return None  # nothing recorded to compare (and no agent to build)
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     now = settings_for(TrainConfig.from_dict({k: v for k, v in config.items() if k in names}))
-    diff = [f"{k} {saved.get(k)!r} (now {now.get(k)!r})" for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
-    return ", ".join(diff) or None
+    return ", ".join(f"{k} {was!r} (now {new!r})" for k, (was, new) in settings_differences(config, now).items()) or None
 
 
 def collect_runs(runs_dir: str | Path) -> list[dict]:

@@ -188,6 +188,7 @@ def _diff(a: TrainConfig, b: TrainConfig) -> str:
 def _status(cfg: TrainConfig) -> str:
     from torchrl_duq.train import ConfigMismatchError, RunFiles
     from torchrl_duq.train.factories import settings_for
+    from torchrl_duq.train.loop import settings_differences
 
     files = RunFiles(cfg.run_dir())
     saved = files.read_config()
@@ -197,7 +198,7 @@ def _status(cfg: TrainConfig) -> str:
         except ConfigMismatchError:
             return "mismatch"  # run, it fails with the difference; never counted as this config's result
     if files.finished_result(cfg.steps) is not None:
-        if saved is not None and saved.get("loss_settings") not in (None, settings_for(cfg)):
+        if settings_differences(saved or {}, settings_for(cfg)):
             return "mismatch"  # finished under other algorithm settings (the defaults changed since)
         return "finished"
     # a run finished at a smaller budget continues from its checkpoint

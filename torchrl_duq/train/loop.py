@@ -498,6 +498,17 @@ def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     return transform, summary or {**transform.fit_summary(), "fit_seconds": None}
 
 
+def settings_differences(saved: dict, settings: dict) -> dict[str, tuple]:
+    """``{setting: (recorded, now)}`` for the algorithm settings a run's ``config.json`` recorded
+    (``loss_settings``) other than ``settings``; empty when they agree or none were recorded
+    (a run saved before the settings were: nothing to compare)."""
+    recorded = saved.get("loss_settings")
+    if recorded is None or recorded == settings:
+        return {}
+    keys = sorted(set(recorded) | set(settings))
+    return {k: (recorded.get(k), settings.get(k)) for k in keys if recorded.get(k) != settings.get(k)}
+
+
 def check_same_settings(saved: dict, settings: dict, run_dir) -> None:
     """Refuses a run directory whose ``config.json`` recorded other algorithm settings (``loss_settings``).
 
@@ -506,13 +517,10 @@ def check_same_settings(saved: dict, settings: dict, run_dir) -> None:
     Raises:
         ConfigMismatchError: naming each setting that differs.
     """
-    saved_settings = saved.get("loss_settings")
-    if saved_settings is None or saved_settings == settings:
+    differences = settings_differences(saved, settings)
+    if not differences:
         return
-    diff = ", ".join(
-        f"{k}: saved {saved_settings.get(k)!r} vs now {settings.get(k)!r}"
-        for k in sorted(set(saved_settings) | set(settings)) if saved_settings.get(k) != settings.get(k)
-    )
+    diff = ", ".join(f"{k}: saved {was!r} vs now {now!r}" for k, (was, now) in differences.items())
     raise ConfigMismatchError(
         f"{run_dir} was trained with other algorithm settings than this code's ({diff}): the "
         "defaults changed since it started. Finish it with the code it started with "
