@@ -522,8 +522,7 @@ class DUQTransform(Transform):
             cache_labels = labels if self.weight_on == "current" else nearest_center(
                 standardize(cache_features.to(device), loc, scale), augment_centers(centers)
             )
-            codes = torch.zeros(storage_td.shape, dtype=torch.int64, device=storage_td.device)
-            codes.view(-1)[: x.shape[0]] = self._codes(cache_features, cache_labels, int(token)).to(codes.device)
+            codes = self._column(storage_td, cache_features, cache_labels, int(token))
         # Everything is computed: only now are the transform and the storage changed.
         self.loc_ = loc
         self.scale_ = scale
@@ -643,9 +642,7 @@ class DUQTransform(Transform):
         features = self._column_features(x, storage_td)
         if features is None:
             return self
-        codes = torch.zeros(storage_td.shape, dtype=torch.int64, device=storage_td.device)
-        codes.view(-1)[: x.shape[0]] = self._codes(features, self._assign(features), self._token()).to(codes.device)
-        storage_td.set(self._cache_entry(), codes)
+        storage_td.set(self._cache_entry(), self._column(storage_td, features, self._assign(features), self._token()))
         return self
 
     def fit_summary(self) -> dict[str, float]:
@@ -725,6 +722,13 @@ class DUQTransform(Transform):
     def _fp_mask(self) -> int:
         # fingerprints keep the bits that leave room for h * K + cluster below 2**62
         return (1 << (62 - self.n_clusters.bit_length())) - 1
+
+    def _column(self, storage_td: TensorDictBase, features: torch.Tensor, labels: torch.Tensor, token: int) -> torch.Tensor:
+        # the cluster column of a storage whose first len(features) transitions, row after row,
+        # have these features and labels; 0 in the rows never written
+        codes = torch.zeros(storage_td.shape, dtype=torch.int64, device=storage_td.device)
+        codes.view(-1)[: features.shape[0]] = self._codes(features, labels, token).to(codes.device)
+        return codes
 
     def _codes(self, features: torch.Tensor, labels: torch.Tensor, token: int) -> torch.Tensor:
         fp = self._fingerprint(features, token)
@@ -1104,16 +1108,19 @@ class _DerivedKeys(list):
     def __reduce__(self):  # pickles (and copies) as the plain list it is
         return list, (list(self),)
 
+
 def _written_rows(storage) -> int:
     """How many rows of a tensor storage's TensorDict hold data: a prefix along its first dimension
     (a trajectory storage, ndim=2, fills rows of [steps, trajectories])."""
     return len(storage) if getattr(storage, "ndim", 1) == 1 else storage.shape[0]
+
 
 def _written(storage_td: TensorDictBase, n: int) -> TensorDictBase:
     """The first ``n`` stored transitions, row after row, as one batch dimension (a prefix of
     whole rows along the first dimension for trajectory storages)."""
     per_row = storage_td.shape[1:].numel()
     return storage_td[: n // per_row].reshape(-1)
+
 
 def _vector(td: TensorDictBase, key: NestedKey, argument: str) -> torch.Tensor:
     """The entry at ``key``, one vector per element of the batch of the TensorDict holding it
@@ -1132,4 +1139,3 @@ def _vector(td: TensorDictBase, key: NestedKey, argument: str) -> torch.Tensor:
             f"multi-agent envs nest them), or set {argument} to a vector entry."
         )
     return value
-
