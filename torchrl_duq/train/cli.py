@@ -45,6 +45,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--loss-kwargs", type=json.loads, default={}, help='JSON object of loss keywords, e.g. \'{"phi": 0.1}\''
     )
+    parser.add_argument(
+        "--state-norm", action=argparse.BooleanOptionalAction, default=None,
+        help="standardise states with the dataset's mean and std (default: as the algorithm's paper, TD3+BC only)",
+    )
+    parser.add_argument(
+        "--reward-scale", action=argparse.BooleanOptionalAction, default=None,
+        help="scale rewards by 1000 / the dataset's episode-return range (default: as the paper, IQL only)",
+    )
     parser.add_argument("--eval-interval", type=int, default=defaults.eval_interval, help="steps between evaluations")
     parser.add_argument(
         "--checkpoint-interval", type=int, default=defaults.checkpoint_interval,

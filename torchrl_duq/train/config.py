@@ -107,6 +107,12 @@ class TrainConfig:
     # Extra keyword arguments of the algorithm's loss, over the factory defaults
     # (e.g. {"min_q_weight": 10.0} for CQL, {"phi": 0.1} for BCQ, {"expectile": 0.9} for IQL).
     loss_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Standardise states with the dataset's mean and std + 1e-3, in the sampled batches and in the
+    # evaluation env (TD3+BC's preprocessing). None: as the algorithm's paper does (TD3+BC only).
+    state_norm: bool | None = None
+    # Scale rewards by 1000 / (largest - smallest episode return of the dataset, after DUQ's
+    # shaping), IQL's preprocessing on MuJoCo. None: as the algorithm's paper does (IQL only).
+    reward_scale: bool | None = None
     # Gradient steps between evaluations (each one is also a checkpoint).
     eval_interval: int = 10_000
     # Gradient steps between the checkpoints taken between evaluations (0: at evaluations only).
@@ -152,6 +158,18 @@ class TrainConfig:
     ALGO_FIELDS = {"vae_hidden": frozenset({"bcq"})}
     #: fields only DUQ runs read: a run of the original reward is the same run whatever they hold
     DUQ_FIELDS = frozenset({"n_clusters", "sigmoid_range", "weight_on"})
+    #: the algorithms whose paper prescribes each preprocessing: what ``None`` stands for
+    PAPER_PREPROCESSING = {"state_norm": frozenset({"td3bc"}), "reward_scale": frozenset({"iql"})}
+
+    def uses(self, preprocessing: str) -> bool:
+        """Whether the run applies ``preprocessing`` (``"state_norm"`` or ``"reward_scale"``),
+        its field or, when that is ``None``, the algorithm's paper deciding.
+
+        Examples:
+            >>> TrainConfig(algo="td3bc").uses("state_norm"), TrainConfig(algo="cql").uses("state_norm")
+            (True, False)
+        """
+        return _resolved(dataclasses.asdict(self))[preprocessing]
 
     def validate(self) -> TrainConfig:
         """Checks names and values; returns a copy with ``env`` filled in."""
@@ -183,6 +201,12 @@ class TrainConfig:
                 f"TrainConfig.loss_kwargs must be a mapping of the loss's keyword arguments, e.g. "
                 f"{{\"min_q_weight\": 10.0}}; got {self.loss_kwargs!r}."
             )
+        for name in ("state_norm", "reward_scale"):
+            if getattr(self, name) not in (None, True, False):
+                raise ValueError(
+                    f"TrainConfig.{name} must be True, False or None (the algorithm's paper decides), "
+                    f"got {getattr(self, name)!r}."
+                )
         if self.logger is None:  # TorchRL's get_logger reads None as no logger, as ""
             self = dataclasses.replace(self, logger="")
         if self.logger not in LOGGERS:
@@ -262,8 +286,9 @@ class TrainConfig:
             >>> a.differences(TrainConfig(algo="sac", n_clusters=4096, seed=1).to_dict())
             {'seed': (1, 0)}
         """
-        mine = self.to_dict()
-        other = self.with_defaults(other)
+        # None and the value it stands for are the same run
+        mine = _resolved(self.to_dict())
+        other = _resolved(self.with_defaults(other))
         return {
             k: (other.get(k), mine[k])
             for k in mine
@@ -286,6 +311,15 @@ class TrainConfig:
                 f"{where} holds a run of a different configuration ({lines}). "
                 f"Use another out_dir or delete that run directory."
             )
+
+
+def _resolved(config: dict[str, Any]) -> dict[str, Any]:
+    # the preprocessing fields with None replaced by what the algorithm's paper does
+    out = dict(config)
+    for name, algos in TrainConfig.PAPER_PREPROCESSING.items():
+        if out.get(name) is None:
+            out[name] = out.get("algo") in algos
+    return out
 
 
 def _check_device(device: str) -> None:

@@ -32,6 +32,7 @@ from torchrl.objectives import IQLLoss, LossModule, SACLoss, SoftUpdate, TD3BCLo
 
 from torchrl_duq.objectives import BCQLoss, BCQPerturbation, BCQVAE, ClampedLogStd, MeanTargetCQLLoss, TanhMeanFixedStd
 from torchrl_duq.train.config import TrainConfig
+from torchrl_duq.train.preprocessing import RETURN_SCALE, STATE_NORM_EPS
 
 __all__ = ["FACTORIES", "Agent", "make_agent", "make_bcq", "make_cql", "make_iql", "make_sac", "make_td3bc", "settings_for"]
 
@@ -225,8 +226,8 @@ def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     network's output, with a state-independent log-std in [-5, 2]
     (:class:`~torchrl_duq.objectives.TanhMeanFixedStd`), unsquashed, so that the dataset
     actions' log-probability takes no ``atanh``. The paper also scales MuJoCo rewards by
-    1000 / (the dataset's return range); this factory does not (append a reward scaling
-    after DUQ to add it).
+    1000 / (the dataset's episode-return range): the training loop does
+    (:attr:`TrainConfig.reward_scale`), on the reward after DUQ's shaping.
     """
     act_dim = spec.shape[-1]
     actor = _gaussian_actor(cfg, spec, obs_dim, act_dim, TanhMeanFixedStd(act_dim, *IQL_LOG_STD_RANGE), IndependentNormal)
@@ -247,8 +248,9 @@ def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
 def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     """TD3+BC (Fujimoto and Gu, 2021): alpha 2.5, policy noise 0.2 clipped at 0.5, actor every 2 steps.
 
-    The paper also standardises states with the dataset's mean and standard
-    deviation; this factory does not (the networks see raw states).
+    The paper also standardises states with the dataset's mean and standard deviation
+    (+ 1e-3): the training loop does (:attr:`TrainConfig.state_norm`), in its batches and
+    in the evaluation env, so this agent's networks read standardised states.
     """
     act_dim = spec.shape[-1]
     actor = TensorDictSequential(
@@ -339,4 +341,10 @@ def make_agent(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         >>> sorted(agent.optimizers), agent.actor_every
         (['actor', 'critic'], 2)
     """
-    return FACTORIES[cfg.algo](cfg, spec.to(cfg.device), obs_dim)
+    agent = FACTORIES[cfg.algo](cfg, spec.to(cfg.device), obs_dim)
+    # the data preprocessing the training loop fits and applies (train/preprocessing.py)
+    if cfg.uses("state_norm"):
+        agent.settings["state_norm"] = {"eps": STATE_NORM_EPS}
+    if cfg.uses("reward_scale"):
+        agent.settings["reward_scale"] = {"multiplier": RETURN_SCALE}
+    return agent

@@ -46,6 +46,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
 from torchrl_duq.train.config import RESUMABLE_LOGGERS, ConfigMismatchError, TrainConfig, check_device_available
 from torchrl_duq.train.factories import Agent, make_agent, settings_for
+from torchrl_duq.train.preprocessing import (
+    batch_transform,
+    env_transform,
+    episode_returns,
+    return_scale,
+    sampled_dataset,
+    state_stats,
+)
 
 __all__ = [
     "DatasetMismatchError",
@@ -498,6 +506,28 @@ def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     return transform, summary or {**transform.fit_summary(), "fit_seconds": None}
 
 
+def _fit_preprocessing(cfg: TrainConfig, replay_buffer, saved: dict | None = None) -> dict[str, Any]:
+    """The run's state standardisation and reward scale, fitted on the dataset as sampling gives it
+    (after DUQ), or ``saved`` (a checkpoint's) when resuming: ``{}`` when the run uses neither.
+
+    Keys: ``state_loc`` and ``state_scale`` (tensors), ``reward_scale`` with the
+    ``return_min``, ``return_max`` and ``episodes`` it came from.
+    """
+    if not (cfg.uses("state_norm") or cfg.uses("reward_scale")):
+        return {}
+    if saved is not None:
+        return saved
+    data = sampled_dataset(replay_buffer, ["observation", ("next", "observation"), ("next", "reward"), ("next", "done")])
+    out: dict[str, Any] = {}
+    if cfg.uses("state_norm"):
+        out["state_loc"], out["state_scale"] = state_stats(data["observation"])
+    if cfg.uses("reward_scale"):
+        returns = episode_returns(data)
+        out["reward_scale"] = return_scale(returns)
+        out.update(return_min=float(returns.min()), return_max=float(returns.max()), episodes=returns.numel())
+    return out
+
+
 def settings_differences(saved: dict, settings: dict) -> dict[str, tuple]:
     """``{setting: (recorded, now)}`` for the algorithm settings a run's ``config.json`` recorded
     (``loss_settings``) other than ``settings``; empty when they agree or none were recorded
@@ -595,6 +625,10 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         check_same_settings(saved, settings, files.dir)
     update = make_update(agent, bf16=cfg.bf16)
     duq, duq_fit = _apply_duq(cfg, replay_buffer, ckpt and ckpt.get("duq")) if cfg.duq else (None, None)
+    preprocess = _fit_preprocessing(cfg, replay_buffer, ckpt and ckpt.get("preprocess"))
+    prepare = batch_transform(preprocess.get("state_loc"), preprocess.get("state_scale"), preprocess.get("reward_scale"))
+    if "state_loc" in preprocess:
+        env.append_transform(env_transform(preprocess["state_loc"].to(cfg.device), preprocess["state_scale"].to(cfg.device)))
 
     step, evals, logger_state = 0, [], None
     # running loss sums since the last evaluation, and the training seconds they took
@@ -651,6 +685,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 "count": count,
                 "interval_s": interval_s + time.perf_counter() - tic,
                 "duq": None if duq is None else {"state": duq.state_dict(), "summary": duq_fit},
+                "preprocess": preprocess,
             }
         )
 
@@ -662,6 +697,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     tic = started = time.perf_counter()
     while step < cfg.steps:
         batch = replay_buffer.sample(cfg.batch_size)
+        if prepare is not None:
+            batch = prepare(batch)
         losses = update(batch, step % agent.actor_every == 0)
         if step % agent.actor_every == 0:
             agent.updater.step()
@@ -725,6 +762,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         "train_wall_s_this_session": time.perf_counter() - started,
         # the run's DUQ fit (state_weight_mean: the share of the reward it keeps)
         "duq_fit": duq_fit,
+        # the fitted state standardisation and reward scale (TrainConfig.state_norm, reward_scale)
+        "preprocess": {k: v.tolist() if isinstance(v, torch.Tensor) else v for k, v in preprocess.items()} or None,
         "code_version": code_version(),
     }
     previous = files.read_previous()
