@@ -64,8 +64,8 @@ def state_stats(states: torch.Tensor, eps: float = STATE_NORM_EPS) -> tuple[torc
 
     Examples:
         >>> loc, scale = state_stats(torch.tensor([[0.0, 1.0], [2.0, 1.0]]))
-        >>> loc, scale
-        (tensor([1., 1.]), tensor([1.0010, 0.0010]))
+        >>> loc.tolist(), [round(v, 6) for v in scale.tolist()]
+        ([1.0, 1.0], [1.001, 0.001])
     """
     if states.ndim != 2 or states.shape[0] == 0:
         raise ValueError(f"state_stats needs [N, D] states with N > 0, got shape {tuple(states.shape)}.")
