@@ -227,7 +227,9 @@ def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     (:class:`~torchrl_duq.objectives.TanhMeanFixedStd`), unsquashed, so that the dataset
     actions' log-probability takes no ``atanh``. The paper also scales MuJoCo rewards by
     1000 / (the dataset's episode-return range): the training loop does
-    (:attr:`TrainConfig.reward_scale`), on the reward after DUQ's shaping.
+    (:attr:`TrainConfig.reward_scale`), on the reward after DUQ's shaping. Its actor's
+    learning rate follows a cosine decay over the paper's 1M steps; that is not applied here
+    (over the grid's 50k steps it would lower the rate by 0.6% at most).
     """
     act_dim = spec.shape[-1]
     actor = _gaussian_actor(cfg, spec, obs_dim, act_dim, TanhMeanFixedStd(act_dim, *IQL_LOG_STD_RANGE), IndependentNormal)
