@@ -78,9 +78,37 @@ def test_episode_returns_split_at_done_at_gaps_and_at_the_end():
     )
     assert episode_returns(data).tolist() == [3.0, 4.0, 24.0]
     assert return_scale(episode_returns(data)) == 1000.0 / (24.0 - 3.0)
-    # a gap below IQL's 1e-6 tolerance is the same episode
-    data["next", "observation"][2] = 20.0 - 1e-7
-    assert episode_returns(data).tolist() == [3.0, 28.0]
+
+
+@pytest.mark.parametrize("gap,returns", [(5e-7, [7.0]), (5e-6, [3.0, 4.0])])
+def test_episode_returns_split_at_gaps_beyond_iqls_tolerance(gap, returns):
+    # the second row starts gap away from the first row's next state: within IQL's 1e-6 the same
+    # episode, beyond it a new one
+    data = transitions(obs=[[1.0], [gap]], next_obs=[[0.0], [1.0]], reward=[3.0, 4.0], done=[False, False])
+    assert episode_returns(data).tolist() == returns
+
+
+def test_trajectory_storages_give_their_episodes_one_after_another():
+    # TorchRL keeps a trajectory storage as [steps, trajectories]: two trajectories of 3 steps,
+    # each one episode, with returns 1 + 2 + 3 and 10 + 20 + 30
+    obs = torch.tensor([[0.0, 1.0, 2.0], [10.0, 11.0, 12.0]]).unsqueeze(-1)
+    data = TensorDict(
+        {
+            "observation": obs,
+            "next": {
+                "observation": obs + 1,
+                "reward": torch.tensor([[1.0, 2.0, 3.0], [10.0, 20.0, 30.0]]).unsqueeze(-1),
+                "done": torch.tensor([[False, False, True], [False, False, True]]).unsqueeze(-1),
+            },
+        },
+        [2, 3],
+    )
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(6, ndim=2))
+    rb.extend(data)
+    assert rb.storage._storage.shape == torch.Size([3, 2])
+    seen = sampled_dataset(rb, ["observation", ("next", "observation"), ("next", "reward"), ("next", "done")])
+    assert seen["observation"].reshape(-1).tolist() == [0.0, 1.0, 2.0, 10.0, 11.0, 12.0]
+    assert episode_returns(seen).tolist() == [6.0, 60.0]
 
 
 def test_return_scale_needs_a_spread_of_returns():
@@ -140,6 +168,8 @@ def test_td3bc_trains_and_evaluates_on_standardised_states(tmp_path, hopper_roll
     states = hopper_rollout["observation"]
     loc = states.double().mean(0)
     scale = states.double().std(0, unbiased=False) + 1e-3
+    saved = torch.load(RunFiles(tiny(tmp_path, "td3bc").run_dir()).checkpoint, weights_only=False)["preprocess"]
+    assert saved["state_loc"].device.type == "cpu" and saved["state_loc"].dtype == torch.float32
     assert result["preprocess"]["state_loc"] == pytest.approx(loc.tolist(), rel=1e-6)
     assert result["preprocess"]["state_scale"] == pytest.approx(scale.tolist(), rel=1e-6)
     assert "reward_scale" not in result["preprocess"]

@@ -336,6 +336,11 @@ def make_agent(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     (TorchRL's losses put their own tensors, e.g. CQL's temperature, beside them),
     and the optimisers after, so nothing is moved under a loss or an optimiser.
 
+    The data preprocessing of the algorithm's paper (:attr:`TrainConfig.state_norm`,
+    :attr:`TrainConfig.reward_scale`) is in ``settings`` but not in the networks:
+    :func:`~torchrl_duq.train.train` applies it to the batches and the evaluation env; a
+    loop of your own applies it with :mod:`torchrl_duq.train.preprocessing`.
+
     Examples:
         >>> from torchrl.data import Bounded
         >>> cfg = TrainConfig(algo="td3bc", hidden=(8,))
@@ -344,7 +349,8 @@ def make_agent(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         (['actor', 'critic'], 2)
     """
     agent = FACTORIES[cfg.algo](cfg, spec.to(cfg.device), obs_dim)
-    # the data preprocessing the training loop fits and applies (train/preprocessing.py)
+    # the data preprocessing the training loop fits and applies (train/preprocessing.py); an
+    # agent trained by other code gets it only where that code applies it
     if cfg.uses("state_norm"):
         agent.settings["state_norm"] = {"eps": STATE_NORM_EPS}
     if cfg.uses("reward_scale"):

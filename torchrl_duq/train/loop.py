@@ -520,7 +520,8 @@ def _fit_preprocessing(cfg: TrainConfig, replay_buffer, saved: dict | None = Non
     data = sampled_dataset(replay_buffer, ["observation", ("next", "observation"), ("next", "reward"), ("next", "done")])
     out: dict[str, Any] = {}
     if cfg.uses("state_norm"):
-        out["state_loc"], out["state_scale"] = state_stats(data["observation"])
+        # on the CPU, as a checkpoint loads them; the loop moves them to the batches' device
+        out["state_loc"], out["state_scale"] = (t.cpu() for t in state_stats(data["observation"]))
     if cfg.uses("reward_scale"):
         returns = episode_returns(data)
         out["reward_scale"] = return_scale(returns)
@@ -628,7 +629,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     preprocess = _fit_preprocessing(cfg, replay_buffer, ckpt and ckpt.get("preprocess"))
     prepare = batch_transform(preprocess.get("state_loc"), preprocess.get("state_scale"), preprocess.get("reward_scale"))
     if "state_loc" in preprocess:
-        env.append_transform(env_transform(preprocess["state_loc"].to(cfg.device), preprocess["state_scale"].to(cfg.device)))
+        env = env.append_transform(env_transform(preprocess["state_loc"].to(cfg.device), preprocess["state_scale"].to(cfg.device)))
+    prepare_device = None
 
     step, evals, logger_state = 0, [], None
     # running loss sums since the last evaluation, and the training seconds they took
@@ -698,6 +700,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     while step < cfg.steps:
         batch = replay_buffer.sample(cfg.batch_size)
         if prepare is not None:
+            if batch.device != prepare_device:  # a buffer on a GPU: the statistics go where its batches are
+                prepare, prepare_device = prepare.to(batch.device), batch.device
             batch = prepare(batch)
         losses = update(batch, step % agent.actor_every == 0)
         if step % agent.actor_every == 0:

@@ -3,7 +3,9 @@
 * TD3+BC (Fujimoto and Gu, 2021) standardises states with the dataset's mean and standard
   deviation (plus 1e-3), in training and in evaluation: :func:`state_stats`.
 * IQL (Kostrikov et al., 2021) scales MuJoCo rewards by 1000 over the range of the dataset's
-  episode returns: :func:`episode_returns`, :func:`return_scale`.
+  episode returns: :func:`episode_returns`, :func:`return_scale`. IQL's own code does so on
+  the three tasks of its paper (hopper, halfcheetah, walker2d); d3rlpy's IQL reproduction on
+  every non-AntMaze dataset, and so does the training loop, ant included.
 
 Both read the dataset through the replay buffer's own transforms, so a DUQ run's statistics
 are those of the reward it trains on (the shaped one), as the papers' code would compute them
@@ -39,6 +41,14 @@ def _chunks(replay_buffer) -> Iterator[TensorDictBase]:
     if isinstance(storage, TensorStorage) and isinstance(getattr(storage, "_storage", None), TensorDictBase):
         stored = storage._storage
         rows = _written_rows(storage)
+        if getattr(storage, "ndim", 1) > 1:
+            # a trajectory storage keeps [steps, trajectories]: whole, then one trajectory after
+            # another, so that each episode's rows follow each other
+            chunk = stored[:rows].clone()
+            if transform is not None and len(transform):
+                chunk = transform(chunk)
+            yield chunk.transpose(0, 1).contiguous().reshape(-1)
+            return
         # copies of the stored rows through the buffer's transforms, as sampling hands them out
         for start in range(0, rows, _CHUNK):
             chunk = stored[start : min(rows, start + _CHUNK)].clone()
@@ -50,8 +60,9 @@ def _chunks(replay_buffer) -> Iterator[TensorDictBase]:
 
 
 def sampled_dataset(replay_buffer, keys) -> TensorDictBase:
-    """The whole dataset's ``keys``, in storage order, as the buffer's sampling gives them
-    (its transforms applied to copies: the storage is not changed)."""
+    """The whole dataset's ``keys`` as the buffer's sampling gives them (its transforms applied to
+    copies: the storage is not changed), one row per transition in storage order (a trajectory
+    storage's, ``ndim=2``, trajectory after trajectory)."""
     import tensordict
 
     return tensordict.cat([chunk.select(*keys) for chunk in _chunks(replay_buffer)])
