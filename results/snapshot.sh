@@ -13,7 +13,7 @@ trap 'rm -rf "$exp"' EXIT
 git checkout-index -a --prefix="$exp/"
 (cd "$exp" && PYTHONPATH="$exp" MPLBACKEND=Agg "$python" -m torchrl_duq.cli report results/runs \
     --sweep results/grid_clusters.yaml --grid results/grid.yaml --grid results/grid_extra.yaml \
-    --grid results/grid_clusters.yaml \
+    --grid results/grid_weight_on.yaml --grid results/grid_clusters.yaml \
     --out results > /dev/null)
 cp "$exp"/results/README.md "$exp"/results/table1.md results/
 cp "$exp"/results/curves_*.png results/

@@ -76,6 +76,27 @@ def test_a_cell_of_mixed_settings_is_flagged(tmp_path):
     )
 
 
+def test_duq_weighing_the_current_state_gets_its_own_rows(tmp_path):
+    from torchrl_duq.report import kept_share_table
+
+    fake_run(tmp_path / "a", "hopper", "td3bc", False, 0, [10.0], steps=10)
+    fake_run(tmp_path / "a", "hopper", "td3bc", True, 0, [20.0], steps=10, kept=0.5)
+    fake_run(tmp_path / "b", "hopper", "td3bc", True, 0, [30.0], steps=10, kept=0.25, weight_on="current")
+    fake_run(tmp_path / "b", "hopper", "td3bc", True, 1, [34.0], steps=10, kept=0.75, weight_on="current")
+    fake_run(tmp_path / "a", "walker2d", "cql", True, 0, [5.0], steps=10)
+    runs = collect_runs(tmp_path)
+    table = table1(runs)
+    lines = table.splitlines()
+    # W(s) runs are not pooled into the DUQ cell (which warned of mixed weight_on before): a row of
+    # their own, for the algorithm that has them, and the best of the three rewards in bold
+    assert "| TD3+BC | original | 10.00 (n=1) | – |" in lines
+    assert "| TD3+BC | DUQ | 20.00 (n=1) | – |" in lines
+    assert "| TD3+BC | DUQ W(s) | **32.00 ± 2.00 (n=2)** | – |" in lines
+    assert [line for line in lines if line.startswith("| CQL")] == ["| CQL | original | – | – |", "| CQL | DUQ | – | 5.00 (n=1) |"]
+    assert "Warning" not in table and "DUQ W(s): DUQ weighing each transition by its state s" in table
+    assert kept_share_table(runs).splitlines()[2:] == ["| TD3+BC | 0.500 (n=1) |", "| TD3+BC W(s) | 0.500 (n=2) |"]
+
+
 def test_a_cell_whose_seeds_recorded_other_algorithm_settings_is_flagged(tmp_path):
     import json
 
@@ -346,8 +367,11 @@ def test_curves_keep_settings_apart_and_match_seeds_by_step(tmp_path, monkeypatc
     plot_curves([b], tmp_path / "out")
     assert drawn[0]["marker"] == "o"  # one evaluation: a point, where a line drew nothing
     plot_curves(runs, tmp_path / "out")
-    labels = sorted(kw["label"] for kw in drawn[1:])
-    assert labels == ["SAC – DUQ [-10,25] – 1024 clusters (2 seeds)", "SAC – DUQ [-10,25] – 1024 clusters – W(s) (1 seed)"]
+    labels = sorted((kw["label"], kw["linestyle"]) for kw in drawn[1:])
+    assert labels == [
+        ("SAC – DUQ W(s) [-10,25] – 1024 clusters (1 seed)", ":"),
+        ("SAC – DUQ [-10,25] – 1024 clusters (2 seeds)", "-"),
+    ]
     with pytest.raises(ValueError, match="window must be a positive number of evaluations, got 0"):
         write_report("runs", "report", window=0)
     assert not (tmp_path / "report").exists()

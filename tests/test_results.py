@@ -8,7 +8,7 @@ from torchrl_duq.report import write_report
 ROOT = Path(__file__).resolve().parents[1]
 COMMAND = (
     "torchrl-duq report results/runs --sweep results/grid_clusters.yaml --grid results/grid.yaml "
-    "--grid results/grid_extra.yaml --grid results/grid_clusters.yaml --out results"
+    "--grid results/grid_extra.yaml --grid results/grid_weight_on.yaml --grid results/grid_clusters.yaml --out results"
 )
 
 
@@ -21,7 +21,7 @@ def test_results_page_is_generated_from_the_run_files(tmp_path, monkeypatch):
         "results/runs",
         tmp_path,
         sweep_dir="results/grid_clusters.yaml",
-        grids=["results/grid.yaml", "results/grid_extra.yaml", "results/grid_clusters.yaml"],
+        grids=["results/grid.yaml", "results/grid_extra.yaml", "results/grid_weight_on.yaml", "results/grid_clusters.yaml"],
         command=COMMAND,
     )
     assert report["readme_path"].read_text() == committed, (

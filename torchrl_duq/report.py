@@ -159,8 +159,16 @@ def _sweep_runs(sweep) -> list[dict]:
     return collect_runs(sweep)
 
 
+#: Table 1's rows per algorithm: the original reward, DUQ weighing s' (the paper's Eq. 7) and, where
+#: such runs exist, DUQ weighing s (``weight_on="current"``, its Algorithm 2)
+REWARDS = ("original", "DUQ", "DUQ W(s)")
+
+
 def _reward(run: dict) -> str:
-    return "DUQ" if run["config"]["duq"] else "original"
+    cfg = run["config"]
+    if not cfg["duq"]:
+        return "original"
+    return "DUQ W(s)" if cfg.get("weight_on", "next") == "current" else "DUQ"
 
 
 def _envs(runs: list[dict]) -> list[str]:
@@ -199,7 +207,9 @@ def _markdown_table1(cells: dict, envs: list[str], header: list[str], fmt) -> st
     lines = ["| Algorithm | Reward | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(envs)]
     algos = [a for a in ALGO_ORDER if any(key[0] == a for key in cells)]
     for algo in algos:
-        for reward in ("original", "DUQ"):
+        # the W(s) row only where such runs exist
+        rewards = [r for r in REWARDS if r != REWARDS[2] or any(k[:2] == (algo, r) for k in cells)]
+        for reward in rewards:
             row = []
             for env in envs:
                 values = cells.get((algo, reward, env))
@@ -207,8 +217,8 @@ def _markdown_table1(cells: dict, envs: list[str], header: list[str], fmt) -> st
                     row.append("–")
                     continue
                 mean, text = fmt(values)
-                other = cells.get((algo, "DUQ" if reward == "original" else "original", env))
-                row.append(f"**{text}**" if other and mean > fmt(other)[0] else text)
+                others = [fmt(cells[algo, r, env])[0] for r in rewards if r != reward and cells.get((algo, r, env))]
+                row.append(f"**{text}**" if others and mean > max(others) else text)
             lines.append(f"| {ALGO_NAMES.get(algo, algo)} | {reward} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
@@ -241,7 +251,12 @@ def table1(runs: list[dict]) -> str:
     for run in finished:
         datasets[run["config"]["env"]].add(Path(str(run["config"]["dataset"])).name.split(".")[0])
     header = [next(iter(datasets[env])) if len(datasets[env]) == 1 else env for env in envs]
-    return _markdown_table1(final_scores(finished), envs, header, _mean_sd) + _mixed_settings(finished)
+    note = (
+        f"\n{REWARDS[2]}: DUQ weighing each transition by its state s (`weight_on=\"current\"`, the paper's "
+        "Algorithm 2); DUQ weighs its next state s' (Eq. 7).\n"
+        if any(_reward(run) == REWARDS[2] for run in finished) else ""
+    )
+    return _markdown_table1(final_scores(finished), envs, header, _mean_sd) + note + _mixed_settings(finished)
 
 
 #: What the seeds of one cell must share to be averaged together.
@@ -326,13 +341,12 @@ def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> li
             if duq:
                 weight_on, n_clusters, (low, high) = duq
                 label += f" [{low:g},{high:g}] – {n_clusters} clusters"
-                label += " – W(s)" if weight_on == "current" else ""
             label += f" – {Path(dataset).name}" if len(datasets) > 1 else ""
             mean = moving_average(scores, window)
             ax.plot(
                 epochs,
                 mean,
-                linestyle="-" if reward == "DUQ" else "--",
+                linestyle={"original": "--", "DUQ": "-"}.get(reward, ":"),
                 marker="o" if len(epochs) == 1 else None,  # one evaluation is a point, not a line
                 color=color,
                 label=f"{label} ({len(group)} seed{'s' if len(group) > 1 else ''})",
@@ -451,8 +465,9 @@ def kept_share_table(runs: list[dict]) -> str | None:
     when no finished run recorded its fit.
 
     Examples:
-        >>> run = {"config": {"algo": "cql", "env": "hopper"}, "result": {"duq_fit": {"state_weight_mean": 0.25}}}
-        >>> print(kept_share_table([run, {"config": {"algo": "cql", "env": "hopper"}, "result": None}]))
+        >>> cfg = {"algo": "cql", "env": "hopper", "duq": True}
+        >>> run = {"config": cfg, "result": {"duq_fit": {"state_weight_mean": 0.25}}}
+        >>> print(kept_share_table([run, {"config": cfg, "result": None}]))
         | Algorithm | hopper |
         |---|---|
         | CQL | 0.250 (n=1) |
@@ -462,14 +477,17 @@ def kept_share_table(runs: list[dict]) -> str | None:
     for run in runs:
         share = _kept_share(run)
         if share is not None:
-            cells[run["config"]["algo"], run["config"]["env"]].append(share)
+            cells[(run["config"]["algo"], _reward(run)), run["config"]["env"]].append(share)
     if not cells:
         return None
     envs = [env for env in ENVS if any(env == e for _, e in cells)]
     lines = ["| Algorithm | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
-    for algo in [a for a in ALGO_ORDER if any(a == k for k, _ in cells)]:
-        row = [_mean_n(cells[algo, env]) if cells.get((algo, env)) else "–" for env in envs]
-        lines.append(f"| {ALGO_NAMES.get(algo, algo)} | " + " | ".join(row) + " |")
+    # one row per algorithm and DUQ reward (weighing s' or s)
+    kinds = sorted({k for k, _ in cells}, key=lambda k: (ALGO_ORDER.index(k[0]) if k[0] in ALGO_ORDER else len(ALGO_ORDER), k))
+    for algo, reward in kinds:
+        row = [_mean_n(cells[(algo, reward), env]) if cells.get(((algo, reward), env)) else "–" for env in envs]
+        name = ALGO_NAMES.get(algo, algo) + (" W(s)" if reward == REWARDS[2] else "")
+        lines.append(f"| {name} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
 
