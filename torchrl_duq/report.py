@@ -161,14 +161,15 @@ def _sweep_runs(sweep) -> list[dict]:
 
 #: Table 1's rows per algorithm: the original reward, DUQ weighing s' (the paper's Eq. 7) and, where
 #: such runs exist, DUQ weighing s (``weight_on="current"``, its Algorithm 2)
-REWARDS = ("original", "DUQ", "DUQ W(s)")
+DUQ_CURRENT = "DUQ W(s)"
+REWARDS = ("original", "DUQ", DUQ_CURRENT)
 
 
 def _reward(run: dict) -> str:
     cfg = run["config"]
     if not cfg["duq"]:
         return "original"
-    return "DUQ W(s)" if cfg.get("weight_on", "next") == "current" else "DUQ"
+    return DUQ_CURRENT if cfg.get("weight_on", "next") == "current" else "DUQ"
 
 
 def _envs(runs: list[dict]) -> list[str]:
@@ -208,7 +209,7 @@ def _markdown_table1(cells: dict, envs: list[str], header: list[str], fmt) -> st
     algos = [a for a in ALGO_ORDER if any(key[0] == a for key in cells)]
     for algo in algos:
         # the W(s) row only where such runs exist
-        rewards = [r for r in REWARDS if r != REWARDS[2] or any(k[:2] == (algo, r) for k in cells)]
+        rewards = [r for r in REWARDS if r != DUQ_CURRENT or any(k[:2] == (algo, r) for k in cells)]
         for reward in rewards:
             row = []
             for env in envs:
@@ -252,9 +253,9 @@ def table1(runs: list[dict]) -> str:
         datasets[run["config"]["env"]].add(Path(str(run["config"]["dataset"])).name.split(".")[0])
     header = [next(iter(datasets[env])) if len(datasets[env]) == 1 else env for env in envs]
     note = (
-        f"\n{REWARDS[2]}: DUQ weighing each transition by its state s (`weight_on=\"current\"`, the paper's "
+        f"\n{DUQ_CURRENT}: DUQ weighing each transition by its state s (`weight_on=\"current\"`, the paper's "
         "Algorithm 2); DUQ weighs its next state s' (Eq. 7).\n"
-        if any(_reward(run) == REWARDS[2] for run in finished) else ""
+        if any(_reward(run) == DUQ_CURRENT for run in finished) else ""
     )
     return _markdown_table1(final_scores(finished), envs, header, _mean_sd) + note + _mixed_settings(finished)
 
@@ -486,7 +487,7 @@ def kept_share_table(runs: list[dict]) -> str | None:
     kinds = sorted({k for k, _ in cells}, key=lambda k: (ALGO_ORDER.index(k[0]) if k[0] in ALGO_ORDER else len(ALGO_ORDER), k))
     for algo, reward in kinds:
         row = [_mean_n(cells[(algo, reward), env]) if cells.get(((algo, reward), env)) else "–" for env in envs]
-        name = ALGO_NAMES.get(algo, algo) + (" W(s)" if reward == REWARDS[2] else "")
+        name = ALGO_NAMES.get(algo, algo) + (" W(s)" if reward == DUQ_CURRENT else "")
         lines.append(f"| {name} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 

@@ -5,7 +5,7 @@ import numbers
 import secrets
 import warnings
 import weakref
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -579,12 +579,10 @@ class DUQTransform(Transform):
         # the states as sampling gives them: the buffer's transforms run on copies of the stored
         # rows, in chunks (indexing rb[:] would hand TorchRL 0.15's in-place transforms, such as
         # ObservationNorm, the storage itself, and change it)
-        stored = rb.storage._storage
-        n = _written_rows(rb.storage)
         before_me = self._preceding(rb)
         chunks = []
-        for start in range(0, n, _TRANSFORM_CHUNK):
-            out = self._through(before_me, stored[start : min(n, start + _TRANSFORM_CHUNK)].clone())
+        for chunk in _stored_copies(rb.storage):
+            out = self._through(before_me, chunk)
             features = self._features(out.reshape(-1), self.state_key)
             chunks.append(features.reshape(-1, features.shape[-1]))  # per-agent states: a row each
         return torch.cat(chunks)
@@ -1113,6 +1111,14 @@ def _written_rows(storage) -> int:
     """How many rows of a tensor storage's TensorDict hold data: a prefix along its first dimension
     (a trajectory storage, ndim=2, fills rows of [steps, trajectories])."""
     return len(storage) if getattr(storage, "ndim", 1) == 1 else storage.shape[0]
+
+
+def _stored_copies(storage, chunk: int = _TRANSFORM_CHUNK) -> Iterator[TensorDictBase]:
+    """Copies of a tensor storage's written rows (along its first dimension), ``chunk`` rows at a
+    time: what the buffer's transforms may be run on without touching the storage."""
+    stored, n = storage._storage, _written_rows(storage)
+    for start in range(0, n, chunk):
+        yield stored[start : min(n, start + chunk)].clone()
 
 
 def _written(storage_td: TensorDictBase, n: int) -> TensorDictBase:

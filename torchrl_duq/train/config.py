@@ -169,7 +169,7 @@ class TrainConfig:
             >>> TrainConfig(algo="td3bc").uses("state_norm"), TrainConfig(algo="cql").uses("state_norm")
             (True, False)
         """
-        return _resolved(dataclasses.asdict(self))[preprocessing]
+        return _resolved({"algo": self.algo, preprocessing: getattr(self, preprocessing)})[preprocessing]
 
     def validate(self) -> TrainConfig:
         """Checks names and values; returns a copy with ``env`` filled in."""

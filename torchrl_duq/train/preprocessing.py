@@ -22,7 +22,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data.replay_buffers.storages import TensorStorage
 
-from torchrl_duq.transform import _written_rows
+from torchrl_duq.transform import _stored_copies, _written_rows
 
 __all__ = ["batch_transform", "env_transform", "episode_returns", "return_scale", "sampled_dataset", "state_stats"]
 
@@ -39,22 +39,14 @@ def _chunks(replay_buffer) -> Iterator[TensorDictBase]:
     storage = replay_buffer.storage
     transform = replay_buffer.transform
     if isinstance(storage, TensorStorage) and isinstance(getattr(storage, "_storage", None), TensorDictBase):
-        stored = storage._storage
-        rows = _written_rows(storage)
-        if getattr(storage, "ndim", 1) > 1:
-            # a trajectory storage keeps [steps, trajectories]: whole, then one trajectory after
-            # another, so that each episode's rows follow each other
-            chunk = stored[:rows].clone()
-            if transform is not None and len(transform):
-                chunk = transform(chunk)
-            yield chunk.transpose(0, 1).contiguous().reshape(-1)
-            return
+        # a trajectory storage keeps [steps, trajectories]: read whole, then one trajectory after
+        # another, so that each episode's rows follow each other
+        trajectories = getattr(storage, "ndim", 1) > 1
         # copies of the stored rows through the buffer's transforms, as sampling hands them out
-        for start in range(0, rows, _CHUNK):
-            chunk = stored[start : min(rows, start + _CHUNK)].clone()
+        for chunk in _stored_copies(storage, _written_rows(storage) if trajectories else _CHUNK):
             if transform is not None and len(transform):
                 chunk = transform(chunk)
-            yield chunk.reshape(-1)
+            yield (chunk.transpose(0, 1).contiguous() if trajectories else chunk).reshape(-1)
     else:
         yield replay_buffer[:].reshape(-1)
 
