@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Issue 5's grid on this 2-core machine, in the background, resumable: first the CQL and BCQ rows
 # of results/grid.yaml seed by seed (every cell gets a seed before any gets three; the longest
-# runs, ~2 h each here, go first so that a time-limited machine starts them early), then the extra
-# IQL and TD3+BC rows (results/grid_extra.yaml, ~15 minutes a run) and TD3+BC weighing the current
-# state (results/grid_weight_on.yaml); two trainers at a time, one torch thread each.
+# runs, ~2 h each here, go first so that a time-limited machine starts them early), then the DUQ
+# settings sweep of IQL on hopper (results/grid_clusters_iql.yaml, the issue's sweep on an algorithm
+# that learns on our data; ~13 minutes a run), the extra IQL and TD3+BC rows (results/grid_extra.yaml)
+# and TD3+BC weighing the current state (results/grid_weight_on.yaml); two trainers at a time, one
+# torch thread each.
 # Finished runs are skipped and interrupted ones resume from their checkpoints, so after any stop:
 #   nohup setsid bash results/run_grid.sh > runs/grid.out 2>&1 &
 # On a machine held for a fixed time, TIME_LIMIT (e.g. TIME_LIMIT=2h40m) is passed on to each sweep
@@ -36,6 +38,8 @@ for seed in 0 1 2; do
     sweep results/grid.yaml --only algo=$algo --only seed=$seed
   done
 done
+echo "=== $(date -u +%FT%T) DUQ settings, IQL on hopper"
+sweep results/grid_clusters_iql.yaml
 echo "=== $(date -u +%FT%T) extra rows (IQL, TD3+BC)"
 sweep results/grid_extra.yaml
 echo "=== $(date -u +%FT%T) TD3+BC weighing the current state"

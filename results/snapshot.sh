@@ -12,9 +12,9 @@ exp=$(mktemp -d)
 trap 'rm -rf "$exp"' EXIT
 git checkout-index -a --prefix="$exp/"
 (cd "$exp" && PYTHONPATH="$exp" MPLBACKEND=Agg "$python" -m torchrl_duq.cli report results/runs \
-    --sweep results/grid_clusters.yaml --grid results/grid.yaml --grid results/grid_extra.yaml \
-    --grid results/grid_weight_on.yaml --grid results/grid_clusters.yaml \
-    --out results > /dev/null)
+    --sweep results/grid_clusters.yaml --sweep results/grid_clusters_iql.yaml --grid results/grid.yaml \
+    --grid results/grid_extra.yaml --grid results/grid_weight_on.yaml --grid results/grid_clusters.yaml \
+    --grid results/grid_clusters_iql.yaml --out results > /dev/null)
 cp "$exp"/results/README.md "$exp"/results/table1.md results/
 cp "$exp"/results/curves_*.png results/
 (cd "$exp" && PYTHONPATH="$exp" MPLBACKEND=Agg "$python" -m pytest -q -p no:cacheprovider tests/test_results.py | tail -1)

@@ -6,9 +6,10 @@ import pytest
 from torchrl_duq.report import write_report
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMAND = (
-    "torchrl-duq report results/runs --sweep results/grid_clusters.yaml --grid results/grid.yaml "
-    "--grid results/grid_extra.yaml --grid results/grid_weight_on.yaml --grid results/grid_clusters.yaml --out results"
+SWEEPS = ["results/grid_clusters.yaml", "results/grid_clusters_iql.yaml"]
+GRIDS = ["results/grid.yaml", "results/grid_extra.yaml", "results/grid_weight_on.yaml", *SWEEPS]
+COMMAND = " ".join(
+    ["torchrl-duq report results/runs", *(f"--sweep {s}" for s in SWEEPS), *(f"--grid {g}" for g in GRIDS), "--out results"]
 )
 
 
@@ -20,8 +21,8 @@ def test_results_page_is_generated_from_the_run_files(tmp_path, monkeypatch):
     report = write_report(
         "results/runs",
         tmp_path,
-        sweep_dir="results/grid_clusters.yaml",
-        grids=["results/grid.yaml", "results/grid_extra.yaml", "results/grid_weight_on.yaml", "results/grid_clusters.yaml"],
+        sweep_dir=SWEEPS,
+        grids=GRIDS,
         command=COMMAND,
     )
     assert report["readme_path"].read_text() == committed, (

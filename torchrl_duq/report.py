@@ -16,8 +16,8 @@ Reads every run directory under ``RUNS_DIR`` (a ``config.json`` with an
   seeds of a group reached.
 - ``README.md``: the whole results page — what has run (against the grid
   files, when given), the budget next to the paper's, our Table 1 and the
-  paper's, DUQ minus original side by side, the DUQ-settings sweep (``--sweep``),
-  the curves, and a reading whose every number is computed here. Nothing in it
+  paper's, DUQ minus original side by side, the DUQ-settings sweeps (``--sweep``,
+  a section each), the curves, and a reading whose every number is computed here. Nothing in it
   is typed by hand: rerun the command after more runs finish.
 """
 from __future__ import annotations
@@ -27,6 +27,7 @@ import dataclasses
 import json
 from collections import defaultdict
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -151,12 +152,19 @@ def collect_grid_runs(grid_path: str | Path) -> list[dict]:
 
 
 def _sweep_runs(sweep) -> list[dict]:
-    """``--sweep``: a grid file (its configurations' runs) or a folder (every run under it)."""
-    if sweep is None:
-        return []
+    """One ``--sweep``: a grid file (its configurations' runs) or a folder (every run under it)."""
     if Path(sweep).is_file():
         return collect_grid_runs(sweep)
     return collect_runs(sweep)
+
+
+def _sweeps(sweep_dir) -> list[list[dict]]:
+    """``sweep_dir``: ``None``, one grid file or folder, or a sequence of them; one list of runs each."""
+    if sweep_dir is None:
+        return []
+    if isinstance(sweep_dir, (str, Path)):
+        sweep_dir = [sweep_dir]
+    return [_sweep_runs(sweep) for sweep in sweep_dir]
 
 
 #: Table 1's rows per algorithm: the original reward, DUQ weighing s' (the paper's Eq. 7) and, where
@@ -774,16 +782,21 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
     def name(key) -> str:
         return f"{key[0]} clusters, range [{key[1][0]:g}, {key[1][1]:g}]"
 
-    line = (f"- Settings sweep ({ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}, {len(cells)} settings "
-            f"with finished runs): best {means[best]:.2f} ({name(best)}), worst {means[worst]:.2f} ({name(worst)})")
+    line = f"- Settings sweep ({ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}, "
+    if len(cells) == 1:
+        line += f"1 setting with finished runs): {means[best]:.2f} ({name(best)})"
+    else:
+        line += (f"{len(cells)} settings with finished runs): best {means[best]:.2f} ({name(best)}), "
+                 f"worst {means[worst]:.2f} ({name(worst)})")
+    best_name = "best" if len(cells) > 1 else "DUQ"
     base = scores.get((cfg["algo"], "original", cfg["env"]))
     if base:
         delta, clear = _difference(cells[best], base)
-        line += (f"; the original reward {float(np.mean(base)):.2f} (best − original {delta:+.2f}, "
+        line += (f"; the original reward {float(np.mean(base)):.2f} ({best_name} − original {delta:+.2f}, "
                  f"{'beyond' if clear else 'within'} seed SD)")
     own = (cfg.get("dataset_metadata") or {}).get("normalized_score")
     if own:
-        line += f"; the best is {means[best] / own:.0%} of the dataset's own score ({own:.1f})"
+        line += f"; {'the best' if len(cells) > 1 else 'that'} is {means[best] / own:.0%} of the dataset's own score ({own:.1f})"
     out = [line + "."]
     if kept:
         shares = {key: float(np.mean(v)) for key, v in kept.items()}
@@ -867,10 +880,13 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
     return "\n".join(out) + "\n"
 
 
-def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: str = "torchrl-duq report") -> str:
-    """The results page (``README.md``) of ``runs`` (Table 1 runs) and ``sweep_runs`` (DUQ settings)."""
+def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), command: str = "torchrl-duq report") -> str:
+    """The results page (``README.md``) of ``runs`` (Table 1 runs) and ``sweeps`` (DUQ-settings sweeps,
+    the runs of each; one section each)."""
+    sweep_runs = [run for sweep in sweeps for run in sweep]
     stale = list({Path(r["dir"]).resolve(): r for r in [*runs, *sweep_runs] if _is_stale(r)}.values())
-    runs, sweep_runs = _current(runs), _current(sweep_runs)
+    runs, sweeps = _current(runs), [_current(sweep) for sweep in sweeps]
+    sweep_runs = [run for sweep in sweeps for run in sweep]
     finished = [run for run in runs if run["result"] is not None]
     statuses = [grid_status(grid) for grid in grids]
     envs = _envs(finished)
@@ -950,7 +966,7 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
             "mean over the runs that recorded it): the share of the dataset's reward the shaped reward keeps.\n",
             kept,
         ]
-    if sweep_runs:
+    for sweep_runs in filter(None, sweeps):
         cfg = sweep_runs[0]["config"]
         parts += [
             f"## DUQ settings: {ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}\n",
@@ -969,7 +985,8 @@ def readme(runs: list[dict], *, sweep_runs: list[dict] = (), grids=(), command: 
     if curve_envs:
         parts.append("## Learning curves\n")
         parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
-    extra = _level_reading(finished, scores) + _sweep_reading(list(sweep_runs), scores) + _restart_reading(all_runs)
+    extra = _level_reading(finished, scores) + [line for sweep in sweeps for line in _sweep_reading(list(sweep), scores)]
+    extra += _restart_reading(all_runs)
     parts += ["## Reading\n", _reading(rows, statuses, all_runs, extra)]
     return "\n".join(parts)
 
@@ -984,7 +1001,8 @@ def write_report(
         runs_dir: root of the Table 1 run directories.
         out_dir: where the report goes.
         window (int): moving-average window of the curves, in evaluations.
-        sweep_dir (optional): the DUQ-settings sweep: its grid file, or the root of its run directories.
+        sweep_dir (optional): the DUQ-settings sweep: its grid file, or the root of its run directories;
+            or a sequence of those, one section of the page each.
         grids (optional): grid files whose progress the page reports.
         command (str, optional): the command line printed at the top of the page.
         any_settings (bool): tabulate runs finished under other algorithm settings than this code's
@@ -995,11 +1013,11 @@ def write_report(
     """
     moving_average([], window)  # a bad window is refused before anything is written
     runs = collect_runs(runs_dir)
-    sweep_runs = _sweep_runs(sweep_dir)
+    sweeps = _sweeps(sweep_dir)
     if any_settings:
-        for run in [*runs, *sweep_runs]:
+        for run in [*runs, *(run for sweep in sweeps for run in sweep)]:
             run["stale"] = None
-    if not runs and not sweep_runs and not grids:
+    if not runs and not any(sweeps) and not grids:
         raise FileNotFoundError(
             f"No run directories (config.json + evals.jsonl) under {runs_dir}; "
             "pass --grid GRID.yaml to report a grid that has not started."
@@ -1011,7 +1029,7 @@ def write_report(
     table_path.write_text(TABLE1_CAPTION + table)
     plots = plot_curves(_current(runs), out_dir, window=window)
     readme_path = out_dir / "README.md"
-    page = readme(runs, sweep_runs=sweep_runs, grids=grids, command=command or f"torchrl-duq report {runs_dir}")
+    page = readme(runs, sweeps=sweeps, grids=grids, command=command or f"torchrl-duq report {runs_dir}")
     readme_path.write_text(page)
     return {"table": table, "table_path": table_path, "readme_path": readme_path, "plots": plots, "runs": len(runs)}
 
@@ -1021,8 +1039,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="output folder; default: RUNS_DIR/report")
     parser.add_argument("--window", type=int, default=5, help="moving-average window, in evaluations (>= 1)")
     parser.add_argument(
-        "--sweep", default=None,
-        help="the DUQ-settings sweep: its grid file (its runs, wherever they are) or the root of its run directories",
+        "--sweep", action="append", default=[],
+        help="a DUQ-settings sweep: its grid file (its runs, wherever they are) or the root of its run directories "
+        "(repeatable: one section each)",
     )
     parser.add_argument(
         "--grid", action="append", default=[], help="a grid file whose progress to report (repeatable)"
@@ -1039,7 +1058,8 @@ def run(args: argparse.Namespace) -> int:
 
     out = args.out or str(Path(args.runs_dir) / "report")
     words = ["torchrl-duq", "report", args.runs_dir]
-    words += ["--sweep", args.sweep] if args.sweep else []
+    for sweep in args.sweep:
+        words += ["--sweep", sweep]
     for grid in args.grid:
         words += ["--grid", grid]
     words += ["--out", out] + (["--window", str(args.window)] if args.window != 5 else [])
