@@ -333,6 +333,8 @@ def test_two_sweeps_get_a_section_and_a_reading_each(tmp_path, monkeypatch):
     assert "Warning: the sweep" not in page  # each sweep is one algorithm on one environment
     assert "from the run files (5 runs, 5 finished)" in page.splitlines()[2]
     reading = page[page.index("## Reading"):]
+    # Table 1 holds a single cell, so no range of cells: 5 / 40
+    assert "- CQL's only cell scores 5.00 (hopper, original), 12% of that dataset's own score (40.0).\n" in reading
     assert ("- Settings sweep (CQL on hopper, 2 settings with finished runs): best 35.00 (1024 clusters, "
             "range [-10, 25]), worst 30.00 (256 clusters, range [-10, 25]); the original reward 5.00") in reading
     assert ("- Settings sweep (BCQ on walker2d, 1 setting with finished runs): 52.00 (256 clusters, "

@@ -762,10 +762,13 @@ def _level_reading(runs: list[dict], scores: dict) -> list[str]:
     for algo in [a for a in ALGO_ORDER if any(k[0] == a for k in scores)]:
         means = {(reward, env): float(np.mean(v)) for (a, reward, env), v in scores.items() if a == algo}
         reward, env = best = max(means, key=means.get)
-        line = f"- {ALGO_NAMES.get(algo, algo)}'s best cell scores {means[best]:.2f} ({env}, {reward})"
+        which = "best cell" if len(means) > 1 else "only cell"
+        line = f"- {ALGO_NAMES.get(algo, algo)}'s {which} scores {means[best]:.2f} ({env}, {reward})"
         if env in behaviour:
             line += f", {means[best] / behaviour[env]:.0%} of that dataset's own score ({behaviour[env]:.1f})"
-        out.append(line + f"; its {len(means)} cells range from {min(means.values()):.2f} to {max(means.values()):.2f}.")
+        if len(means) > 1:
+            line += f"; its {len(means)} cells range from {min(means.values()):.2f} to {max(means.values()):.2f}"
+        out.append(line + ".")
     return out
 
 
