@@ -1,3 +1,4 @@
+import json
 from pathlib import Path
 
 import pytest
@@ -360,6 +361,26 @@ def test_sweep_mixing_algorithms_environments_or_weighted_states_is_flagged(tmp_
     fake_run("alone", "hopper", "cql", True, 0, [10.0], steps=10)
     page = write_report("sweep", "out", sweep_dir="alone")["readme_path"].read_text()
     assert "Warning: the sweep" not in page
+
+
+def test_sweep_setting_whose_seeds_trained_on_other_files_is_flagged(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for seed, mean in ((0, 1152.2836037), (1, 1152.2836087), (2, 1152.2836087)):
+        fake_run("sweep/k256", "hopper", "iql", True, seed, [30.0 + seed], steps=10, n_clusters=256)
+        files = RunFiles(f"sweep/k256/hopper/iql-duq/seed{seed}")
+        config = json.loads(files.config.read_text())
+        config["dataset_metadata"]["return_mean"] = mean
+        files.write_json(files.config, config)
+    fake_run("sweep/k1024", "hopper", "iql", True, 0, [40.0], steps=10, n_clusters=1024)
+    page = write_report("sweep", "out", sweep_dir="sweep")["readme_path"].read_text()
+    section = page[page.index("## DUQ settings: IQL on hopper"):page.index("## Reading")]
+    # one line for the 256 setting, at the decimals that tell the files apart; none for 1024
+    assert ("Warning: the seeds of the setting 256 clusters, range [-10, 25] differ in dataset file "
+            "return mean 1152.28360 / return mean 1152.28361.") in section.splitlines()
+    assert "setting 1024" not in section
+    # Table 1 (the same runs here) flags its cell the same way, the 1024 run's unrecorded file too
+    assert ("Warning: the seeds of IQL DUQ on hopper differ in n_clusters 1024 / 256; dataset file "
+            "return mean 1152.28360 / return mean 1152.28361 / return mean not recorded.") in page.splitlines()
 
 
 def test_reading_reports_how_restarted_runs_reproduced(tmp_path, monkeypatch):

@@ -272,12 +272,24 @@ def table1(runs: list[dict]) -> str:
 _CELL_SETTINGS = ("dataset", "batch_size", "n_clusters", "sigmoid_range", "weight_on")
 
 
-def _mixed_settings(finished: list[dict]) -> str:
-    """A warning line per Table 1 cell whose seeds ran with different settings (else nothing)."""
+def _table1_cell(run: dict) -> tuple[str, str, str]:
+    return run["config"]["algo"], _reward(run), run["config"]["env"]
+
+
+def _table1_cell_name(cell: tuple[str, str, str]) -> str:
+    algo, reward, env = cell
+    return f"{ALGO_NAMES.get(algo, algo)} {reward} on {env}"
+
+
+def _mixed_settings(finished: list[dict], cell=_table1_cell, name=_table1_cell_name) -> str:
+    """A warning line per cell whose seeds ran with different settings or data (else nothing).
+
+    ``cell(run)`` is the cell a run counts in (Table 1's by default), ``name(cell)`` how the warning names it.
+    """
     cells = defaultdict(lambda: defaultdict(set))
     for run in finished:
         cfg = run["config"]
-        values = cells[cfg["algo"], _reward(run), cfg["env"]]
+        values = cells[cell(run)]
         values["steps"].add(run["result"]["steps"])
         for key in _CELL_SETTINGS:
             if key in ("n_clusters", "sigmoid_range", "weight_on") and not cfg["duq"]:
@@ -289,12 +301,13 @@ def _mixed_settings(finished: list[dict]) -> str:
         values["dataset file"].add(_data_instance(run))
     lines = []
     decimals = _mean_decimals(finished)
-    for (algo, reward, env), values in sorted(cells.items()):
-        values["dataset file"] = {_instance_text(mean, decimals[env]) for mean in values["dataset file"]}
+    envs = {cell(run): run["config"]["env"] for run in finished}
+    for key, values in sorted(cells.items()):
+        values["dataset file"] = {_instance_text(mean, decimals[envs[key]]) for mean in values["dataset file"]}
         mixed = {k: sorted(map(str, v)) for k, v in values.items() if len(v) > 1}
         if mixed:
             what = "; ".join(f"{k} {' / '.join(v)}" for k, v in mixed.items())
-            lines.append(f"\nWarning: the seeds of {ALGO_NAMES.get(algo, algo)} {reward} on {env} differ in {what}.\n")
+            lines.append(f"\nWarning: the seeds of {name(key)} differ in {what}.\n")
     return "".join(lines)
 
 
@@ -540,6 +553,20 @@ def _by_setting(runs: list[dict], value: str) -> dict[tuple, list[float]]:
     return dict(cells)
 
 
+def _setting_name(setting: tuple) -> str:
+    k, (low, high) = setting
+    return f"{k} clusters, range [{low:g}, {high:g}]"
+
+
+def _mixed_sweep_cells(runs: list[dict]) -> str:
+    """A warning line per setting of a sweep whose seeds ran with different settings or data."""
+    finished = [run for run in runs if run["result"] is not None and run["config"]["duq"]]
+    return _mixed_settings(
+        finished, cell=lambda run: (run["config"]["n_clusters"], tuple(run["config"]["sigmoid_range"])),
+        name=lambda setting: f"the setting {_setting_name(setting)}",
+    )
+
+
 def _mixed_sweep(runs: list[dict]) -> str:
     """A warning line when a sweep's DUQ runs are not all one algorithm, environment and weighted state:
     its cells pool runs by (clusters, range) only."""
@@ -782,15 +809,12 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
     means = {key: float(np.mean(v)) for key, v in cells.items()}
     best, worst = max(means, key=means.get), min(means, key=means.get)
 
-    def name(key) -> str:
-        return f"{key[0]} clusters, range [{key[1][0]:g}, {key[1][1]:g}]"
-
     line = f"- Settings sweep ({ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}, "
     if len(cells) == 1:
-        line += f"1 setting with finished runs): {means[best]:.2f} ({name(best)})"
+        line += f"1 setting with finished runs): {means[best]:.2f} ({_setting_name(best)})"
     else:
-        line += (f"{len(cells)} settings with finished runs): best {means[best]:.2f} ({name(best)}), "
-                 f"worst {means[worst]:.2f} ({name(worst)})")
+        line += (f"{len(cells)} settings with finished runs): best {means[best]:.2f} ({_setting_name(best)}), "
+                 f"worst {means[worst]:.2f} ({_setting_name(worst)})")
     best_name = "best" if len(cells) > 1 else "DUQ"
     base = scores.get((cfg["algo"], "original", cfg["env"]))
     if base:
@@ -805,10 +829,10 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
         shares = {key: float(np.mean(v)) for key, v in kept.items()}
         low, high = min(shares, key=shares.get), max(shares, key=shares.get)
         if low == high:
-            out.append(f"- DUQ keeps {shares[low]:.1%} of the dataset's reward with {name(low)} "
+            out.append(f"- DUQ keeps {shares[low]:.1%} of the dataset's reward with {_setting_name(low)} "
                        "(the only setting whose runs recorded their fit).")
         else:
-            out.append(f"- DUQ keeps from {shares[low]:.1%} ({name(low)}) to {shares[high]:.1%} ({name(high)}) "
+            out.append(f"- DUQ keeps from {shares[low]:.1%} ({_setting_name(low)}) to {shares[high]:.1%} ({_setting_name(high)}) "
                        "of the dataset's reward across those settings.")
     return out
 
@@ -976,7 +1000,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
             "Final normalised score, mean ± SD (ddof = 0) (n) over finished seeds.\n",
             sweep_table(sweep_runs),
         ]
-        mixed = _mixed_sweep(sweep_runs)
+        mixed = _mixed_sweep(sweep_runs) + _mixed_sweep_cells(sweep_runs).lstrip("\n")
         parts += [mixed] if mixed else []
         if any(_kept_share(run) is not None for run in sweep_runs):
             parts += ["Mean DUQ weight per dataset state of the fits (the share of the reward kept), mean (n).\n",
