@@ -363,24 +363,64 @@ def test_sweep_mixing_algorithms_environments_or_weighted_states_is_flagged(tmp_
     assert "Warning: the sweep" not in page
 
 
+def _on_file(run_dir, mean):
+    files = RunFiles(run_dir)
+    config = json.loads(files.config.read_text())
+    config["dataset_metadata"]["return_mean"] = mean
+    files.write_json(files.config, config)
+
+
 def test_sweep_setting_whose_seeds_trained_on_other_files_is_flagged(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
+    fake_run("runs", "hopper", "iql", False, 0, [20.0], steps=10)
+    _on_file("runs/hopper/iql-original/seed0", 1152.2836086)
     for seed, mean in ((0, 1152.2836037), (1, 1152.2836087), (2, 1152.2836087)):
         fake_run("sweep/k256", "hopper", "iql", True, seed, [30.0 + seed], steps=10, n_clusters=256)
-        files = RunFiles(f"sweep/k256/hopper/iql-duq/seed{seed}")
-        config = json.loads(files.config.read_text())
-        config["dataset_metadata"]["return_mean"] = mean
-        files.write_json(files.config, config)
-    fake_run("sweep/k1024", "hopper", "iql", True, 0, [40.0], steps=10, n_clusters=1024)
-    page = write_report("sweep", "out", sweep_dir="sweep")["readme_path"].read_text()
+        _on_file(f"sweep/k256/hopper/iql-duq/seed{seed}", mean)
+    for seed in (0, 1):  # two seeds on one file: nothing to flag
+        fake_run("sweep/k1024", "hopper", "iql", True, seed, [40.0], steps=10, n_clusters=1024)
+        _on_file(f"sweep/k1024/hopper/iql-duq/seed{seed}", 1152.2836087)
+    page = write_report("runs", "out", sweep_dir="sweep")["readme_path"].read_text()
     section = page[page.index("## DUQ settings: IQL on hopper"):page.index("## Reading")]
-    # one line for the 256 setting, at the decimals that tell the files apart; none for 1024
+    # One line for the 256 setting. Its two files differ at the 5th decimal, but Table 1's file differs
+    # from one of them at the 7th: the page prints every file with 7, as its Datasets table does.
     assert ("Warning: the seeds of the setting 256 clusters, range [-10, 25] differ in dataset file "
-            "return mean 1152.28360 / return mean 1152.28361.") in section.splitlines()
+            "return mean 1152.2836037 / return mean 1152.2836087.") in section.splitlines()
     assert "setting 1024" not in section
-    # Table 1 (the same runs here) flags its cell the same way, the 1024 run's unrecorded file too
-    assert ("Warning: the seeds of IQL DUQ on hopper differ in n_clusters 1024 / 256; dataset file "
-            "return mean 1152.28360 / return mean 1152.28361 / return mean not recorded.") in page.splitlines()
+    datasets = page[page.index("## Datasets"):page.index("## Table 1")]
+    assert [m in datasets for m in ("| 1152.2836037 |", "| 1152.2836086 |", "| 1152.2836087 |")] == [True] * 3
+
+
+def test_sweeps_missing_repeated_or_unfinished(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    fake_run("runs", "hopper", "cql", False, 0, [5.0], steps=10)
+    fake_run("sweep/k256", "hopper", "cql", True, 0, [30.0], steps=10, n_clusters=256)
+    with pytest.raises(FileNotFoundError, match="--sweep swep: no such grid file or run folder"):
+        write_report("runs", "out", sweep_dir=["sweep", "swep"])
+    assert not (tmp_path / "out").exists()  # refused before anything is written
+    # the same sweep twice (once as ./sweep) is one section
+    page = write_report("runs", "out", sweep_dir=["sweep", "./sweep"])["readme_path"].read_text()
+    assert page.count("## DUQ settings: CQL on hopper") == 1 and page.count("- Settings sweep (CQL") == 1
+    # a sweep whose runs have not finished yet says so instead of an empty table
+    fake_run("later", "walker2d", "bcq", True, 0, [1.0], finished=False, steps=20)
+    page = write_report("runs", "out", sweep_dir=["sweep", "later"])["readme_path"].read_text()
+    later = page[page.index("## DUQ settings: BCQ on walker2d"):page.index("## Reading")]
+    assert later.splitlines()[2:5] == ["Final normalised score, mean ± SD (ddof = 0) (n) over finished seeds.", "",
+                                       "No finished runs yet."]
+    assert "- Settings sweep (BCQ" not in page
+
+
+def test_run_in_two_grids_is_listed_once_in_progress(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    fake_run("runs", "hopper", "cql", True, 0, [3.0], finished=False, steps=20)
+    grids = []
+    for name in ("a", "b"):
+        grids.append(tmp_path / f"{name}.yaml")
+        grids[-1].write_text("out_dir: runs\nbase: {steps: 20}\ngrid:\n  dataset: [hopper-medium]\n  algo: [cql]\n"
+                             "  duq: [true]\n  seed: [0]\n")
+    lines = write_report("runs", "out", grids=grids)["readme_path"].read_text().splitlines()
+    assert lines.count("- `runs/hopper/cql-duq/seed0`: 10 / 20") == 1
+    assert f"| `{grids[1]}` | 1 | 0 | 1 | 0 |" in lines
 
 
 def test_reading_reports_how_restarted_runs_reproduced(tmp_path, monkeypatch):

@@ -153,18 +153,23 @@ def collect_grid_runs(grid_path: str | Path) -> list[dict]:
 
 def _sweep_runs(sweep) -> list[dict]:
     """One ``--sweep``: a grid file (its configurations' runs) or a folder (every run under it)."""
+    if not Path(sweep).exists():
+        raise FileNotFoundError(f"--sweep {sweep}: no such grid file or run folder; give the sweep's grid file "
+                                "(e.g. results/grid_clusters.yaml) or the folder its runs are under.")
     if Path(sweep).is_file():
         return collect_grid_runs(sweep)
     return collect_runs(sweep)
 
 
 def _sweeps(sweep_dir) -> list[list[dict]]:
-    """``sweep_dir``: ``None``, one grid file or folder, or a sequence of them; one list of runs each."""
+    """``sweep_dir``: ``None``, one grid file or folder, or a sequence of them; one list of runs each
+    (a sweep given twice is read once)."""
     if sweep_dir is None:
         return []
     if isinstance(sweep_dir, (str, Path)):
         sweep_dir = [sweep_dir]
-    return [_sweep_runs(sweep) for sweep in sweep_dir]
+    unique = list({Path(sweep).resolve(): sweep for sweep in sweep_dir}.values())
+    return [_sweep_runs(sweep) for sweep in unique]
 
 
 #: Table 1's rows per algorithm: the original reward, DUQ weighing s' (the paper's Eq. 7) and, where
@@ -252,8 +257,12 @@ TABLE1_CAPTION = (
 )
 
 
-def table1(runs: list[dict]) -> str:
-    """The markdown Table 1 of finished runs: mean ± SD (over seeds, ddof=0) of the final normalised score."""
+def table1(runs: list[dict], *, file_decimals: dict[str, int] | None = None) -> str:
+    """The markdown Table 1 of finished runs: mean ± SD (over seeds, ddof=0) of the final normalised score.
+
+    ``file_decimals`` (per environment) prints the dataset files' return means in the mixed-file
+    warnings; by default the decimals that tell ``runs``' files apart.
+    """
     finished = [run for run in runs if run["result"] is not None]
     envs = _envs(finished)
     datasets = defaultdict(set)
@@ -265,7 +274,8 @@ def table1(runs: list[dict]) -> str:
         "Algorithm 2); DUQ weighs its next state s' (Eq. 7).\n"
         if any(_reward(run) == DUQ_CURRENT for run in finished) else ""
     )
-    return _markdown_table1(final_scores(finished), envs, header, _mean_sd) + note + _mixed_settings(finished)
+    return (_markdown_table1(final_scores(finished), envs, header, _mean_sd) + note
+            + _mixed_settings(finished, decimals=file_decimals))
 
 
 #: What the seeds of one cell must share to be averaged together.
@@ -281,10 +291,11 @@ def _table1_cell_name(cell: tuple[str, str, str]) -> str:
     return f"{ALGO_NAMES.get(algo, algo)} {reward} on {env}"
 
 
-def _mixed_settings(finished: list[dict], cell=_table1_cell, name=_table1_cell_name) -> str:
+def _mixed_settings(finished: list[dict], cell=_table1_cell, name=_table1_cell_name, decimals=None) -> str:
     """A warning line per cell whose seeds ran with different settings or data (else nothing).
 
-    ``cell(run)`` is the cell a run counts in (Table 1's by default), ``name(cell)`` how the warning names it.
+    ``cell(run)`` is the cell a run counts in (Table 1's by default), ``name(cell)`` how the warning names it,
+    ``decimals`` (per environment) those of the files' return means (default: what tells ``finished``'s apart).
     """
     cells = defaultdict(lambda: defaultdict(set))
     for run in finished:
@@ -300,7 +311,7 @@ def _mixed_settings(finished: list[dict], cell=_table1_cell, name=_table1_cell_n
         values["dataset generator"].add(f"v{_generator_version(run)}")
         values["dataset file"].add(_data_instance(run))
     lines = []
-    decimals = _mean_decimals(finished)
+    decimals = {**_mean_decimals(finished), **(decimals or {})}
     envs = {cell(run): run["config"]["env"] for run in finished}
     for key, values in sorted(cells.items()):
         values["dataset file"] = {_instance_text(mean, decimals[envs[key]]) for mean in values["dataset file"]}
@@ -558,12 +569,12 @@ def _setting_name(setting: tuple) -> str:
     return f"{k} clusters, range [{low:g}, {high:g}]"
 
 
-def _mixed_sweep_cells(runs: list[dict]) -> str:
+def _mixed_sweep_cells(runs: list[dict], decimals: dict[str, int] | None = None) -> str:
     """A warning line per setting of a sweep whose seeds ran with different settings or data."""
     finished = [run for run in runs if run["result"] is not None and run["config"]["duq"]]
     return _mixed_settings(
         finished, cell=lambda run: (run["config"]["n_clusters"], tuple(run["config"]["sigmoid_range"])),
-        name=lambda setting: f"the setting {_setting_name(setting)}",
+        name=lambda setting: f"the setting {_setting_name(setting)}", decimals=decimals,
     )
 
 
@@ -717,7 +728,7 @@ def _datasets(runs: list[dict]) -> str:
             "behaviour. The likeliest cause is the CPU: the policy's float32 matrix products take other "
             "kernels on another processor, and the dynamics amplify a rounding difference (MuJoCo 3.17.0 and "
             "4.2.0 make the same file on one machine). Each run records the file it trained on; a Table 1 "
-            "cell whose seeds trained on different files is flagged under the table."
+            "cell or a sweep setting whose seeds trained on different files is flagged under its table."
         )
     return "\n".join(lines) + "\n"
 
@@ -921,6 +932,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     diff_table, rows = _differences(scores, envs)
     # a sweep setting may point at Table 1's own runs (grid_clusters.yaml): count each run once
     all_runs = list({Path(run["dir"]).resolve(): run for run in [*runs, *sweep_runs]}.values())
+    file_decimals = _mean_decimals(all_runs)  # one way to print each file, wherever the page names it
     versions = defaultdict(int)
     for run in all_runs:
         version = run["config"].get("code_version") or {}
@@ -935,7 +947,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     if statuses:
         parts.append("| grid | runs | finished | in progress | not started |\n|---|---|---|---|---|")
         parts += [f"| `{st['grid']}` | {st['runs']} | {st['finished']} | {len(st['in_progress'])} | {st['not_started']} |" for st in statuses]
-        progress = [row for st in statuses for row in st["in_progress"]]
+        progress = list({row[0]: row for st in statuses for row in st["in_progress"]}.values())
         restarted = {k: v for st in statuses for k, v in st["restarted"].items()}
         if progress:
             parts.append("\nIn progress (last evaluation / steps):\n")
@@ -975,7 +987,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         "Mean ± SD over finished seeds (ddof = 0; no SD for one seed) of the last evaluation's mean over "
         "its episodes; the better reward per algorithm and environment in bold (the paper bolds only "
         "the cells where DUQ is better).\n",
-        table1(runs) if finished else "No finished runs yet.\n",
+        table1(runs, file_decimals=file_decimals) if finished else "No finished runs yet.\n",
         "## Table 1 in the paper\n",
         "D4RL's datasets, 2 seeds, 400 epochs (SAC 250; on ant 250 for the DUQ rows, Table 2 gives none for "
         "ant's original rows); bold: the better reward, as in our table.\n",
@@ -998,10 +1010,10 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         parts += [
             f"## DUQ settings: {ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}\n",
             "Final normalised score, mean ± SD (ddof = 0) (n) over finished seeds.\n",
-            sweep_table(sweep_runs),
+            sweep_table(sweep_runs) if _by_setting(sweep_runs, "score") else "No finished runs yet.\n",
         ]
-        mixed = _mixed_sweep(sweep_runs) + _mixed_sweep_cells(sweep_runs).lstrip("\n")
-        parts += [mixed] if mixed else []
+        mixed = [_mixed_sweep(sweep_runs), _mixed_sweep_cells(sweep_runs, file_decimals).lstrip("\n")]
+        parts += [m for m in mixed if m]
         if any(_kept_share(run) is not None for run in sweep_runs):
             parts += ["Mean DUQ weight per dataset state of the fits (the share of the reward kept), mean (n).\n",
                       sweep_table(sweep_runs, "kept")]
@@ -1051,7 +1063,9 @@ def write_report(
         )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    table = table1(_current(runs))
+    # the files' return means with the page's decimals (worked out over the sweeps' runs too)
+    page_runs = [*_current(runs), *(run for sweep in sweeps for run in _current(sweep))]
+    table = table1(_current(runs), file_decimals=_mean_decimals(page_runs))
     table_path = out_dir / "table1.md"
     table_path.write_text(TABLE1_CAPTION + table)
     plots = plot_curves(_current(runs), out_dir, window=window)
