@@ -674,6 +674,12 @@ def _mean_decimals(runs: list[dict]) -> dict[str, int]:
     return {env: _decimals(values) for env, values in means.items()}
 
 
+def _page_decimals(runs: list[dict], sweeps: Sequence[list[dict]]) -> dict[str, int]:
+    """:func:`_mean_decimals` over every run the results page names (Table 1's and the sweeps'),
+    so that the page and ``table1.md`` print each file one way."""
+    return _mean_decimals([*runs, *(run for sweep in sweeps for run in sweep)])
+
+
 def _instance_text(mean: float | None, decimals: int) -> str:
     return f"return mean {mean:.{decimals}f}" if mean is not None else "return mean not recorded"
 
@@ -820,21 +826,21 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
     means = {key: float(np.mean(v)) for key, v in cells.items()}
     best, worst = max(means, key=means.get), min(means, key=means.get)
 
+    single = len(cells) == 1
     line = f"- Settings sweep ({ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}, "
-    if len(cells) == 1:
+    if single:
         line += f"1 setting with finished runs): {means[best]:.2f} ({_setting_name(best)})"
     else:
         line += (f"{len(cells)} settings with finished runs): best {means[best]:.2f} ({_setting_name(best)}), "
                  f"worst {means[worst]:.2f} ({_setting_name(worst)})")
-    best_name = "best" if len(cells) > 1 else "DUQ"
     base = scores.get((cfg["algo"], "original", cfg["env"]))
     if base:
         delta, clear = _difference(cells[best], base)
-        line += (f"; the original reward {float(np.mean(base)):.2f} ({best_name} − original {delta:+.2f}, "
-                 f"{'beyond' if clear else 'within'} seed SD)")
+        line += (f"; the original reward {float(np.mean(base)):.2f} ({'DUQ' if single else 'best'} − original "
+                 f"{delta:+.2f}, {'beyond' if clear else 'within'} seed SD)")
     own = (cfg.get("dataset_metadata") or {}).get("normalized_score")
     if own:
-        line += f"; {'the best' if len(cells) > 1 else 'that'} is {means[best] / own:.0%} of the dataset's own score ({own:.1f})"
+        line += f"; {'that' if single else 'the best'} is {means[best] / own:.0%} of the dataset's own score ({own:.1f})"
     out = [line + "."]
     if kept:
         shares = {key: float(np.mean(v)) for key, v in kept.items()}
@@ -921,18 +927,17 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
 def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), command: str = "torchrl-duq report") -> str:
     """The results page (``README.md``) of ``runs`` (Table 1 runs) and ``sweeps`` (DUQ-settings sweeps,
     the runs of each; one section each)."""
-    sweep_runs = [run for sweep in sweeps for run in sweep]
-    stale = list({Path(r["dir"]).resolve(): r for r in [*runs, *sweep_runs] if _is_stale(r)}.values())
+    stale = list({Path(r["dir"]).resolve(): r for r in [*runs, *(r for sweep in sweeps for r in sweep)]
+                  if _is_stale(r)}.values())
     runs, sweeps = _current(runs), [_current(sweep) for sweep in sweeps]
-    sweep_runs = [run for sweep in sweeps for run in sweep]
     finished = [run for run in runs if run["result"] is not None]
     statuses = [grid_status(grid) for grid in grids]
     envs = _envs(finished)
     scores = final_scores(finished)
     diff_table, rows = _differences(scores, envs)
     # a sweep setting may point at Table 1's own runs (grid_clusters.yaml): count each run once
-    all_runs = list({Path(run["dir"]).resolve(): run for run in [*runs, *sweep_runs]}.values())
-    file_decimals = _mean_decimals(all_runs)  # one way to print each file, wherever the page names it
+    all_runs = list({Path(run["dir"]).resolve(): run for run in [*runs, *(r for sweep in sweeps for r in sweep)]}.values())
+    file_decimals = _page_decimals(runs, sweeps)  # one way to print each file, wherever the page names it
     versions = defaultdict(int)
     for run in all_runs:
         version = run["config"].get("code_version") or {}
@@ -1005,18 +1010,18 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
             "mean over the runs that recorded it): the share of the dataset's reward the shaped reward keeps.\n",
             kept,
         ]
-    for sweep_runs in filter(None, sweeps):
-        cfg = sweep_runs[0]["config"]
+    for sweep in filter(None, sweeps):
+        cfg = sweep[0]["config"]
         parts += [
             f"## DUQ settings: {ALGO_NAMES.get(cfg['algo'], cfg['algo'])} on {cfg['env']}\n",
             "Final normalised score, mean ± SD (ddof = 0) (n) over finished seeds.\n",
-            sweep_table(sweep_runs) if _by_setting(sweep_runs, "score") else "No finished runs yet.\n",
+            sweep_table(sweep) if _by_setting(sweep, "score") else "No finished runs yet.\n",
         ]
-        mixed = [_mixed_sweep(sweep_runs), _mixed_sweep_cells(sweep_runs, file_decimals).lstrip("\n")]
+        mixed = [_mixed_sweep(sweep), _mixed_sweep_cells(sweep, file_decimals).lstrip("\n")]
         parts += [m for m in mixed if m]
-        if any(_kept_share(run) is not None for run in sweep_runs):
+        if any(_kept_share(run) is not None for run in sweep):
             parts += ["Mean DUQ weight per dataset state of the fits (the share of the reward kept), mean (n).\n",
-                      sweep_table(sweep_runs, "kept")]
+                      sweep_table(sweep, "kept")]
         base = scores.get((cfg["algo"], "original", cfg["env"]))
         if base:
             parts.append(f"The original reward on the same data: {_mean_sd(base)[1]}.\n")
@@ -1063,9 +1068,7 @@ def write_report(
         )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    # the files' return means with the page's decimals (worked out over the sweeps' runs too)
-    page_runs = [*_current(runs), *(run for sweep in sweeps for run in _current(sweep))]
-    table = table1(_current(runs), file_decimals=_mean_decimals(page_runs))
+    table = table1(_current(runs), file_decimals=_page_decimals(_current(runs), [_current(sweep) for sweep in sweeps]))
     table_path = out_dir / "table1.md"
     table_path.write_text(TABLE1_CAPTION + table)
     plots = plot_curves(_current(runs), out_dir, window=window)
