@@ -32,6 +32,7 @@ class EnvInfo:
         obs_dim: the observation size of ``gym_id`` with ``gym_kwargs``.
         action_dim: the action size.
         gym_kwargs: extra keyword arguments for ``gymnasium.make``.
+        max_episode_steps: the time limit of ``gym_id`` (Gymnasium's and D4RL's: 1000).
     """
 
     name: str
@@ -41,6 +42,7 @@ class EnvInfo:
     obs_dim: int
     action_dim: int
     gym_kwargs: dict = field(default_factory=dict)
+    max_episode_steps: int = 1000
 
 
 # Reference returns from d4rl/infos.py (REF_MIN_SCORE / REF_MAX_SCORE).

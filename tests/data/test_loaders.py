@@ -285,6 +285,75 @@ def test_d4rl_without_next_observations(tmp_path):
     assert td["next", "done"][:, 0].tolist() == [False, True, False, True]
 
 
+def _v0_file(path, terminals):
+    n = len(terminals)
+    with h5py.File(path, "w") as f:  # D4RL v0: no timeouts, no next_observations
+        f["observations"] = np.arange(n, dtype=np.float32)[:, None].repeat(OBS, 1)
+        f["actions"] = np.zeros((n, ACT), np.float32)
+        f["rewards"] = np.arange(n, dtype=np.float32)
+        f["terminals"] = np.asarray(terminals, bool)
+    return path
+
+
+def test_count_timeouts_counts_each_episode_from_its_first_row():
+    from torchrl_duq.data.formats import count_timeouts
+
+    # rows 0-2 reach the limit of 3; rows 3-4 terminate (row 4: terminal, not a timeout, though
+    # D4RL's qlearning_dataset, counting from 1 after a terminal, would cut row 6); 5-7 and 8-10 reach it
+    term = np.zeros(12, bool)
+    term[4] = True
+    assert np.flatnonzero(count_timeouts(term, 3)).tolist() == [2, 7, 10]
+    # a terminal on the limit's step is a termination only; the next episode counts from its row
+    term = np.array([0, 0, 1, 0, 0, 0, 0], bool)
+    assert np.flatnonzero(count_timeouts(term, 3)).tolist() == [5]
+    assert count_timeouts(np.zeros(0, bool), 3).tolist() == []
+    with pytest.raises(ValueError, match="max_episode_steps must be a positive int"):
+        count_timeouts(term, 0)
+
+
+def test_d4rl_v0_without_timeouts_is_cut_at_the_time_limit(tmp_path):
+    from torchrl_duq.data.formats import read_d4rl
+
+    term = np.zeros(9, bool)
+    term[1] = True
+    path = _v0_file(tmp_path / "hopper-medium-v0.hdf5", term)
+    with pytest.raises(DatasetError, match=r"no 'timeouts'.*max_episode_steps=1000"):
+        read_d4rl(path)
+    # episodes: [0, 1] terminates; [2, 3, 4] and [5, 6, 7] are cut at 3 steps; [8] by the data's end.
+    # The cut rows (4, 7) and the last (8) have no next state in the file and are dropped; the rows
+    # before them end their episodes as timeouts
+    arrays, _ = read_d4rl(path, max_episode_steps=3)
+    assert arrays["rewards"].tolist() == [0, 1, 2, 3, 5, 6]
+    assert arrays["next_observations"][:, 0].tolist() == [1, 2, 3, 4, 6, 7]
+    assert arrays["terminals"].tolist() == [False, True, False, False, False, False]
+    assert arrays["timeouts"].tolist() == [False, False, False, True, False, True]
+    assert arrays["episode"].tolist() == [0, 0, 1, 1, 2, 2]
+
+
+def test_load_dataset_takes_a_v0_file_s_time_limit_from_its_environment(tmp_path, monkeypatch):
+    import gymnasium as gym
+
+    from torchrl_duq.envs import ENVS
+
+    # EnvInfo's limit is Gymnasium's, for every domain
+    assert {n: e.max_episode_steps for n, e in ENVS.items()} == {
+        n: gym.spec(e.gym_id).max_episode_steps for n, e in ENVS.items()
+    }
+    term = np.zeros(2003, bool)
+    term[10] = True
+    path = _v0_file(tmp_path / "hopper-medium-v0.hdf5", term)
+    td = _storage(load_dataset(path))
+    # cuts at rows 1010 (1000 steps from row 11) and 2002 (the data's end): both dropped
+    ends = np.flatnonzero(td["next", "done"][:, 0].numpy()).tolist()
+    assert ends == [10, 1009, 2000]
+    assert td["next", "truncated"][:, 0].sum().item() == 2
+    # a file whose environment its name does not tell needs env=, as any D4RL file does
+    other = _v0_file(tmp_path / "data.hdf5", term)
+    with pytest.raises(DatasetError, match="Cannot tell the environment"):
+        load_dataset(other)
+    assert len(_storage(load_dataset(other, env="hopper"))) == 2001
+
+
 def test_d4rl_own_file_names_name_the_environment(tmp_path):
     # D4RL and TorchRL save hopper_medium-v2.hdf5, walker2d_medium_replay-v2.hdf5 (underscores)
     n = 6

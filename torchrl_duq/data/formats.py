@@ -27,6 +27,7 @@ __all__ = [
     "DatasetError",
     "MINARI_VERSION",
     "TRANSITION_KEYS",
+    "count_timeouts",
     "episodes_to_transitions",
     "minari_data_file",
     "read_d4rl",
@@ -65,6 +66,12 @@ class DatasetError(ValueError):
         "Is this the dataset of another environment?"
     )
     LENGTHS = "{path}: the D4RL arrays have different lengths {lengths}."
+    NO_TIMEOUTS = (
+        "{path} has no 'timeouts' (D4RL's v0 files record none), so where an episode was cut by its "
+        "time limit is not in the file. Pass max_episode_steps=1000 (the MuJoCo tasks' limit) to "
+        "read_d4rl, or load it with load_dataset(..., env='hopper') (or the file's domain), which "
+        "takes the limit from the environment."
+    )
 
 
 def episodes_to_transitions(episodes: list[dict]) -> dict[str, np.ndarray]:
@@ -165,8 +172,8 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
     return path
 
 
-def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
-    """Reads a D4RL HDF5 file (ours, or one of D4RL's own ``*-v2.hdf5``).
+def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[dict[str, np.ndarray], dict]:
+    """Reads a D4RL HDF5 file (ours, or one of D4RL's own ``*-v0/v2.hdf5``).
 
     Files without ``next_observations`` (D4RL's v0 files) get them from the
     next row within an episode; each episode's last transition, whose next
@@ -177,6 +184,18 @@ def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     true next state and comes out truncated, not terminated (TorchRL's losses
     bootstrap through it), where ``qlearning_dataset`` drops it and d3rlpy
     therefore trains on a few hundred fewer transitions per million.
+
+    Files without ``timeouts`` (some of D4RL's v0 files) need ``max_episode_steps``:
+    an episode that has not terminated is cut at its ``max_episode_steps``-th step,
+    counted from each episode's first row (:func:`count_timeouts`). D4RL's
+    ``qlearning_dataset`` counts the episode after a termination from 1, so it cuts
+    that episode one row early and joins its last row to the next episode's first
+    state; we do not copy that.
+
+    Args:
+        path (str or Path): the ``.hdf5`` file.
+        max_episode_steps (int, optional): the time limit, for a file without
+            ``timeouts`` (ignored when the file has them).
 
     Returns:
         ``(transitions, metadata)``; ``metadata`` is the ``"torchrl_duq"``
@@ -195,8 +214,8 @@ def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     """
     path = Path(path)
     with _open(path) as f:
-        required = [k for k in TRANSITION_KEYS if k != "next_observations"]
-        missing = [k for k in required if k not in f]
+        optional = ["next_observations"] + (["timeouts"] if max_episode_steps is not None else [])
+        missing = [k for k in TRANSITION_KEYS if k not in optional and k not in f]
         if missing:
             found = sorted(f.keys())
             if found and all(k.startswith("episode_") for k in found):
@@ -204,6 +223,8 @@ def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
                     f"{path} is a Minari data file (episode_* groups), not a D4RL one: pass its dataset "
                     f"directory, {path.parent.parent} (the folder that holds data/main_data.hdf5)."
                 )
+            if missing == ["timeouts"]:
+                raise DatasetError(DatasetError.NO_TIMEOUTS.format(path=path))
             raise DatasetError(DatasetError.MISSING_KEYS.format(path=path, missing=missing, found=found))
         out = {k: _read(path, f[k]) for k in TRANSITION_KEYS if k in f}
         if "episode" in f:
@@ -213,6 +234,8 @@ def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     if len(set(lengths.values())) != 1:
         raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths))
     out["terminals"] = out["terminals"].astype(bool)
+    if "timeouts" not in out:
+        out["timeouts"] = count_timeouts(out["terminals"], max_episode_steps)
     out["timeouts"] = out["timeouts"].astype(bool)
     if "episode" not in out:
         ends = out["terminals"] | out["timeouts"]
@@ -227,6 +250,36 @@ def read_d4rl(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
         ends_here = np.append(out["episode"][1:] != out["episode"][:-1], True)
         out["timeouts"] = out["timeouts"] | (ends_here & ~out["terminals"])
     return out, metadata
+
+
+def count_timeouts(terminals: np.ndarray, max_episode_steps: int) -> np.ndarray:
+    """The time-limit cuts of a file that records none (D4RL's v0 files).
+
+    An episode starts after each terminal step (and at the first row); one that does
+    not terminate is cut at its ``max_episode_steps``-th step, and the next starts at
+    the row after, so a run of rows without a terminal is cut every
+    ``max_episode_steps`` rows. A terminal step is never also a timeout.
+
+    Args:
+        terminals (np.ndarray): the file's ``terminals``, one flag per row.
+        max_episode_steps (int): the environment's time limit (1000 for the MuJoCo tasks).
+
+    Returns:
+        A bool array, ``True`` on each episode's cut step.
+
+    Examples:
+        >>> # rows 0-2 hit the limit of 3; rows 3-4 terminate; rows 5-7 hit it again
+        >>> count_timeouts(np.array([0, 0, 0, 0, 1, 0, 0, 0], bool), 3).astype(int).tolist()
+        [0, 0, 1, 0, 0, 0, 0, 1]
+    """
+    if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be a positive int, such as 1000; got {max_episode_steps!r}.")
+    terminals = np.asarray(terminals, dtype=bool).reshape(-1)
+    rows = np.arange(len(terminals))
+    # the first row of each row's terminal-delimited run: one after the last terminal before it
+    last_terminal = np.maximum.accumulate(np.where(terminals, rows, -1))
+    start = np.concatenate([[0], last_terminal[:-1] + 1]) if len(rows) else rows
+    return ((rows - start + 1) % max_episode_steps == 0) & ~terminals
 
 
 def minari_data_file(dataset_dir: str | Path) -> Path:

@@ -87,6 +87,25 @@ def _env_of(metadata: dict, name_or_path, env: str | None) -> str:
     return Path(str(name_or_path)).name
 
 
+def _env_info_of(path: Path, metadata: dict, name_or_path, env: str | None):
+    from torchrl_duq.envs import env_info
+
+    try:
+        return env_info(_env_of(metadata, name_or_path, env))
+    except ValueError as err:
+        raise DatasetError(f"Cannot tell the environment of {path}; pass env='hopper' (or another domain). {err}") from err
+
+
+def _has_timeouts(path: Path) -> bool:
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            return "timeouts" in f
+    except OSError:
+        return True  # read_d4rl names what is wrong with the file
+
+
 def load_transitions(name_or_path: str | Path, *, root=None, env: str | None = None):
     """The flat arrays of a dataset, checked against its environment.
 
@@ -105,14 +124,13 @@ def load_transitions(name_or_path: str | Path, *, root=None, env: str | None = N
         ('hopper', (40, 11), 40)
     """
     kind, path = _resolve(name_or_path, root)
-    transitions, metadata = read_d4rl(path) if kind == "d4rl" else read_minari(path)
-    try:
-        env_name = _env_of(metadata, name_or_path, env)
-        from torchrl_duq.envs import env_info
-
-        env_name = env_info(env_name).name
-    except ValueError as err:
-        raise DatasetError(f"Cannot tell the environment of {path}; pass env='hopper' (or another domain). {err}") from err
+    if kind == "d4rl":
+        # a D4RL v0 file without timeouts is cut at its environment's time limit
+        steps = None if _has_timeouts(path) else _env_info_of(path, {}, name_or_path, env).max_episode_steps
+        transitions, metadata = read_d4rl(path, max_episode_steps=steps)
+    else:
+        transitions, metadata = read_minari(path)
+    env_name = _env_info_of(path, metadata, name_or_path, env).name
     metadata = metadata.get("torchrl_duq", metadata)
     return validate_transitions(transitions, env_name, path), {**metadata, "path": str(path), "format": kind}, env_name
 
