@@ -716,6 +716,12 @@ class TestEnvs:
         td = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq.clone()), second)).rollout(2)
         w = duq.weight(td["next", "observation"]).unsqueeze(-1)
         torch.testing.assert_close(td["next", "reward"], w * w)
+        # a second keeping no original reward is refused after any DUQ
+        keeps_none = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), original_reward_key=None)
+        keeps_none.load_state_dict(duq.state_dict())
+        mixed = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq.clone()), keeps_none))
+        with pytest.raises(RuntimeError, match="the second keeping no original reward"):
+            mixed.rollout(2)
 
     @pytest.mark.parametrize("inner", ["transformed_env", "serial_env"])
     def test_duq_already_applied_by_the_wrapped_env_is_refused(self, inner):
@@ -862,8 +868,22 @@ class TestErrors:
         rb = full_buffer(td)
         rb.append_transform(duq)
         rb.append_transform(duq.clone())
-        with pytest.raises(RuntimeError, match=r"This replay buffer applies DUQ twice \(two DUQTransforms that keep no original reward\): each sampled reward"):
+        with pytest.raises(RuntimeError, match=r"This replay buffer applies DUQ twice \(two DUQTransforms, the second keeping no original reward\): each sampled reward"):
             rb.sample()  # the reward came out weighed twice
+        # a second one keeping none after one that keeps the original: weighed twice too, refused
+        keeps = DUQTransform(n_clusters=3, seed=0).fit(td)
+        mixed = full_buffer(td)
+        mixed.append_transform(keeps)
+        mixed.append_transform(duq.clone())
+        with pytest.raises(RuntimeError, match=r"the second keeping no original reward"):
+            mixed.sample()
+        # the other order is a deliberate second DUQ: it keeps the once-weighed reward
+        deliberate = full_buffer(td)
+        deliberate.append_transform(duq.clone())
+        deliberate.append_transform(keeps.clone())
+        batch = deliberate.sample()
+        w = keeps.weights_[keeps.predict(batch["next", "observation"])].unsqueeze(-1)
+        torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * w)
     def test_not_fitted(self):
         duq = DUQTransform(n_clusters=3)
         assert not hasattr(duq, "weights_")

@@ -273,7 +273,8 @@ class KMeans:
         seed (int, optional): seed of the run's own generator. Default: ``None``.
         device (str or torch.device, optional): where to compute; by default the
             data's device.
-        verbose (bool, optional): print the inertia of every iteration. Default: ``False``.
+        verbose (bool, optional): print each iteration's progress (Lloyd: the centre shift
+            and the points re-scored; mini-batch: the batch's inertia). Default: ``False``.
 
     Attributes:
         cluster_centers_ (Tensor): ``[K, D]`` centres, float32 (float64 for float64

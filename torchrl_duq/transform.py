@@ -112,11 +112,12 @@ class DUQTransform(Transform):
         sigmoid_range (tuple of float): the sigmoid's input range; setting it
             re-shapes a fit's weights (:meth:`set_sigmoid_range`).
         loc_, scale_ (Tensor): standardisation statistics, ``[D]``.
-        cluster_centers_ (Tensor): ``[K, D]`` centroids, in standardised units.
+        cluster_centers_ (Tensor): ``[K, D]`` centroids, in standardised units (centred raw
+            units with ``normalize=False``).
         counts_ (Tensor): ``[K]`` dataset states per region, :math:`|R_i|`.
         weights_ (Tensor): ``[K]`` weights :math:`W_i`.
         inertia_ (Tensor): sum of squared distances of the fitted points to
-            their centroid (standardised units).
+            their centroid (in the same units).
         n_iter_ (Tensor): k-means iterations run.
 
     Examples:
@@ -943,8 +944,9 @@ class DUQTransform(Transform):
         self._check_once(self._env_key(self.original_reward_key))
 
     def _check_once(self, key, where: str = "env") -> None:
-        # another DUQTransform writing the original reward to ``key`` (None: any DUQ that keeps
-        # none) earlier in the Composes holding this one (of an env or a replay buffer)
+        # another DUQTransform earlier in the Composes holding this one (of an env or a replay
+        # buffer) writing the original reward to ``key``; for a DUQ that keeps none (key None),
+        # any earlier DUQ: only one that keeps the original under its own key is a deliberate second
         from torchrl.envs.transforms import Compose
 
         node = self
@@ -963,9 +965,9 @@ class DUQTransform(Transform):
                 if sibling is node:
                     break
                 for t in _walk(sibling):
-                    if isinstance(t, DUQTransform) and t._env_key(t.original_reward_key) == key:
+                    if isinstance(t, DUQTransform) and (key is None or t._env_key(t.original_reward_key) == key):
                         if key is None:
-                            what = "two DUQTransforms that keep no original reward"
+                            what = "two DUQTransforms, the second keeping no original reward"
                             fix = ("keep the original (original_reward_key=('next', 'reward_original'), the "
                                    "default) on a deliberately second one, which then refuses shaped data")
                         else:

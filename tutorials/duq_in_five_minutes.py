@@ -143,8 +143,9 @@ except NotFittedError as err:
 # multiplied by the weight of the next state's region, and the untouched
 # reward is kept under ``("next", "reward_original")``, so nothing is lost.
 # The stored data are never modified; ``fit`` only added one integer column,
-# ``("next", "duq_cluster")``, with each transition's region, so that
-# sampling costs a table look-up rather than a nearest-centroid search.
+# ``("next", "duq_cluster")``, with a code per transition (its region and a
+# fingerprint of its state, checked on sampling), so that sampling costs a
+# table look-up rather than a nearest-centroid search.
 
 rb.append_transform(duq)
 batch = rb.sample()

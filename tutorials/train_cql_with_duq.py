@@ -326,4 +326,4 @@ print("final normalised scores:", {k: round(v, 1) for k, v in final.items()})
 #   with checkpoints, resumption and a results file; ``torchrl-duq report``
 #   turns a folder of such runs into the paper's Table 1.
 # * :doc:`choosing_clusters_and_range` explains how to pick ``n_clusters``
-#   and the sigmoid range, which the paper tunes per task.
+#   (which the paper tunes per task) and the sigmoid range.

@@ -78,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--device", default=defaults.device, help="where the networks train: cpu (default) or cuda, cuda:1, ..."
     )
     parser.add_argument(
-        "--num-threads", type=int, default=defaults.num_threads, help="torch CPU threads; 0: torch's default"
+        "--num-threads", type=int, default=defaults.num_threads, help=f"torch CPU threads (default: {defaults.num_threads}; 0: torch's own)"
     )
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=defaults.progress, help="progress bar")
 

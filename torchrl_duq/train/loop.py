@@ -355,7 +355,9 @@ def check_dataset(replay_buffer, info: EnvInfo) -> int:
     """Checks that a replay buffer holds transitions of ``info``'s domain; returns its size.
 
     Raises:
-        DatasetMismatchError: a key is missing or a shape differs from the env's.
+        DatasetMismatchError: a key is missing or a shape differs from the env's; the states or
+            rewards hold NaN or inf; every state is 0, or every truncated step's next state is
+            (values a reader got wrong, as TorchRL 0.15's Minari and D4RL buffers do).
 
     Examples:
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
