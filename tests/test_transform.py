@@ -624,6 +624,31 @@ class TestEnvs:
         check_env_specs(env)
         self._check_rollout(env, duq)
 
+    def test_weight_on_the_current_state_refuses_a_later_state_transform(self):
+        # s comes from the step's input, made by the whole env: a later ObservationNorm would have
+        # it weighed in normalised units, where s' (weight_on="next") is read before it
+        states = torch.randn(4000, 7, generator=torch.Generator().manual_seed(0))
+        duq = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), weight_on="current", seed=0).fit(states)
+        norm = lambda: ObservationNorm(loc=torch.full((7,), 3.0), scale=torch.full((7,), 0.5), in_keys=["observation"])  # noqa: E731
+        env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq), norm()))
+        with pytest.raises(RuntimeError, match="after ObservationNorm, which follows this DUQTransform and writes \\['observation'\\].*Append the DUQTransform after ObservationNorm"):
+            env.rollout(2)
+        # inside a later Compose too
+        later = Compose(RewardScaling(loc=0.0, scale=1.0), norm())
+        nested = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq.clone()), later))
+        with pytest.raises(RuntimeError, match="after ObservationNorm"):
+            nested.rollout(2)
+        # before it, both s and s' are the normalised states
+        env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(norm(), with_reward(duq.clone())))
+        td = env.rollout(3)
+        w = duq.weight(td["observation"]).unsqueeze(-1)
+        torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * w)
+        # weight_on="next" reads s' before the later transform: allowed there
+        nxt = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), seed=0).fit(states)
+        td = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(nxt), norm())).rollout(3)
+        raw = (td["next", "observation"] - 3.0) / 0.5  # ObservationNorm wrote x * scale + loc
+        torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * nxt.weight(raw).unsqueeze(-1))
+
     def test_a_bounded_reward_spec_takes_the_shaped_range(self):
         # r * W with W in (0, 1) lies between min(low, 0) and max(high, 0): a spec bounded away from 0
         # widens to it (check_env_specs failed: 0.5 * W < 0.5); one holding 0 stays as it is

@@ -925,7 +925,35 @@ class DUQTransform(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         # s' is in the step's output; s (and a, for state-action features) in its input
+        if self.weight_on == "current":
+            self._check_state_kept_after()
         return self._weigh_step(next_tensordict if self.weight_on == "next" else tensordict, next_tensordict)
+
+    def _check_state_kept_after(self) -> None:
+        # weight_on="current" reads s from the step's input: the state the whole env made, after
+        # the transforms that follow this one, where s' (and the fit's data) are read before them
+        from torchrl.envs.transforms import Compose
+
+        keys = {unravel_key(self.state_key)}
+        node = self
+        while True:
+            container = node.__dict__.get("_container")
+            if isinstance(container, weakref.ref):
+                container = container()
+            if not isinstance(container, Compose):
+                return
+            later = list(container)
+            later = later[next(i for i, t in enumerate(later) if t is node) + 1:]
+            for t in (t for sibling in later for t in _walk(sibling)):
+                written = {unravel_key(k) for k in getattr(t, "out_keys", None) or ()}
+                if written & keys:
+                    raise RuntimeError(
+                        f"weight_on='current' reads each step's state s from the env's input, after "
+                        f"{type(t).__name__}, which follows this DUQTransform and writes "
+                        f"{sorted(map(str, written & keys))}: s would be weighed in other units than the "
+                        f"s' it was fitted on. Append the DUQTransform after {type(t).__name__}."
+                    )
+            node = container
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         # What TorchRL runs on a step's output alone (Compose._call, ...): it holds s', not s.
