@@ -80,17 +80,24 @@ def test_parameter_errors():
 
 
 class TestLloyd:
-    def test_bounded_lloyd_equals_plain_lloyd(self):
-        # 128 centres: the grouped (Yinyang) path with 4 groups of 32.
+    def test_bounded_lloyd_equals_plain_lloyd(self, monkeypatch):
+        # 128 centres: the grouped (Yinyang) path with 4 groups of 32. The first iterations re-score
+        # every point (too many suspects); by 30 the bounds leave a few hundred, re-scored locally
+        from torchrl_duq import kmeans
+
+        local = []
+        rescore = kmeans._rescore_local
+        monkeypatch.setattr(kmeans, "_rescore_local", lambda *a: local.append(a[-1].numel()) or rescore(*a))
         g = torch.Generator().manual_seed(0)
         x = torch.randn(4000, 5, generator=g)
         init = x[torch.randperm(4000, generator=g)[:128]].clone()
-        km = KMeans(128, init=init, max_iter=8, tol=0.0, coarse_size=10**9).fit(x)
-        ref_centers, ref_labels = naive_lloyd(x, init, 8)
+        km = KMeans(128, init=init, max_iter=30, tol=0.0, coarse_size=10**9).fit(x)
+        ref_centers, ref_labels = naive_lloyd(x, init, 30)
         # centre i grew from init[i], though the fit works on them grouped into blocks
         torch.testing.assert_close(km.cluster_centers_.double(), ref_centers.double(), atol=1e-4, rtol=0)
         assert torch.equal(km.labels_, ref_labels)
-        assert km.n_iter_ == 8
+        assert km.n_iter_ == 30
+        assert len(local) >= 10 and 0 < max(local) < 4000  # the bounded path ran, on some points
 
     def test_labels_counts_inertia_consistent(self):
         x = torch.randn(3000, 4, generator=torch.Generator().manual_seed(1))
@@ -108,10 +115,21 @@ class TestLloyd:
         assert torch.equal(a.cluster_centers_, b.cluster_centers_)
         assert not torch.equal(a.cluster_centers_, c.cluster_centers_)
 
-    def test_coarse_stage_quality(self):
+    def test_coarse_stage_quality(self, monkeypatch):
         x, _ = blobs([300] * 40, d=6, spread=1.0, sep=4.0)
         full = KMeans(128, seed=0, coarse_size=10**9).fit(x)
+        stages, lloyd = [], KMeans._lloyd
+
+        def spy(self, points, *args):  # (points scored, iterations run) of each Lloyd stage
+            out = lloyd(self, points, *args)
+            stages.append((len(points), out[2]))
+            return out
+
+        monkeypatch.setattr(KMeans, "_lloyd", spy)
         coarse = KMeans(128, seed=0, coarse_size=2000).fit(x)
+        # a subsample of 2000 first, then all 12000 points from its centres; n_iter_ counts both
+        assert [points for points, _ in stages] == [2000, 12000]
+        assert coarse.n_iter_ == sum(iters for _, iters in stages)
         assert coarse.inertia_ <= 1.01 * full.inertia_
 
     def test_far_from_origin(self):

@@ -275,9 +275,12 @@ class TestCache:
         rb.append_transform(clone)
         batch = rb.sample()
         torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * first.weight(batch).unsqueeze(1))
-        # a refit with another cluster count replaces the column; the clone's codes no longer pass
+        # a refit (another seed and range) replaces the column; the clone's codes no longer pass,
+        # and it searches every row, without the warning meant for a column of other states
         second = DUQTransform(n_clusters=3, sigmoid_range=(-1.0, 1.0), seed=1).fit(rb)
-        batch = rb.sample()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            batch = rb.sample()
         torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * clone.weight(batch).unsqueeze(1))
         assert second.fit_token_ != clone.fit_token_
 
@@ -314,6 +317,12 @@ class TestCache:
         expected = (bits * mult).sum(-1).add(token * 0x9E3779B97F4A7C15 % 2**62).bitwise_and(mask)
         assert torch.equal(got, expected)
         assert got.unique().numel() == 500 and 2**62 + int(got.max()) * 1024 + 1023 < 2**63  # codes fit in int64
+        # the two ways (CPU's matrix product, CUDA's product and sum) run here on CPU tensors
+        from torchrl_duq.transform import _hash_rows
+
+        wrapped = (bits * mult).sum(-1)
+        assert torch.equal(_hash_rows(bits.clone(), mult, matmul=True), wrapped)
+        assert torch.equal(_hash_rows(bits.clone(), mult, matmul=False), wrapped)
 
     def test_memmap_storage_is_left_untouched(self, tmp_path):
         td, _, next_group = hand_built()

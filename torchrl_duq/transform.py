@@ -719,8 +719,7 @@ class DUQTransform(Transform):
         bits = features.to(torch.float32).contiguous().view(torch.int32).to(torch.int64)
         # int64 products and sums wrap around: a multiplicative hash of the bits
         rows = bits.reshape(-1, d)
-        # the same wrapped sums: torch.mv is ~2.5x faster on CPU, and CUDA has no integer matmul
-        flat = torch.mv(rows, mult) if rows.device.type == "cpu" else rows.mul_(mult).sum(-1)
+        flat = _hash_rows(rows, mult, matmul=rows.device.type == "cpu")
         flat.add_(token * 0x9E3779B97F4A7C15 % 2**62)
         return flat.bitwise_and_(self._fp_mask()).reshape(features.shape[:-1])
 
@@ -1100,6 +1099,12 @@ def _user_stacklevel() -> int:
     while frame is not None and frame.f_code.co_filename.startswith(roots):
         frame, level = frame.f_back, level + 1
     return level
+
+
+def _hash_rows(rows: torch.Tensor, mult: torch.Tensor, *, matmul: bool) -> torch.Tensor:
+    # the wrapped int64 sum of rows * mult, two ways: torch.mv is ~2.5x faster on CPU, and CUDA
+    # has no integer matmul (a product, in place on rows, and a sum); the same arithmetic
+    return torch.mv(rows, mult) if matmul else rows.mul_(mult).sum(-1)
 
 
 def _walk(transform):

@@ -38,6 +38,12 @@ def test_stops_in_band_and_saves(tmp_path, monkeypatch):
 
     out = actor(TensorDict(observation=torch.zeros(3, 11), batch_size=[3]))
     assert out["action"].shape == (3, 3) and out["action"].abs().max() <= 1
+    # the loaded actor holds the saved weights (not a fresh network's), which the run trained
+    saved = torch.load(path, weights_only=True)["state_dict"]
+    assert set(actor.state_dict()) == set(saved)
+    assert all(torch.equal(actor.state_dict()[k], v) for k, v in saved.items())
+    fresh = behaviour.make_actor(meta["obs_dim"], meta["action_dim"], meta["hidden"], meta["depth"])
+    assert not all(torch.equal(fresh.state_dict()[k], v) for k, v in saved.items())
 
 
 def test_score_interval():
@@ -84,7 +90,13 @@ def test_resume_and_export(tmp_path, monkeypatch):
     assert torch.load(tmp_path / "runs" / "hopper-medium" / "checkpoint.pt", weights_only=False)["step"] == 600
     path = export_checkpoint_policy(_config(tmp_path))
     assert json.loads(path.with_suffix(".json").read_text())["provisional"]
-    load_policy(path)
+    # the exported actor is the checkpoint's, weight for weight
+    actor, _ = load_policy(path)
+    ckpt = torch.load(tmp_path / "runs" / "hopper-medium" / "checkpoint.pt", weights_only=False)
+    prefix = "actor_network_params."
+    trained = {k[len(prefix):]: v for k, v in ckpt["loss"].items() if k.startswith(prefix)}
+    assert trained and set(actor.state_dict()) == set(trained)
+    assert all(torch.equal(actor.state_dict()[k], v) for k, v in trained.items())
 
 
 def test_missing_policy_message(tmp_path):

@@ -111,6 +111,39 @@ def test_update_trains_each_parameter_group(hopper_data):
     assert not all(torch.equal(a, p) for a, p in zip(actor, agent.optimizers["actor"].param_groups[0]["params"]))
 
 
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_the_loop_steps_every_optimiser_and_the_targets(tmp_path, hopper_data, monkeypatch, algo):
+    # the loop's own bookkeeping: every optimiser steps each update but the actor's, which (with
+    # the target update) steps every actor_every updates (TD3+BC's delay), and every group moves
+    agents, make = [], loop.make_agent
+
+    def spying(*args, **kwargs):
+        agent = make(*args, **kwargs)
+        agent.steps = {name: 0 for name in agent.optimizers}
+        for name, opt in agent.optimizers.items():
+            opt.register_step_post_hook(lambda opt, a, k, name=name: agent.steps.__setitem__(name, agent.steps[name] + 1))
+        agent.target_steps, target_step = [], agent.updater.step
+        agent.updater.step = lambda: agent.target_steps.append(sum(agent.steps.values())) or target_step()
+        agent.start = {n: [p.detach().clone() for g in o.param_groups for p in g["params"]] for n, o in agent.optimizers.items()}
+        agents.append(agent)
+        return agent
+
+    monkeypatch.setattr(loop, "make_agent", spying)
+    train(tiny(tmp_path, algo, steps=6, eval_interval=6, eval_episodes=1), hopper_data)
+    (agent,) = agents
+    every = agent.actor_every
+    assert every == (2 if algo == "td3bc" else 1)
+    assert agent.steps == {n: (math.ceil(6 / every) if n == "actor" else 6) for n in agent.optimizers}
+    # the target follows each actor step, after it: updates 1, 3, 5 (every 2) or each update
+    per_update = len(agent.optimizers) - 1
+    assert agent.target_steps == [
+        sum(per_update + (j % every == 0) for j in range(i + 1)) for i in range(6) if i % every == 0
+    ]
+    for name, opt in agent.optimizers.items():
+        now = [p for g in opt.param_groups for p in g["params"]]
+        assert all(not torch.equal(a, b) for a, b in zip(agent.start[name], now)), name
+
+
 LOSS_KEYS = {
     "bcq": {"actor": ("loss_actor",), "critic": ("loss_qvalue",), "vae": ("loss_vae",)},
     # TorchRL's loss_actor_bc is the behaviour-cloning warm-up of its example; d3rlpy's CQL has none
@@ -1018,10 +1051,47 @@ def test_cli_trains_from_a_dataset_file(tmp_path, hopper_file, algo):
 
 
 @pytest.mark.parametrize("algo", ["cql", "bcq"])
-def test_bf16_and_plain_kernels_train(tmp_path, hopper_data, algo):
+def test_bf16_and_plain_kernels_train(tmp_path, hopper_data, monkeypatch, algo):
+    asked = []
+    make_update = loop.make_update
+    monkeypatch.setattr(loop, "make_update", lambda agent, **kw: asked.append(kw) or make_update(agent, **kw))
     for name, kwargs in (("bf16", {"bf16": True}), ("plain", {"fast_kernels": False})):
         result = train(tiny(tmp_path / name, algo, steps=15, **kwargs), hopper_data)
         assert result["all_finite"] and result["steps"] == 15
+    assert asked == [{"bf16": True}, {"bf16": False}]  # the run's switch reaches the update
+
+
+@pytest.mark.parametrize("algo", ["cql", "bcq", "sac"])
+def test_plain_kernels_are_the_same_arithmetic_and_bf16_rounds(hopper_data, algo):
+    # fast_kernels switches fused Adam, in-place ReLU and (CQL, SAC) TorchRL's vmap off for a loop
+    # over the Q nets: the same losses and steps; bf16 autocast rounds the forward pass
+    from torch import nn
+
+    batch = hopper_data.sample(64)
+
+    def run(fast, bf16=False):
+        torch.manual_seed(0)
+        agent = make_agent(tiny(".", algo, fast_kernels=fast).validate(), make_env("hopper").action_spec, 11)
+        update = make_update(agent, bf16=bf16)
+        losses = []
+        for _ in range(3):
+            torch.manual_seed(1)
+            losses.append(update(batch.clone(), True))
+        return agent, torch.stack([torch.stack([l[k] for k in sorted(l.keys())]) for l in losses])
+
+    fast, fast_losses = run(True)
+    plain, plain_losses = run(False)
+    assert all(o.defaults["fused"] for o in fast.optimizers.values())
+    assert not any(o.defaults["fused"] for o in plain.optimizers.values())
+    if algo != "bcq":  # (BCQLoss builds its VAE and perturbation nets itself, in place always)
+        relus = lambda agent: {m.inplace for m in agent.policy.modules() if isinstance(m, nn.ReLU)}  # noqa: E731
+        assert relus(fast) == {True} and relus(plain) == {False}
+    if hasattr(fast.loss, "deactivate_vmap"):
+        assert fast.loss.deactivate_vmap and not plain.loss.deactivate_vmap
+    torch.testing.assert_close(fast_losses, plain_losses, rtol=1e-4, atol=1e-5)
+    _, bf16_losses = run(True, bf16=True)
+    assert not torch.equal(bf16_losses, fast_losses)
+    torch.testing.assert_close(bf16_losses[0], fast_losses[0], rtol=0.1, atol=0.05)
 
 
 def test_duq_nested_in_a_compose_is_not_applied_twice(tmp_path, hopper_data):
