@@ -1083,9 +1083,8 @@ def test_plain_kernels_are_the_same_arithmetic_and_bf16_rounds(hopper_data, algo
     plain, plain_losses = run(False)
     assert all(o.defaults["fused"] for o in fast.optimizers.values())
     assert not any(o.defaults["fused"] for o in plain.optimizers.values())
-    if algo != "bcq":  # (BCQLoss builds its VAE and perturbation nets itself, in place always)
-        relus = lambda agent: {m.inplace for m in agent.policy.modules() if isinstance(m, nn.ReLU)}  # noqa: E731
-        assert relus(fast) == {True} and relus(plain) == {False}
+    relus = lambda agent: {m.inplace for net in (agent.loss, agent.policy) for m in net.modules() if isinstance(m, nn.ReLU)}  # noqa: E731
+    assert relus(fast) == {True} and relus(plain) == {False}
     if hasattr(fast.loss, "deactivate_vmap"):
         assert fast.loss.deactivate_vmap and not plain.loss.deactivate_vmap
     torch.testing.assert_close(fast_losses, plain_losses, rtol=1e-4, atol=1e-5)

@@ -84,6 +84,8 @@ class BCQVAE(nn.Module):
             ``(256, 256)``).
         bounds (tuple of float or Tensor, optional): action bounds ``(low, high)``.
             Default: ``(-1.0, 1.0)``.
+        inplace (bool, optional): ReLUs in place (one allocation less per layer; the same
+            arithmetic, as Linear's backward needs its input, not its output). Default: ``True``.
 
     Examples:
         >>> vae = BCQVAE(3, 2, num_cells=(8,))
@@ -102,6 +104,7 @@ class BCQVAE(nn.Module):
         latent_dim: int | None = None,
         num_cells: Sequence[int] = (750, 750),
         bounds=(-1.0, 1.0),
+        inplace: bool = True,
     ) -> None:
         super().__init__()
         self.latent_dim = int(latent_dim or 2 * action_dim)
@@ -110,16 +113,14 @@ class BCQVAE(nn.Module):
             out_features=2 * self.latent_dim,
             num_cells=list(num_cells),
             activation_class=nn.ReLU,
-            # in place: Linear's backward needs its input, not its output; one allocation less per layer
-            activation_kwargs={"inplace": True},
+            activation_kwargs={"inplace": inplace},
         )
         self.decoder = MLP(
             in_features=observation_dim + self.latent_dim,
             out_features=action_dim,
             num_cells=list(num_cells),
             activation_class=nn.ReLU,
-            # in place: Linear's backward needs its input, not its output; one allocation less per layer
-            activation_kwargs={"inplace": True},
+            activation_kwargs={"inplace": inplace},
         )
         low, high = (torch.as_tensor(b, dtype=torch.float32).expand(action_dim) for b in bounds)
         self.register_buffer("action_center", (high + low) / 2)
@@ -162,6 +163,8 @@ class BCQPerturbation(nn.Module):
         num_cells (sequence of int, optional): hidden sizes. Default: ``(256, 256)``.
         bounds (tuple of float or Tensor, optional): action bounds ``(low, high)``.
             Default: ``(-1.0, 1.0)``.
+        inplace (bool, optional): ReLUs in place (one allocation less per layer; the same
+            arithmetic, as Linear's backward needs its input, not its output). Default: ``True``.
 
     Examples:
         >>> actor = BCQPerturbation(3, 2, phi=0.05, num_cells=(8,))
@@ -178,6 +181,7 @@ class BCQPerturbation(nn.Module):
         phi: float = 0.05,
         num_cells: Sequence[int] = (256, 256),
         bounds=(-1.0, 1.0),
+        inplace: bool = True,
     ) -> None:
         super().__init__()
         self.phi = float(phi)
@@ -186,8 +190,7 @@ class BCQPerturbation(nn.Module):
             out_features=action_dim,
             num_cells=list(num_cells),
             activation_class=nn.ReLU,
-            # in place: Linear's backward needs its input, not its output; one allocation less per layer
-            activation_kwargs={"inplace": True},
+            activation_kwargs={"inplace": inplace},
         )
         low, high = (torch.as_tensor(b, dtype=torch.float32).expand(action_dim) for b in bounds)
         self.register_buffer("action_low", low.clone())

@@ -293,11 +293,13 @@ def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     settings = _settings(kwargs, eval_samples=BCQ_SAMPLES, vae_lr="critic_lr")
     bounds = (spec.space.low, spec.space.high)
     actor = TensorDictModule(
-        BCQPerturbation(obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, bounds=bounds).to(cfg.device),
+        BCQPerturbation(
+            obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, bounds=bounds, inplace=cfg.fast_kernels
+        ).to(cfg.device),
         in_keys=["observation", "action"],
         out_keys=["action"],
     )
-    vae = BCQVAE(obs_dim, act_dim, num_cells=cfg.vae_hidden, bounds=bounds).to(cfg.device)
+    vae = BCQVAE(obs_dim, act_dim, num_cells=cfg.vae_hidden, bounds=bounds, inplace=cfg.fast_kernels).to(cfg.device)
     loss = BCQLoss(actor, _qvalue(cfg, obs_dim, act_dim), vae, action_spec=spec, **kwargs)
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
