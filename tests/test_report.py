@@ -218,7 +218,7 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     # DUQ - original next to the paper's: 42 - 15 = +27 beyond 2 + 5; 0 within 1 + 0.
     paper_hopper = PAPER_TABLE1["cql", "DUQ"]["hopper"][0] - PAPER_TABLE1["cql", "original"]["hopper"][0]
     assert f"| CQL | +27.00 / {paper_hopper:+.2f} | – / +5.62 |" in lines
-    assert "| BCQ | – / -44.23 | +0.00 (within seed SD) / +2.62 |" in lines
+    assert "| BCQ | – / -44.23 | +0.00 (within seed SDs) / +2.62 |" in lines
     # The settings sweep: one row per cluster count.
     assert "| 256 | 30.00 (n=1) |" in lines and "| 1024 | 35.00 (n=1) |" in lines
     # The reward DUQ keeps: CQL on hopper, seeds at 0.5 and 0.6 (BCQ's runs recorded no fit);
@@ -229,22 +229,28 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     reading = page[page.index("## Reading"):]
     assert f"`{grid}` is not complete: 4 of 6 runs finished, 2 in progress, 0 not started." in reading
     assert "DUQ scores higher than the original reward in 1 of 2 cells" in reading
-    assert "exceeds the sum of the two seed SDs in 1 of those and, the other way, DUQ is clearly lower in 0." in reading
-    assert "DUQ clearly helps: CQL on hopper (+27.0)." in reading
-    assert "agrees with the paper's in 0 of 2 comparable cells" in reading
+    assert ("exceeds the sum of the two cells' sample SDs (ddof = 1) in 1 of those and, the other way, DUQ is "
+            "clearly lower in 0. With 2-3 seeds this is a screen, not a significance test.") in reading
+    assert "DUQ helps beyond the seeds' spread: CQL on hopper (+27.0)." in reading
+    # CQL on hopper is beyond the spread (+27 against the paper's -0.18); BCQ on walker2d within it
+    # (+0.00, not the paper's sign +2.62)
+    assert ("- Against the paper: where our difference is beyond the seeds' spread, its sign agrees with the "
+            "paper's in 0 of 1 comparable cells; in the other 1 (one seed, or within the spread) the signs "
+            "agree in 0, which the seeds cannot yet tell from chance.") in reading
     assert "The paper reports DUQ higher in 9 of its 12 cells" in reading
     assert "our runs train for 1/156 to 1/78 of the paper's epochs" in reading  # 400 / 2.56, 400 / 5.12
     # 3 + 2 DUQ runs of Table 1 and the sweep's 2, all weighed by s' (the default)
     assert "- Which state's weight: all 7 DUQ runs weigh a transition by its next state s' (the paper's Eq. 7). " in reading
     # Each algorithm's best cell against the dataset's own score: 42 / 40, 50 / 60.
-    assert ("- CQL's best cell scores 42.00 (hopper, DUQ), 105% of that dataset's own score (40.0); "
+    assert ("- CQL's best cell scores 42.00 (hopper, DUQ, n=2), 105% of that dataset's own score (40.0); "
             "its 2 cells range from 15.00 to 42.00.") in reading
     assert "- BCQ's best cell scores 50.00 (walker2d, " in reading  # a tie of the two rewards
     assert "83% of that dataset's own score (60.0); its 2 cells range from 50.00 to 50.00." in reading
     # The sweep's best and worst setting beside the original reward (CQL on hopper: 15).
     assert ("- Settings sweep (CQL on hopper, 2 settings with finished runs): best 35.00 (1024 clusters, "
             "range [-10, 25]), worst 30.00 (256 clusters, range [-10, 25]); the original reward 15.00 "
-            "(best − original +20.00, within seed SD); the best is 88% of the dataset's own score (40.0).") in reading
+            "(best − original +20.00, one seed; the best of 2 settings, picked after the fact, so biased upward); "
+            "the best is 88% of the dataset's own score (40.0).") in reading
     assert ("- DUQ keeps 75.0% of the dataset's reward with 256 clusters, range [-10, 25] "
             "(the only setting whose runs recorded their fit).") in reading
     assert "![hopper](curves_hopper.png)" in lines and (tmp_path / "out" / "curves_hopper.png").exists()
@@ -285,7 +291,7 @@ def test_sweep_reading_ranges_the_kept_share():
     # beside the original reward: 5.0 +- 1.0 against 0.1 +- 0.1 is beyond the seeds' spread
     with_base = _sweep_reading([run(256, 4.0, 0.6), run(256, 6.0, 0.8)], {("sac", "original", "halfcheetah"): [0.0, 0.2]})
     assert with_base[0] == ("- Settings sweep (SAC on halfcheetah, 1 setting with finished runs): 5.00 (256 clusters, "
-                            "range [-25, 10]); the original reward 0.10 (DUQ − original +4.90, beyond seed SD).")
+                            "range [-25, 10]); the original reward 0.10 (DUQ − original +4.90, beyond seed SDs).")
     assert _sweep_reading([], {}) == []
 
 
@@ -335,7 +341,7 @@ def test_two_sweeps_get_a_section_and_a_reading_each(tmp_path, monkeypatch):
     assert "from the run files (5 runs, 5 finished)" in page.splitlines()[2]
     reading = page[page.index("## Reading"):]
     # Table 1 holds a single cell, so no range of cells: 5 / 40
-    assert "- CQL's only cell scores 5.00 (hopper, original), 12% of that dataset's own score (40.0).\n" in reading
+    assert "- CQL's only cell scores 5.00 (hopper, original, n=1), 12% of that dataset's own score (40.0).\n" in reading
     assert ("- Settings sweep (CQL on hopper, 2 settings with finished runs): best 35.00 (1024 clusters, "
             "range [-10, 25]), worst 30.00 (256 clusters, range [-10, 25]); the original reward 5.00") in reading
     assert ("- Settings sweep (BCQ on walker2d, 1 setting with finished runs): 52.00 (256 clusters, "
@@ -516,10 +522,12 @@ def test_datasets_table_names_the_generator_and_flags_mixed_seeds(tmp_path, monk
     assert "Generator v1 (datasets made before the fix)" in page
     assert "Warning: the seeds of CQL original on hopper differ in dataset generator v1 / v2." in page
     assert "made more than once" not in page
-    # two generators' files differ by design: no machine to blame
+    # a v1 and a v2 file made on one machine have the same returns (the fix moved 16 states, not a
+    # reward): returns that differ are another machine's sample (walker2d-medium's v1 and v2 files)
     files.write_json(files.config, {**files.read_config(), "dataset_metadata": {
         **files.read_config()["dataset_metadata"], "return_mean": 1151.99}})
-    assert "made more than once" not in write_report("runs", "out")["readme_path"].read_text()
+    page = write_report("runs", "out")["readme_path"].read_text()
+    assert "hopper: made more than once from the same policy and seed, on different machines" in page
 
 
 def test_a_dataset_made_again_on_another_machine_is_its_own_row_and_mixed_cells_are_flagged(tmp_path, monkeypatch):
@@ -539,7 +547,7 @@ def test_a_dataset_made_again_on_another_machine_is_its_own_row_and_mixed_cells_
     assert "| hopper-medium | 1000000 | 0 | 9bb5fa877d79 | 1152.28 | 36.0 | 44.0 | v2 | not recorded | 1 |" in lines
     assert ("| hopper-medium | 1000000 | 0 | 9bb5fa877d79 | 1151.99 | 36.0 | 44.0 | v2 | "
             "AMD EPYC, MuJoCo 4.2.0, torch 2.13.0+cpu | 3 |") in lines
-    assert "hopper: made more than once from the same policy, seed and generator" in page
+    assert "hopper: made more than once from the same policy and seed, on different machines" in page
     # the original reward's seeds trained on the two files; the DUQ seeds on one
     assert ("Warning: the seeds of CQL original on hopper differ in dataset file return mean 1151.99 / "
             "return mean 1152.28.") in page
@@ -574,3 +582,34 @@ def test_budget_gives_the_speed_of_each_cpu_apart(tmp_path, monkeypatch):
     lines = write_report("runs", "out")["readme_path"].read_text().splitlines()
     assert ("| CQL | 2 | 20 | 256 | 5.12 | 400 | every 10000 steps, 10 episodes | "
             "9.5 (CPU not recorded), 5.5 (AMD EPYC) |") in lines
+
+
+def test_rewards_on_different_files_and_the_current_state_variant_are_named(tmp_path, monkeypatch):
+    # IQL on hopper: the original reward's seeds on one file, DUQ's on another machine's (the page
+    # compared them silently and called the sweep's original "on the same data"); W(s) beside them
+    monkeypatch.chdir(tmp_path)
+
+    def on_file(reward, seed, score, mean, **fields):
+        fake_run("runs", "hopper", "iql", reward != "original", seed, [1.0, score], steps=20, **fields)
+        kind = {"original": "original", "DUQ": "duq"}.get(reward, "duq-current")
+        files = RunFiles(f"runs/hopper/iql-{kind}/seed{seed}")
+        config = files.read_config()
+        files.write_json(files.config, {**config, "dataset_metadata": {**config["dataset_metadata"], "return_mean": mean}})
+
+    for seed, score in enumerate([10.0, 20.0]):
+        on_file("original", seed, score, 1152.2836)
+        on_file("DUQ", seed, score + 30.0, 1151.9918)
+        on_file("DUQ W(s)", seed, score + 1.0, 1152.2836, weight_on="current")
+    assert {p.name for p in (tmp_path / "runs" / "hopper").iterdir()} == {"iql-original", "iql-duq", "iql-duq-current"}
+    page = write_report("runs", "out", sweep_dir="runs/hopper/iql-duq")["readme_path"].read_text()
+    lines = page.splitlines()
+    assert ("Warning: IQL on hopper compares rewards trained on different files of the dataset (original on "
+            "return mean 1152.28; DUQ on return mean 1151.99; DUQ W(s) on return mean 1152.28).") in lines
+    assert ("The original reward (trained on return mean 1152.28; the sweep's runs on return mean 1151.99): "
+            "15.00 ± 5.00 (n=2).") in lines
+    # DUQ - original: 30 beyond 7.07 + 7.07 (ddof = 1); W(s) - original: 1 within
+    assert "| IQL | +30.00 / – |" in lines and "| IQL W(s) | +1.00 (within seed SDs) / – |" in lines
+    reading = page[page.index("## Reading"):]
+    assert "- DUQ helps beyond the seeds' spread: IQL on hopper (+30.0)." in reading
+    assert "- DUQ W(s) − original: IQL on hopper +1.00 (within the seeds' spread)." in reading
+    assert "DUQ scores higher than the original reward in 1 of 1 cells with both rewards finished;" in reading

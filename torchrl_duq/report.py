@@ -275,7 +275,28 @@ def table1(runs: list[dict], *, file_decimals: dict[str, int] | None = None) -> 
         if any(_reward(run) == DUQ_CURRENT for run in finished) else ""
     )
     return (_markdown_table1(final_scores(finished), envs, header, _mean_sd) + note
-            + _mixed_settings(finished, decimals=file_decimals))
+            + _mixed_settings(finished, decimals=file_decimals) + _mixed_rewards(finished, file_decimals))
+
+
+def _files_text(means, decimals: int) -> str:
+    return " / ".join(sorted(_instance_text(mean, decimals) for mean in means))
+
+
+def _mixed_rewards(finished: list[dict], decimals: dict[str, int] | None = None) -> str:
+    """A warning line per algorithm and environment whose rewards' seeds trained on different files of the
+    dataset (a comparison of DUQ with the original across samples of the data), else nothing."""
+    files = defaultdict(lambda: defaultdict(set))
+    for run in finished:
+        files[run["config"]["algo"], run["config"]["env"]][_reward(run)].add(_data_instance(run))
+    decimals = {**_mean_decimals(finished), **(decimals or {})}
+    lines = []
+    for (algo, env), by_reward in sorted(files.items()):
+        if len(by_reward) > 1 and len({frozenset(v) for v in by_reward.values()}) > 1:
+            what = "; ".join(f"{reward} on {_files_text(by_reward[reward], decimals[env])}"
+                             for reward in REWARDS if reward in by_reward)
+            lines.append(f"\nWarning: {ALGO_NAMES.get(algo, algo)} on {env} compares rewards trained on different "
+                         f"files of the dataset ({what}).\n")
+    return "".join(lines)
 
 
 #: What the seeds of one cell must share to be averaged together.
@@ -720,16 +741,16 @@ def _datasets(runs: list[dict]) -> str:
             "\nGenerator v1 (datasets made before the fix): each rollout env's first episode stored the "
             "episode's second-to-last state as its first state, so the first transition of 16 episodes "
             "per dataset (16 of 1,000,000 with 16 envs) starts from a wrong state; rewards, actions and "
-            "every other state are those of v2. Regenerate with `torchrl-duq dataset make NAME --size "
+            "every other state are those of v2 made on the same machine. Regenerate with `torchrl-duq dataset make NAME --size "
             "1000000 --seed 0 --overwrite`."
         )
-    instances = defaultdict(set)
+    instances = defaultdict(set)  # v1 and v2 of one machine have the same returns: any version counts
     for env, sha, size, seed, version, mean in seen:
-        instances[env, sha, size, seed, version].add(mean)
+        instances[env, sha, size, seed].add(mean)
     twice = sorted({key[0] for key, means in instances.items() if len(means) > 1})
     if twice:
         lines.append(
-            f"\n{', '.join(twice)}: made more than once from the same policy, seed and generator, on different "
+            f"\n{', '.join(twice)}: made more than once from the same policy and seed, on different "
             "machines, and the files differ (their return means above): each is its own sample of the same "
             "behaviour. The likeliest cause is the CPU: the policy's float32 matrix products take other "
             "kernels on another processor, and the dynamics amplify a rounding difference (MuJoCo 3.17.0 and "
@@ -740,9 +761,21 @@ def _datasets(runs: list[dict]) -> str:
 
 
 def _difference(a, b) -> tuple[float, bool]:
-    """``mean(a) - mean(b)``, and whether it is clear: both have 2+ seeds and it exceeds the sum of their SDs."""
+    """``mean(a) - mean(b)``, and whether it is clear: both have 2+ seeds and it exceeds the sum of their
+    sample SDs (ddof = 1; the tables' ddof = 0 SDs understate the spread of 2-3 seeds). A screen for
+    a handful of seeds, not a significance test.
+
+    >>> _difference([40.0, 44.0], [10.0, 20.0])  # 27 > 2.83 + 7.07
+    (27.0, True)
+    >>> _difference([3.0, 5.0, 7.0], [0.0, 1.0, 2.0])  # 4 > 2 + 1, where ddof = 0 gives 1.63 + 0.82
+    (4.0, True)
+    >>> _difference([3.0, 5.0, 7.0], [0.0, 2.0, 4.0])[1]  # 3 < 2 + 2
+    False
+    """
     delta = float(np.mean(a) - np.mean(b))
-    return delta, min(len(a), len(b)) >= 2 and abs(delta) > float(np.std(a) + np.std(b))
+    if min(len(a), len(b)) < 2:
+        return delta, False
+    return delta, abs(delta) > float(np.std(a, ddof=1) + np.std(b, ddof=1))
 
 
 def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
@@ -750,20 +783,26 @@ def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
     rows = []
     lines = ["| Algorithm | " + " | ".join(f"{env}: ours / paper" for env in envs) + " |", "|---|" + "---|" * len(envs)]
     for algo in [a for a in ALGO_ORDER if any(k[0] == a for k in scores)]:
-        cells = []
-        for env in envs:
-            orig, duq = scores.get((algo, "original", env)), scores.get((algo, "DUQ", env))
-            paper = None
-            if (algo, "DUQ") in PAPER_TABLE1 and env in PAPER_TABLE1[algo, "DUQ"]:
-                paper = PAPER_TABLE1[algo, "DUQ"][env][0] - PAPER_TABLE1[algo, "original"][env][0]
-            paper_text = f"{paper:+.2f}" if paper is not None else "–"
-            if not orig or not duq:
-                cells.append(f"– / {paper_text}")
-                continue
-            delta, clear = _difference(duq, orig)
-            rows.append({"algo": algo, "env": env, "delta": delta, "clear": clear, "paper": paper})
-            cells.append(f"{delta:+.2f}{'' if clear else ' (within seed SD)'} / {paper_text}")
-        lines.append(f"| {ALGO_NAMES.get(algo, algo)} | " + " | ".join(cells) + " |")
+        # DUQ (s', Eq. 7) for every algorithm; DUQ W(s) where such runs exist
+        for reward in [r for r in REWARDS[1:] if r == "DUQ" or any(k[:2] == (algo, r) for k in scores)]:
+            cells = []
+            for env in envs:
+                orig, duq = scores.get((algo, "original", env)), scores.get((algo, reward, env))
+                paper = None
+                if reward == "DUQ" and (algo, "DUQ") in PAPER_TABLE1 and env in PAPER_TABLE1[algo, "DUQ"]:
+                    paper = PAPER_TABLE1[algo, "DUQ"][env][0] - PAPER_TABLE1[algo, "original"][env][0]
+                paper_text = f"{paper:+.2f}" if paper is not None else "–"
+                if not orig or not duq:
+                    cells.append(f"– / {paper_text}")
+                    continue
+                delta, clear = _difference(duq, orig)
+                one_seed = min(len(orig), len(duq)) < 2
+                rows.append({"algo": algo, "env": env, "reward": reward, "delta": delta, "clear": clear,
+                             "paper": paper, "one_seed": one_seed})
+                note = " (one seed)" if one_seed else "" if clear else " (within seed SDs)"
+                cells.append(f"{delta:+.2f}{note} / {paper_text}")
+            name = ALGO_NAMES.get(algo, algo) + ("" if reward == "DUQ" else " W(s)")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n", rows
 
 
@@ -796,20 +835,24 @@ def _restart_reading(runs: list[dict]) -> list[str]:
 
 
 def _level_reading(runs: list[dict], scores: dict) -> list[str]:
-    """Per algorithm: its best cell against the behaviour policy's score on that dataset, and its spread."""
-    behaviour = {}
+    """Per algorithm: its best cell against the behaviour policy's score on that cell's dataset files,
+    and its spread."""
+    behaviour = defaultdict(set)  # the files' own scores, per Table 1 cell
     for run in runs:
         score = (run["config"].get("dataset_metadata") or {}).get("normalized_score")
         if score is not None:
-            behaviour.setdefault(run["config"]["env"], score)
+            behaviour[_table1_cell(run)].add(score)
     out = []
     for algo in [a for a in ALGO_ORDER if any(k[0] == a for k in scores)]:
         means = {(reward, env): float(np.mean(v)) for (a, reward, env), v in scores.items() if a == algo}
         reward, env = best = max(means, key=means.get)
         which = "best cell" if len(means) > 1 else "only cell"
-        line = f"- {ALGO_NAMES.get(algo, algo)}'s {which} scores {means[best]:.2f} ({env}, {reward})"
-        if env in behaviour:
-            line += f", {means[best] / behaviour[env]:.0%} of that dataset's own score ({behaviour[env]:.1f})"
+        n = len(scores[algo, reward, env])
+        line = f"- {ALGO_NAMES.get(algo, algo)}'s {which} scores {means[best]:.2f} ({env}, {reward}, n={n})"
+        own = sorted(behaviour.get((algo, reward, env), ()))
+        if own:
+            text = f"{own[0]:.1f}" if f"{own[0]:.1f}" == f"{own[-1]:.1f}" else f"{own[0]:.1f}–{own[-1]:.1f}: its seeds' files"
+            line += f", {means[best] / float(np.mean(own)):.0%} of that dataset's own score ({text})"
         if len(means) > 1:
             line += f"; its {len(means)} cells range from {min(means.values()):.2f} to {max(means.values()):.2f}"
         out.append(line + ".")
@@ -836,8 +879,10 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
     base = scores.get((cfg["algo"], "original", cfg["env"]))
     if base:
         delta, clear = _difference(cells[best], base)
+        spread = "one seed" if min(len(cells[best]), len(base)) < 2 else f"{'beyond' if clear else 'within'} seed SDs"
+        picked = "" if single else f"; the best of {len(cells)} settings, picked after the fact, so biased upward"
         line += (f"; the original reward {float(np.mean(base)):.2f} ({'DUQ' if single else 'best'} − original "
-                 f"{delta:+.2f}, {'beyond' if clear else 'within'} seed SD)")
+                 f"{delta:+.2f}, {spread}{picked})")
     own = (cfg.get("dataset_metadata") or {}).get("normalized_score")
     if own:
         line += f"; {'that' if single else 'the best'} is {means[best] / own:.0%} of the dataset's own score ({own:.1f})"
@@ -867,25 +912,42 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
             )
         else:
             out.append(f"- `{st['grid']}`: all {st['runs']} runs finished.")
+    current = [r for r in rows if r.get("reward", "DUQ") != "DUQ"]
+    rows = [r for r in rows if r.get("reward", "DUQ") == "DUQ"]
     if not rows:
         out.append("- No (algorithm, environment) cell has finished runs of both rewards yet: nothing to compare.")
     else:
         up = [r for r in rows if r["delta"] > 0]
         clear_up = [r for r in up if r["clear"]]
         clear_down = [r for r in rows if r["delta"] < 0 and r["clear"]]
+        one_seed = sum(r.get("one_seed", False) for r in rows)
         out.append(
             f"- DUQ scores higher than the original reward in {len(up)} of {len(rows)} cells with both rewards "
-            f"finished; the difference exceeds the sum of the two seed SDs in {len(clear_up)} of those "
-            f"and, the other way, DUQ is clearly lower in {len(clear_down)}."
+            f"finished{f' ({one_seed} of them with one seed of a reward)' if one_seed else ''}; the difference "
+            f"exceeds the sum of the two cells' sample SDs (ddof = 1) in {len(clear_up)} of those "
+            f"and, the other way, DUQ is clearly lower in {len(clear_down)}. With 2-3 seeds this is a screen, "
+            "not a significance test."
         )
         for label, group in (("helps", clear_up), ("hurts", clear_down)):
             if group:
                 cells = ", ".join(f"{ALGO_NAMES.get(r['algo'], r['algo'])} on {r['env']} ({r['delta']:+.1f})" for r in group)
-                out.append(f"- DUQ clearly {label}: {cells}.")
+                out.append(f"- DUQ {label} beyond the seeds' spread: {cells}.")
         with_paper = [r for r in rows if r["paper"] is not None]
         if with_paper:
-            agree = sum((r["delta"] > 0) == (r["paper"] > 0) for r in with_paper)
-            out.append(f"- The sign of DUQ − original agrees with the paper's in {agree} of {len(with_paper)} comparable cells.")
+            clear = [r for r in with_paper if r["clear"]]
+            agree = sum((r["delta"] > 0) == (r["paper"] > 0) for r in clear)
+            rest = [r for r in with_paper if not r["clear"]]
+            rest_agree = sum((r["delta"] > 0) == (r["paper"] > 0) for r in rest)
+            line = (f"- Against the paper: where our difference is beyond the seeds' spread, its sign agrees with "
+                    f"the paper's in {agree} of {len(clear)} comparable cells")
+            if rest:
+                line += (f"; in the other {len(rest)} (one seed, or within the spread) the signs agree in "
+                         f"{rest_agree}, which the seeds cannot yet tell from chance")
+            out.append(line + ".")
+    for r in current:
+        note = "one seed" if r.get("one_seed") else ("beyond" if r["clear"] else "within") + " the seeds' spread"
+        out.append(f"- DUQ W(s) − original: {ALGO_NAMES.get(r['algo'], r['algo'])} on {r['env']} "
+                   f"{r['delta']:+.2f} ({note}).")
     out.append(
         f"- The paper reports DUQ higher in {paper_up} of its {len(paper_cells)} cells, on D4RL's datasets, "
         "over 2 seeds."
@@ -998,8 +1060,9 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         "ant's original rows); bold: the better reward, as in our table.\n",
         paper_table1(),
         "## DUQ − original\n",
-        "Mean difference of the final score; \"within seed SD\" when it is no larger than the sum of the two SDs "
-        "(ddof = 0) or a reward has a single seed.\n",
+        "Mean difference of the final score; \"within seed SDs\" when it is no larger than the sum of the two "
+        "cells' sample SDs (ddof = 1, a screen for 2-3 seeds, not a significance test), \"one seed\" when a "
+        "reward has a single finished seed (nothing can be read from it yet).\n",
         diff_table if envs else "No cell has finished runs yet.\n",
     ]
     kept = kept_share_table(runs)
@@ -1007,7 +1070,8 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         parts += [
             "## How much reward DUQ keeps\n",
             "Mean DUQ weight per dataset state of each finished DUQ run's fit (`state_weight_mean`, "
-            "mean over the runs that recorded it): the share of the dataset's reward the shaped reward keeps.\n",
+            "mean over the runs that recorded it): the share of the dataset's reward the shaped reward keeps, "
+            "where reward and weight are uncorrelated across states.\n",
             kept,
         ]
     for sweep in filter(None, sweeps):
@@ -1024,7 +1088,12 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
                       sweep_table(sweep, "kept")]
         base = scores.get((cfg["algo"], "original", cfg["env"]))
         if base:
-            parts.append(f"The original reward on the same data: {_mean_sd(base)[1]}.\n")
+            decimals = file_decimals.get(cfg["env"], 2)
+            theirs = {_data_instance(r) for r in finished if _table1_cell(r) == (cfg["algo"], "original", cfg["env"])}
+            ours = {_data_instance(r) for r in sweep if r["result"] is not None and r["config"]["duq"]}
+            where = ("on the same data" if theirs == ours else
+                     f"(trained on {_files_text(theirs, decimals)}; the sweep's runs on {_files_text(ours, decimals)})")
+            parts.append(f"The original reward {where}: {_mean_sd(base)[1]}.\n")
     curve_envs = _envs(runs)
     if curve_envs:
         parts.append("## Learning curves\n")
