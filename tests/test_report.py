@@ -611,5 +611,11 @@ def test_rewards_on_different_files_and_the_current_state_variant_are_named(tmp_
     assert "| IQL | +30.00 / – |" in lines and "| IQL W(s) | +1.00 (within seed SDs) / – |" in lines
     reading = page[page.index("## Reading"):]
     assert "- DUQ helps beyond the seeds' spread: IQL on hopper (+30.0)." in reading
-    assert "- DUQ W(s) − original: IQL on hopper +1.00 (within the seeds' spread)." in reading
+    assert "- DUQ W(s) − original: IQL on hopper +1.00 (n=2 / 2, within the seeds' spread)." in reading
     assert "DUQ scores higher than the original reward in 1 of 1 cells with both rewards finished;" in reading
+    # none beyond the spread where the paper has the cell: said so, not "0 of 0"
+    from torchrl_duq.report import _reading
+
+    rows = [{"algo": "cql", "env": "hopper", "reward": "DUQ", "delta": 1.0, "clear": False, "paper": -49.83, "one_seed": True}]
+    assert ("- Against the paper: none of our 1 comparable differences is beyond the seeds' spread yet (one seed, "
+            "or within it); their signs agree with the paper's in 0, which the seeds cannot yet tell from chance.") in _reading(rows, [], [])

@@ -798,7 +798,7 @@ def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
                 delta, clear = _difference(duq, orig)
                 one_seed = min(len(orig), len(duq)) < 2
                 rows.append({"algo": algo, "env": env, "reward": reward, "delta": delta, "clear": clear,
-                             "paper": paper, "one_seed": one_seed})
+                             "paper": paper, "one_seed": one_seed, "n": (len(duq), len(orig))})
                 note = " (one seed)" if one_seed else "" if clear else " (within seed SDs)"
                 cells.append(f"{delta:+.2f}{note} / {paper_text}")
             name = ALGO_NAMES.get(algo, algo) + ("" if reward == "DUQ" else " W(s)")
@@ -938,16 +938,22 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
             agree = sum((r["delta"] > 0) == (r["paper"] > 0) for r in clear)
             rest = [r for r in with_paper if not r["clear"]]
             rest_agree = sum((r["delta"] > 0) == (r["paper"] > 0) for r in rest)
-            line = (f"- Against the paper: where our difference is beyond the seeds' spread, its sign agrees with "
-                    f"the paper's in {agree} of {len(clear)} comparable cells")
-            if rest:
-                line += (f"; in the other {len(rest)} (one seed, or within the spread) the signs agree in "
-                         f"{rest_agree}, which the seeds cannot yet tell from chance")
+            if clear:
+                line = (f"- Against the paper: where our difference is beyond the seeds' spread, its sign agrees "
+                        f"with the paper's in {agree} of {len(clear)} comparable cells")
+                if rest:
+                    line += (f"; in the other {len(rest)} (one seed, or within the spread) the signs agree in "
+                             f"{rest_agree}, which the seeds cannot yet tell from chance")
+            else:
+                line = (f"- Against the paper: none of our {len(rest)} comparable differences is beyond the seeds' "
+                        f"spread yet (one seed, or within it); their signs agree with the paper's in {rest_agree}, "
+                        "which the seeds cannot yet tell from chance")
             out.append(line + ".")
     for r in current:
         note = "one seed" if r.get("one_seed") else ("beyond" if r["clear"] else "within") + " the seeds' spread"
+        n = f"n={r['n'][0]} / {r['n'][1]}"
         out.append(f"- DUQ W(s) − original: {ALGO_NAMES.get(r['algo'], r['algo'])} on {r['env']} "
-                   f"{r['delta']:+.2f} ({note}).")
+                   f"{r['delta']:+.2f} ({n}, {note}).")
     out.append(
         f"- The paper reports DUQ higher in {paper_up} of its {len(paper_cells)} cells, on D4RL's datasets, "
         "over 2 seeds."
