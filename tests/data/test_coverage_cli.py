@@ -47,8 +47,17 @@ def test_project_2d_pca_standardises_both_sets_with_the_datasets_statistics():
 
 
 def test_project_2d_tsne():
-    a, b = project_2d(np.random.randn(40, 5), np.random.randn(40, 5), method="tsne")
+    # a joint embedding, split back in order: a set far from the dataset lands apart from it, and
+    # rows that copy dataset rows land by them
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(40, 5))
+    far = rng.normal(size=(30, 5)) + 8.0
+    a, b = project_2d(x, np.concatenate([far, x[:10] + 1e-3]), method="tsne")
     assert a.shape == (40, 2) and b.shape == (40, 2)
+    spread = np.linalg.norm(a - a.mean(0), axis=1).mean()
+    assert np.linalg.norm(b[:30].mean(0) - a.mean(0)) > 3 * spread
+    nearest = np.linalg.norm(b[30:, None] - a[None], axis=2).argmin(1)
+    assert (nearest == np.arange(10)).mean() >= 0.8
 
 
 def test_coverage_bad_dim(hopper_file, tmp_path):
