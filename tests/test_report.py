@@ -619,3 +619,20 @@ def test_rewards_on_different_files_and_the_current_state_variant_are_named(tmp_
     rows = [{"algo": "cql", "env": "hopper", "reward": "DUQ", "delta": 1.0, "clear": False, "paper": -49.83, "one_seed": True}]
     assert ("- Against the paper: none of our 1 comparable differences is beyond the seeds' spread yet (one seed, "
             "or within it); their signs agree with the paper's in 0, which the seeds cannot yet tell from chance.") in _reading(rows, [], [])
+
+
+def test_cql_multiplier_at_the_end_is_read_from_the_results():
+    from torchrl_duq.report import _multiplier_reading
+
+    def run(env, duq, alpha_prime):
+        result = {"final_score": 1.0, "final_coefficients": {"alpha": 0.5, "alpha_prime": alpha_prime}}
+        return {"config": {"algo": "cql", "env": env, "duq": duq, "weight_on": "next"}, "result": result}
+
+    runs = [run("halfcheetah", False, 0.0126), run("hopper", False, 0.4), run("hopper", False, 0.6),
+            run("hopper", True, 0.867), {"config": {"algo": "cql", "env": "walker2d", "duq": False}, "result": {}}]
+    assert _multiplier_reading(runs) == [
+        "- CQL's Lagrange multiplier α' at the end of training (1 at the start; it weighs the conservative penalty "
+        "and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as offline SAC does): "
+        "hopper original 0.5 (n=2), DUQ 0.867 (n=1); halfcheetah original 0.0126 (n=1)."
+    ]
+    assert _multiplier_reading(runs[-1:]) == []

@@ -859,6 +859,26 @@ def _level_reading(runs: list[dict], scores: dict) -> list[str]:
     return out
 
 
+def _multiplier_reading(runs: list[dict]) -> list[str]:
+    """CQL's Lagrange multiplier at the end of its runs that recorded it, per environment and reward."""
+    ends = defaultdict(list)
+    for run in runs:
+        coefficients = (run["result"] or {}).get("final_coefficients") or {}
+        if run["config"]["algo"] == "cql" and "alpha_prime" in coefficients:
+            ends[run["config"]["env"], _reward(run)].append(coefficients["alpha_prime"])
+    if not ends:
+        return []
+    envs = [env for env in ENVS if any(e == env for e, _ in ends)]
+    cells = "; ".join(
+        f"{env} " + ", ".join(f"{reward} {float(np.mean(ends[env, reward])):.3g} (n={len(ends[env, reward])})"
+                              for reward in REWARDS if (env, reward) in ends)
+        for env in envs
+    )
+    return [f"- CQL's Lagrange multiplier α' at the end of training (1 at the start; it weighs the conservative "
+            f"penalty and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as "
+            f"offline SAC does): {cells}."]
+
+
 def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
     """The settings sweep in a sentence or two: its best and worst setting, the original beside them."""
     cells = _by_setting(sweep_runs, "score")
@@ -1104,7 +1124,8 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     if curve_envs:
         parts.append("## Learning curves\n")
         parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
-    extra = _level_reading(finished, scores) + [line for sweep in sweeps for line in _sweep_reading(list(sweep), scores)]
+    extra = _level_reading(finished, scores) + _multiplier_reading(finished)
+    extra += [line for sweep in sweeps for line in _sweep_reading(list(sweep), scores)]
     extra += _restart_reading(all_runs)
     parts += ["## Reading\n", _reading(rows, statuses, all_runs, extra)]
     return "\n".join(parts)

@@ -90,6 +90,13 @@ def test_every_algorithm_trains(tmp_path, hopper_data, algo):
         losses = {k: v for k, v in row.items() if k.startswith("loss_")}
         assert losses and all(np.isfinite(v) for v in losses.values())
     assert result["final_score"] == evals[-1]["score_mean"]
+    # the learnt temperature (SAC, CQL) and Lagrange multiplier (CQL) at the end, as the checkpoint holds them
+    learnt = {"sac": {"alpha"}, "cql": {"alpha", "alpha_prime"}}.get(algo)
+    assert (result["final_coefficients"] and set(result["final_coefficients"])) == (learnt or None)
+    ckpt = torch.load(files.dir / "checkpoint.pt", weights_only=False)
+    for name in learnt or ():
+        assert result["final_coefficients"][name] == pytest.approx(float(ckpt["loss"][f"log_{name}"].exp()), rel=1e-6)
+        assert result["final_coefficients"][name] != 1.0  # it moved from its start, exp(0)
     config = files.read_config()
     assert config["algo"] == algo and config["dataset_size"] == N and config["env"] == "hopper"
     # One row per evaluation in the TorchRL CSV logger's files.

@@ -897,6 +897,10 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         "n_evals": len(evals),
         "all_finite": all(math.isfinite(v) for row in evals for k, v in row.items() if k.startswith("loss_")),
         "train_wall_s_this_session": time.perf_counter() - started,
+        # the loss's learnt coefficients at the end: SAC's and CQL's temperature alpha, CQL's
+        # Lagrange multiplier alpha_prime (its penalty's weight; it shrinks while the penalty's
+        # gap stays under the threshold); None for losses that learn none
+        "final_coefficients": _learnt_coefficients(agent.loss),
         # the run's DUQ fit (state_weight_mean: the share of the reward it keeps)
         "duq_fit": duq_fit,
         # the fitted state standardisation and reward scale (TrainConfig.state_norm, reward_scale)
@@ -916,6 +920,13 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         files.previous.unlink()
         files.previous_config.unlink(missing_ok=True)
     return result
+
+
+def _learnt_coefficients(loss) -> dict[str, float] | None:
+    """``{"alpha": ..., "alpha_prime": ...}``: the exp of each learnt scalar ``log_*`` parameter of ``loss``."""
+    out = {name[len("log_"):]: float(p.detach().exp()) for name, p in loss.named_parameters()
+           if name.startswith("log_") and p.numel() == 1}
+    return out or None
 
 
 #: evaluation-row entries that differ between two trainings of the same run (timing, and the
