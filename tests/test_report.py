@@ -314,7 +314,7 @@ def test_sweep_given_as_a_grid_shares_table1_runs(tmp_path, monkeypatch):
     lines = page.splitlines()
     assert "| 256 | 8.00 (n=1) |" in lines and "| 1024 | 20.00 (n=1) |" in lines
     assert not any(line.startswith("| 64 |") for line in lines)
-    assert "The original reward on the same data: 5.00 (n=1)." in lines
+    assert "The original reward (whether on the same file is not recorded): 5.00 (n=1)." in lines
     # The 1024 setting's run is Table 1's: counted once in the header, the budget and the reading.
     assert "from the run files (3 runs, 3 finished)" in lines[2]
     assert any(line.startswith("| CQL | 3 | 20 |") for line in lines)
@@ -334,7 +334,7 @@ def test_two_sweeps_get_a_section_and_a_reading_each(tmp_path, monkeypatch):
     page = write_report("runs", "out", sweep_dir=["cql", "bcq"])["readme_path"].read_text()
     cql = page[page.index("## DUQ settings: CQL on hopper"):page.index("## DUQ settings: BCQ on walker2d")]
     assert "| 256 | 30.00 (n=1) |" in cql.splitlines() and "| 1024 | 35.00 (n=1) |" in cql.splitlines()
-    assert "The original reward on the same data: 5.00 (n=1)." in cql.splitlines()
+    assert "The original reward (whether on the same file is not recorded): 5.00 (n=1)." in cql.splitlines()
     bcq = page[page.index("## DUQ settings: BCQ on walker2d"):page.index("## Reading")]
     assert "| 256 | 52.00 ± 2.00 (n=2) |" in bcq.splitlines() and "1024" not in bcq
     assert "Warning: the sweep" not in page  # each sweep is one algorithm on one environment
@@ -607,6 +607,14 @@ def test_rewards_on_different_files_and_the_current_state_variant_are_named(tmp_
             "return mean 1152.28; DUQ on return mean 1151.99; DUQ W(s) on return mean 1152.28).") in lines
     assert ("The original reward (trained on return mean 1152.28; the sweep's runs on return mean 1151.99): "
             "15.00 ± 5.00 (n=2).") in lines
+    # a file not recorded (older runs) is not called different, nor the same
+    from torchrl_duq.report import _mixed_rewards
+
+    runs = collect_runs("runs")
+    for run in runs:
+        if run["config"]["duq"]:
+            run["config"]["dataset_metadata"].pop("return_mean")
+    assert _mixed_rewards([r for r in runs if r["result"] is not None]) == ""
     # DUQ - original: 30 beyond 7.07 + 7.07 (ddof = 1); W(s) - original: 1 within
     assert "| IQL | +30.00 / – |" in lines and "| IQL W(s) | +1.00 (within seed SDs) / – |" in lines
     reading = page[page.index("## Reading"):]

@@ -911,6 +911,20 @@ class TestErrors:
         mixed.append_transform(duq.clone())
         with pytest.raises(RuntimeError, match=r"the second keeping no original reward"):
             mixed.sample()
+        # one keeping none on another reward weighs each reward once: allowed
+        two = td.clone()
+        two["next", "reward_b"] = two["next", "reward"] * 2
+        on_a = DUQTransform(n_clusters=3, seed=0, original_reward_key=("next", "reward_a_original")).fit(two)
+        on_b = DUQTransform(n_clusters=3, seed=0, reward_key=("next", "reward_b"), original_reward_key=None)
+        on_b.load_state_dict(on_a.state_dict())
+        both = full_buffer(two)
+        both.append_transform(on_a)
+        both.append_transform(on_b)
+        batch = both.sample()
+        w = on_a.weights_[on_a.predict(batch["next", "observation"])].unsqueeze(-1)
+        stored = two[batch["index"]]
+        torch.testing.assert_close(batch["next", "reward"], stored["next", "reward"] * w)
+        torch.testing.assert_close(batch["next", "reward_b"], stored["next", "reward"] * 2 * w)
         # the other order is a deliberate second DUQ: it keeps the once-weighed reward
         deliberate = full_buffer(td)
         deliberate.append_transform(duq.clone())

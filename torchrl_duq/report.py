@@ -291,7 +291,9 @@ def _mixed_rewards(finished: list[dict], decimals: dict[str, int] | None = None)
     decimals = {**_mean_decimals(finished), **(decimals or {})}
     lines = []
     for (algo, env), by_reward in sorted(files.items()):
-        if len(by_reward) > 1 and len({frozenset(v) for v in by_reward.values()}) > 1:
+        # files not recorded (runs of older code) cannot be told apart: only recorded ones are compared
+        known = [frozenset(v) for v in by_reward.values() if None not in v]
+        if len(known) > 1 and len(set(known)) > 1:
             what = "; ".join(f"{reward} on {_files_text(by_reward[reward], decimals[env])}"
                              for reward in REWARDS if reward in by_reward)
             lines.append(f"\nWarning: {ALGO_NAMES.get(algo, algo)} on {env} compares rewards trained on different "
@@ -935,7 +937,8 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
     current = [r for r in rows if r.get("reward", "DUQ") != "DUQ"]
     rows = [r for r in rows if r.get("reward", "DUQ") == "DUQ"]
     if not rows:
-        out.append("- No (algorithm, environment) cell has finished runs of both rewards yet: nothing to compare.")
+        out.append("- No (algorithm, environment) cell has finished runs of both the original reward and DUQ "
+                   "(weighing s') yet: nothing to compare" + (" with the paper." if current else "."))
     else:
         up = [r for r in rows if r["delta"] > 0]
         clear_up = [r for r in up if r["clear"]]
@@ -1117,8 +1120,12 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
             decimals = file_decimals.get(cfg["env"], 2)
             theirs = {_data_instance(r) for r in finished if _table1_cell(r) == (cfg["algo"], "original", cfg["env"])}
             ours = {_data_instance(r) for r in sweep if r["result"] is not None and r["config"]["duq"]}
-            where = ("on the same data" if theirs == ours else
-                     f"(trained on {_files_text(theirs, decimals)}; the sweep's runs on {_files_text(ours, decimals)})")
+            if None in theirs or None in ours:
+                where = "(whether on the same file is not recorded)"
+            elif theirs == ours:
+                where = "on the same data"
+            else:
+                where = f"(trained on {_files_text(theirs, decimals)}; the sweep's runs on {_files_text(ours, decimals)})"
             parts.append(f"The original reward {where}: {_mean_sd(base)[1]}.\n")
     curve_envs = _envs(runs)
     if curve_envs:

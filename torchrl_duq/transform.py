@@ -992,7 +992,8 @@ class DUQTransform(Transform):
                 if sibling is node:
                     break
                 for t in _walk(sibling):
-                    if isinstance(t, DUQTransform) and (key is None or t._env_key(t.original_reward_key) == key):
+                    same_reward = t._env_key(t.reward_key) == self._env_key(self.reward_key)
+                    if isinstance(t, DUQTransform) and (same_reward if key is None else t._env_key(t.original_reward_key) == key):
                         if key is None:
                             what = "two DUQTransforms, the second keeping no original reward"
                             fix = ("keep the original (original_reward_key=('next', 'reward_original'), the "

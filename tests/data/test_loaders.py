@@ -217,6 +217,14 @@ def test_a_minari_file_given_as_d4rl_names_its_directory(tmp_path, minari_dir):
 
     with pytest.raises(DatasetError, match=f"is a Minari data file.*pass its dataset directory, {minari_dir}"):
         read_d4rl(minari_data_file(minari_dir))
+    # through load_dataset too (a file without timeouts is a v0 file only if it has D4RL's other keys)
+    with pytest.raises(DatasetError, match=f"is a Minari data file.*pass its dataset directory, {minari_dir}"):
+        load_dataset(minari_data_file(minari_dir))
+    partial = tmp_path / "partial.hdf5"
+    with h5py.File(partial, "w") as f:
+        f["observations"] = np.zeros((3, OBS))
+    with pytest.raises(DatasetError, match=r"lacks the D4RL keys \['actions', 'rewards', 'terminals', 'timeouts'\]"):
+        load_dataset(partial)
 
 
 def test_minari_dict_observations_are_refused(tmp_path):

@@ -21,6 +21,7 @@ import os
 from pathlib import Path
 
 from torchrl_duq.data.formats import (
+    TRANSITION_KEYS,
     DatasetError,
     minari_data_file,
     read_d4rl,
@@ -96,14 +97,15 @@ def _env_info_of(path: Path, metadata: dict, name_or_path, env: str | None):
         raise DatasetError(f"Cannot tell the environment of {path}; pass env='hopper' (or another domain). {err}") from err
 
 
-def _has_timeouts(path: Path) -> bool:
+def _lacks_only_timeouts(path: Path) -> bool:
+    """A D4RL file with every key but ``timeouts`` (a v0 file); anything else is read_d4rl's to name."""
     import h5py
 
     try:
         with h5py.File(path, "r") as f:
-            return "timeouts" in f
+            return "timeouts" not in f and all(k in f for k in TRANSITION_KEYS if k not in ("timeouts", "next_observations"))
     except OSError:
-        return True  # read_d4rl names what is wrong with the file
+        return False
 
 
 def load_transitions(name_or_path: str | Path, *, root=None, env: str | None = None):
@@ -126,7 +128,7 @@ def load_transitions(name_or_path: str | Path, *, root=None, env: str | None = N
     kind, path = _resolve(name_or_path, root)
     if kind == "d4rl":
         # a D4RL v0 file without timeouts is cut at its environment's time limit
-        steps = None if _has_timeouts(path) else _env_info_of(path, {}, name_or_path, env).max_episode_steps
+        steps = _env_info_of(path, {}, name_or_path, env).max_episode_steps if _lacks_only_timeouts(path) else None
         transitions, metadata = read_d4rl(path, max_episode_steps=steps)
     else:
         transitions, metadata = read_minari(path)
