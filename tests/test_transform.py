@@ -633,30 +633,56 @@ class TestEnvs:
         check_env_specs(env)
         self._check_rollout(env, duq)
 
-    def test_weight_on_the_current_state_refuses_a_later_state_transform(self):
-        # s comes from the step's input, made by the whole env: a later ObservationNorm would have
-        # it weighed in normalised units, where s' (weight_on="next") is read before it
+    def test_weight_on_the_current_state_is_that_of_the_state_duq_saw(self):
+        # The step's input holds s after the transforms that follow DUQ (an ObservationNorm appended
+        # after it), in other units than the fit's: DUQ records W(s) where it reads s' instead, at
+        # reset and in each step's output, so s is weighed as the fit saw it, however the env nests
         states = torch.randn(4000, 7, generator=torch.Generator().manual_seed(0))
         duq = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), weight_on="current", seed=0).fit(states)
         norm = lambda: ObservationNorm(loc=torch.full((7,), 3.0), scale=torch.full((7,), 0.5), in_keys=["observation"])  # noqa: E731
-        env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq), norm()))
+        raw = lambda obs: (obs - 3.0) / 0.5  # noqa: E731  (ObservationNorm wrote x * scale + loc)
+
+        def check(env, batch=()):
+            td = env.rollout(4)
+            check_env_specs(env)
+            w = duq.weight(raw(td["observation"]))
+            assert w.unique().numel() > 1  # the rollout's states fall in regions of different weights
+            torch.testing.assert_close(td["duq_state_weight"], w)
+            torch.testing.assert_close(td["next", "duq_state_weight"], duq.weight(raw(td["next", "observation"])))
+            torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * w.unsqueeze(-1))
+            # not the weight of the state the input holds (normalised)
+            assert not torch.allclose(w, duq.weight(td["observation"]))
+
+        check(TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq.clone()), norm())))
+        inner = lambda: TransformedEnv(ContinuousActionVecMockEnv(), with_reward(duq.clone()), auto_unwrap=False)  # noqa: E731
+        check(TransformedEnv(inner(), norm(), auto_unwrap=False))
+        serial = SerialEnv(2, inner)
+        try:
+            check(TransformedEnv(serial, norm()))
+        finally:
+            serial.close()
+        # a step from an input without the recorded W(s) (not a reset's or a step's output) is refused
+        env = TransformedEnv(ContinuousActionVecMockEnv(), with_reward(duq.clone()))
+        td = env.reset().exclude("duq_state_weight")
+        with pytest.raises(RuntimeError, match="records under 'duq_state_weight' at reset.*holds none"):
+            env.rand_step(td)
+        # two recording it would read each other's
+        second = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), weight_on="current", original_reward_key=("next", "r2"))
+        twice = Compose(with_reward(duq.clone()), second)
+        twice[1].load_state_dict(duq.state_dict())
+        with pytest.raises(RuntimeError, match="already records 'duq_state_weight'"):
+            TransformedEnv(ContinuousActionVecMockEnv(), twice).rollout(2)
+
+    def test_state_action_weight_on_current_refuses_a_later_state_transform(self):
+        # state-action features read s from the step's input (a, the policy's, is there only):
+        # a later transform that writes the state is refused, naming it
+        states = torch.randn(4000, 7, generator=torch.Generator().manual_seed(0))
+        td = TensorDict({"observation": states, "action": torch.rand(4000, 7) * 2 - 1}, batch_size=[4000])
+        duq = DUQTransform(n_clusters=16, features="state_action", seed=0).fit(td)
+        norm = ObservationNorm(loc=torch.full((7,), 3.0), scale=torch.full((7,), 0.5), in_keys=["observation"])
+        env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq), norm))
         with pytest.raises(RuntimeError, match="after ObservationNorm, which follows this DUQTransform and writes \\['observation'\\].*Append the DUQTransform after ObservationNorm"):
             env.rollout(2)
-        # inside a later Compose too
-        later = Compose(RewardScaling(loc=0.0, scale=1.0), norm())
-        nested = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq.clone()), later))
-        with pytest.raises(RuntimeError, match="after ObservationNorm"):
-            nested.rollout(2)
-        # before it, both s and s' are the normalised states
-        env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(norm(), with_reward(duq.clone())))
-        td = env.rollout(3)
-        w = duq.weight(td["observation"]).unsqueeze(-1)
-        torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * w)
-        # weight_on="next" reads s' before the later transform: allowed there
-        nxt = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), seed=0).fit(states)
-        td = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(nxt), norm())).rollout(3)
-        raw = (td["next", "observation"] - 3.0) / 0.5  # ObservationNorm wrote x * scale + loc
-        torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * nxt.weight(raw).unsqueeze(-1))
 
     def test_a_bounded_reward_spec_takes_the_shaped_range(self):
         # r * W with W in (0, 1) lies between min(low, 0) and max(high, 0): a spec bounded away from 0

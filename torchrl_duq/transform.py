@@ -65,6 +65,9 @@ class DUQTransform(Transform):
     shares ``td``'s tensors except the shaped reward (and the kept original);
     ``td`` itself is left as it was, as the stored rows are when TorchRL hands
     a transform the storage's own TensorDict. Use the returned TensorDict.
+    In an env, ``weight_on="current"`` records :math:`W(s)` of each state under
+    :attr:`state_weight_key` (``"duq_state_weight"``, an observation entry) at reset
+    and in each step's output, where DUQ sees the state, and weighs the next step by it.
     ``in_keys`` and ``out_keys`` follow from ``state_key``, ``action_key``,
     ``reward_key`` and ``original_reward_key``; set those instead.
 
@@ -922,15 +925,41 @@ class DUQTransform(Transform):
             return unravel_key(key[1:])
         return key
 
+    #: In an env, where ``weight_on="current"`` (state features) keeps W(s) of each state as this
+    #: transform saw it, at reset and in each step's output, for the step taken from that state:
+    #: the step's input holds the state after the transforms that follow this one (an
+    #: ObservationNorm appended after DUQ), which are not the units of the fit.
+    state_weight_key = "duq_state_weight"
+
+    def _carries_state_weight(self) -> bool:
+        return self.weight_on == "current" and self.features == "state"
+
+    def _state_weight(self, tensordict: TensorDictBase) -> torch.Tensor:
+        self._check_fitted()
+        return self.weights_[self._assign(self._features(tensordict, self.state_key))]
+
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        # s' is in the step's output; s (and a, for state-action features) in its input
+        # s' is in the step's output; W(s), for weight_on="current", in its input (recorded at
+        # reset or by the step before); s and a, for state-action features, in the input
+        if self._carries_state_weight():
+            weights = tensordict.get(self.state_weight_key, None)
+            if weights is None:
+                raise RuntimeError(
+                    f"weight_on='current' weighs each step by W(s), which this DUQTransform records under "
+                    f"{self.state_weight_key!r} at reset and in each step's output; the step's input holds "
+                    "none. Step from the env's reset() output or from the previous step's (step_mdp), as "
+                    "env.rollout does."
+                )
+            next_tensordict.set(self.state_weight_key, self._state_weight(next_tensordict))
+            return self._weigh_step(None, next_tensordict, weights)
         if self.weight_on == "current":
             self._check_state_kept_after()
         return self._weigh_step(next_tensordict if self.weight_on == "next" else tensordict, next_tensordict)
 
     def _check_state_kept_after(self) -> None:
-        # weight_on="current" reads s from the step's input: the state the whole env made, after
-        # the transforms that follow this one, where s' (and the fit's data) are read before them
+        # weight_on="current" with state-action features reads s from the step's input: the state
+        # the whole env made, after the transforms that follow this one, where the fit's data were
+        # read before them (state features carry W(s) instead: state_weight_key)
         from torchrl.envs.transforms import Compose
 
         keys = {unravel_key(self.state_key)}
@@ -992,8 +1021,10 @@ class DUQTransform(Transform):
                 if sibling is node:
                     break
                 for t in _walk(sibling):
+                    if not isinstance(t, DUQTransform):
+                        continue
                     same_reward = t._env_key(t.reward_key) == self._env_key(self.reward_key)
-                    if isinstance(t, DUQTransform) and (same_reward if key is None else t._env_key(t.original_reward_key) == key):
+                    if same_reward if key is None else t._env_key(t.original_reward_key) == key:
                         if key is None:
                             what = "two DUQTransforms, the second keeping no original reward"
                             fix = ("keep the original (original_reward_key=('next', 'reward_original'), the "
@@ -1008,11 +1039,11 @@ class DUQTransform(Transform):
                         )
             node = container
 
-    def _weigh_step(self, source: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+    def _weigh_step(self, source: TensorDictBase | None, next_tensordict: TensorDictBase, weights=None) -> TensorDictBase:
         self._check_fitted()
         self._check_once_in_env()
-        features = self._features(source, self.state_key)
-        weights = self.weights_[self._assign(features)]
+        if weights is None:
+            weights = self.weights_[self._assign(self._features(source, self.state_key))]
         reward_key = self._env_key(self.reward_key)
         reward = _get(next_tensordict, reward_key)
         return self._reshape_reward(
@@ -1024,7 +1055,15 @@ class DUQTransform(Transform):
         if key is not None and self.parent is not None:
             spec = self.parent.full_reward_spec[self._env_key(self.reward_key)]
             tensordict_reset.set(key, spec.zero())
+        if self._carries_state_weight():
+            tensordict_reset.set(self.state_weight_key, self._state_weight(tensordict_reset))
         return tensordict_reset
+
+    def _state_weight_spec(self, observation_spec: Composite):
+        from torchrl.data import Unbounded
+
+        state = observation_spec[self.state_key]
+        return Unbounded(shape=state.shape[:-1], device=state.device, dtype=torch.float32)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Adds the kept original reward, as the env's reward spec (what TorchRL's RewardSum does).
@@ -1032,6 +1071,8 @@ class DUQTransform(Transform):
         For code that calls the spec API directly; a :class:`~torchrl.envs.TransformedEnv`
         builds its specs through :meth:`transform_output_spec`.
         """
+        if self._carries_state_weight() and self.state_weight_key not in observation_spec.keys(True, True):
+            observation_spec[self.state_weight_key] = self._state_weight_spec(observation_spec)
         key = self._env_key(self.original_reward_key)
         if key is None or self.parent is None or key in observation_spec.keys(True, True):
             return observation_spec
@@ -1043,6 +1084,15 @@ class DUQTransform(Transform):
         # look for our replay-buffer ("next", ...) keys in the env's specs.
         key = self._env_key(self.original_reward_key)
         reward_key = self._env_key(self.reward_key)
+        if self._carries_state_weight():
+            observations = output_spec["full_observation_spec"]
+            if self.state_weight_key in observations.keys(True, True):
+                raise RuntimeError(
+                    f"This env already records {self.state_weight_key!r} before this DUQTransform (another "
+                    "DUQTransform with weight_on='current' earlier in the env): the two would read each "
+                    "other's W(s). Give this one another state_weight_key (an attribute), or append one."
+                )
+            observations[self.state_weight_key] = self._state_weight_spec(observations)
         if key is not None:
             if key in output_spec["full_observation_spec"].keys(True, True):
                 raise RuntimeError(
