@@ -1068,7 +1068,7 @@ def test_bf16_and_plain_kernels_train(tmp_path, hopper_data, monkeypatch, algo):
     assert asked == [{"bf16": True}, {"bf16": False}]  # the run's switch reaches the update
 
 
-@pytest.mark.parametrize("algo", ["cql", "bcq", "sac"])
+@pytest.mark.parametrize("algo", sorted(ALGOS))
 def test_plain_kernels_are_the_same_arithmetic_and_bf16_rounds(hopper_data, algo):
     # fast_kernels switches fused Adam, in-place ReLU and (CQL, SAC) TorchRL's vmap off for a loop
     # over the Q nets: the same losses and steps; bf16 autocast rounds the forward pass
