@@ -190,7 +190,9 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     counted from each episode's first row (:func:`count_timeouts`). D4RL's
     ``qlearning_dataset`` counts the episode after a termination from 1, so it cuts
     that episode one row early and joins its last row to the next episode's first
-    state; we do not copy that.
+    state; we do not copy that. The rule is D4RL's, and only as good as the file's
+    layout (halfcheetah-medium-v0's rows at multiples of 1000 do not look like
+    initial states, D4RL issue #40).
 
     Args:
         path (str or Path): the ``.hdf5`` file.
