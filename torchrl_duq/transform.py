@@ -951,25 +951,17 @@ class DUQTransform(Transform):
                     "env.rollout does."
                 )
             next_tensordict.set(self.state_weight_key, self._state_weight(next_tensordict))
-            return self._weigh_step(None, next_tensordict, weights)
+            return self._weigh_step(next_tensordict, weights)
         if self.weight_on == "current":
             self._check_state_kept_after()
-        return self._weigh_step(next_tensordict if self.weight_on == "next" else tensordict, next_tensordict)
+        return self._weigh_step(next_tensordict, self._state_weight(next_tensordict if self.weight_on == "next" else tensordict))
 
     def _check_state_kept_after(self) -> None:
         # weight_on="current" with state-action features reads s from the step's input: the state
         # the whole env made, after the transforms that follow this one, where the fit's data were
         # read before them (state features carry W(s) instead: state_weight_key)
-        from torchrl.envs.transforms import Compose
-
         keys = {unravel_key(self.state_key)}
-        node = self
-        while True:
-            container = node.__dict__.get("_container")
-            if isinstance(container, weakref.ref):
-                container = container()
-            if not isinstance(container, Compose):
-                return
+        for container, node in self._holding_composes():
             later = list(container)
             later = later[next(i for i, t in enumerate(later) if t is node) + 1:]
             for t in (t for sibling in later for t in _walk(sibling)):
@@ -981,6 +973,20 @@ class DUQTransform(Transform):
                         f"{sorted(map(str, written & keys))}: s would be weighed in other units than the "
                         f"s' it was fitted on. Append the DUQTransform after {type(t).__name__}."
                     )
+
+    def _holding_composes(self) -> Iterator[tuple[Any, Any]]:
+        # (compose, node) for each Compose holding this transform, innermost first: node is this
+        # transform or the Compose inside ``compose`` that holds it
+        from torchrl.envs.transforms import Compose
+
+        node = self
+        while True:
+            container = node.__dict__.get("_container")  # the holder itself (.container is the env)
+            if isinstance(container, weakref.ref):
+                container = container()
+            if not isinstance(container, Compose):
+                return
+            yield container, node
             node = container
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -991,7 +997,7 @@ class DUQTransform(Transform):
                 "(next_tensordict) does not hold; use the transform through TransformedEnv "
                 "(_step) or a replay buffer (forward), or weight_on='next'."
             )
-        return self._weigh_step(next_tensordict, next_tensordict)
+        return self._weigh_step(next_tensordict, self._state_weight(next_tensordict))
 
     def _check_once_in_env(self) -> None:
         # In an env the step's output has no mark of an earlier shaping (TorchRL copies the
@@ -1003,15 +1009,7 @@ class DUQTransform(Transform):
         # another DUQTransform earlier in the Composes holding this one (of an env or a replay
         # buffer) writing the original reward to ``key``; for a DUQ that keeps none (key None),
         # any earlier DUQ: only one that keeps the original under its own key is a deliberate second
-        from torchrl.envs.transforms import Compose
-
-        node = self
-        while True:
-            container = node.__dict__.get("_container")  # the holder itself (.container is the env)
-            if isinstance(container, weakref.ref):
-                container = container()
-            if not isinstance(container, Compose):
-                return
+        for container, node in self._holding_composes():
             if sum(sibling is node for sibling in container) > 1:
                 raise RuntimeError(  # (node: this transform, or a Compose that holds it)
                     f"This {where} holds this DUQTransform twice (appended twice?): each "
@@ -1037,13 +1035,10 @@ class DUQTransform(Transform):
                             f"This {where} applies DUQ twice ({what}): each {unit} reward would be "
                             f"weighed twice. Append the transform once, or {fix}."
                         )
-            node = container
 
-    def _weigh_step(self, source: TensorDictBase | None, next_tensordict: TensorDictBase, weights=None) -> TensorDictBase:
-        self._check_fitted()
+    def _weigh_step(self, next_tensordict: TensorDictBase, weights: torch.Tensor) -> TensorDictBase:
+        # the step's reward times ``weights`` (W of the state it is weighed by)
         self._check_once_in_env()
-        if weights is None:
-            weights = self.weights_[self._assign(self._features(source, self.state_key))]
         reward_key = self._env_key(self.reward_key)
         reward = _get(next_tensordict, reward_key)
         return self._reshape_reward(
