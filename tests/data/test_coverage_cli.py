@@ -22,9 +22,42 @@ def hopper_file(tmp_path):
     return write_d4rl(tmp_path / "hopper-medium.hdf5", tr, {"env": "hopper", "name": "hopper-medium"})
 
 
-def test_coverage_png(tmp_path, hopper_file):
-    out = plot_coverage(hopper_file, out=tmp_path / "cov.png", dim=2, samples=150)
+def test_coverage_png(tmp_path, hopper_file, monkeypatch):
+    # what the figure draws, call by call: the dataset's subsample and the random states, projected
+    # as project_2d projects them, and coloured by the chosen dimension on one shared scale
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.axes import Axes
+
+    from torchrl_duq.data.coverage import random_states
+    from torchrl_duq.data.loaders import load_transitions
+
+    calls, scatter = [], Axes.scatter
+
+    def recording(ax, x, y, **kw):
+        calls.append((ax.get_title(), np.asarray(x), np.asarray(y), kw))
+        return scatter(ax, x, y, **kw)
+
+    monkeypatch.setattr(Axes, "scatter", recording)
+    out = plot_coverage(hopper_file, out=tmp_path / "cov.png", dim=2, samples=150, seed=3)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    obs = load_transitions(hopper_file)[0]["observations"].astype(np.float64)
+    data = obs[np.random.default_rng(3).choice(len(obs), size=150, replace=False)]
+    rand = random_states("hopper", 150, seed=3)
+    xy_d, xy_r = project_2d(data, rand, seed=3)
+    assert len(calls) == 4
+    (_, rx, ry, rkw), (_, dx, dy, dkw), (_, x1, y1, kw1), (_, x2, y2, kw2) = calls
+    np.testing.assert_allclose(np.stack([rx, ry], 1), xy_r)
+    np.testing.assert_allclose(np.stack([dx, dy], 1), xy_d)
+    assert (rkw["c"], dkw["c"]) == ("tab:orange", "tab:blue")
+    assert rkw["label"] == "random exploration (150)" and dkw["label"] == "dataset (150)"
+    np.testing.assert_allclose(np.stack([x1, y1], 1), xy_d)
+    np.testing.assert_allclose(np.stack([x2, y2], 1), xy_r)
+    np.testing.assert_allclose(kw1["c"], data[:, 2])
+    np.testing.assert_allclose(kw2["c"], rand[:, 2])
+    lo, hi = min(data[:, 2].min(), rand[:, 2].min()), max(data[:, 2].max(), rand[:, 2].max())
+    assert (kw1["vmin"], kw1["vmax"]) == (kw2["vmin"], kw2["vmax"]) == (lo, hi)
 
 
 def test_project_2d_pca_standardises_both_sets_with_the_datasets_statistics():
