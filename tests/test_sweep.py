@@ -197,8 +197,10 @@ class TestRun:
         out = capsys.readouterr().out.splitlines()
         assert "1 done, 0 already finished, 0 being trained by another process, 1 failed" in out
         assert [line.split(":")[0] for line in out if line.startswith("FAILED")] == [f"FAILED {tmp_path}/runs/walker2d/td3bc-original/seed0"]
-        # each run trained with the threads it was given (the config's default is 1)
-        assert RunFiles(tmp_path / "runs/hopper/td3bc-original/seed0").read_config()["num_threads"] == 2
+        # each run trained with the threads it was given (the config's default is 1), and torch used them
+        files = RunFiles(tmp_path / "runs/hopper/td3bc-original/seed0")
+        assert files.read_config()["num_threads"] == 2
+        assert [row["threads"] for row in files.read_evals()] == [2] * len(files.read_evals())
         grid.write_text(yaml.safe_dump(tiny_grid(tmp_path / "runs", hopper_file, algo=["td3bc"])))
         assert main(["sweep", str(grid)]) == 0
         assert "0 done, 1 already finished, 0 being trained by another process, 0 failed" in capsys.readouterr().out

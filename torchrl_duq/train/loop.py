@@ -860,7 +860,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 "score_std": float(scores.std(unbiased=False)),
                 "returns": returns,
                 "updates_per_s": count / train_time,
-                "cpu": cpu,  # what the speed was measured on
+                "cpu": cpu,  # what the speed was measured on, with how many torch threads
+                "threads": torch.get_num_threads(),
                 **{k: float(v) / count for k, v in sums.items()},
             }
             evals.append(row)
@@ -871,7 +872,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             files.write_evals(evals)
             if logger is not None:  # after the checkpoint: a run resumed from it logs each step once
                 for key, value in row.items():
-                    if key not in ("step", "returns", "cpu"):
+                    if key not in ("step", "returns", "cpu", "threads"):
                         logger.log_scalar(key, value, step=step)
             bar.set_postfix(score=f"{row['score_mean']:.1f}", **{k: f"{v:.3g}" for k, v in row.items() if k.startswith("loss_")})
         elif cfg.checkpoint_interval and step % cfg.checkpoint_interval == 0:
@@ -930,8 +931,8 @@ def _learnt_coefficients(loss) -> dict[str, float] | None:
 
 
 #: evaluation-row entries that differ between two trainings of the same run (timing, and the
-#: machine it was timed on)
-_TIMING_KEYS = ("updates_per_s", "cpu")
+#: machine and torch threads it was timed on)
+_TIMING_KEYS = ("updates_per_s", "cpu", "threads")
 
 
 def _same_row(a: dict, b: dict) -> bool:
