@@ -179,6 +179,12 @@ class TestExactValues:
         ints = torch.tensor([[0], [0], [0], [5]])
         w = DUQTransform(n_clusters=2, sigmoid_range=(-1.0, 1.0), seed=0).fit(ints).weight(ints)
         torch.testing.assert_close(w, torch.tensor([sigmoid(1.0)] * 3 + [sigmoid(-1.0)]))
+        # one-hot bool states (TorchRL's OneHot specs): 10, 30 and 60 of 100 in three places
+        group = torch.cat([torch.full((n,), i) for i, n in enumerate(SIZES)])
+        one_hot = torch.nn.functional.one_hot(group, 3).bool()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(one_hot)
+        assert sorted(duq.counts_.tolist()) == list(SIZES)
+        torch.testing.assert_close(duq.weight(one_hot), expected_weight(group))
 
     def test_seed_determinism(self):
         x = torch.randn(2000, 4, generator=torch.Generator().manual_seed(0))
@@ -235,6 +241,45 @@ class TestCache:
         batch = rb.sample(100)
         expected = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
         torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+
+    @pytest.mark.parametrize("where", ["appended", "inserted first"])
+    def test_after_a_multi_step_transform(self, where):
+        # MultiStepTransform holds its last n steps back on extend, to join them to the next
+        # extend's rows. Either way DUQ weighs the n-step reward by W of the state n steps on;
+        # appended after it, DUQ writes no column on extend (it would run on the rows before
+        # they are folded) and says how to keep one
+        from torchrl.envs.transforms import MultiStepTransform
+
+        td, _, next_group = hand_built()
+        td["next", "terminated"] = td["next", "done"].clone()
+        td["next", "truncated"] = td["next", "done"].clone()
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=SamplerWithoutReplacement(), batch_size=97,
+                                    transform=MultiStepTransform(n_steps=3, gamma=0.9))
+        rb.extend(td[:50])
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            rb.append_transform(duq) if where == "appended" else rb.insert_transform(0, duq)
+            rb.extend(td[50:])
+        assert len(rb) == 97
+        r, t = td["next", "reward"].squeeze(1), torch.arange(97)
+        n_step = r[t] + 0.9 * r[t + 1] + 0.81 * r[t + 2]
+        batch = rb.sample()
+        i = batch["index"]
+        torch.testing.assert_close(batch["next", "observation"], td["next", "observation"][i + 2])
+        torch.testing.assert_close(batch["next", "reward_original"].squeeze(1), n_step[i])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), n_step[i] * expected_weight(next_group[i + 2]))
+        stored = rb.storage._storage
+        messages = [str(w.message) for w in caught]
+        if where == "appended":
+            assert ("next", "duq_cluster") not in stored.keys(True)
+            assert len(messages) == 1 and "MultiStepTransform comes before this DUQTransform" in messages[0]
+            assert "rb.insert_transform(0, duq)" in messages[0]
+        else:
+            codes = stored["next", "duq_cluster"][:97]
+            assert (codes[:47] == 0).all()  # stored before the fit (on the TensorDict: no column)
+            assert torch.equal(codes[47:] % 3, duq.predict(td[49:99]))
+            assert messages == []
 
     def test_circular_overwrite_without_inverse_pass(self):
         # rows rewritten before the transform is on the buffer keep old codes:
@@ -385,6 +430,21 @@ class TestStateDict:
         assert record[0].filename == __file__  # the user's call, not torch's module.py
         assert ranged.sigmoid_range == (-10.0, 25.0)  # the loaded weights' range
         torch.testing.assert_close(ranged.weights_, duq.weights_, rtol=0, atol=0)
+
+    def test_a_partial_fit_is_not_loaded(self):
+        # strict=False would load the part, and the transform would call itself fitted
+        td, _, _ = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        partial = {k: v for k, v in duq.state_dict().items() if k != "weights_"}
+        other = DUQTransform(n_clusters=3, seed=1).fit(td[:50])
+        before = {k: v.clone() for k, v in other.state_dict().items() if isinstance(v, torch.Tensor)}
+        for target in (DUQTransform(n_clusters=3), other):
+            with pytest.raises(ValueError, match="This state_dict holds part of a fit: weights_ is missing or empty"):
+                target.load_state_dict(partial, strict=False)
+        assert all(torch.equal(v, before[k]) for k, v in other.state_dict().items() if isinstance(v, torch.Tensor))
+        partial["weights_"] = torch.empty(0)
+        with pytest.raises(ValueError, match="weights_ is missing or empty"):
+            DUQTransform(n_clusters=3).load_state_dict(partial)
 
     def test_a_clone_owns_its_fit(self):
         # TorchRL's Transform.clone shares tensors: loading into the clone changed the original
@@ -698,6 +758,10 @@ class TestEnvs:
             # the kept original keeps the clipped range
             kept = env.observation_spec["reward_original"].space
             assert (kept.low.item(), kept.high.item()) == (low, high)
+            # and TorchRL's spec API called directly says the same as the env
+            clipped = env.transform[0].transform_reward_spec(env.base_env.full_reward_spec.clone())
+            direct = env.transform[1].transform_reward_spec(clipped)["reward"].space
+            assert (direct.low.item(), direct.high.item()) == expected
 
     def test_serial_env(self):
         duq = fitted_on_mock(ContinuousActionVecMockEnv())
@@ -807,6 +871,26 @@ class TestEnvs:
         assert spec["reward_original"] == env.base_env.full_reward_spec["reward"]
         assert "reward_original" in env.observation_spec.keys()
         check_env_specs(env)
+
+    def test_state_weight_is_float32_whatever_the_fits_dtype(self):
+        # W(s) is recorded as its spec says (float32), also from a fit made float64 by .double()
+        states = torch.randn(500, 7, generator=torch.Generator().manual_seed(0))
+        duq = DUQTransform(n_clusters=8, weight_on="current", seed=0).fit(states)
+        single = duq.clone()
+        env = TransformedEnv(ContinuousActionVecMockEnv(), duq.double())
+        check_env_specs(env)
+        td = env.reset()
+        assert td["duq_state_weight"].dtype == torch.float32
+        torch.testing.assert_close(td["duq_state_weight"], single.weights_[single.predict(td)], rtol=0, atol=0)
+
+    def test_an_env_without_the_reward_key_is_named(self):
+        duq = DUQTransform(n_clusters=4, reward_key=("next", "rew"), seed=0).fit(torch.randn(100, 7))
+        env = TransformedEnv(ContinuousActionVecMockEnv(), duq)
+        message = r"shapes the env's reward 'rew', which the env does not have; its rewards: \['reward'\]"
+        with pytest.raises(KeyError, match=message):
+            env.reward_spec
+        with pytest.raises(KeyError, match=message):
+            env.rollout(2)
 
     def test_unfitted_env_step(self):
         env = TransformedEnv(ContinuousActionVecMockEnv(), DUQTransform(n_clusters=4))
@@ -1071,6 +1155,11 @@ class TestErrors:
         torch.testing.assert_close(duq.weights_, before, rtol=0, atol=0)
         with pytest.raises(ValueError, match=r"\('next', 'observation'\) has shape \(2, 2\)"):
             duq(agents[:4])
+        # one number per transition (a discrete action's index): the message names both fixes
+        scalar = td.clone()
+        scalar["action"] = torch.zeros(100, dtype=torch.int64)
+        with pytest.raises(ValueError, match=r"'action' holds one number per element of a batch of shape \(100,\).*One-hot.*UnsqueezeTransform\(-1\)"):
+            DUQTransform(n_clusters=3, features="state_action", seed=0).fit(scalar)
         # the fix the message names: a batch of [N, agents] clusters each agent's state, the same
         # fit as the flattened [2N] rows
         per_agent = agents.clone()
@@ -1168,8 +1257,8 @@ class TestErrors:
             duq.fit(torch.zeros(4))
         with pytest.raises(TypeError, match="fit expects a replay buffer, a storage, a TensorDict or a \\[N, D\\] tensor, got str"):
             duq.fit("hopper-medium")
-        with pytest.raises(TypeError, match="States must be real numbers, got dtype torch.bool"):
-            duq.fit(torch.zeros(8, 2, dtype=torch.bool))
+        with pytest.raises(TypeError, match="States must be real numbers, got dtype torch.complex64"):
+            duq.fit(torch.zeros(8, 2, dtype=torch.complex64))
         assert not duq.is_fitted
         fitted = DUQTransform(n_clusters=3, seed=0).fit(td)
         state = fitted.state_dict()

@@ -60,6 +60,12 @@ class DUQTransform(Transform):
     are searched exactly, so the column can cost time but not give a wrong
     weight. Locked or memory-mapped storages (such as
     TorchRL's dataset buffers) are left alone, and every batch is searched.
+    After a :class:`~torchrl.envs.transforms.MultiStepTransform` the sampled reward is
+    the n-step sum, and DUQ weighs it by :math:`W` of the state n steps on (the row's
+    ``("next", state_key)``). Transforms before DUQ whose inverse pass reshapes rows
+    (MultiStepTransform folds and holds them back) run after it on ``extend``, so those
+    rows get no column (a warning says so, once); insert DUQ first
+    (``rb.insert_transform(0, duq)``) where such a transform leaves the sampled states as they are.
 
     Called on a TensorDict (``duq(td)``), the transform returns a new one that
     shares ``td``'s tensors except the shaped reward (and the kept original);
@@ -361,6 +367,16 @@ class DUQTransform(Transform):
                     f"This state_dict was fitted with {details}; build the DUQTransform with the same "
                     "settings before loading it."
                 )
+        given = {name: state_dict.get(prefix + name) for name in _FITTED}
+        fitted = [name for name, value in given.items() if value is not None and value.numel() > 0]
+        if fitted and len(fitted) < len(_FITTED):
+            # (strict=False would load the part, and the transform would call itself fitted)
+            lacking = [name for name in _FITTED if name not in fitted]
+            raise ValueError(
+                f"This state_dict holds part of a fit: {', '.join(lacking)} "
+                f"{'is' if len(lacking) == 1 else 'are'} missing or empty. Load a whole fit (a fitted "
+                "transform's state_dict()), or fit the transform again."
+            )
         centers = state_dict.get(prefix + "cluster_centers_")
         if centers is not None and centers.numel() > 0:
             k, d = centers.shape
@@ -479,8 +495,10 @@ class DUQTransform(Transform):
         self._check_cache_target(storage_td)
         if x.shape[0] == 0:
             raise ValueError("The dataset is empty: fit needs at least n_clusters states.")
-        if x.dtype == torch.bool or x.is_complex():
+        if x.is_complex():
             raise TypeError(f"States must be real numbers, got dtype {x.dtype}.")
+        if x.dtype == torch.bool:
+            x = x.to(torch.float32)  # one-hot states (TorchRL's OneHot specs are bool), as state-action features take them
         if x.shape[0] < self.n_clusters:
             raise ValueError(
                 f"n_clusters={self.n_clusters} is larger than the number of states "
@@ -908,7 +926,7 @@ class DUQTransform(Transform):
         # carries actions in, and there is nothing to label.
         if (
             self.is_fitted and self.cache_key is not None and self.parent is None
-            and not self.__dict__.get("_states_transformed")
+            and not self.__dict__.get("_states_transformed") and not self._inverse_after_me()
         ):
             self._check_cache_target(tensordict)
             features = self._features(tensordict, self._feature_key(self.state_key))
@@ -916,6 +934,33 @@ class DUQTransform(Transform):
                 return tensordict  # per-agent states (nested): no column, as fit writes none
             tensordict.set(self._cache_entry(), self._codes(features, self._assign(features), self._token()))
         return tensordict
+
+    def _inverse_after_me(self) -> bool:
+        # On extend a buffer's Compose runs its transforms' inverse passes in reverse: those
+        # before this one run after it and may fold, hold back or reshape the rows
+        # (MultiStepTransform keeps its last n steps back, to join them to the next extend's
+        # rows, which would then miss the column). Rows written so get no column; sampling
+        # searches their clusters instead. Said once.
+        for container, node in self._holding_composes():
+            for sibling in container:
+                if sibling is node:
+                    break
+                for t in _walk(sibling):
+                    if _has_own_inverse(t):
+                        if not self.__dict__.get("_warned_inverse"):
+                            self.__dict__["_warned_inverse"] = True
+                            warnings.warn(
+                                f"{type(t).__name__} comes before this DUQTransform in the buffer's "
+                                "transforms, so it runs after it on extend and may reshape the rows: "
+                                "extended rows get no cluster column, and sampling searches their "
+                                "clusters (slower, same weights). Where it leaves sampled states as they "
+                                "are (MultiStepTransform does), insert DUQ before it "
+                                "(rb.insert_transform(0, duq)) to keep the column.",
+                                UserWarning,
+                                stacklevel=_user_stacklevel(),
+                            )
+                        return True
+        return False
 
     # -------------------------------------------------------------------- env
     def _env_key(self, key: NestedKey | None) -> NestedKey | None:
@@ -938,6 +983,10 @@ class DUQTransform(Transform):
         self._check_fitted()
         return self.weights_[self._assign(self._features(tensordict, self.state_key))]
 
+    def _record_state_weight(self, tensordict: TensorDictBase) -> None:
+        # float32, as its spec (_state_weight_spec) says, whatever the fit's dtype (.double())
+        tensordict.set(self.state_weight_key, self._state_weight(tensordict).to(torch.float32))
+
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         # s' is in the step's output; W(s), for weight_on="current", in its input (recorded at
         # reset or by the step before); s and a, for state-action features, in the input
@@ -950,7 +999,7 @@ class DUQTransform(Transform):
                     "none. Step from the env's reset() output or from the previous step's (step_mdp), as "
                     "env.rollout does."
                 )
-            next_tensordict.set(self.state_weight_key, self._state_weight(next_tensordict))
+            self._record_state_weight(next_tensordict)
             return self._weigh_step(next_tensordict, weights)
         if self.weight_on == "current":
             self._check_state_kept_after()
@@ -1048,10 +1097,9 @@ class DUQTransform(Transform):
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         key = self._env_key(self.original_reward_key)
         if key is not None and self.parent is not None:
-            spec = self.parent.full_reward_spec[self._env_key(self.reward_key)]
-            tensordict_reset.set(key, spec.zero())
+            tensordict_reset.set(key, self._env_reward_spec(self.parent.full_reward_spec).zero())
         if self._carries_state_weight():
-            tensordict_reset.set(self.state_weight_key, self._state_weight(tensordict_reset))
+            self._record_state_weight(tensordict_reset)
         return tensordict_reset
 
     def _state_weight_spec(self, observation_spec: Composite):
@@ -1071,14 +1119,37 @@ class DUQTransform(Transform):
         key = self._env_key(self.original_reward_key)
         if key is None or self.parent is None or key in observation_spec.keys(True, True):
             return observation_spec
-        observation_spec[key] = self.parent.full_reward_spec[self._env_key(self.reward_key)].clone()
+        observation_spec[key] = self._env_reward_spec(self.parent.full_reward_spec).clone()
         return observation_spec
+
+    def _env_reward_spec(self, reward_specs: Composite):
+        # the spec of the reward this transform shapes, in an env's (full) reward specs
+        key = self._env_key(self.reward_key)
+        spec = reward_specs.get(key, None)
+        if spec is None:
+            raise KeyError(
+                f"DUQTransform(reward_key={self.reward_key!r}) shapes the env's reward {key!r}, which the "
+                f"env does not have; its rewards: {sorted(map(str, reward_specs.keys(True, True)))}. Pass "
+                "reward_key=('next', <one of them>)."
+            )
+        return spec
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        """The env's reward specs, the shaped reward's widened where it is bounded: ``r * W`` with
+        ``W`` in (0, 1) lies between ``min(low, 0)`` and ``max(high, 0)``."""
+        reward_key = self._env_key(self.reward_key)
+        spec = self._env_reward_spec(reward_spec)
+        if isinstance(spec, Bounded):
+            reward_spec[reward_key] = Bounded(
+                low=spec.space.low.clamp(max=0), high=spec.space.high.clamp(min=0),
+                shape=spec.shape, device=spec.device, dtype=spec.dtype,
+            )
+        return reward_spec
 
     def transform_output_spec(self, output_spec: Composite) -> Composite:
         # Only the kept original reward is new; the base class's check would
         # look for our replay-buffer ("next", ...) keys in the env's specs.
         key = self._env_key(self.original_reward_key)
-        reward_key = self._env_key(self.reward_key)
         if self._carries_state_weight():
             observations = output_spec["full_observation_spec"]
             if self.state_weight_key in observations.keys(True, True):
@@ -1097,14 +1168,8 @@ class DUQTransform(Transform):
                     "the transform once, or give a deliberately second DUQTransform another "
                     "original_reward_key."
                 )
-            output_spec["full_observation_spec"][key] = output_spec["full_reward_spec"][reward_key].clone()
-        reward_spec = output_spec["full_reward_spec"].get(reward_key, None)
-        if isinstance(reward_spec, Bounded):
-            # r * W with W in (0, 1) lies between min(low, 0) and max(high, 0)
-            output_spec["full_reward_spec"][reward_key] = Bounded(
-                low=reward_spec.space.low.clamp(max=0), high=reward_spec.space.high.clamp(min=0),
-                shape=reward_spec.shape, device=reward_spec.device, dtype=reward_spec.dtype,
-            )
+            output_spec["full_observation_spec"][key] = self._env_reward_spec(output_spec["full_reward_spec"]).clone()
+        output_spec["full_reward_spec"] = self.transform_reward_spec(output_spec["full_reward_spec"])
         return output_spec
 
 
@@ -1151,6 +1216,20 @@ def _hash_rows(rows: torch.Tensor, mult: torch.Tensor, *, matmul: bool) -> torch
     # the wrapped int64 sum of rows * mult, two ways: torch.mv is ~2.5x faster on CPU, and CUDA
     # has no integer matmul (a product, in place on rows, and a sum); the same arithmetic
     return torch.mv(rows, mult) if matmul else rows.mul_(mult).sum(-1)
+
+
+def _has_own_inverse(transform) -> bool:
+    # whether a transform's inverse pass (a buffer's extend) may change rows beyond its own
+    # entries: it overrides _inv_call, and is not one of TorchRL's that only rename, drop or
+    # cast entries
+    from torchrl.envs.transforms import (
+        Compose, DeviceCastTransform, DTypeCastTransform, ExcludeTransform, RenameTransform,
+    )
+
+    if isinstance(transform, (Compose, DUQTransform, DeviceCastTransform, DTypeCastTransform,
+                              ExcludeTransform, RenameTransform)):
+        return False
+    return type(transform)._inv_call is not Transform._inv_call
 
 
 def _walk(transform):
@@ -1238,6 +1317,14 @@ def _vector(td: TensorDictBase, key: NestedKey, argument: str) -> torch.Tensor:
     value = _get(td, key)
     holder = td.get(key[:-1]) if isinstance(key, tuple) and len(key) > 1 else td
     batch = holder.batch_size if isinstance(holder, TensorDictBase) else td.batch_size
+    if value.ndim == len(batch):
+        raise ValueError(
+            f"DUQ clusters one vector per transition, but {key!r} holds one number per element of a "
+            f"batch of shape {tuple(batch)} (a discrete action's index, say). One-hot encode a discrete "
+            f"entry (a OneHot action spec; distances between indices mean nothing to k-means), or give "
+            f"a scalar one a last dimension of 1 (UnsqueezeTransform(-1) before DUQ), or set {argument} "
+            "to a vector entry."
+        )
     if value.ndim != len(batch) + 1:
         per_row = tuple(value.shape[len(batch) :])
         raise ValueError(
