@@ -418,6 +418,35 @@ def without_timing(rows):
     return [{k: v for k, v in row.items() if k != "updates_per_s"} for row in rows]
 
 
+def test_a_restart_killed_while_it_keeps_the_earlier_rows_keeps_their_config(tmp_path, hopper_data, monkeypatch):
+    # the earlier training's config is written before its rows: once the rows are kept, the next
+    # start takes them as kept and never writes the config again (config.json is then this
+    # training's), so a kill between the two lost it
+    cfg = tiny(tmp_path, steps=45)
+    train(cfg, hopper_data)
+    files, whole = lose_checkpoint(cfg, keep_rows=2)
+    earlier = json.loads(files.config.read_text())
+    write_evals = RunFiles.write_evals
+
+    def killed_at_the_rows(self, rows, path=None):
+        if path == files.previous:
+            raise KeyboardInterrupt("killed while keeping the earlier rows")
+        return write_evals(self, rows, path)
+
+    monkeypatch.setattr(RunFiles, "write_evals", killed_at_the_rows)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, hopper_data)
+    monkeypatch.setattr(RunFiles, "write_evals", write_evals)
+    assert json.loads(files.previous_config.read_text()) == earlier and not files.previous.exists()
+    assert without_timing(files.read_evals()) == without_timing(whole[:2])  # still where they were
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loop, "make_update", counting_updates([], die_after=10))
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg, hopper_data)
+    assert without_timing(files.read_previous()) == without_timing(whole[:2])
+    assert json.loads(files.previous_config.read_text()) == earlier
+
+
 def test_run_restarted_without_checkpoint_reproduces_and_keeps_its_earlier_evaluations(tmp_path, hopper_data):
     cfg = tiny(tmp_path, steps=45)
     train(cfg, hopper_data)
@@ -563,6 +592,31 @@ def test_run_killed_between_evaluations_resumes_from_its_last_checkpoint(tmp_pat
     # Same batches, same updates, same means over each interval as the run that was never stopped.
     assert without_timing(evals) == without_timing(expected)
     assert all(row["updates_per_s"] > 0 for row in evals)
+
+
+@pytest.mark.parametrize("die_after, lowered, rows", [(22, 20, [15, 20]), (7, 5, [5])])
+def test_a_budget_lowered_to_a_checkpoint_between_evaluations_evaluates_there(tmp_path, hopper_data, monkeypatch,
+                                                                             die_after, lowered, rows):
+    # killed 2 steps after a checkpoint taken between evaluations, then given that checkpoint's step
+    # as its budget: the run evaluates there and finishes as a run of that budget does (it used to
+    # finish on the earlier evaluation's score, which the report does not count, or, with no
+    # evaluation yet, fail)
+    fresh = tiny(tmp_path / "fresh", steps=lowered, checkpoint_interval=5)
+    train(fresh, hopper_data)
+    expected = RunFiles(fresh.run_dir()).read_evals()
+    cfg = tiny(tmp_path / "killed", steps=45, checkpoint_interval=5)
+    files = RunFiles(cfg.run_dir())
+    monkeypatch.setattr(loop, "make_update", counting_updates([], die_after=die_after))
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, hopper_data)
+    assert torch.load(files.checkpoint, weights_only=False)["step"] == lowered
+    monkeypatch.setattr(loop, "make_update", counting_updates(steps_seen := []))
+    result = train(tiny(tmp_path / "killed", steps=lowered, checkpoint_interval=5), hopper_data)
+    assert steps_seen == []  # nothing to train: only the evaluation
+    evals = files.read_evals()
+    assert [row["step"] for row in evals] == [row["step"] for row in expected] == rows
+    assert without_timing(evals) == without_timing(expected)
+    assert (result["steps"], result["n_evals"], result["final_score"]) == (lowered, len(rows), evals[-1]["score_mean"])
 
 
 def older_checkpoint(tmp_path, hopper_data):

@@ -822,6 +822,44 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             }
         )
 
+    def evaluate_here() -> None:  # the evaluation row of ``step``, then a checkpoint and the rows
+        nonlocal sums, count, interval_s, tic
+        train_time = interval_s + time.perf_counter() - tic
+        returns = evaluate(
+            agent.policy,
+            env,
+            episodes=cfg.eval_episodes,
+            max_steps=cfg.eval_max_steps,
+            seed=cfg.seed + 1000 * (len(evals) + 1),
+        )
+        scores = normalized_score(cfg.env, returns)
+        row = {
+            "step": step,
+            "epoch": step * cfg.batch_size / dataset_size,
+            "return_mean": float(torch.tensor(returns).mean()),
+            "return_std": float(torch.tensor(returns).std(unbiased=False)),
+            "score_mean": float(scores.mean()),
+            "score_std": float(scores.std(unbiased=False)),
+            "returns": returns,
+            "updates_per_s": count / train_time,
+            # what the speed was measured on: the CPU, its torch threads, the device trained on
+            "cpu": cpu,
+            "threads": torch.get_num_threads(),
+            "device": torch.device(cfg.device).type,
+            **{k: float(v) / count for k, v in sums.items()},
+        }
+        evals.append(row)
+        if not other_data:
+            _compare_with_previous(files, row)
+        sums, count, interval_s, tic = None, 0, 0.0, time.perf_counter()
+        checkpoint()
+        files.write_evals(evals)
+        if logger is not None:  # after the checkpoint: a run resumed from it logs each step once
+            for key, value in row.items():
+                if key not in ("step", "returns", *_TIMING_KEYS[1:]):
+                    logger.log_scalar(key, value, step=step)
+        bar.set_postfix(score=f"{row['score_mean']:.1f}", **{k: f"{v:.3g}" for k, v in row.items() if k.startswith("loss_")})
+
     from tqdm.auto import tqdm
 
     bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc=f"{cfg.algo} {cfg.env}")
@@ -842,41 +880,13 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         step += 1
         bar.update(1)
         if step % cfg.eval_interval == 0 or step == cfg.steps:
-            train_time = interval_s + time.perf_counter() - tic
-            returns = evaluate(
-                agent.policy,
-                env,
-                episodes=cfg.eval_episodes,
-                max_steps=cfg.eval_max_steps,
-                seed=cfg.seed + 1000 * (len(evals) + 1),
-            )
-            scores = normalized_score(cfg.env, returns)
-            row = {
-                "step": step,
-                "epoch": step * cfg.batch_size / dataset_size,
-                "return_mean": float(torch.tensor(returns).mean()),
-                "return_std": float(torch.tensor(returns).std(unbiased=False)),
-                "score_mean": float(scores.mean()),
-                "score_std": float(scores.std(unbiased=False)),
-                "returns": returns,
-                "updates_per_s": count / train_time,
-                "cpu": cpu,  # what the speed was measured on, with how many torch threads
-                "threads": torch.get_num_threads(),
-                **{k: float(v) / count for k, v in sums.items()},
-            }
-            evals.append(row)
-            if not other_data:
-                _compare_with_previous(files, row)
-            sums, count, interval_s, tic = None, 0, 0.0, time.perf_counter()
-            checkpoint()
-            files.write_evals(evals)
-            if logger is not None:  # after the checkpoint: a run resumed from it logs each step once
-                for key, value in row.items():
-                    if key not in ("step", "returns", "cpu", "threads"):
-                        logger.log_scalar(key, value, step=step)
-            bar.set_postfix(score=f"{row['score_mean']:.1f}", **{k: f"{v:.3g}" for k, v in row.items() if k.startswith("loss_")})
+            evaluate_here()
         elif cfg.checkpoint_interval and step % cfg.checkpoint_interval == 0:
             checkpoint()
+    if not evals or evals[-1]["step"] != step:
+        # resumed from a checkpoint between evaluations at exactly this run's steps (a budget
+        # lowered to it): the loop ran no step, and the final evaluation is still to make
+        evaluate_here()
     bar.close()
 
     last = evals[-1]
@@ -931,8 +941,8 @@ def _learnt_coefficients(loss) -> dict[str, float] | None:
 
 
 #: evaluation-row entries that differ between two trainings of the same run (timing, and the
-#: machine and torch threads it was timed on)
-_TIMING_KEYS = ("updates_per_s", "cpu", "threads")
+#: machine, torch threads and device it was timed on)
+_TIMING_KEYS = ("updates_per_s", "cpu", "threads", "device")
 
 
 def _same_row(a: dict, b: dict) -> bool:
@@ -946,9 +956,9 @@ def _keep_to_redo(files: RunFiles, rows: list[dict], config: dict | None) -> Pat
     :func:`_keep_rows_of_an_earlier_restart` joins or sets them apart. Returns the file that keeps them."""
     if files.previous.exists():  # a restart itself cut off without checkpoint: its rows are kept too
         return _keep_rows_of_an_earlier_restart(files, rows, config)
-    files.write_evals(rows, files.previous)
-    if config:
+    if config:  # first: the rows, once there, mark them kept, and a kill between would lose it
         files.write_json(files.previous_config, config)
+    files.write_evals(rows, files.previous)
     return files.previous
 
 
