@@ -312,6 +312,18 @@ class TestRun:
         assert failed["status"] == "failed" and "RunFileError" in failed["error"] and "evals.jsonl line 2" in failed["error"]
         assert done["status"] == "done" and bad.evals.read_text() == conflict
 
+    def test_ray_tasks_get_absolute_paths(self, tmp_path, monkeypatch):
+        # a task runs in its worker's working directory, where a relative out_dir names other files
+        from torchrl_duq.sweep import _task_config
+
+        monkeypatch.chdir(tmp_path)
+        (tmp_path / "hopper-mine.hdf5").write_bytes(b"")
+        (named,) = expand_grid({"out_dir": "runs", "grid": {"dataset": ["hopper-medium"]}})
+        (in_file,) = expand_grid({"out_dir": "runs", "grid": {"dataset": ["hopper-mine.hdf5"]}})
+        assert _task_config(named) == {**named.to_dict(), "out_dir": str(tmp_path / "runs")}
+        assert _task_config(in_file) == {**in_file.to_dict(), "out_dir": str(tmp_path / "runs"),
+                                         "dataset": str(tmp_path / "hopper-mine.hdf5")}
+
     def test_a_dead_ray_worker_is_recorded_not_raised(self):
         from concurrent.futures.process import BrokenProcessPool
 
@@ -356,6 +368,30 @@ if __name__ == "__main__":
 
 
 @pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def _touch(path):
+    open(path, "w").close()
+
+
+def test_a_worker_whose_sweep_died_while_it_started_runs_nothing(tmp_path):
+    # the death signal is set only once the worker has imported torch: a sweep killed in those
+    # seconds leaves a worker whose parent is already another process, and it exits at once
+    import multiprocessing as mp
+    import os
+
+    from torchrl_duq.sweep import _child
+
+    ctx = mp.get_context("spawn")
+    for parent, expected in [(os.getpid(), True), (os.getpid() + 10**6, False)]:
+        receive, send = ctx.Pipe(duplex=False)
+        marker = tmp_path / f"ran-{expected}"
+        worker = ctx.Process(target=_child, args=(send, _touch, (str(marker),), parent))
+        worker.start()
+        send.close()
+        worker.join(120)
+        assert marker.exists() is expected
+        assert worker.exitcode == (0 if expected else 1)
+
+
 def test_local_workers_die_with_the_sweep(tmp_path):
     import os
     import signal
@@ -451,6 +487,24 @@ class TestTimeLimit:
         RunFiles(by_run["cql", 0].run_dir()).checkpoint.write_bytes(b"")  # resumes after step 20
         assert expected_seconds(by_run["cql", 0], speeds) == pytest.approx(80 / 7.0 * 1.1)
         assert expected_seconds(by_run["cql", 0], {}) is None
+
+    def test_measured_speeds_count_only_rows_of_the_device_a_run_trains_on(self, tmp_path):
+        # a GPU's speed does not time a CPU run, nor the reverse; rows before rows recorded their
+        # device take their run's config.json's
+        from torchrl_duq._machine import cpu_model
+        from torchrl_duq.sweep import measured_speeds
+
+        spec = {"out_dir": str(tmp_path), "base": {"steps": 100}, "grid": {"algo": ["cql"], "seed": [0, 1, 2]}}
+        cpu_runs = expand_grid(spec)
+        rows = {0: [(300.0, "cuda"), (6.0, "cpu")], 1: [(200.0, None)], 2: [(8.0, None)]}
+        for cfg in cpu_runs:
+            files = RunFiles(cfg.run_dir())
+            files.write_evals([{"step": 10 * (i + 1), "updates_per_s": v, "cpu": cpu_model(), **({"device": d} if d else {})}
+                               for i, (v, d) in enumerate(rows[cfg.seed])])
+            files.write_json(files.config, {"device": "cuda:0" if cfg.seed == 1 else "cpu"})
+        assert measured_speeds(cpu_runs) == {"cql": 7.0}  # 6 and 8
+        gpu_runs = expand_grid({**spec, "base": {"steps": 100, "device": "cuda"}})
+        assert measured_speeds(gpu_runs) == {"cql": 250.0}  # 300 and 200
 
     def test_cli_time_limit_and_dry_run_estimates(self, tmp_path, capsys):
         import yaml

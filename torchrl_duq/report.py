@@ -477,21 +477,32 @@ def grid_status(grid_path: str | Path) -> dict:
 
 
 def update_speeds(runs: list[dict]) -> dict[str, float]:
-    """``algo -> median updates/s`` over every evaluation row of ``runs`` that recorded one.
+    """``algo -> median updates/s`` over every evaluation row of ``runs`` that recorded one on a CPU.
 
     Each row's ``updates_per_s`` times the gradient steps of its interval alone (sampling
-    included, evaluation left out), on the machine and with the neighbours the run had.
+    included, evaluation left out), on the machine and with the neighbours the run had. Rows
+    of a run on a GPU (the row's ``device``, else its config's) are left out: the page counts CPU-hours.
 
     Examples:
         >>> runs = [{"config": {"algo": "sac"}, "evals": [{"updates_per_s": v} for v in (60.0, 70.0, 90.0)]},
         ...         {"config": {"algo": "cql"}, "evals": [{"step": 10}]}]
         >>> update_speeds(runs)
         {'sac': 70.0}
+        >>> update_speeds(runs + [{"config": {"algo": "sac", "device": "cuda"}, "evals": [{"updates_per_s": 900.0}]}])
+        {'sac': 70.0}
     """
     speeds = defaultdict(list)
     for run in runs:
-        speeds[run["config"]["algo"]] += [row["updates_per_s"] for row in run["evals"] if "updates_per_s" in row]
+        speeds[run["config"]["algo"]] += [row["updates_per_s"] for row in _cpu_rows(run)]
     return {algo: float(np.median(values)) for algo, values in speeds.items() if values}
+
+
+def _cpu_rows(run: dict) -> list[dict]:
+    # the rows that timed updates on a CPU (a row's device, else its run's: a GPU's speed is no
+    # CPU-hour's)
+    device = run["config"].get("device") or "cpu"
+    return [row for row in run["evals"]
+            if "updates_per_s" in row and str(row.get("device", device)).split(":")[0] == "cpu"]
 
 
 def speeds_by_cpu(runs: list[dict]) -> dict[str, dict[str | None, float]]:
@@ -506,9 +517,8 @@ def speeds_by_cpu(runs: list[dict]) -> dict[str, dict[str | None, float]]:
     """
     speeds = defaultdict(lambda: defaultdict(list))
     for run in runs:
-        for row in run["evals"]:
-            if "updates_per_s" in row:
-                speeds[run["config"]["algo"]][row.get("cpu")].append(row["updates_per_s"])
+        for row in _cpu_rows(run):
+            speeds[run["config"]["algo"]][row.get("cpu")].append(row["updates_per_s"])
     return {algo: {cpu: float(np.median(v)) for cpu, v in by_cpu.items()} for algo, by_cpu in speeds.items()}
 
 

@@ -250,6 +250,20 @@ def _run_one(config: dict, threads: int) -> dict:
                 "traceback": traceback.format_exc()}
 
 
+def _task_config(cfg: TrainConfig) -> dict:
+    """``cfg`` for a Ray task: its ``out_dir`` (and a dataset given as a file) as absolute paths.
+
+    A task runs in its worker's own working directory, on another node perhaps, where a relative
+    path would name other files than those this driver reads to skip finished runs and time the
+    grid. On a cluster the paths must lie on a file system every node shares.
+    """
+    config = cfg.to_dict()
+    config["out_dir"] = str(Path(config["out_dir"]).resolve())
+    if Path(str(config["dataset"])).exists():  # a name (hopper-medium) stays a name
+        config["dataset"] = str(Path(config["dataset"]).resolve())
+    return config
+
+
 def _collect(get, cfg: TrainConfig) -> dict:
     # A Ray task whose worker died loses its run, not the sweep.
     try:
@@ -258,8 +272,12 @@ def _collect(get, cfg: TrainConfig) -> dict:
         return {"run": str(cfg.run_dir()), "status": "failed", "error": f"worker died: {type(err).__name__}: {err}"}
 
 
-def _child(conn, target, args) -> None:
+def _child(conn, target, args, parent: int | None = None) -> None:
     _die_with_parent()
+    if parent is not None and os.getppid() != parent:
+        # the sweep died while this process was starting (it imports torch before it gets
+        # here, seconds in which no death signal was set): no one will read its result
+        os._exit(1)
     conn.send((target(*args),))  # a 1-tuple: a job may return None
     conn.close()
 
@@ -287,7 +305,7 @@ def _run_processes(jobs: list[tuple[Any, tuple]], parallel: int, admit: Callable
                     continue
                 receive, send = ctx.Pipe(duplex=False)
                 # not daemonic: a run may start processes of its own
-                process = ctx.Process(target=_child, args=(send, target, args))
+                process = ctx.Process(target=_child, args=(send, target, args, os.getpid()))
                 process.start()
                 send.close()  # the child holds the other end
                 running[receive] = (index, process)
@@ -330,8 +348,10 @@ def _steps_left(cfg: TrainConfig) -> int:
 
 
 def measured_speeds(configs: list[TrainConfig]) -> dict[str, float]:
-    """``algo -> median updates/s`` over the evaluation rows of ``configs``' runs, those timed on
-    this CPU where there are any (rows recorded their CPU since 2026-12-20), else all of them.
+    """``algo -> median updates/s`` over the evaluation rows of ``configs``' runs trained on the
+    kind of device each config now names (rows record it since 2026-12-21; older rows, their
+    run's ``config.json``'s), those timed on this CPU where there are any (rows recorded their
+    CPU since 2026-12-20), else all of them.
 
     Examples:
         >>> import tempfile
@@ -340,17 +360,22 @@ def measured_speeds(configs: list[TrainConfig]) -> dict[str, float]:
     """
     import statistics
 
+    import torch
+
     from torchrl_duq._machine import cpu_model
     from torchrl_duq.train import RunFileError, RunFiles
 
     here, rows = cpu_model(), {}
     for cfg in configs:
+        files = RunFiles(cfg.run_dir())
         try:
-            evals = RunFiles(cfg.run_dir()).read_evals()
+            evals = files.read_evals()
+            saved = (files.read_config() or {}).get("device", "cpu") if evals else "cpu"
         except RunFileError:  # that run fails, naming the file; the others still time the grid
             continue
+        device = torch.device(cfg.device).type  # a GPU's speed does not time a CPU run, nor the reverse
         for row in evals:
-            if "updates_per_s" in row:
+            if "updates_per_s" in row and torch.device(row.get("device", saved)).type == device:
                 rows.setdefault(cfg.algo, []).append((row.get("cpu") == here, row["updates_per_s"]))
     out = {}
     for algo, timed in rows.items():
@@ -474,7 +499,7 @@ def run_sweep(
 
         # a GPU run asks Ray for a GPU, so that Ray places it on a node that has one
         remote = {gpus: ray.remote(num_cpus=threads, num_gpus=gpus)(_run_one) for gpus in (0, 1)}
-        pending = {remote[int(c.device.startswith("cuda"))].remote(c.to_dict(), threads): c for c in todo}
+        pending = {remote[int(c.device.startswith("cuda"))].remote(_task_config(c), threads): c for c in todo}
         while pending:
             (done,), _ = ray.wait(list(pending), num_returns=1)
             records.append(_collect(lambda: ray.get(done), pending.pop(done)))
