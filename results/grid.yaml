@@ -5,7 +5,7 @@
 # halfcheetah BCQ 1024 where Table 2 gives 2048; Table 2 is followed here).
 out_dir: results/runs
 base:
-  steps: 50000          # the same budget for every run of an algorithm (the paper: 400 epochs of 1M)
+  steps: 50000          # the same budget for every run (12.8 epochs; the paper: 400 epochs of 1M, SAC and ant's DUQ rows 250)
   batch_size: 256
   eval_interval: 5000
   eval_episodes: 10

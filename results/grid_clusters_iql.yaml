@@ -1,8 +1,9 @@
 # A second DUQ settings sweep (issue 5): n_clusters in {256, 1024, 4096} x two sigmoid ranges, IQL on
 # hopper-medium. The first sweep (results/grid_clusters.yaml, SAC on halfcheetah) follows the paper's
 # largest DUQ effect, but offline SAC learns almost nothing on our data (every SAC cell scores 0-2), so
-# its settings cannot be told apart. IQL learns on hopper (27-34 normalised) and is the one cell where
-# DUQ is beyond the seed SDs, and it runs ~12 minutes a run here, so this sweep says what the settings do.
+# its settings cannot be told apart. IQL learns on hopper (27-34 normalised), with DUQ's largest
+# difference there (+7, still within the sample SDs of 3 seeds), and it runs ~12 minutes a run here, so
+# this sweep says what the settings do.
 # As in the first sweep, each setting has its own out_dir (a run directory names env, algorithm, reward
 # and seed only; the SAC sweep's runs sit under halfcheetah/, these under hopper/), and 1024 clusters
 # with [-10, 25] is results/grid_extra.yaml's IQL row, so it points at those runs and is trained once.
