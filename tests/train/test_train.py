@@ -379,6 +379,27 @@ def test_resume_continues_from_checkpoint(tmp_path, hopper_data):
     assert train(tiny(tmp_path, steps=45), hopper_data) == result
 
 
+def test_a_budget_extended_from_between_evaluations_keeps_the_later_rows_episodes(tmp_path, hopper_data, monkeypatch):
+    # the evaluation seed follows the step's slot, not the row count: a run finished at 20 of
+    # eval_interval 15 (rows at 15 and 20), then extended to 45, evaluates 30 and 45 on the
+    # episodes a fresh 45-step run does (the row at 20 used to shift them)
+    seeds = []
+    evaluate = loop.evaluate
+    monkeypatch.setattr(loop, "evaluate", lambda *a, **kw: seeds.append(kw["seed"]) or evaluate(*a, **kw))
+    fresh = tiny(tmp_path / "fresh", steps=45)
+    train(fresh, hopper_data)
+    assert seeds == [1000, 2000, 3000]  # seed 0's rows 1, 2, 3, as before the change
+    seeds.clear()
+    train(tiny(tmp_path / "extended", steps=20), hopper_data)
+    train(tiny(tmp_path / "extended", steps=45), hopper_data)
+    assert seeds == [1000, 2000, 2000, 3000]
+    rows = RunFiles(tiny(tmp_path / "extended").run_dir()).read_evals()
+    expected = RunFiles(fresh.run_dir()).read_evals()
+    assert [r["step"] for r in rows] == [15, 20, 30, 45]
+    # td3bc evaluates without drawing from torch's generator: the same training, the same episodes
+    assert [r["returns"] for r in rows[2:]] == [r["returns"] for r in expected[1:]]
+
+
 def test_killed_run_keeps_finished_evaluations(tmp_path, hopper_data, monkeypatch):
     calls = []
     evaluate = loop.evaluate

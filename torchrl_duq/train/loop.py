@@ -830,7 +830,10 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             env,
             episodes=cfg.eval_episodes,
             max_steps=cfg.eval_max_steps,
-            seed=cfg.seed + 1000 * (len(evals) + 1),
+            # by the step's evaluation slot (the k-th multiple of eval_interval, or the one a last
+            # step between multiples ends): what the k-th row of a fresh run always had, and a run
+            # extended from a budget between multiples keeps every later row's episodes
+            seed=cfg.seed + 1000 * -(-step // cfg.eval_interval),
         )
         scores = normalized_score(cfg.env, returns)
         row = {
