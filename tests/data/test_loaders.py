@@ -164,8 +164,11 @@ def test_torchrl_d4rl_reader_pitfalls(tmp_path, d4rl_file, monkeypatch):
     )[:]
     ours = _storage(load_dataset(d4rl_file))
     assert len(theirs) == len(ours) - 1  # the last transition is dropped
-    assert theirs["next", "observation"][11].abs().sum() == 0  # truncated: next state zeroed
-    assert ours["next", "observation"][11].abs().sum() > 0
+    # every episode end, truncated (row 11) or terminated, has its next state zeroed; ours keeps them
+    ends = theirs["next", "done"].squeeze(-1)
+    assert bool(theirs["next", "truncated"][11]) and bool((theirs["next", "terminated"].squeeze(-1) & ends).any())
+    assert (theirs["next", "observation"][ends].abs().sum(-1) == 0).all()
+    assert (ours["next", "observation"][:-1][ends].abs().sum(-1) > 0).all()
     torch.testing.assert_close(theirs["observation"], ours["observation"][:-1])
 
 
@@ -284,13 +287,46 @@ def test_d4rl_without_next_observations(tmp_path):
         f["terminals"] = np.array([0, 1, 0, 0, 0, 0], bool)
         f["timeouts"] = np.array([0, 0, 0, 0, 1, 0], bool)
     td = _storage(load_dataset(path))
-    # kept: 0 (next=1), 1 (terminal), 2, 3 ; dropped: 4 (timeout, next unknown), 5 (last row)
+    # kept: 0 (next=1), 1 (terminal), 2, 3 ; dropped: 4 (timeout, next unknown), 5 (last row).
+    # The terminal's next state is not in the file (row 2 is the next episode's first state): it
+    # keeps its own, which DUQ weighs it by
     assert td["next", "reward"][:, 0].tolist() == [0, 1, 2, 3]
-    assert td["next", "observation"][:, 0].tolist() == [1, 2, 3, 4]
+    assert td["next", "observation"][:, 0].tolist() == [1, 1, 3, 4]
     # row 3 now ends its episode (the timeout row after it is gone): cut there, so the episodes stay apart
     assert td["next", "terminated"][:, 0].tolist() == [False, True, False, False]
     assert td["next", "truncated"][:, 0].tolist() == [False, False, False, True]
     assert td["next", "done"][:, 0].tolist() == [False, True, False, True]
+
+
+@pytest.mark.parametrize("column", [("terminals", "timeouts"), ("terminals",)])
+def test_d4rl_flags_stored_as_a_column_read_as_one_per_row(tmp_path, column):
+    # [N, 1] flags, both or one of them (the other [N]), read as the [N] ones do; they broke the
+    # episode ids (an [N, N] broadcast) or the next-state indexing
+    from torchrl_duq.data.formats import read_d4rl
+
+    flags = {"terminals": np.array([0, 1, 0, 0, 0, 0], bool), "timeouts": np.array([0, 0, 0, 0, 1, 0], bool)}
+    arrays = {}
+    for name, shaped in [("flat", ()), ("column", column)]:
+        path = tmp_path / f"{name}-hopper-medium-v0.hdf5"
+        with h5py.File(path, "w") as f:
+            f["observations"] = np.arange(6, dtype=np.float32)[:, None].repeat(OBS, 1)
+            f["actions"] = np.zeros((6, ACT))
+            f["rewards"] = np.arange(6.0)
+            for flag, values in flags.items():
+                f[flag] = values[:, None] if flag in shaped else values
+        arrays[name], _ = read_d4rl(path)
+    assert arrays["column"]["terminals"].shape == (4,)
+    for key, values in arrays["flat"].items():
+        np.testing.assert_array_equal(arrays["column"][key], values)
+    bad = tmp_path / "bad-hopper-medium-v0.hdf5"
+    with h5py.File(bad, "w") as f:
+        f["observations"] = np.zeros((6, OBS), np.float32)
+        f["actions"] = np.zeros((6, ACT))
+        f["rewards"] = np.zeros(6)
+        f["terminals"] = np.zeros((6, 2), bool)
+        f["timeouts"] = flags["timeouts"]
+    with pytest.raises(DatasetError, match=r"terminals has shape \(6, 2\); D4RL stores one flag per transition"):
+        read_d4rl(bad)
 
 
 def _v0_file(path, terminals):
@@ -332,7 +368,7 @@ def test_d4rl_v0_without_timeouts_is_cut_at_the_time_limit(tmp_path):
     # before them end their episodes as timeouts
     arrays, _ = read_d4rl(path, max_episode_steps=3)
     assert arrays["rewards"].tolist() == [0, 1, 2, 3, 5, 6]
-    assert arrays["next_observations"][:, 0].tolist() == [1, 2, 3, 4, 6, 7]
+    assert arrays["next_observations"][:, 0].tolist() == [1, 1, 3, 4, 6, 7]
     assert arrays["terminals"].tolist() == [False, True, False, False, False, False]
     assert arrays["timeouts"].tolist() == [False, False, False, True, False, True]
     assert arrays["episode"].tolist() == [0, 0, 1, 1, 2, 2]

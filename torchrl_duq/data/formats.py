@@ -60,12 +60,15 @@ class DatasetError(ValueError):
     """
 
     CORRUPT = "{path} is not a readable HDF5 file ({err}); it may be truncated or corrupt. Delete it and make it again."
-    MISSING_KEYS = "{path} lacks the D4RL keys {missing}; found {found}."
+    MISSING_KEYS = (
+        "{path} lacks the D4RL keys {missing}; found {found}. A D4RL file holds observations, actions, "
+        "rewards, terminals and timeouts (next_observations optional); write one with write_d4rl."
+    )
     SHAPE = (
         "{path}: {what} has shape {shape}, but {env} ({gym_id}) has {expected}. "
         "Is this the dataset of another environment?"
     )
-    LENGTHS = "{path}: the D4RL arrays have different lengths {lengths}."
+    LENGTHS = "{path}: the D4RL arrays have different lengths {lengths}; each needs one row per transition."
     NO_TIMEOUTS = (
         "{path} has no 'timeouts' (D4RL's v0 files record none), so where an episode was cut by its "
         "time limit is not in the file. Pass max_episode_steps=1000 (the MuJoCo tasks' limit) to "
@@ -179,7 +182,10 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     next row within an episode; each episode's last transition, whose next
     state is unknown, is dropped, as D4RL's ``qlearning_dataset`` does, and the
     row before it, now the episode's last, is marked as a timeout (truncated),
-    so that the episode still ends in the data.
+    so that the episode still ends in the data. A terminal transition is kept
+    with its own state as its next one: the file holds no state after it, and
+    ``qlearning_dataset``'s next row is the next episode's first state, whose
+    region DUQ (``weight_on="next"``) would weigh the termination by.
     Files with them (v2, ours) keep every row: a timeout's transition keeps its
     true next state and comes out truncated, not terminated (TorchRL's losses
     bootstrap through it), where ``qlearning_dataset`` drops it and d3rlpy
@@ -234,7 +240,11 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
         metadata = json.loads(f.attrs["torchrl_duq"]) if "torchrl_duq" in f.attrs else {}
     lengths = {k: len(v) for k, v in out.items()}
     if len(set(lengths.values())) != 1:
-        raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths))
+        raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths)
+                           + " Was the file cut while it was written? Make it again.")
+    for flag in ("terminals", "timeouts"):
+        if flag in out:
+            out[flag] = _flat_flags(out[flag], flag, path)
     out["terminals"] = out["terminals"].astype(bool)
     if "timeouts" not in out:
         out["timeouts"] = count_timeouts(out["terminals"], max_episode_steps)
@@ -245,13 +255,31 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     if "next_observations" not in out:
         same_episode = np.append(out["episode"][1:] == out["episode"][:-1], False)
         nxt = np.append(out["observations"][1:], out["observations"][-1:], axis=0)
-        keep = same_episode | out["terminals"]  # a terminal's next state is never bootstrapped from
+        # a terminal's next state is not in the file (the next row is the next episode's first
+        # state): it takes its own state, the nearest known one. No loss bootstraps from it, but
+        # DUQ weighs the transition by it (weight_on="next"), and a reset state would weigh a
+        # fall as the densest region
+        ends = out["terminals"] & ~same_episode
+        nxt[ends] = out["observations"][ends]
+        keep = same_episode | out["terminals"]
         out["next_observations"] = nxt
         out = {k: v[keep] for k, v in out.items()}
         # the kept rows that now end their episode (the dropped row was its last) are cut there
         ends_here = np.append(out["episode"][1:] != out["episode"][:-1], True)
         out["timeouts"] = out["timeouts"] | (ends_here & ~out["terminals"])
     return out, metadata
+
+
+def _flat_flags(values: np.ndarray, name: str, path: Path) -> np.ndarray:
+    # one flag per row: [N], or a [N, 1] column (as rewards may be)
+    if values.ndim == 2 and values.shape[1] == 1:
+        return values[:, 0]
+    if values.ndim != 1:
+        raise DatasetError(
+            f"{path}: {name} has shape {tuple(values.shape)}; D4RL stores one flag per transition, "
+            f"[N] (or [N, 1]). Repair the file's {name}."
+        )
+    return values
 
 
 def count_timeouts(terminals: np.ndarray, max_episode_steps: int) -> np.ndarray:

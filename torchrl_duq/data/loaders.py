@@ -10,8 +10,9 @@ TorchRL 0.15's own dataset classes, for three reasons the tests pin down:
   zero* memory map: every value it returns is 0.
 * Minari files hold float64 observations and rewards (Gymnasium's dtype);
   TorchRL's losses expect float32.
-* ``D4RLExperienceReplay`` zeroes ``("next", "observation")`` on truncated
-  steps and drops the last transition when it rebuilds next states.
+* ``D4RLExperienceReplay`` zeroes ``("next", "observation")`` at every
+  episode end (terminated or truncated) and drops the last transition when it
+  rebuilds next states.
 """
 from __future__ import annotations
 

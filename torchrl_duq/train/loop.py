@@ -424,16 +424,17 @@ def _check_values(replay_buffer) -> None:
             "MinariExperienceReplay writes all-zero data when it converts a local dataset). Load the "
             "file with torchrl_duq.data.load_dataset(path) instead."
         )
-    truncated = stored.get(("next", "truncated"), None)
-    if truncated is not None:
-        cut = truncated.reshape(len(stored), -1).any(1)
+    flags = [stored.get(("next", k), None) for k in ("terminated", "truncated")]
+    flags = [f.reshape(len(stored), -1).any(1) for f in flags if f is not None]
+    if flags:
+        ends = torch.stack(flags).any(0)  # each episode's last transition
         zero = ~stored.get(("next", "observation")).flatten(1).any(1)
-        if bool(cut.any()) and bool(zero[cut].all()):
+        if bool(ends.any()) and bool(zero[ends].all()):
             raise DatasetMismatchError(
-                f"The next state of every time-limit-truncated transition ({int(cut.sum()):,}) is all zeros, "
-                "and training bootstraps from it there (TorchRL's D4RLExperienceReplay stores truncated "
-                "rows so). Load the file with torchrl_duq.data.load_dataset(path), which keeps D4RL's "
-                "next_observations, or drop the truncated rows."
+                f"The next state of every episode's last transition ({int(ends.sum()):,}, terminated or "
+                "truncated) is all zeros (TorchRL's D4RLExperienceReplay stores them so): training "
+                "bootstraps from the truncated ones, and DUQ weighs them all by the zero state's region. "
+                "Load the file with torchrl_duq.data.load_dataset(path), which keeps D4RL's next_observations."
             )
 
 
