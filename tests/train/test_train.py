@@ -982,13 +982,18 @@ def test_dataset_values_a_reader_got_wrong_error_before_training(tmp_path, hoppe
     with pytest.raises(DatasetMismatchError, match="Every 'observation' of the dataset is 0.*MinariExperienceReplay.*load_dataset"):
         train(tiny(tmp_path), buffer(lambda data: data["observation"].zero_()))
 
-    def zero_after_ends(data):  # as TorchRL's D4RLExperienceReplay stores episode ends
-        data["next", "truncated"][[50, 150]] = True
-        data["next", "terminated"][[80]] = True
-        data["next", "observation"][[50, 80, 150]] = 0.0
+    ends = []
 
-    with pytest.raises(DatasetMismatchError, match=r"next state of every episode's last transition \(3, terminated or truncated\) is all zeros"):
+    def zero_after_ends(data):  # as TorchRL's D4RLExperienceReplay stores episode ends, terminal ones too
+        data["next", "truncated"][[50, 150]] = True
+        done = (data["next", "terminated"] | data["next", "truncated"]).squeeze(-1)
+        ends.append(int(done.sum()))
+        assert bool(data["next", "terminated"].squeeze(-1)[done].any())  # the data's own terminals
+        data["next", "observation"][done] = 0.0
+
+    with pytest.raises(DatasetMismatchError, match=r"next state of every episode's last transition \((\d+), terminated or truncated\) is all zeros") as err:
         train(tiny(tmp_path), buffer(zero_after_ends))
+    assert f"({ends[0]}, terminated" in str(err.value)
     assert RunFiles(tiny(tmp_path).run_dir()).status() == "new"  # refused before any run file was written
 
     def one_zero_state(data):  # a state of zeros where the others are not: data, not a reader's fault
