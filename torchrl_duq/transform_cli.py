@@ -19,6 +19,11 @@ from torchrl_duq._argtypes import positive_int
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", help="dataset name (hopper-medium) or path to a D4RL/Minari file")
+    parser.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
+    parser.add_argument(
+        "--env", default=None,
+        help="the domain (hopper, halfcheetah, walker2d, ant), for a file whose name and metadata do not say it",
+    )
     parser.add_argument("--n-clusters", type=positive_int, default=1024, help="k-means clusters (Voronoi regions)")
     parser.add_argument(
         "--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0), metavar=("LOW", "HIGH"),
@@ -50,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None and not Path(args.out).resolve().parent.is_dir():
         raise FileNotFoundError(f"--out {args.out}: its folder {Path(args.out).resolve().parent} does not exist; create it first.")
     torch.set_num_threads(args.threads)
-    rb = load_dataset(args.dataset)
+    rb = load_dataset(args.dataset, root=args.root, env=args.env)
     duq = DUQTransform(
         n_clusters=args.n_clusters,
         sigmoid_range=tuple(args.sigmoid_range),

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import torch
 import pytest
 
 from torchrl_duq.cli import main
@@ -105,6 +106,35 @@ def test_cli_info_and_coverage(tmp_path, hopper_file, capsys):
     out = tmp_path / "c.png"
     assert main(["dataset", "coverage", str(hopper_file), "--out", str(out), "--samples", "100"]) == 0
     assert out.exists()
+
+
+def test_cli_reads_a_file_that_does_not_say_its_env_with_env(tmp_path, hopper_file, capsys):
+    # a renamed D4RL file: its name and metadata name no domain
+    from torchrl_duq import DUQTransform
+    from torchrl_duq.data import DatasetError, load_dataset
+    from torchrl_duq.data.formats import read_d4rl
+
+    tr, _ = read_d4rl(hopper_file)
+    bare = write_d4rl(tmp_path / "data.hdf5", {k: v for k, v in tr.items() if k != "episode"})
+    with pytest.raises(DatasetError, match="Cannot tell the environment of .*--env on the command line"):
+        main(["dataset", "info", str(bare)])
+    assert main(["dataset", "info", str(bare), "--env", "hopper"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert (info["transitions"], info["env"], info["terminated"]) == (300, "hopper", 1)
+    out = tmp_path / "c.png"
+    assert main(["dataset", "coverage", str(bare), "--env", "hopper", "--out", str(out), "--samples", "50"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    capsys.readouterr()
+    # fit: --env for such a file, --root for a dataset name
+    assert main(["fit", str(bare), "--env", "hopper", "--n-clusters", "4", "--seed", "0", "--out", str(tmp_path / "a.pt")]) == 0
+    root = tmp_path / "root"
+    write_d4rl(root / "hopper-medium.hdf5", tr, {"env": "hopper"})
+    assert main(["fit", "hopper-medium", "--root", str(root), "--n-clusters", "4", "--seed", "0", "--out", str(tmp_path / "b.pt")]) == 0
+    direct = DUQTransform(n_clusters=4, seed=0).fit(load_dataset(hopper_file))
+    for saved in ("a.pt", "b.pt"):
+        loaded = DUQTransform(n_clusters=4)
+        loaded.load_state_dict(torch.load(tmp_path / saved))
+        assert torch.equal(loaded.counts_, direct.counts_)
 
 
 def test_cli_make_refuses_overwrite(tmp_path, hopper_file):

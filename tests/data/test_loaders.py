@@ -187,6 +187,43 @@ def test_known_name_not_made(tmp_path):
         load_dataset("hopper-medium", root=tmp_path)
 
 
+def test_a_folder_named_like_a_dataset_does_not_hide_it(tmp_path, monkeypatch, episodes):
+    # working in a folder that holds one named hopper-medium (runs/behaviour/, say)
+    work, root = tmp_path / "work", tmp_path / "root"
+    (work / "hopper-medium").mkdir(parents=True)
+    monkeypatch.chdir(work)
+    with pytest.raises(FileNotFoundError, match=r"hopper-medium is a directory but not a Minari dataset .*, "
+                                                r"and no dataset of that name was found either"):
+        load_dataset("hopper-medium", root=root)
+    made = write_d4rl(root / "hopper-medium.hdf5", episodes_to_transitions(episodes), {"env": "hopper"})
+    got, expected = _storage(load_dataset("hopper-medium", root=root)), _storage(load_dataset(made))
+    assert (got == expected).all()
+
+
+def test_an_arrow_minari_dataset_is_named_as_such(tmp_path):
+    folder = tmp_path / "hopper-arrow-v0"
+    (folder / "data").mkdir(parents=True)
+    (folder / "data" / "metadata.json").write_text(json.dumps({"dataset_id": "hopper-arrow-v0", "data_format": "arrow"}))
+    with pytest.raises(DatasetError, match=r"Minari dataset stored as 'arrow'; torchrl_duq reads Minari's HDF5 format only"):
+        load_dataset(folder)
+
+
+def test_validate_transitions_leaves_the_callers_arrays(tmp_path):
+    from torchrl_duq.data.formats import validate_transitions
+
+    n = 4
+    given = {"observations": np.zeros((n, 111)), "next_observations": np.zeros((n, 111)),
+             "actions": np.zeros((n, 3)), "rewards": np.zeros((n, 1))}  # Ant has 8-dim actions
+    before = {k: v.shape for k, v in given.items()}
+    with pytest.raises(DatasetError, match=r"actions has shape \(4, 3\), but ant"):
+        validate_transitions(given, "ant", "x.hdf5")
+    assert {k: v.shape for k, v in given.items()} == before
+    given["actions"] = np.zeros((n, 8))
+    out = validate_transitions(given, "ant", "x.hdf5")
+    assert (out["observations"].shape, out["rewards"].shape) == ((n, 27), (n,))
+    assert given["observations"].shape == (n, 111) and given["rewards"].shape == (n, 1)
+
+
 def test_corrupt_file(tmp_path):
     bad = tmp_path / "bad.hdf5"
     bad.write_bytes(b"this is not hdf5" * 100)

@@ -39,10 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("info", **formatter, help="print a dataset's metadata and statistics")
     p.add_argument("name", help="dataset name, .hdf5 file or Minari dataset dir/id")
     p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
+    p.add_argument("--env", default=None, help="the domain (hopper, halfcheetah, walker2d, ant), for a file whose name and metadata do not say it")
 
     p = sub.add_parser("coverage", **formatter, help="PNG of dataset states vs random-exploration states, in 2D (paper Fig. 1)")
     p.add_argument("name", help="dataset name, .hdf5 file or Minari dataset dir/id")
     p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
+    p.add_argument("--env", default=None, help="the domain (hopper, halfcheetah, walker2d, ant), for a file whose name and metadata do not say it")
     p.add_argument("--out", default=None, help="PNG path (default: <name>-coverage.png; .png added if it has no suffix)")
     p.add_argument("--dim", type=int, default=0, help="state dimension used as colour (default: 0)")
     p.add_argument("--method", default="pca", choices=["pca", "tsne"], help="2D projection")
@@ -92,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "info":
         from torchrl_duq.data.loaders import dataset_info
 
-        print(json.dumps(dataset_info(args.name, root=args.root), indent=1))
+        print(json.dumps(dataset_info(args.name, root=args.root, env=args.env), indent=1))
         return 0
     if args.action == "coverage":
         from torchrl_duq.data.coverage import plot_coverage
@@ -105,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
             method=args.method,
             samples=args.samples,
             seed=args.seed,
+            env=args.env,
         )
         print(out)
         return 0

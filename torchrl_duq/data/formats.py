@@ -495,10 +495,14 @@ def validate_transitions(transitions: dict[str, np.ndarray], env: str, source: s
     zero under MuJoCo >= 2), Minari's (Gymnasium's Ant-v5) 105 (27 + 78 contact
     forces); both are cut to the paper's 27 dims, which lead both layouts
     (qpos without x, y, then qvel).
+
+    Returns:
+        a new dict of the checked (cut, squeezed) arrays; ``transitions`` itself is left as it was.
     """
     from torchrl_duq.envs import env_info
 
     info = env_info(env)
+    transitions = dict(transitions)  # the caller's dict keeps its arrays, whether the check passes or not
     if transitions["rewards"].ndim == 2 and transitions["rewards"].shape[1] == 1:
         transitions["rewards"] = transitions["rewards"][:, 0]  # as D4RL's get_dataset squeezes [N, 1] rewards
     obs = transitions["observations"]

@@ -48,10 +48,18 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
         if not path.exists():
             raise FileNotFoundError(f"No D4RL HDF5 file at {path}.")
         return "d4rl", path
+    not_minari = None
     if path.is_dir():
         if minari_data_file(path).exists():
             return "minari", path
-        raise FileNotFoundError(f"{path} is a directory but not a Minari dataset (no data/main_data.hdf5 in it).")
+        not_minari = f"{path} is a directory but not a Minari dataset (no data/main_data.hdf5 in it)"
+        fmt = _minari_format(path)
+        if fmt is not None and fmt != "hdf5":
+            raise DatasetError(
+                f"{path} is a Minari dataset stored as {fmt!r}; torchrl_duq reads Minari's HDF5 format only. "
+                "Make it with data_format='hdf5' (minari.DataCollector or minari.create_dataset_from_buffers), "
+                "or write its transitions to a D4RL .hdf5 file (torchrl_duq.data.write_d4rl)."
+            )
     name = str(name_or_path)
     try:
         paths = dataset_paths(name, root)
@@ -65,6 +73,8 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
     for minari_root in _minari_roots(root):
         if minari_data_file(minari_root / name).exists():
             return "minari", minari_root / name
+    if not_minari is not None:  # a folder named like the dataset, and no dataset of that name
+        raise FileNotFoundError(f"{not_minari}, and no dataset of that name was found either.")
     if paths is None:
         raise ValueError(
             f"Unknown dataset {name!r}: not a dataset name such as 'hopper-medium', not an .hdf5 file, "
@@ -74,6 +84,17 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
         f"Dataset {name!r} has not been made yet (looked for {paths['d4rl']} and {paths['minari']}). "
         f"Make it with `torchrl-duq dataset make {name}` or torchrl_duq.data.make_dataset({name!r}, size=...)."
     )
+
+
+def _minari_format(folder: Path) -> str | None:
+    # the data_format a Minari dataset's metadata names (Minari 0.5 writes "hdf5" or "arrow")
+    meta = folder / "data" / "metadata.json"
+    if not meta.exists():
+        return None
+    try:
+        return json.loads(meta.read_text()).get("data_format", "hdf5")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def _env_of(metadata: dict, name_or_path, env: str | None) -> str:
@@ -95,7 +116,8 @@ def _env_info_of(path: Path, metadata: dict, name_or_path, env: str | None):
     try:
         return env_info(_env_of(metadata, name_or_path, env))
     except ValueError as err:
-        raise DatasetError(f"Cannot tell the environment of {path}; pass env='hopper' (or another domain). {err}") from err
+        raise DatasetError(f"Cannot tell the environment of {path}; pass env='hopper' (or another domain; "
+                           f"--env on the command line). {err}") from err
 
 
 def _lacks_only_timeouts(path: Path) -> bool:
