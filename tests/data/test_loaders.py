@@ -224,6 +224,13 @@ def test_validate_transitions_leaves_the_callers_arrays(tmp_path):
     assert given["observations"].shape == (n, 111) and given["rewards"].shape == (n, 1)
 
 
+def test_a_null_env_spec_leaves_the_env_to_the_name():
+    from torchrl_duq.data.loaders import _env_of
+
+    assert _env_of({"env_spec": None}, "minari/hopper-medium-v0", None) == "hopper-medium-v0"  # was a TypeError
+    assert _env_of({"env_spec": '{"id": "Hopper-v5"}'}, "x", None) == "Hopper-v5"
+
+
 def test_corrupt_file(tmp_path):
     bad = tmp_path / "bad.hdf5"
     bad.write_bytes(b"this is not hdf5" * 100)

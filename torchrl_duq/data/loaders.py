@@ -104,7 +104,7 @@ def _env_of(metadata: dict, name_or_path, env: str | None) -> str:
         return metadata["env"]
     if "torchrl_duq" in metadata:
         return metadata["torchrl_duq"]["env"]
-    if "env_spec" in metadata:
+    if metadata.get("env_spec"):  # (a null one says nothing: the name may)
         return json.loads(metadata["env_spec"])["id"]
     # D4RL's own files carry no metadata; their names do ("hopper_medium-v2.hdf5").
     return Path(str(name_or_path)).name
