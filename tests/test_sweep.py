@@ -312,17 +312,26 @@ class TestRun:
         assert failed["status"] == "failed" and "RunFileError" in failed["error"] and "evals.jsonl line 2" in failed["error"]
         assert done["status"] == "done" and bad.evals.read_text() == conflict
 
-    def test_ray_tasks_get_absolute_paths(self, tmp_path, monkeypatch):
-        # a task runs in its worker's working directory, where a relative out_dir names other files
-        from torchrl_duq.sweep import _task_config
+    def test_a_ray_task_runs_in_the_drivers_folder(self, tmp_path, monkeypatch):
+        # a task runs in its worker's own folder, where the grid's relative out_dir and dataset
+        # file would name other files; the config (the run's identity) is left as the grid gives it
+        import os
 
-        monkeypatch.chdir(tmp_path)
-        (tmp_path / "hopper-mine.hdf5").write_bytes(b"")
-        (named,) = expand_grid({"out_dir": "runs", "grid": {"dataset": ["hopper-medium"]}})
-        (in_file,) = expand_grid({"out_dir": "runs", "grid": {"dataset": ["hopper-mine.hdf5"]}})
-        assert _task_config(named) == {**named.to_dict(), "out_dir": str(tmp_path / "runs")}
-        assert _task_config(in_file) == {**in_file.to_dict(), "out_dir": str(tmp_path / "runs"),
-                                         "dataset": str(tmp_path / "hopper-mine.hdf5")}
+        import torchrl_duq.train as train_module
+        from torchrl_duq.sweep import _run_one
+
+        seen = []
+
+        def fake_train(cfg):
+            seen.append((os.getcwd(), cfg.out_dir, cfg.dataset))
+            return {"final_score": 1.0}
+
+        (cfg,) = expand_grid({"out_dir": "runs", "grid": {"dataset": ["hopper-mine.hdf5"]}})
+        monkeypatch.setattr(train_module, "train", fake_train)
+        monkeypatch.chdir("/")  # the worker's own folder
+        record = _run_one(cfg.to_dict(), torch.get_num_threads(), str(tmp_path))
+        assert seen == [(str(tmp_path), "runs", "hopper-mine.hdf5")]
+        assert record == {"run": "runs/hopper/cql-original/seed0", "status": "done", "final_score": 1.0}
 
     def test_a_dead_ray_worker_is_recorded_not_raised(self):
         from concurrent.futures.process import BrokenProcessPool
@@ -367,7 +376,6 @@ if __name__ == "__main__":
 """
 
 
-@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def _touch(path):
     open(path, "w").close()
 
@@ -392,6 +400,7 @@ def test_a_worker_whose_sweep_died_while_it_started_runs_nothing(tmp_path):
         assert worker.exitcode == (0 if expected else 1)
 
 
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_local_workers_die_with_the_sweep(tmp_path):
     import os
     import signal
@@ -521,6 +530,11 @@ class TestTimeLimit:
         assert capsys.readouterr().out.splitlines() == [
             f"restart      {tmp_path}/runs/hopper/cql-original/seed0  ~1.0 h",
             f"new          {tmp_path}/runs/hopper/cql-original/seed1  ~1.0 h", "2 runs"]
+        # --device times the runs by rows of that device: none on a GPU yet, so no estimate
+        assert main(["sweep", str(grid), "--dry-run", "--device", "cuda"]) == 0
+        assert capsys.readouterr().out.splitlines() == [
+            f"restart      {tmp_path}/runs/hopper/cql-original/seed0",
+            f"new          {tmp_path}/runs/hopper/cql-original/seed1", "2 runs"]
         with pytest.raises(SystemExit):
             main(["sweep", str(grid), "--time-limit", "2 hours"])
         assert "Not a duration: '2 hours'; write e.g. 2h30m" in capsys.readouterr().err

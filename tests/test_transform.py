@@ -697,6 +697,7 @@ class TestEnvs:
         # The step's input holds s after the transforms that follow DUQ (an ObservationNorm appended
         # after it), in other units than the fit's: DUQ records W(s) where it reads s' instead, at
         # reset and in each step's output, so s is weighed as the fit saw it, however the env nests
+        torch.manual_seed(0)  # the mock envs' starts and actions: not what earlier tests drew
         states = torch.randn(4000, 7, generator=torch.Generator().manual_seed(0))
         duq = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), weight_on="current", seed=0).fit(states)
         norm = lambda: ObservationNorm(loc=torch.full((7,), 3.0), scale=torch.full((7,), 0.5), in_keys=["observation"])  # noqa: E731

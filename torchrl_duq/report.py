@@ -1082,8 +1082,9 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     if statuses:
         parts.append(
             "\nupdates/s: the median over the runs' evaluation intervals of the gradient steps per second "
-            "(sampling included, evaluation not), one torch thread per run, apart by the CPU the rows were timed "
-            "on where they recorded it; the CPU-hours left use the median over all of them."
+            "(sampling included, evaluation not) on a CPU (rows of runs on a GPU left out), one torch thread per "
+            "run, apart by the CPU the rows were timed on where they recorded it; the CPU-hours left use the "
+            "median over all of them."
         )
     parts.append("")
     parts += [_budget(all_runs) if all_runs else "No runs yet.\n", "## Datasets\n"]

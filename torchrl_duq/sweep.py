@@ -232,12 +232,17 @@ def _die_with_parent() -> None:
             pass
 
 
-def _run_one(config: dict, threads: int) -> dict:
-    # Runs in a worker process (or a Ray task): one run, its own thread budget.
+def _run_one(config: dict, threads: int, cwd: str | None = None) -> dict:
+    # Runs in a worker process (or a Ray task): one run, its own thread budget. A Ray task runs
+    # in its worker's own folder, on another node perhaps: ``cwd``, the driver's, makes the
+    # grid's relative paths (out_dir, a dataset file) name the files the driver reads to skip
+    # finished runs, with the config, and so the run's identity, as the grid gives it.
     import torch
 
     from torchrl_duq.train import RunLockedError, train
 
+    if cwd is not None:
+        os.chdir(cwd)
     torch.set_num_threads(threads)
     cfg = TrainConfig.from_dict({**config, "num_threads": threads, "progress": False})
     try:
@@ -248,20 +253,6 @@ def _run_one(config: dict, threads: int) -> dict:
     except Exception as err:  # one failed run must not stop the grid
         return {"run": str(cfg.run_dir()), "status": "failed", "error": f"{type(err).__name__}: {err}",
                 "traceback": traceback.format_exc()}
-
-
-def _task_config(cfg: TrainConfig) -> dict:
-    """``cfg`` for a Ray task: its ``out_dir`` (and a dataset given as a file) as absolute paths.
-
-    A task runs in its worker's own working directory, on another node perhaps, where a relative
-    path would name other files than those this driver reads to skip finished runs and time the
-    grid. On a cluster the paths must lie on a file system every node shares.
-    """
-    config = cfg.to_dict()
-    config["out_dir"] = str(Path(config["out_dir"]).resolve())
-    if Path(str(config["dataset"])).exists():  # a name (hopper-medium) stays a name
-        config["dataset"] = str(Path(config["dataset"]).resolve())
-    return config
 
 
 def _collect(get, cfg: TrainConfig) -> dict:
@@ -350,8 +341,10 @@ def _steps_left(cfg: TrainConfig) -> int:
 def measured_speeds(configs: list[TrainConfig]) -> dict[str, float]:
     """``algo -> median updates/s`` over the evaluation rows of ``configs``' runs trained on the
     kind of device each config now names (rows record it since 2026-12-21; older rows, their
-    run's ``config.json``'s), those timed on this CPU where there are any (rows recorded their
-    CPU since 2026-12-20), else all of them.
+    run's ``config.json``'s first device), those timed on this CPU where there are any (rows
+    recorded their CPU since 2026-12-20), else all of them. One speed per algorithm: a grid
+    whose runs of one algorithm name different devices gets one median of both; sweep them
+    apart (``--only``, ``--device``).
 
     Examples:
         >>> import tempfile
@@ -499,7 +492,7 @@ def run_sweep(
 
         # a GPU run asks Ray for a GPU, so that Ray places it on a node that has one
         remote = {gpus: ray.remote(num_cpus=threads, num_gpus=gpus)(_run_one) for gpus in (0, 1)}
-        pending = {remote[int(c.device.startswith("cuda"))].remote(_task_config(c), threads): c for c in todo}
+        pending = {remote[int(c.device.startswith("cuda"))].remote(c.to_dict(), threads, os.getcwd()): c for c in todo}
         while pending:
             (done,), _ = ray.wait(list(pending), num_returns=1)
             records.append(_collect(lambda: ray.get(done), pending.pop(done)))
@@ -569,7 +562,9 @@ def run(args: argparse.Namespace) -> int:
     if not configs:
         raise ValueError(f"No run of {args.grid} matches --only {' '.join(args.only)}; see --dry-run for the grid's runs.")
     time_limit = getattr(args, "time_limit", None)
-    speeds = measured_speeds(grid)  # the whole grid's rows, whatever --only selects
+    # the whole grid's rows, whatever --only selects, on the device the runs will train on
+    timed = [dataclasses.replace(cfg, device=args.device) for cfg in grid] if getattr(args, "device", None) else grid
+    speeds = measured_speeds(timed)
     if args.dry_run:
         for cfg in configs:
             status = _status(cfg)

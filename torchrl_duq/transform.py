@@ -62,10 +62,9 @@ class DUQTransform(Transform):
     TorchRL's dataset buffers) are left alone, and every batch is searched.
     After a :class:`~torchrl.envs.transforms.MultiStepTransform` the sampled reward is
     the n-step sum, and DUQ weighs it by :math:`W` of the state n steps on (the row's
-    ``("next", state_key)``). Transforms before DUQ whose inverse pass reshapes rows
-    (MultiStepTransform folds and holds them back) run after it on ``extend``, so those
-    rows get no column (a warning says so, once); insert DUQ first
-    (``rb.insert_transform(0, duq)``) where such a transform leaves the sampled states as they are.
+    ``("next", state_key)``). Appended after it, DUQ writes no column on ``extend`` (the
+    transform runs after DUQ there, and holds rows back and folds them; a warning says so,
+    once); insert DUQ first (``rb.insert_transform(0, duq)``) to keep the column.
 
     Called on a TensorDict (``duq(td)``), the transform returns a new one that
     shares ``td``'s tensors except the shaped reward (and the kept original);
@@ -937,24 +936,22 @@ class DUQTransform(Transform):
 
     def _inverse_after_me(self) -> bool:
         # On extend a buffer's Compose runs its transforms' inverse passes in reverse: those
-        # before this one run after it and may fold, hold back or reshape the rows
-        # (MultiStepTransform keeps its last n steps back, to join them to the next extend's
-        # rows, which would then miss the column). Rows written so get no column; sampling
-        # searches their clusters instead. Said once.
+        # before this one run after it. MultiStepTransform keeps its last n steps back, to join
+        # them to the next extend's rows, and folds them: rows written so get no column (the
+        # join would fail on it); sampling searches their clusters instead. Said once.
         for container, node in self._holding_composes():
             for sibling in container:
                 if sibling is node:
                     break
                 for t in _walk(sibling):
-                    if _has_own_inverse(t):
+                    if _holds_rows_back(t):
                         if not self.__dict__.get("_warned_inverse"):
                             self.__dict__["_warned_inverse"] = True
                             warnings.warn(
                                 f"{type(t).__name__} comes before this DUQTransform in the buffer's "
-                                "transforms, so it runs after it on extend and may reshape the rows: "
-                                "extended rows get no cluster column, and sampling searches their "
-                                "clusters (slower, same weights). Where it leaves sampled states as they "
-                                "are (MultiStepTransform does), insert DUQ before it "
+                                "transforms, so it runs after it on extend, holds rows back and folds "
+                                "them: extended rows get no cluster column, and sampling searches their "
+                                "clusters (slower, same weights). Insert DUQ before it "
                                 "(rb.insert_transform(0, duq)) to keep the column.",
                                 UserWarning,
                                 stacklevel=_user_stacklevel(),
@@ -1218,18 +1215,14 @@ def _hash_rows(rows: torch.Tensor, mult: torch.Tensor, *, matmul: bool) -> torch
     return torch.mv(rows, mult) if matmul else rows.mul_(mult).sum(-1)
 
 
-def _has_own_inverse(transform) -> bool:
-    # whether a transform's inverse pass (a buffer's extend) may change rows beyond its own
-    # entries: it overrides _inv_call, and is not one of TorchRL's that only rename, drop or
-    # cast entries
-    from torchrl.envs.transforms import (
-        Compose, DeviceCastTransform, DTypeCastTransform, ExcludeTransform, RenameTransform,
-    )
+def _holds_rows_back(transform) -> bool:
+    # whether a transform's inverse pass (a buffer's extend) keeps rows back to join them to the
+    # next extend's (MultiStepTransform's last n steps): those rows, written before the fit, lack
+    # the column that DUQ's inverse pass gives the new ones, and the join fails. Other inverse
+    # passes change values or shapes, which the codes' fingerprints catch.
+    from torchrl.envs.transforms import MultiStepTransform
 
-    if isinstance(transform, (Compose, DUQTransform, DeviceCastTransform, DTypeCastTransform,
-                              ExcludeTransform, RenameTransform)):
-        return False
-    return type(transform)._inv_call is not Transform._inv_call
+    return isinstance(transform, MultiStepTransform)
 
 
 def _walk(transform):

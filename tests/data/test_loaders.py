@@ -330,7 +330,15 @@ def test_d4rl_without_next_observations(tmp_path):
         f["rewards"] = np.arange(6.0)
         f["terminals"] = np.array([0, 1, 0, 0, 0, 0], bool)
         f["timeouts"] = np.array([0, 0, 0, 0, 1, 0], bool)
-    td = _storage(load_dataset(path))
+    rb = load_dataset(path)
+    td = _storage(rb)
+    # the rule that derived the next states is part of the data's identity: a run started on this
+    # file before the rule changed refuses to resume on it
+    from torchrl_duq.train.loop import _data_differences, _dataset_metadata
+
+    assert rb.metadata["next_states_rule"] == 2
+    before = {k: v for k, v in _dataset_metadata(rb).items() if k != "next_states_rule"}
+    assert _data_differences({"dataset_metadata": before}, rb, len(td)) == {"next_states_rule": (None, 2)}
     # kept: 0 (next=1), 1 (terminal), 2, 3 ; dropped: 4 (timeout, next unknown), 5 (last row).
     # The terminal's next state is not in the file (row 2 is the next episode's first state): it
     # keeps its own, which DUQ weighs it by

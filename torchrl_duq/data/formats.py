@@ -175,6 +175,11 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
     return path
 
 
+#: the rule by which read_d4rl derives the next states of a file that has none (recorded in the
+#: metadata of such files' data): 2, a terminal transition's next state is its own
+NEXT_STATES_RULE = 2
+
+
 def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[dict[str, np.ndarray], dict]:
     """Reads a D4RL HDF5 file (ours, or one of D4RL's own ``*-v0/v2.hdf5``).
 
@@ -207,7 +212,8 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
 
     Returns:
         ``(transitions, metadata)``; ``metadata`` is the ``"torchrl_duq"``
-        attribute of our files, else ``{}``.
+        attribute of our files, else ``{}``, with ``next_states_rule``
+        (:data:`NEXT_STATES_RULE`) where the next states were derived.
 
     Examples:
         >>> import tempfile
@@ -261,6 +267,9 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
         # fall as the densest region
         ends = out["terminals"] & ~same_episode
         nxt[ends] = out["observations"][ends]
+        # which rule made the next states (2: a terminal's is its own state; the rule before
+        # 2026-12-21 took the next row), so that a run resumed on the same file sees they changed
+        metadata = {**metadata, "next_states_rule": NEXT_STATES_RULE}
         keep = same_episode | out["terminals"]
         out["next_observations"] = nxt
         out = {k: v[keep] for k, v in out.items()}

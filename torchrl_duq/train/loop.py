@@ -515,7 +515,7 @@ def _resolve_dataset(cfg: TrainConfig, replay_buffer):
 #: the dataset provenance a run records (from load_dataset's ``metadata``, when there is one)
 _DATASET_FIELDS = (
     "name", "path", "format", "gym_id", "policy_sha256", "seed", "size", "return_mean", "normalized_score",
-    "generator_version", "cpu", "mujoco_version", "torch_version",
+    "generator_version", "cpu", "mujoco_version", "torch_version", "next_states_rule",
 )
 
 
@@ -531,7 +531,8 @@ def _jsonable(value):
 
 
 #: what identifies a run's data (not where the file lies: the path differs from machine to machine)
-_DATA_IDENTITY = ("name", "format", "gym_id", "policy_sha256", "seed", "size", "return_mean", "generator_version")
+_DATA_IDENTITY = ("name", "format", "gym_id", "policy_sha256", "seed", "size", "return_mean", "generator_version",
+                  "next_states_rule")
 
 
 def _data_differences(saved: dict, replay_buffer, dataset_size: int) -> dict[str, tuple]:
