@@ -939,25 +939,20 @@ class DUQTransform(Transform):
         # before this one run after it. MultiStepTransform keeps its last n steps back, to join
         # them to the next extend's rows, and folds them: rows written so get no column (the
         # join would fail on it); sampling searches their clusters instead. Said once.
-        for container, node in self._holding_composes():
-            for sibling in container:
-                if sibling is node:
-                    break
-                for t in _walk(sibling):
-                    if _holds_rows_back(t):
-                        if not self.__dict__.get("_warned_inverse"):
-                            self.__dict__["_warned_inverse"] = True
-                            warnings.warn(
-                                f"{type(t).__name__} comes before this DUQTransform in the buffer's "
-                                "transforms, so it runs after it on extend, holds rows back and folds "
-                                "them: extended rows get no cluster column, and sampling searches their "
-                                "clusters (slower, same weights). Insert DUQ before it "
-                                "(rb.insert_transform(0, duq)) to keep the column.",
-                                UserWarning,
-                                stacklevel=_user_stacklevel(),
-                            )
-                        return True
-        return False
+        held = next((t for container, node in self._holding_composes()
+                     for t in _walk_siblings(container, node, before=True) if _holds_rows_back(t)), None)
+        if held is not None and not self.__dict__.get("_warned_inverse"):
+            self.__dict__["_warned_inverse"] = True
+            warnings.warn(
+                f"{type(held).__name__} comes before this DUQTransform in the buffer's "
+                "transforms, so it runs after it on extend, holds rows back and folds "
+                "them: extended rows get no cluster column, and sampling searches their "
+                "clusters (slower, same weights). Insert DUQ before it "
+                "(rb.insert_transform(0, duq)) to keep the column.",
+                UserWarning,
+                stacklevel=_user_stacklevel(),
+            )
+        return held is not None
 
     # -------------------------------------------------------------------- env
     def _env_key(self, key: NestedKey | None) -> NestedKey | None:
@@ -1008,9 +1003,7 @@ class DUQTransform(Transform):
         # read before them (state features carry W(s) instead: state_weight_key)
         keys = {unravel_key(self.state_key)}
         for container, node in self._holding_composes():
-            later = list(container)
-            later = later[next(i for i, t in enumerate(later) if t is node) + 1:]
-            for t in (t for sibling in later for t in _walk(sibling)):
+            for t in _walk_siblings(container, node, before=False):
                 written = {unravel_key(k) for k in getattr(t, "out_keys", None) or ()}
                 if written & keys:
                     raise RuntimeError(
@@ -1061,26 +1054,23 @@ class DUQTransform(Transform):
                     f"This {where} holds this DUQTransform twice (appended twice?): each "
                     f"{'step' if where == 'env' else 'sampled'} reward would be weighed twice. Append it once."
                 )
-            for sibling in container:
-                if sibling is node:
-                    break
-                for t in _walk(sibling):
-                    if not isinstance(t, DUQTransform):
-                        continue
-                    same_reward = t._env_key(t.reward_key) == self._env_key(self.reward_key)
-                    if same_reward if key is None else t._env_key(t.original_reward_key) == key:
-                        if key is None:
-                            what = "two DUQTransforms, the second keeping no original reward"
-                            fix = ("keep the original (original_reward_key=('next', 'reward_original'), the "
-                                   "default) on a deliberately second one, which then refuses shaped data")
-                        else:
-                            what = f"two DUQTransforms writing the original reward to {key!r}"
-                            fix = "give a deliberately second DUQTransform another original_reward_key"
-                        unit = "step's" if where == "env" else "sampled"
-                        raise RuntimeError(
-                            f"This {where} applies DUQ twice ({what}): each {unit} reward would be "
-                            f"weighed twice. Append the transform once, or {fix}."
-                        )
+            for t in _walk_siblings(container, node, before=True):
+                if not isinstance(t, DUQTransform):
+                    continue
+                same_reward = t._env_key(t.reward_key) == self._env_key(self.reward_key)
+                if same_reward if key is None else t._env_key(t.original_reward_key) == key:
+                    if key is None:
+                        what = "two DUQTransforms, the second keeping no original reward"
+                        fix = ("keep the original (original_reward_key=('next', 'reward_original'), the "
+                               "default) on a deliberately second one, which then refuses shaped data")
+                    else:
+                        what = f"two DUQTransforms writing the original reward to {key!r}"
+                        fix = "give a deliberately second DUQTransform another original_reward_key"
+                    unit = "step's" if where == "env" else "sampled"
+                    raise RuntimeError(
+                        f"This {where} applies DUQ twice ({what}): each {unit} reward would be "
+                        f"weighed twice. Append the transform once, or {fix}."
+                    )
 
     def _weigh_step(self, next_tensordict: TensorDictBase, weights: torch.Tensor) -> TensorDictBase:
         # the step's reward times ``weights`` (W of the state it is weighed by)
@@ -1223,6 +1213,15 @@ def _holds_rows_back(transform) -> bool:
     from torchrl.envs.transforms import MultiStepTransform
 
     return isinstance(transform, MultiStepTransform)
+
+
+def _walk_siblings(container, node, *, before: bool):
+    # every transform (through Composes) that ``container`` holds before ``node`` (before=True)
+    # or after it; ``node`` is held by ``container`` (see DUQTransform._holding_composes)
+    siblings = list(container)
+    at = next(i for i, t in enumerate(siblings) if t is node)
+    for sibling in siblings[:at] if before else siblings[at + 1:]:
+        yield from _walk(sibling)
 
 
 def _walk(transform):

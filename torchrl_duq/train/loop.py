@@ -861,7 +861,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         files.write_evals(evals)
         if logger is not None:  # after the checkpoint: a run resumed from it logs each step once
             for key, value in row.items():
-                if key not in ("step", "returns", *_TIMING_KEYS[1:]):
+                if key not in ("step", "returns", *_TIMED_ON_KEYS):
                     logger.log_scalar(key, value, step=step)
         bar.set_postfix(score=f"{row['score_mean']:.1f}", **{k: f"{v:.3g}" for k, v in row.items() if k.startswith("loss_")})
 
@@ -947,7 +947,8 @@ def _learnt_coefficients(loss) -> dict[str, float] | None:
 
 #: evaluation-row entries that differ between two trainings of the same run (timing, and the
 #: machine, torch threads and device it was timed on)
-_TIMING_KEYS = ("updates_per_s", "cpu", "threads", "device")
+_TIMED_ON_KEYS = ("cpu", "threads", "device")  # (not numbers to log)
+_TIMING_KEYS = ("updates_per_s", *_TIMED_ON_KEYS)
 
 
 def _same_row(a: dict, b: dict) -> bool:
