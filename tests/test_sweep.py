@@ -515,16 +515,56 @@ class TestTimeLimit:
         gpu_runs = expand_grid({**spec, "base": {"steps": 100, "device": "cuda"}})
         assert measured_speeds(gpu_runs) == {"cql": 250.0}  # 300 and 200
 
+    def test_cli_notes_an_algorithm_timed_only_by_other_cpus_rows(self, tmp_path, capsys, monkeypatch):
+        # a time limit judged by another processor's speed can start a run that does not finish
+        # in time: the sweep says which algorithms it times so, and by which CPUs
+        import yaml
+
+        from torchrl_duq._machine import cpu_model
+        from torchrl_duq.cli import main
+
+        grid = tmp_path / "grid.yaml"
+        grid.write_text(yaml.safe_dump({"out_dir": str(tmp_path / "runs"), "base": {"steps": 36000},
+                                        "grid": {"algo": ["bcq", "cql", "iql"], "seed": [0, 1]}}))
+        by_run = {(c.algo, c.seed): c for c in expand_grid(load_grid(grid))}
+        rows = {("bcq", 0): [(6.0, "Intel(R) Xeon(R) Processor")], ("bcq", 1): [(5.0, None)],
+                ("cql", 0): [(7.0, "Intel(R) Xeon(R) Processor")], ("cql", 1): [(9.0, cpu_model())],
+                ("iql", 0): [(60.0, "Intel(R) Xeon(R) Processor")]}
+        for key, timed in rows.items():
+            RunFiles(by_run[key].run_dir()).write_evals(
+                [{"step": 5000, "updates_per_s": v, **({"cpu": c} if c else {})} for v, c in timed])
+        note = ("note: bcq is timed by rows of other CPUs (CPU not recorded, Intel(R) Xeon(R) Processor), none of "
+                f"this one ({cpu_model()}); its speed here may differ, so the time limit's estimates for it are "
+                "rough until a run of it here records its own rows")
+        assert main(["sweep", str(grid), "--dry-run", "--only", "algo=bcq,cql"]) == 0
+        out = capsys.readouterr().out.splitlines()
+        # cql has a row of this CPU: no note; iql is not selected
+        assert out[0] == note and not any(line.startswith("note:") for line in out[1:])
+        assert f"restart      {tmp_path}/runs/hopper/bcq-original/seed0  ~2.0 h" in out  # 36,000 steps at 5.5 (6 and 5), plus 10%
+        assert main(["sweep", str(grid), "--dry-run", "--only", "algo=iql"]) == 0
+        assert capsys.readouterr().out.splitlines()[0].startswith("note: iql is timed by rows of other CPUs "
+                                                                  "(Intel(R) Xeon(R) Processor), none of this one")
+        # a GPU run is timed by GPU rows, which name no CPU to compare
+        assert main(["sweep", str(grid), "--dry-run", "--only", "algo=bcq", "--device", "cuda"]) == 0
+        assert not any(line.startswith("note:") for line in capsys.readouterr().out.splitlines())
+        # an algorithm whose selected runs are all finished is not timed, so not noted
+        from torchrl_duq import sweep
+
+        monkeypatch.setattr(sweep, "_status", lambda cfg: "finished" if cfg.algo == "bcq" else "new")
+        assert main(["sweep", str(grid), "--dry-run", "--only", "algo=bcq"]) == 0
+        assert not any(line.startswith("note:") for line in capsys.readouterr().out.splitlines())
+
     def test_cli_time_limit_and_dry_run_estimates(self, tmp_path, capsys):
         import yaml
 
+        from torchrl_duq._machine import cpu_model
         from torchrl_duq.cli import main
 
         grid = tmp_path / "grid.yaml"
         grid.write_text(yaml.safe_dump({"out_dir": str(tmp_path / "runs"), "base": {"steps": 36000},
                                         "grid": {"algo": ["cql"], "seed": [0, 1]}}))
         (cfg, _) = expand_grid(load_grid(grid))
-        RunFiles(cfg.run_dir()).write_evals([{"step": 5000, "updates_per_s": 11.0}])
+        RunFiles(cfg.run_dir()).write_evals([{"step": 5000, "updates_per_s": 11.0, "cpu": cpu_model()}])
         assert main(["sweep", str(grid), "--dry-run"]) == 0
         # 36,000 steps at 11 updates/s, plus 10%: 1.0 h
         assert capsys.readouterr().out.splitlines() == [

@@ -353,12 +353,23 @@ def measured_speeds(configs: list[TrainConfig]) -> dict[str, float]:
     """
     import statistics
 
+    from torchrl_duq._machine import cpu_model
+
+    here, out = cpu_model(), {}
+    for algo, timed in _timed_rows(configs).items():
+        mine = [v for cpu, v in timed if cpu == here]
+        out[algo] = statistics.median(mine or [v for _, v in timed])
+    return out
+
+
+def _timed_rows(configs: list[TrainConfig]) -> dict[str, list[tuple[str | None, float]]]:
+    # algo -> (the CPU a row was timed on, or None before rows recorded it; its updates/s), over
+    # the rows of the kind of device each config now names
     import torch
 
-    from torchrl_duq._machine import cpu_model
     from torchrl_duq.train import RunFileError, RunFiles
 
-    here, rows = cpu_model(), {}
+    rows = {}
     for cfg in configs:
         files = RunFiles(cfg.run_dir())
         try:
@@ -369,12 +380,26 @@ def measured_speeds(configs: list[TrainConfig]) -> dict[str, float]:
         device = torch.device(cfg.device).type  # a GPU's speed does not time a CPU run, nor the reverse
         for row in evals:
             if "updates_per_s" in row and torch.device(row.get("device", saved)).type == device:
-                rows.setdefault(cfg.algo, []).append((row.get("cpu") == here, row["updates_per_s"]))
-    out = {}
-    for algo, timed in rows.items():
-        mine = [v for same, v in timed if same]
-        out[algo] = statistics.median(mine or [v for _, v in timed])
-    return out
+                rows.setdefault(cfg.algo, []).append((row.get("cpu"), row["updates_per_s"]))
+    return rows
+
+
+def _timed_elsewhere(configs: list[TrainConfig]) -> list[str]:
+    """One line per CPU-trained algorithm that :func:`measured_speeds` times by other CPUs' rows
+    only. A processor can be slower than another for one algorithm and not for another (its
+    matrix-product kernels differ, and the algorithms' products differ in shape), so a time limit
+    judged by other CPUs' rows can start a run that does not finish in time."""
+    from torchrl_duq._machine import cpu_model
+
+    here, lines = cpu_model(), []
+    cpu_runs = [cfg for cfg in configs if not cfg.device.startswith("cuda")]
+    for algo, timed in sorted(_timed_rows(cpu_runs).items()):
+        if all(cpu != here for cpu, _ in timed):
+            others = ", ".join(sorted({cpu or "CPU not recorded" for cpu, _ in timed}))
+            lines.append(f"note: {algo} is timed by rows of other CPUs ({others}), none of this one ({here}); "
+                         "its speed here may differ, so the time limit's estimates for it are rough until a run "
+                         "of it here records its own rows")
+    return lines
 
 
 def expected_seconds(cfg: TrainConfig, speeds: dict[str, float]) -> float | None:
@@ -565,6 +590,10 @@ def run(args: argparse.Namespace) -> int:
     # the whole grid's rows, whatever --only selects, on the device the runs will train on
     timed = [dataclasses.replace(cfg, device=args.device) for cfg in grid] if getattr(args, "device", None) else grid
     speeds = measured_speeds(timed)
+    if args.dry_run or time_limit is not None:
+        waiting = {cfg.algo for cfg in configs if _status(cfg) != "finished"}
+        for line in _timed_elsewhere([cfg for cfg in timed if cfg.algo in waiting]):
+            print(line)
     if args.dry_run:
         for cfg in configs:
             status = _status(cfg)
