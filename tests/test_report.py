@@ -74,6 +74,9 @@ def test_a_cell_of_mixed_settings_is_flagged(tmp_path):
     assert table.endswith(
         "\nWarning: the seeds of CQL DUQ on hopper differ in n_clusters 1024 / 256.\n"
         "\nWarning: the seeds of CQL original on hopper differ in steps 10 / 20.\n"
+        # and DUQ - original compares those budgets
+        "\nWarning: CQL on hopper compares rewards trained for different budgets (original 10 steps of 256 / "
+        "20 steps of 256; DUQ 20 steps of 256).\n"
     )
 
 
@@ -644,3 +647,64 @@ def test_cql_multiplier_at_the_end_is_read_from_the_results():
         "hopper original 0.5 (n=2), DUQ 0.867 (n=1); halfcheetah original 0.0126 (n=1)."
     ]
     assert _multiplier_reading(runs[-1:]) == []
+
+
+def test_sweep_reading_takes_the_best_settings_own_files_and_names_other_files_of_the_original():
+    from torchrl_duq.report import _sweep_reading
+
+    def run(k, score, own, mean, duq=True, finished=True):
+        cfg = {"algo": "iql", "env": "hopper", "duq": duq, "n_clusters": k, "sigmoid_range": [-10.0, 25.0],
+               "weight_on": "next", "dataset_metadata": {"normalized_score": own, "return_mean": mean}}
+        return {"config": cfg, "result": {"final_score": score} if finished else None}
+
+    # the sweep's first run is unfinished and on another file: the best setting's own files (40 and 20) count
+    sweep = [run(256, 0.0, 80.0, 1000.0, finished=False), run(256, 10.0, 80.0, 1000.0),
+             run(1024, 30.0, 40.0, 1100.0), run(1024, 30.0, 20.0, 1100.0)]
+    original = [run(1024, 20.0, 40.0, 1200.0, duq=False), run(1024, 22.0, 40.0, 1200.0, duq=False)]
+    (line,) = _sweep_reading(sweep, {("iql", "original", "hopper"): [20.0, 22.0]}, original)
+    assert line == (
+        "- Settings sweep (IQL on hopper, 2 settings with finished runs): best 30.00 (1024 clusters, range "
+        "[-10, 25]), worst 10.00 (256 clusters, range [-10, 25]); the original reward 21.00 (best − original "
+        "+9.00, beyond seed SDs; the best of 2 settings, picked after the fact, so biased upward; the two "
+        "trained on different files of the dataset, see the sweep's section); the best is 100% of the "
+        "dataset's own score (30.0).")
+    # on the same file, nothing is said of files; a dataset scoring 0 gives no share of its score
+    same = [run(1024, 30.0, 0.0, 1200.0)]
+    (line,) = _sweep_reading(same, {("iql", "original", "hopper"): [20.0, 22.0]}, original)
+    assert line == ("- Settings sweep (IQL on hopper, 1 setting with finished runs): 30.00 (1024 clusters, range "
+                    "[-10, 25]); the original reward 21.00 (DUQ − original +9.00, one seed).")
+
+
+def test_reading_counts_one_seed_cells_among_the_higher_and_the_cells_shared_with_the_paper():
+    from torchrl_duq.report import _reading
+
+    rows = [{"algo": "cql", "env": "hopper", "reward": "DUQ", "delta": 2.0, "clear": False, "paper": -49.83, "one_seed": False},
+            {"algo": "cql", "env": "ant", "reward": "DUQ", "delta": 6.0, "clear": False, "paper": 1.0, "one_seed": True},
+            {"algo": "bcq", "env": "hopper", "reward": "DUQ", "delta": -1.0, "clear": False, "paper": 2.0, "one_seed": True},
+            {"algo": "iql", "env": "hopper", "reward": "DUQ", "delta": 7.0, "clear": False, "paper": None, "one_seed": False}]
+    text = _reading(rows, [], [])
+    assert ("- DUQ scores higher than the original reward in 3 of 4 cells with both rewards finished (1 of the 3, "
+            "and 2 of the 4, with one seed of a reward);") in text
+    # IQL is not in the paper: of the 3 shared cells the paper's DUQ is higher in 2 (ant, BCQ hopper), ours in 2
+    assert ("- The paper reports DUQ higher in 9 of its 12 cells, on D4RL's datasets, over 2 seeds; on the 3 of them "
+            "where both our rewards have finished, the paper's DUQ is higher in 2 and ours in 2.") in text.splitlines()
+    assert "- The paper reports DUQ higher in 9 of its 12 cells, on D4RL's datasets, over 2 seeds." in _reading([], [], []).splitlines()
+
+
+def test_table1_warns_when_a_cells_rewards_finished_at_different_budgets(tmp_path):
+    # Table 1 counts each run finished at its own budget: an original at 30 steps beside DUQ at 20 is named
+    fake_run(tmp_path, "hopper", "cql", False, 0, [1.0, 2.0, 3.0], steps=30)
+    fake_run(tmp_path, "hopper", "cql", True, 0, [1.0, 2.0], steps=20)
+    fake_run(tmp_path, "hopper", "cql", True, 1, [1.0, 4.0], steps=20)
+    fake_run(tmp_path, "walker2d", "cql", False, 0, [1.0, 2.0], steps=20)
+    fake_run(tmp_path, "walker2d", "cql", True, 0, [1.0, 2.0], steps=20)
+    lines = table1(collect_runs(tmp_path)).splitlines()
+    assert [line for line in lines if "budgets" in line] == [
+        "Warning: CQL on hopper compares rewards trained for different budgets (original 30 steps of 256; DUQ 20 steps of 256)."]
+
+
+def test_table1_of_no_finished_run_says_so(tmp_path):
+    fake_run(tmp_path, "hopper", "cql", False, 0, [1.0], finished=False)
+    assert table1(collect_runs(tmp_path)) == "No finished runs yet.\n"
+    write_report(tmp_path, tmp_path / "out")
+    assert (tmp_path / "out" / "table1.md").read_text() == TABLE1_CAPTION + "No finished runs yet.\n"

@@ -264,6 +264,8 @@ def table1(runs: list[dict], *, file_decimals: dict[str, int] | None = None) -> 
     warnings; by default the decimals that tell ``runs``' files apart.
     """
     finished = [run for run in runs if run["result"] is not None]
+    if not finished:
+        return "No finished runs yet.\n"
     envs = _envs(finished)
     datasets = defaultdict(set)
     for run in finished:
@@ -283,13 +285,22 @@ def _files_text(means, decimals: int) -> str:
 
 
 def _mixed_rewards(finished: list[dict], decimals: dict[str, int] | None = None) -> str:
-    """A warning line per algorithm and environment whose rewards' seeds trained on different files of the
-    dataset (a comparison of DUQ with the original across samples of the data), else nothing."""
-    files = defaultdict(lambda: defaultdict(set))
+    """A warning line per algorithm and environment whose rewards' seeds trained for different budgets
+    (steps and batch size: Table 1 counts each run finished at its own budget, whatever a grid asks now)
+    or on different files of the dataset (a comparison of DUQ with the original across samples of the
+    data), else nothing."""
+    files, budgets = defaultdict(lambda: defaultdict(set)), defaultdict(lambda: defaultdict(set))
     for run in finished:
         files[run["config"]["algo"], run["config"]["env"]][_reward(run)].add(_data_instance(run))
+        budgets[run["config"]["algo"], run["config"]["env"]][_reward(run)].add(
+            f"{run['result']['steps']:,} steps of {run['config']['batch_size']}")
     decimals = {**_mean_decimals(finished), **(decimals or {})}
     lines = []
+    for (algo, env), by_reward in sorted(budgets.items()):
+        if len({frozenset(v) for v in by_reward.values()}) > 1:
+            what = "; ".join(f"{reward} {' / '.join(sorted(by_reward[reward]))}" for reward in REWARDS if reward in by_reward)
+            lines.append(f"\nWarning: {ALGO_NAMES.get(algo, algo)} on {env} compares rewards trained for different "
+                         f"budgets ({what}).\n")
     for (algo, env), by_reward in sorted(files.items()):
         # files not recorded (runs of older code) cannot be told apart: only recorded ones are compared
         known = [frozenset(v) for v in by_reward.values() if None not in v]
@@ -891,8 +902,10 @@ def _multiplier_reading(runs: list[dict]) -> list[str]:
             f"offline SAC does): {cells}."]
 
 
-def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
-    """The settings sweep in a sentence or two: its best and worst setting, the original beside them."""
+def _sweep_reading(sweep_runs: list[dict], scores: dict, table_runs: Sequence[dict] = ()) -> list[str]:
+    """The settings sweep in a sentence or two: its best and worst setting, the original beside them
+    (``scores``' cell of Table 1's finished ``table_runs``, whose files it names where they differ from
+    the best setting's)."""
     cells = _by_setting(sweep_runs, "score")
     kept = {key: v for key, v in _by_setting(sweep_runs, "kept").items() if v}
     if not cells:
@@ -908,16 +921,24 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict) -> list[str]:
     else:
         line += (f"{len(cells)} settings with finished runs): best {means[best]:.2f} ({_setting_name(best)}), "
                  f"worst {means[worst]:.2f} ({_setting_name(worst)})")
+    best_runs = [run for run in sweep_runs if run["result"] is not None and run["config"]["duq"]
+                 and (run["config"]["n_clusters"], tuple(run["config"]["sigmoid_range"])) == best]
     base = scores.get((cfg["algo"], "original", cfg["env"]))
     if base:
         delta, clear = _difference(cells[best], base)
         spread = "one seed" if min(len(cells[best]), len(base)) < 2 else f"{'beyond' if clear else 'within'} seed SDs"
         picked = "" if single else f"; the best of {len(cells)} settings, picked after the fact, so biased upward"
+        theirs = {_data_instance(r) for r in table_runs
+                  if r["result"] is not None and _table1_cell(r) == (cfg["algo"], "original", cfg["env"])}
+        ours = {_data_instance(r) for r in best_runs}
+        files = ("" if None in theirs | ours or theirs == ours or not theirs
+                 else "; the two trained on different files of the dataset, see the sweep's section")
         line += (f"; the original reward {float(np.mean(base)):.2f} ({'DUQ' if single else 'best'} − original "
-                 f"{delta:+.2f}, {spread}{picked})")
-    own = (cfg.get("dataset_metadata") or {}).get("normalized_score")
-    if own:
-        line += f"; {'that' if single else 'the best'} is {means[best] / own:.0%} of the dataset's own score ({own:.1f})"
+                 f"{delta:+.2f}, {spread}{picked}{files})")
+    own = [score for run in best_runs if (score := (run["config"].get("dataset_metadata") or {}).get("normalized_score")) is not None]
+    if own and np.mean(own) != 0:  # the best setting's own files' score (no share of a zero score)
+        line += (f"; {'that' if single else 'the best'} is {means[best] / float(np.mean(own)):.0%} of the dataset's "
+                 f"own score ({float(np.mean(own)):.1f})")
     out = [line + "."]
     if kept:
         shares = {key: float(np.mean(v)) for key, v in kept.items()}
@@ -954,9 +975,10 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
         clear_up = [r for r in up if r["clear"]]
         clear_down = [r for r in rows if r["delta"] < 0 and r["clear"]]
         one_seed = sum(r.get("one_seed", False) for r in rows)
+        one_up = sum(r.get("one_seed", False) for r in up)
         out.append(
             f"- DUQ scores higher than the original reward in {len(up)} of {len(rows)} cells with both rewards "
-            f"finished{f' ({one_seed} of them with one seed of a reward)' if one_seed else ''}; the difference "
+            f"finished{f' ({one_up} of the {len(up)}, and {one_seed} of the {len(rows)}, with one seed of a reward)' if one_seed else ''}; the difference "
             f"exceeds the sum of the two cells' sample SDs (ddof = 1) in {len(clear_up)} of those "
             f"and, the other way, DUQ is clearly lower in {len(clear_down)}. With 2-3 seeds this is a screen, "
             "not a significance test."
@@ -987,9 +1009,13 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
         n = f"n={r['n'][0]} / {r['n'][1]}"
         out.append(f"- DUQ W(s) − original: {ALGO_NAMES.get(r['algo'], r['algo'])} on {r['env']} "
                    f"{r['delta']:+.2f} ({n}, {note}).")
+    shared = [r for r in rows if r["paper"] is not None]
     out.append(
         f"- The paper reports DUQ higher in {paper_up} of its {len(paper_cells)} cells, on D4RL's datasets, "
-        "over 2 seeds."
+        "over 2 seeds" + (
+            f"; on the {len(shared)} of them where both our rewards have finished, the paper's DUQ is higher in "
+            f"{sum(r['paper'] > 0 for r in shared)} and ours in {sum(r['delta'] > 0 for r in shared)}"
+            if shared else "") + "."
     )
     out += more
     ratios = []
@@ -1094,7 +1120,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         "Mean ± SD over finished seeds (ddof = 0; no SD for one seed) of the last evaluation's mean over "
         "its episodes; the better reward per algorithm and environment in bold (the paper bolds only "
         "the cells where DUQ is better).\n",
-        table1(runs, file_decimals=file_decimals) if finished else "No finished runs yet.\n",
+        table1(runs, file_decimals=file_decimals),
         "## Table 1 in the paper\n",
         "D4RL's datasets, 2 seeds, 400 epochs (SAC 250; on ant 250 for the DUQ rows, Table 2 gives none for "
         "ant's original rows); bold: the better reward, as in our table.\n",
@@ -1143,7 +1169,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         parts.append("## Learning curves\n")
         parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
     extra = _level_reading(finished, scores) + _multiplier_reading(finished)
-    extra += [line for sweep in sweeps for line in _sweep_reading(list(sweep), scores)]
+    extra += [line for sweep in sweeps for line in _sweep_reading(list(sweep), scores, finished)]
     extra += _restart_reading(all_runs)
     parts += ["## Reading\n", _reading(rows, statuses, all_runs, extra)]
     return "\n".join(parts)
