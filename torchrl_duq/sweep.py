@@ -389,10 +389,12 @@ def _timed_elsewhere(configs: list[TrainConfig]) -> list[str]:
     only. A processor can be slower than another for one algorithm and not for another (its
     matrix-product kernels differ, and the algorithms' products differ in shape), so a time limit
     judged by other CPUs' rows can start a run that does not finish in time."""
+    import torch
+
     from torchrl_duq._machine import cpu_model
 
     here, lines = cpu_model(), []
-    cpu_runs = [cfg for cfg in configs if not cfg.device.startswith("cuda")]
+    cpu_runs = [cfg for cfg in configs if torch.device(cfg.device).type == "cpu"]
     for algo, timed in sorted(_timed_rows(cpu_runs).items()):
         if all(cpu != here for cpu, _ in timed):
             others = ", ".join(sorted({cpu or "CPU not recorded" for cpu, _ in timed}))
