@@ -540,7 +540,7 @@ def test_a_dataset_made_again_on_another_machine_is_its_own_row_and_mixed_cells_
     base = {"name": "hopper-medium", "policy_sha256": "9bb5fa877d79cecc", "seed": 0, "size": 1000000,
             "generator_version": 2, "normalized_score": 36.0}
     machines = {0: {"return_mean": 1152.2836}, 1: {"return_mean": 1151.9918, "cpu": "AMD EPYC", "mujoco_version": "4.2.0",
-                                                   "torch_version": "2.13.0+cpu"}}
+                                                   "torch_version": "2.13.0+cpu", "workers": 2, "num_envs": 16}}
     for seed, (duq, made) in enumerate([(False, 0), (False, 1), (True, 1), (True, 1)]):
         fake_run("runs", "hopper", "cql", duq, seed, [1.0, 2.0 + seed], steps=20)
         files = RunFiles(f"runs/hopper/cql-{'duq' if duq else 'original'}/seed{seed}")
@@ -549,7 +549,7 @@ def test_a_dataset_made_again_on_another_machine_is_its_own_row_and_mixed_cells_
     lines = page.splitlines()
     assert "| hopper-medium | 1000000 | 0 | 9bb5fa877d79 | 1152.28 | 36.0 | 44.0 | v2 | not recorded | 1 |" in lines
     assert ("| hopper-medium | 1000000 | 0 | 9bb5fa877d79 | 1151.99 | 36.0 | 44.0 | v2 | "
-            "AMD EPYC, MuJoCo 4.2.0, torch 2.13.0+cpu | 3 |") in lines
+            "AMD EPYC, MuJoCo 4.2.0, torch 2.13.0+cpu, 2 rollout workers of 16 envs | 3 |") in lines
     assert "hopper: made more than once from the same policy and seed, on different machines" in page
     # the original reward's seeds trained on the two files; the DUQ seeds on one
     assert ("Warning: the seeds of CQL original on hopper differ in dataset file return mean 1151.99 / "

@@ -731,6 +731,10 @@ def _instance_text(mean: float | None, decimals: int) -> str:
 def _made_on(meta: dict) -> str:
     parts = [meta.get("cpu")] + [f"{name} {meta[key]}" for name, key in
                                  (("MuJoCo", "mujoco_version"), ("torch", "torch_version"), ("NumPy", "numpy_version")) if meta.get(key)]
+    if meta.get("workers") is not None:  # recorded by runs started since 2026-12-23
+        workers = meta["workers"]
+        parts.append(f"{workers} rollout worker{'s' if workers != 1 else ''}"
+                     + (f" of {meta['num_envs']} envs" if meta.get("num_envs") is not None else ""))
     return ", ".join(p for p in parts if p) or "not recorded"
 
 

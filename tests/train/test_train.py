@@ -1138,6 +1138,18 @@ def test_cli_trains_from_a_dataset_file(tmp_path, hopper_file, algo):
     assert [row["cpu"] for row in RunFiles(run_dir).read_evals()] == [cpu_model()] * 2
 
 
+def test_a_runs_data_record_keeps_the_rollouts_layout():
+    # the same policy and seed make other data with other rollout workers (each rolls out its own
+    # seeded share): the run records them beside the CPU, not as part of the data's identity
+    from torchrl_duq.train.loop import _DATA_IDENTITY, _dataset_metadata
+
+    class Buffer:
+        metadata = {"name": "halfcheetah-medium", "cpu": "AMD EPYC", "workers": 2, "num_envs": 16, "episodes": 1024}
+
+    assert _dataset_metadata(Buffer()) == {"name": "halfcheetah-medium", "cpu": "AMD EPYC", "workers": 2, "num_envs": 16}
+    assert "workers" not in _DATA_IDENTITY  # runs that recorded none still resume
+
+
 @pytest.mark.parametrize("algo", ["cql", "bcq"])
 def test_bf16_and_plain_kernels_train(tmp_path, hopper_data, monkeypatch, algo):
     asked = []

@@ -516,6 +516,8 @@ def _resolve_dataset(cfg: TrainConfig, replay_buffer):
 _DATASET_FIELDS = (
     "name", "path", "format", "gym_id", "policy_sha256", "seed", "size", "return_mean", "normalized_score",
     "generator_version", "cpu", "mujoco_version", "torch_version", "next_states_rule",
+    # the rollouts' layout (each worker rolls out its own seeded share): other workers, other data
+    "workers", "num_envs",
 )
 
 
