@@ -596,6 +596,18 @@ def kept_share_table(runs: list[dict]) -> str | None:
     return "\n".join(lines) + "\n"
 
 
+def _setting(run: dict) -> tuple:
+    """A DUQ run's sweep setting: ``(n_clusters, sigmoid_range)``."""
+    return run["config"]["n_clusters"], tuple(run["config"]["sigmoid_range"])
+
+
+def _original_files(runs: list[dict], cfg: dict) -> set:
+    """The dataset files (:func:`_data_instance`) that ``runs``' finished original-reward seeds of
+    ``cfg``'s algorithm and environment trained on."""
+    return {_data_instance(r) for r in runs
+            if r["result"] is not None and _table1_cell(r) == (cfg["algo"], "original", cfg["env"])}
+
+
 def _by_setting(runs: list[dict], value: str) -> dict[tuple, list[float]]:
     """``(n_clusters, sigmoid_range) -> values`` over the finished DUQ runs: every such setting is a
     key, with ``value="score"`` their final scores, with ``value="kept"`` the kept shares recorded."""
@@ -604,7 +616,7 @@ def _by_setting(runs: list[dict], value: str) -> dict[tuple, list[float]]:
         if run["result"] is not None and run["config"]["duq"]:
             cfg = run["config"]
             v = run["result"]["final_score"] if value == "score" else _kept_share(run)
-            cells[cfg["n_clusters"], tuple(cfg["sigmoid_range"])] += [] if v is None else [v]
+            cells[_setting(run)] += [] if v is None else [v]
     return dict(cells)
 
 
@@ -617,7 +629,7 @@ def _mixed_sweep_cells(runs: list[dict], decimals: dict[str, int] | None = None)
     """A warning line per setting of a sweep whose seeds ran with different settings or data."""
     finished = [run for run in runs if run["result"] is not None and run["config"]["duq"]]
     return _mixed_settings(
-        finished, cell=lambda run: (run["config"]["n_clusters"], tuple(run["config"]["sigmoid_range"])),
+        finished, cell=_setting,
         name=lambda setting: f"the setting {_setting_name(setting)}", decimals=decimals,
     )
 
@@ -925,16 +937,13 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict, table_runs: Sequence[di
     else:
         line += (f"{len(cells)} settings with finished runs): best {means[best]:.2f} ({_setting_name(best)}), "
                  f"worst {means[worst]:.2f} ({_setting_name(worst)})")
-    best_runs = [run for run in sweep_runs if run["result"] is not None and run["config"]["duq"]
-                 and (run["config"]["n_clusters"], tuple(run["config"]["sigmoid_range"])) == best]
+    best_runs = [run for run in sweep_runs if run["result"] is not None and run["config"]["duq"] and _setting(run) == best]
     base = scores.get((cfg["algo"], "original", cfg["env"]))
     if base:
         delta, clear = _difference(cells[best], base)
         spread = "one seed" if min(len(cells[best]), len(base)) < 2 else f"{'beyond' if clear else 'within'} seed SDs"
         picked = "" if single else f"; the best of {len(cells)} settings, picked after the fact, so biased upward"
-        theirs = {_data_instance(r) for r in table_runs
-                  if r["result"] is not None and _table1_cell(r) == (cfg["algo"], "original", cfg["env"])}
-        ours = {_data_instance(r) for r in best_runs}
+        theirs, ours = _original_files(list(table_runs), cfg), {_data_instance(r) for r in best_runs}
         files = ("" if None in theirs | ours or theirs == ours or not theirs
                  else "; the two trained on different files of the dataset, see the sweep's section")
         line += (f"; the original reward {float(np.mean(base)):.2f} ({'DUQ' if single else 'best'} − original "
@@ -1159,7 +1168,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         base = scores.get((cfg["algo"], "original", cfg["env"]))
         if base:
             decimals = file_decimals.get(cfg["env"], 2)
-            theirs = {_data_instance(r) for r in finished if _table1_cell(r) == (cfg["algo"], "original", cfg["env"])}
+            theirs = _original_files(finished, cfg)
             ours = {_data_instance(r) for r in sweep if r["result"] is not None and r["config"]["duq"]}
             if None in theirs or None in ours:
                 where = "(whether on the same file is not recorded)"

@@ -351,20 +351,25 @@ def measured_speeds(configs: list[TrainConfig]) -> dict[str, float]:
         >>> measured_speeds(expand_grid({"out_dir": tempfile.mkdtemp(), "grid": {"algo": ["cql"]}}))
         {}
     """
+    return _median_speeds(_timed_rows(configs))
+
+
+def _median_speeds(rows: dict[str, list[tuple[str, str | None, float]]]) -> dict[str, float]:
+    # measured_speeds of _timed_rows' rows: this CPU's where there are any, else all
     import statistics
 
     from torchrl_duq._machine import cpu_model
 
     here, out = cpu_model(), {}
-    for algo, timed in _timed_rows(configs).items():
-        mine = [v for cpu, v in timed if cpu == here]
-        out[algo] = statistics.median(mine or [v for _, v in timed])
+    for algo, timed in rows.items():
+        mine = [v for _, cpu, v in timed if cpu == here]
+        out[algo] = statistics.median(mine or [v for _, _, v in timed])
     return out
 
 
-def _timed_rows(configs: list[TrainConfig]) -> dict[str, list[tuple[str | None, float]]]:
-    # algo -> (the CPU a row was timed on, or None before rows recorded it; its updates/s), over
-    # the rows of the kind of device each config now names
+def _timed_rows(configs: list[TrainConfig]) -> dict[str, list[tuple[str, str | None, float]]]:
+    # algo -> (the device type, the CPU a row was timed on or None before rows recorded it, its
+    # updates/s), over the rows of the kind of device each config now names
     import torch
 
     from torchrl_duq.train import RunFileError, RunFiles
@@ -380,24 +385,23 @@ def _timed_rows(configs: list[TrainConfig]) -> dict[str, list[tuple[str | None, 
         device = torch.device(cfg.device).type  # a GPU's speed does not time a CPU run, nor the reverse
         for row in evals:
             if "updates_per_s" in row and torch.device(row.get("device", saved)).type == device:
-                rows.setdefault(cfg.algo, []).append((row.get("cpu"), row["updates_per_s"]))
+                rows.setdefault(cfg.algo, []).append((device, row.get("cpu"), row["updates_per_s"]))
     return rows
 
 
-def _timed_elsewhere(configs: list[TrainConfig]) -> list[str]:
-    """One line per CPU-trained algorithm that :func:`measured_speeds` times by other CPUs' rows
-    only. A processor can be slower than another for one algorithm and not for another (its
-    matrix-product kernels differ, and the algorithms' products differ in shape), so a time limit
-    judged by other CPUs' rows can start a run that does not finish in time."""
-    import torch
-
+def _timed_elsewhere(rows: dict[str, list[tuple[str, str | None, float]]], algos) -> list[str]:
+    """One line per algorithm of ``algos`` whose CPU-trained runs :func:`measured_speeds` times by
+    other CPUs' rows only (``rows``: :func:`_timed_rows`'). A processor can be slower than another
+    for one algorithm and not for another (its matrix-product kernels differ, and the algorithms'
+    products differ in shape), so a time limit judged by other CPUs' rows can start a run that
+    does not finish in time."""
     from torchrl_duq._machine import cpu_model
 
     here, lines = cpu_model(), []
-    cpu_runs = [cfg for cfg in configs if torch.device(cfg.device).type == "cpu"]
-    for algo, timed in sorted(_timed_rows(cpu_runs).items()):
-        if all(cpu != here for cpu, _ in timed):
-            others = ", ".join(sorted({cpu or "CPU not recorded" for cpu, _ in timed}))
+    for algo in sorted(algos):
+        timed = [cpu for device, cpu, _ in rows.get(algo, ()) if device == "cpu"]
+        if timed and here not in timed:
+            others = ", ".join(sorted({cpu or "CPU not recorded" for cpu in timed}))
             lines.append(f"note: {algo} is timed by rows of other CPUs ({others}), none of this one ({here}); "
                          "its speed here may differ, so the time limit's estimates for it are rough until a run "
                          "of it here records its own rows")
@@ -591,14 +595,13 @@ def run(args: argparse.Namespace) -> int:
     time_limit = getattr(args, "time_limit", None)
     # the whole grid's rows, whatever --only selects, on the device the runs will train on
     timed = [dataclasses.replace(cfg, device=args.device) for cfg in grid] if getattr(args, "device", None) else grid
-    speeds = measured_speeds(timed)
-    if args.dry_run or time_limit is not None:
-        waiting = {cfg.algo for cfg in configs if _status(cfg) != "finished"}
-        for line in _timed_elsewhere([cfg for cfg in timed if cfg.algo in waiting]):
-            print(line)
+    rows = _timed_rows(timed)  # the run files are read once, for the speeds and the notes
+    speeds = _median_speeds(rows)
+    statuses = [_status(cfg) for cfg in configs] if args.dry_run or time_limit is not None else []
+    for line in _timed_elsewhere(rows, {cfg.algo for cfg, status in zip(configs, statuses) if status != "finished"}):
+        print(line)
     if args.dry_run:
-        for cfg in configs:
-            status = _status(cfg)
+        for cfg, status in zip(configs, statuses):
             need = expected_seconds(cfg, speeds) if status not in ("finished", "mismatch", "unreadable") else None
             print(f"{status:12s} {cfg.run_dir()}" + (f"  ~{need / 3600:.1f} h" if need is not None else ""))
         print(f"{len(configs)} runs")
