@@ -630,6 +630,10 @@ def test_rewards_on_different_files_and_the_current_state_variant_are_named(tmp_
     rows = [{"algo": "cql", "env": "hopper", "reward": "DUQ", "delta": 1.0, "clear": False, "paper": -49.83, "one_seed": True}]
     assert ("- Against the paper: none of our 1 comparable differences is beyond the seeds' spread yet (one seed, "
             "or within it); their signs agree with the paper's in 0, which the seeds cannot yet tell from chance.") in _reading(rows, [], [])
+    # a difference of exactly 0 has no sign: it agrees with neither a paper's loss nor its gain
+    for paper in (-49.83, 2.0):
+        tie = [{**rows[0], "delta": 0.0, "paper": paper}]
+        assert "their signs agree with the paper's in 0," in _reading(tie, [], [])
 
 
 def test_cql_multiplier_at_the_end_is_read_from_the_results():

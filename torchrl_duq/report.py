@@ -965,6 +965,11 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict, table_runs: Sequence[di
     return out
 
 
+def _sign(x: float) -> int:
+    """-1, 0 or 1: a difference of exactly 0 agrees in sign only with another 0."""
+    return (x > 0) - (x < 0)
+
+
 def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], more: list[str] = ()) -> str:
     out = []
     paper_cells = [(a, e) for (a, r) in PAPER_TABLE1 if r == "DUQ" for e in PAPER_TABLE1[a, r]]
@@ -1003,9 +1008,9 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
         with_paper = [r for r in rows if r["paper"] is not None]
         if with_paper:
             clear = [r for r in with_paper if r["clear"]]
-            agree = sum((r["delta"] > 0) == (r["paper"] > 0) for r in clear)
+            agree = sum(_sign(r["delta"]) == _sign(r["paper"]) for r in clear)
             rest = [r for r in with_paper if not r["clear"]]
-            rest_agree = sum((r["delta"] > 0) == (r["paper"] > 0) for r in rest)
+            rest_agree = sum(_sign(r["delta"]) == _sign(r["paper"]) for r in rest)
             if clear:
                 line = (f"- Against the paper: where our difference is beyond the seeds' spread, its sign agrees "
                         f"with the paper's in {agree} of {len(clear)} comparable cells")
