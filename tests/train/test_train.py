@@ -1029,6 +1029,37 @@ def test_duq_run(tmp_path, hopper_data):
     assert train(tiny(tmp_path / "plain"), rollout_buffer())["duq_fit"] is None
 
 
+def test_a_buffers_duq_that_the_config_does_not_describe_is_refused_before_any_run_file(tmp_path, hopper_data):
+    from torchrl_duq.transform import DUQTransform
+
+    rb = rollout_buffer()
+    # as a first train(cfg, rb) of seed 0 leaves it
+    rb.append_transform(DUQTransform(n_clusters=8, seed=0).fit(rb))
+    counts = rb.transform[-1].counts_.clone()
+    refused = {
+        "seed=0 but the run's seed is 1": tiny(tmp_path, duq=True, n_clusters=8, seed=1),
+        r"config has duq=False: the run would train on DUQ's reshaped reward": tiny(tmp_path),
+        r"n_clusters=8, sigmoid_range=\(-10.0, 25.0\), weight_on='next' but the run's config says n_clusters=16":
+            tiny(tmp_path, duq=True, n_clusters=16),
+    }
+    unfitted = rollout_buffer()
+    unfitted.append_transform(DUQTransform(n_clusters=8, seed=0))
+    for match, cfg in refused.items():
+        with pytest.raises(ValueError, match=match):
+            train(cfg, rb)
+        assert not cfg.run_dir().exists()
+    with pytest.raises(ValueError, match=r"DUQTransform is not fitted: fit it first \(duq.fit\(replay_buffer\)\)"):
+        train(tiny(tmp_path, duq=True, n_clusters=8), unfitted)
+    assert not tiny(tmp_path, duq=True, n_clusters=8).run_dir().exists()
+    (duq,) = [t for t in rb.transform if isinstance(t, DUQTransform)]
+    assert torch.equal(duq.counts_, counts)
+    # a DUQ made without a seed is the caller's choice: used as it is, whatever the run's seed
+    seedless = rollout_buffer()
+    seedless.append_transform(DUQTransform(n_clusters=8).fit(seedless))
+    result = train(tiny(tmp_path, duq=True, n_clusters=8, seed=1), seedless)
+    assert result["duq_fit"]["fit_seconds"] is None and result["duq_fit"]["counts_max"] == int(seedless.transform[-1].counts_.max())
+
+
 def test_resumed_duq_run_loads_its_fit(tmp_path, hopper_data, monkeypatch):
     from torchrl_duq.transform import DUQTransform
 

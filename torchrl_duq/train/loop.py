@@ -574,6 +574,53 @@ def _all_transforms(transform):
             yield from _all_transforms(t)
 
 
+def _buffer_duq(cfg: TrainConfig, replay_buffer):
+    """The buffer's :class:`~torchrl_duq.DUQTransform` (``None`` without one), refused when the
+    run's config would not describe it: the run files record the config as the run's DUQ.
+
+    Raises:
+        ValueError: a DUQ in a ``duq=False`` run (it would train on the reshaped reward, filed as
+            the original's), or one of other ``n_clusters``, ``sigmoid_range``, ``weight_on`` or
+            ``seed`` (a transform made without a seed passes; a fitted one is used as it is, so a
+            second seed on the same buffer would reuse the first seed's clusters), or one not fitted.
+    """
+    from torchrl_duq.transform import DUQTransform
+
+    if replay_buffer is None:
+        return None
+    existing = [t for t in _all_transforms(replay_buffer.transform) if isinstance(t, DUQTransform)]
+    if not existing:
+        return None
+    transform = existing[0]
+    if not cfg.duq:
+        raise ValueError(
+            "The replay buffer holds a DUQTransform but the run's config has duq=False: the run would train "
+            "on DUQ's reshaped reward and be filed as the original reward's. Pass a buffer without it (load the "
+            "dataset again, e.g. with torchrl_duq.data.load_dataset), or set duq=True with the transform's settings."
+        )
+    mine = (transform.n_clusters, tuple(transform.sigmoid_range), transform.weight_on)
+    if mine != (cfg.n_clusters, tuple(cfg.sigmoid_range), cfg.weight_on):
+        raise ValueError(
+            f"The replay buffer's DUQTransform has n_clusters={mine[0]}, sigmoid_range={mine[1]}, "
+            f"weight_on={mine[2]!r} but the run's config says n_clusters={cfg.n_clusters}, "
+            f"sigmoid_range={tuple(cfg.sigmoid_range)}, weight_on={cfg.weight_on!r}; "
+            "set the config to the transform's settings (the run files record the config)."
+        )
+    if not transform.is_fitted:  # the run reads its data through the buffer's transforms
+        raise ValueError(
+            "The replay buffer's DUQTransform is not fitted: fit it first (duq.fit(replay_buffer)), or leave it "
+            "out of the buffer's transforms and set duq=True: the run then fits its own."
+        )
+    if transform.seed is not None and transform.seed != cfg.seed:
+        raise ValueError(
+            f"The replay buffer's DUQTransform has seed={transform.seed} but the run's seed is {cfg.seed}: "
+            "a run uses a buffer's DUQ as it is (fitted once), so this seed would train on another seed's "
+            "clusters and the seeds' spread would leave out k-means'. Load the dataset again for each seed (e.g. "
+            f"with torchrl_duq.data.load_dataset), or give the run seed={transform.seed}."
+        )
+    return transform
+
+
 def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     """Fits DUQ on the dataset and appends it to the buffer's transforms, as a user would.
 
@@ -588,24 +635,14 @@ def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     """
     from torchrl_duq.transform import DUQTransform
 
-    existing = [t for t in _all_transforms(replay_buffer.transform) if isinstance(t, DUQTransform)]
-    if existing:
-        transform = existing[0]
-        mine = (transform.n_clusters, tuple(transform.sigmoid_range), transform.weight_on)
-        if mine != (cfg.n_clusters, tuple(cfg.sigmoid_range), cfg.weight_on):
-            raise ValueError(
-                f"The replay buffer's DUQTransform has n_clusters={mine[0]}, sigmoid_range={mine[1]}, "
-                f"weight_on={mine[2]!r} but the run's config says n_clusters={cfg.n_clusters}, "
-                f"sigmoid_range={tuple(cfg.sigmoid_range)}, weight_on={cfg.weight_on!r}; "
-                "set the config to the transform's settings (the run files record the config)."
-            )
-    else:
+    transform = _buffer_duq(cfg, replay_buffer)
+    existing = transform is not None
+    if not existing:
         transform = DUQTransform(
             n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, weight_on=cfg.weight_on, seed=cfg.seed
         )
     summary = None
-    # A buffer the caller already equipped is fitted only if it is not fitted yet.
-    if not transform.is_fitted:
+    if not existing:  # a buffer the caller equipped comes fitted (_buffer_duq)
         if saved is not None:
             transform.load_state_dict(saved["state"])
             transform.label(replay_buffer)
@@ -683,7 +720,10 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         replay_buffer (TensorDictReplayBuffer, optional): the dataset; loaded
             with :func:`torchrl_duq.data.load_dataset` from ``config.dataset``
             when not given. With ``config.duq`` a fitted
-            :class:`~torchrl_duq.DUQTransform` is appended to its transforms.
+            :class:`~torchrl_duq.DUQTransform` is appended to its transforms; a fitted one
+            already there is used as it is, and must have the config's ``n_clusters``,
+            ``sigmoid_range``, ``weight_on`` and ``seed`` (or no seed). Load the dataset again
+            for each seed's run. Without ``config.duq``, a buffer holding a DUQ is refused.
 
     Examples:
         >>> import tempfile
@@ -702,6 +742,7 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
     cfg = config.validate()
     env_info(cfg.env)  # an unknown environment errors here, before anything is written
     check_device_available(cfg.device)  # and a GPU run on a machine without one
+    _buffer_duq(cfg, replay_buffer)  # and a caller's DUQ that the config does not describe
     files = RunFiles(cfg.run_dir())
     saved = files.read_config()
     if saved is not None:
