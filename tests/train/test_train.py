@@ -615,6 +615,39 @@ def test_run_killed_between_evaluations_resumes_from_its_last_checkpoint(tmp_pat
     assert all(row["updates_per_s"] > 0 for row in evals)
 
 
+@pytest.mark.parametrize("sampling", ["without_replacement", "generator"])
+def test_a_resumed_run_draws_on_from_its_buffers_sampler_and_generator(tmp_path, hopper_data, monkeypatch, sampling):
+    from torchrl.data import SamplerWithoutReplacement
+
+    def fresh_buffer():  # what a new process makes: the same data, a sampler and a generator at their start
+        kwargs = ({"sampler": SamplerWithoutReplacement()} if sampling == "without_replacement"
+                  else {"generator": torch.Generator().manual_seed(7)})
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), **kwargs)
+        rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+        return rb
+
+    whole = tiny(tmp_path / "whole", steps=45, checkpoint_interval=5)
+    train(whole, fresh_buffer())
+    expected = RunFiles(whole.run_dir()).read_evals()
+    cfg = tiny(tmp_path / "killed", steps=45, checkpoint_interval=5)
+    monkeypatch.setattr(loop, "make_update", counting_updates([], die_after=22))
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, fresh_buffer())
+    monkeypatch.setattr(loop, "make_update", counting_updates(steps_seen := []))
+    train(cfg, fresh_buffer())
+    assert len(steps_seen) == 25
+    # 400 states in batches of 32: the permutation is mid-way through its second pass at step 20
+    assert without_timing(RunFiles(cfg.run_dir()).read_evals()) == without_timing(expected)
+    # a buffer that samples otherwise cannot resume it: it would not draw on as it did
+    other = TensorDictReplayBuffer(storage=LazyTensorStorage(N))
+    other.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+    later = tiny(tmp_path / "killed", steps=60, checkpoint_interval=5)
+    expected_diff = ("sampler_type: saved 'SamplerWithoutReplacement' vs now 'RandomSampler'"
+                     if sampling == "without_replacement" else "generator: saved True vs now False")
+    with pytest.raises(ConfigMismatchError, match=expected_diff):
+        train(later, other)
+
+
 @pytest.mark.parametrize("die_after, lowered, rows", [(22, 20, [15, 20]), (7, 5, [5])])
 def test_a_budget_lowered_to_a_checkpoint_between_evaluations_evaluates_there(tmp_path, hopper_data, monkeypatch,
                                                                              die_after, lowered, rows):

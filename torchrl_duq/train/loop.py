@@ -6,7 +6,8 @@ A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
                      dataset's size and provenance (load_dataset's metadata: file,
                      policy hash, seed, score) and the code version (git commit)
     evals.jsonl      one JSON row per evaluation (rewritten atomically each time)
-    checkpoint.pt    networks, optimisers, RNG, evaluation history (atomic), at every
+    checkpoint.pt    networks, optimisers, RNG (and the buffer's sampler and generator),
+                     evaluation history (atomic), at every
                      evaluation and every ``checkpoint_interval`` steps between them
     evals.previous.jsonl
                      a run restarted without its checkpoint (a directory copied or
@@ -621,6 +622,40 @@ def _buffer_duq(cfg: TrainConfig, replay_buffer):
     return transform
 
 
+def _sampling_state(replay_buffer) -> dict[str, Any]:
+    """What a buffer's next draws depend on besides torch's global RNG: its sampler's state (a
+    ``SamplerWithoutReplacement``'s permutation, a prioritized sampler's trees; empty for
+    ``RandomSampler``) and the state of the generator it was given (``generator=``), if any."""
+    rng = getattr(replay_buffer, "_rng", None)  # TorchRL has no public getter; its state_dict reads it so
+    sampler = replay_buffer.sampler
+    return {"sampler_type": type(sampler).__name__, "sampler": sampler.state_dict(),
+            "generator": None if rng is None else rng.get_state()}
+
+
+def _restore_sampling(replay_buffer, state: dict | None) -> None:
+    """Sets a buffer's sampling back to a checkpoint's :func:`_sampling_state` (None: a checkpoint
+    saved before it was recorded, whose runs sampled with ``RandomSampler`` and the global RNG).
+
+    Raises:
+        ConfigMismatchError: a buffer of another sampler type, or with(out) a generator where the
+            checkpoint's had none (one): the run would not draw on as it did.
+    """
+    if state is None:
+        return
+    rng = getattr(replay_buffer, "_rng", None)
+    now = {"sampler_type": type(replay_buffer.sampler).__name__, "generator": rng is not None}
+    was = {"sampler_type": state["sampler_type"], "generator": state["generator"] is not None}
+    if now != was:
+        diff = ", ".join(f"{k}: saved {was[k]!r} vs now {now[k]!r}" for k in now if now[k] != was[k])
+        raise ConfigMismatchError(
+            f"The run's checkpoint was saved with a replay buffer that sampled otherwise ({diff}): resume it "
+            "with a buffer made as the first one was (the same sampler, and a generator if it had one)."
+        )
+    replay_buffer.sampler.load_state_dict(state["sampler"])
+    if rng is not None:
+        rng.set_state(state["generator"])
+
+
 def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     """Fits DUQ on the dataset and appends it to the buffer's transforms, as a user would.
 
@@ -805,6 +840,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         torch.set_rng_state(ckpt["rng"])
         if ckpt.get("cuda_rng") is not None and torch.device(cfg.device).type == "cuda":
             torch.cuda.set_rng_state(ckpt["cuda_rng"], cfg.device)  # CQL's and BCQ's draws on the GPU
+        _restore_sampling(replay_buffer, ckpt.get("sampling"))
         step, evals, logger_state = ckpt["step"], ckpt["evals"], ckpt["logger"]
         if cfg.logger not in RESUMABLE_LOGGERS or ckpt.get("logger_type", cfg.logger) != cfg.logger:
             logger_state = None  # TorchRL resumes only these loggers, each from its own state
@@ -856,6 +892,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 "updater": agent.updater.state_dict(),
                 "rng": torch.get_rng_state(),
                 "cuda_rng": torch.cuda.get_rng_state(cfg.device) if torch.device(cfg.device).type == "cuda" else None,
+                "sampling": _sampling_state(replay_buffer),
                 "evals": evals,
                 "logger": None if logger is None else logger.state_dict(),
                 "logger_type": cfg.logger,
