@@ -111,6 +111,9 @@ class TestSelect:
         assert select(runs, parse_only(["duq=1"])) == []
         # a grid file's 1e-4 (a string to YAML 1.1) is a number to the config
         assert expand_grid({"base": {"actor_lr": "1e-4"}})[0].actor_lr == 1e-4
+        # and in a loss's keyword arguments (it reached the loss as a string, failing at its first update)
+        assert expand_grid({"base": {"loss_kwargs": {"alpha_prime": "1e-4", "loss_function": "l2"}}})[0].loss_kwargs == {
+            "alpha_prime": 1e-4, "loss_function": "l2"}
         with pytest.raises(ValueError, match="TrainConfig.actor_lr must be a number, got 'fast'"):
             expand_grid({"base": {"actor_lr": "fast"}})
 

@@ -105,7 +105,9 @@ class TrainConfig:
     # Hidden sizes of BCQ's VAE (256x256: d3rlpy's default encoder; 750x750 in Fujimoto's code).
     vae_hidden: tuple[int, ...] = (256, 256)
     # Extra keyword arguments of the algorithm's loss, over the factory defaults
-    # (e.g. {"min_q_weight": 10.0} for CQL, {"phi": 0.1} for BCQ, {"expectile": 0.9} for IQL).
+    # (e.g. {"min_q_weight": 5.0} for CQL: TorchRL's weight is per Q network and summed over the
+    # two, so 5.0 is d3rlpy's conservative_weight 10 (see make_cql); {"phi": 0.1} for BCQ,
+    # {"expectile": 0.9} for IQL). YAML's 1e-4 (a string to it) is read as a number here too.
     loss_kwargs: dict[str, Any] = field(default_factory=dict)
     # Standardise states with the dataset's mean and std + 1e-3, in the sampled batches and in the
     # evaluation env (TD3+BC's preprocessing). None: as the algorithm's paper does (TD3+BC only).
@@ -257,6 +259,8 @@ class TrainConfig:
                 data[f.name] = yaml_number(value)
                 if isinstance(data[f.name], str):
                     raise ValueError(f"TrainConfig.{f.name} must be a number, got {value!r}.")
+        if isinstance(data.get("loss_kwargs"), dict):  # a grid's {"alpha": 1e-4} too
+            data["loss_kwargs"] = {k: yaml_number(v) for k, v in data["loss_kwargs"].items()}
         for key in ("sigmoid_range", "hidden", "vae_hidden"):
             if key in data:
                 data[key] = tuple(data[key])
