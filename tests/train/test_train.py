@@ -648,6 +648,26 @@ def test_a_resumed_run_draws_on_from_its_buffers_sampler_and_generator(tmp_path,
         train(later, other)
 
 
+def test_sampler_tensors_go_back_to_the_device_they_were_saved_from():
+    # a checkpoint loads on the CPU: a GPU buffer's permutation must go back to its GPU (the
+    # next permutation is drawn where the last one lives); "meta" stands in for the GPU here
+    seen = {}
+
+    class Sampler:
+        def load_state_dict(self, state):
+            seen.update(state)
+
+    class Buffer:
+        sampler, _rng = Sampler(), None
+
+    state = {"sampler_type": "Sampler", "sampler": {"_sample_list": torch.arange(3), "drop_last": False},
+             "devices": {"_sample_list": "meta"}, "generator": None}
+    loop._check_sampling(Buffer(), state)
+    loop._restore_sampling(Buffer(), state)
+    assert seen["_sample_list"].device.type == "meta" and seen["drop_last"] is False
+    loop._restore_sampling(Buffer(), None)  # a checkpoint from before sampling was saved
+
+
 @pytest.mark.parametrize("die_after, lowered, rows", [(22, 20, [15, 20]), (7, 5, [5])])
 def test_a_budget_lowered_to_a_checkpoint_between_evaluations_evaluates_there(tmp_path, hopper_data, monkeypatch,
                                                                              die_after, lowered, rows):
@@ -1084,6 +1104,15 @@ def test_a_buffers_duq_that_the_config_does_not_describe_is_refused_before_any_r
     with pytest.raises(ValueError, match=r"DUQTransform is not fitted: fit it first \(duq.fit\(replay_buffer\)\)"):
         train(tiny(tmp_path, duq=True, n_clusters=8), unfitted)
     assert not tiny(tmp_path, duq=True, n_clusters=8).run_dir().exists()
+    # settings a TrainConfig cannot record: the run would be filed as DUQ on standardised states
+    for kwargs, match in (({"normalize": False}, "has normalize=False, which a TrainConfig cannot record"),
+                          ({"features": "state_action"}, "has features='state_action', which a TrainConfig")):
+        other = rollout_buffer()
+        other.append_transform(DUQTransform(n_clusters=8, seed=0, **kwargs).fit(other))
+        cfg = tiny(tmp_path, duq=True, n_clusters=8, weight_on="current" if "features" in kwargs else "next")
+        with pytest.raises(ValueError, match=match):
+            train(cfg, other)
+        assert not cfg.run_dir().exists()
     (duq,) = [t for t in rb.transform if isinstance(t, DUQTransform)]
     assert torch.equal(duq.counts_, counts)
     # a DUQ made without a seed is the caller's choice: used as it is, whatever the run's seed

@@ -583,7 +583,8 @@ def _buffer_duq(cfg: TrainConfig, replay_buffer):
         ValueError: a DUQ in a ``duq=False`` run (it would train on the reshaped reward, filed as
             the original's), or one of other ``n_clusters``, ``sigmoid_range``, ``weight_on`` or
             ``seed`` (a transform made without a seed passes; a fitted one is used as it is, so a
-            second seed on the same buffer would reuse the first seed's clusters), or one not fitted.
+            second seed on the same buffer would reuse the first seed's clusters), one not fitted, or
+            one of other features, standardisation or keys than the config's DUQ.
     """
     from torchrl_duq.transform import DUQTransform
 
@@ -617,7 +618,20 @@ def _buffer_duq(cfg: TrainConfig, replay_buffer):
             f"The replay buffer's DUQTransform has seed={transform.seed} but the run's seed is {cfg.seed}: "
             "a run uses a buffer's DUQ as it is (fitted once), so this seed would train on another seed's "
             "clusters and the seeds' spread would leave out k-means'. Load the dataset again for each seed (e.g. "
-            f"with torchrl_duq.data.load_dataset), or give the run seed={transform.seed}."
+            f"with torchrl_duq.data.load_dataset), give the run seed={transform.seed}, or, to share one fit "
+            "between seeds, make the transform with seed=None."
+        )
+    # what TrainConfig cannot say: a run with them would be filed as the paper's DUQ (the solver's
+    # options, backend, algorithm and kmeans_kwargs, fit the same clusters' method and pass)
+    method = {"features": "state", "normalize": True, "state_key": "observation", "reward_key": ("next", "reward")}
+    other = {k: getattr(transform, k) for k, v in method.items() if getattr(transform, k) != v}
+    if other:
+        raise ValueError(
+            "The replay buffer's DUQTransform has "
+            + ", ".join(f"{k}={v!r}" for k, v in other.items())
+            + ", which a TrainConfig cannot record (its runs are DUQ on standardised states, weighing the reward "
+            f"at ('next', 'reward')): make it with {', '.join(f'{k}={method[k]!r}' for k in other)}, or train it "
+            "in a loop of your own (see tutorials/train_cql_with_duq.py)."
         )
     return transform
 
@@ -625,16 +639,23 @@ def _buffer_duq(cfg: TrainConfig, replay_buffer):
 def _sampling_state(replay_buffer) -> dict[str, Any]:
     """What a buffer's next draws depend on besides torch's global RNG: its sampler's state (a
     ``SamplerWithoutReplacement``'s permutation, a prioritized sampler's trees; empty for
-    ``RandomSampler``) and the state of the generator it was given (``generator=``), if any."""
+    ``RandomSampler``), with the device of each of its tensors (a checkpoint loads on the CPU),
+    and the state of the generator it was given (``generator=``), if any.
+
+    A prefetching buffer (``prefetch=``) has drawn its queued batches already: resumed, it goes on
+    from after them, so its run does not draw as an uninterrupted one would.
+    """
     rng = getattr(replay_buffer, "_rng", None)  # TorchRL has no public getter; its state_dict reads it so
     sampler = replay_buffer.sampler
-    return {"sampler_type": type(sampler).__name__, "sampler": sampler.state_dict(),
+    state = sampler.state_dict()
+    return {"sampler_type": type(sampler).__name__, "sampler": state,
+            "devices": {k: str(v.device) for k, v in state.items() if isinstance(v, torch.Tensor)},
             "generator": None if rng is None else rng.get_state()}
 
 
-def _restore_sampling(replay_buffer, state: dict | None) -> None:
-    """Sets a buffer's sampling back to a checkpoint's :func:`_sampling_state` (None: a checkpoint
-    saved before it was recorded, whose runs sampled with ``RandomSampler`` and the global RNG).
+def _check_sampling(replay_buffer, state: dict | None) -> None:
+    """Refuses to resume a checkpoint's :func:`_sampling_state` with a buffer that samples otherwise
+    (None: a checkpoint saved before it was recorded, whose runs sampled with ``RandomSampler``).
 
     Raises:
         ConfigMismatchError: a buffer of another sampler type, or with(out) a generator where the
@@ -642,8 +663,7 @@ def _restore_sampling(replay_buffer, state: dict | None) -> None:
     """
     if state is None:
         return
-    rng = getattr(replay_buffer, "_rng", None)
-    now = {"sampler_type": type(replay_buffer.sampler).__name__, "generator": rng is not None}
+    now = {"sampler_type": type(replay_buffer.sampler).__name__, "generator": getattr(replay_buffer, "_rng", None) is not None}
     was = {"sampler_type": state["sampler_type"], "generator": state["generator"] is not None}
     if now != was:
         diff = ", ".join(f"{k}: saved {was[k]!r} vs now {now[k]!r}" for k in now if now[k] != was[k])
@@ -651,9 +671,19 @@ def _restore_sampling(replay_buffer, state: dict | None) -> None:
             f"The run's checkpoint was saved with a replay buffer that sampled otherwise ({diff}): resume it "
             "with a buffer made as the first one was (the same sampler, and a generator if it had one)."
         )
-    replay_buffer.sampler.load_state_dict(state["sampler"])
-    if rng is not None:
-        rng.set_state(state["generator"])
+
+
+def _restore_sampling(replay_buffer, state: dict | None) -> None:
+    """Sets a buffer's sampling back to a checkpoint's :func:`_sampling_state` (checked by
+    :func:`_check_sampling`), each sampler tensor on the device it was saved from."""
+    if state is None:
+        return
+    devices = state.get("devices", {})
+    replay_buffer.sampler.load_state_dict(
+        {k: v.to(devices[k]) if k in devices else v for k, v in state["sampler"].items()}
+    )
+    if state["generator"] is not None:
+        replay_buffer._rng.set_state(state["generator"])
 
 
 def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
@@ -812,6 +842,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     dataset_size = check_dataset(replay_buffer, info)
     if ckpt is not None:
         _check_same_data(files, saved, replay_buffer, dataset_size)
+        _check_sampling(replay_buffer, ckpt.get("sampling"))
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
