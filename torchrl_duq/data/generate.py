@@ -263,7 +263,12 @@ def make_dataset(
         import multiprocessing
 
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            episodes = [ep for part in pool.starmap(_rollout_worker, jobs) for ep in part]
+            parts = pool.starmap(_rollout_worker, jobs)
+            # let the workers exit on their own (the with block's exit terminates them, and a killed
+            # worker leaves its semaphores to the resource tracker's "leaked semaphore" warning)
+            pool.close()
+            pool.join()
+        episodes = [ep for part in parts for ep in part]
     elapsed = time.time() - t0
     returns = np.array([e["return"] for e in episodes if e["complete"]])
     judged = len(returns) > 0
