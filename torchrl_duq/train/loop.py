@@ -678,7 +678,7 @@ def _restore_sampling(replay_buffer, state: dict | None) -> None:
     :func:`_check_sampling`), each sampler tensor on the device it was saved from."""
     if state is None:
         return
-    devices = state.get("devices", {})
+    devices = state["devices"]
     replay_buffer.sampler.load_state_dict(
         {k: v.to(devices[k]) if k in devices else v for k, v in state["sampler"].items()}
     )
@@ -701,24 +701,21 @@ def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     from torchrl_duq.transform import DUQTransform
 
     transform = _buffer_duq(cfg, replay_buffer)
-    existing = transform is not None
-    if not existing:
-        transform = DUQTransform(
-            n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, weight_on=cfg.weight_on, seed=cfg.seed
-        )
-    summary = None
-    if not existing:  # a buffer the caller equipped comes fitted (_buffer_duq)
-        if saved is not None:
-            transform.load_state_dict(saved["state"])
-            transform.label(replay_buffer)
-            summary = saved["summary"]
-        else:
-            tic = time.perf_counter()
-            transform.fit(replay_buffer)
-            summary = {**transform.fit_summary(), "fit_seconds": time.perf_counter() - tic}
-    if not existing:
-        replay_buffer.append_transform(transform)
-    return transform, summary or {**transform.fit_summary(), "fit_seconds": None}
+    if transform is not None:  # the caller's, fitted (_buffer_duq refuses it otherwise)
+        return transform, {**transform.fit_summary(), "fit_seconds": None}
+    transform = DUQTransform(
+        n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, weight_on=cfg.weight_on, seed=cfg.seed
+    )
+    if saved is not None:
+        transform.load_state_dict(saved["state"])
+        transform.label(replay_buffer)
+        summary = saved["summary"]
+    else:
+        tic = time.perf_counter()
+        transform.fit(replay_buffer)
+        summary = {**transform.fit_summary(), "fit_seconds": time.perf_counter() - tic}
+    replay_buffer.append_transform(transform)
+    return transform, summary
 
 
 def _fit_preprocessing(cfg: TrainConfig, replay_buffer, saved: dict | None = None) -> dict[str, Any]:
