@@ -615,13 +615,73 @@ def test_run_killed_between_evaluations_resumes_from_its_last_checkpoint(tmp_pat
     assert all(row["updates_per_s"] > 0 for row in evals)
 
 
-@pytest.mark.parametrize("sampling", ["without_replacement", "generator"])
+@pytest.mark.parametrize("algo", ALGOS)
+def test_a_prioritized_buffers_priorities_become_the_td_errors_of_the_batches_trained_on(tmp_path, hopper_data,
+                                                                                      monkeypatch, algo):
+    # as TorchRL's own scripts do after each loss: the buffer reads the loss's TD errors back
+    # (they stayed at the data's first priority before, so a prioritized buffer sampled uniformly)
+    from segment_trees import use_python_trees
+    from torchrl.data import PrioritizedSampler
+
+    use_python_trees(monkeypatch)
+    key = "td_error" if algo != "cql" else "my_priority"  # a buffer's own priority key: the loss writes there
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), sampler=PrioritizedSampler(N, alpha=0.7, beta=0.5),
+                                priority_key=key)
+    rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+    first = torch.as_tensor(rb.sampler._sum_tree[torch.arange(N)])
+    batches = []
+
+    def recording(agent, **kwargs):
+        inner = make_update(agent, **kwargs)
+
+        def update(batch, update_actor):
+            out = inner(batch, update_actor)
+            batches.append((batch["index"].clone(), batch[key].clone(), batch["priority_weight"].clone()))
+            return out
+
+        return update
+
+    monkeypatch.setattr(loop, "make_update", recording)
+    train(tiny(tmp_path, algo=algo, steps=3, eval_interval=3, eval_episodes=1, eval_max_steps=5), rb)
+    assert len(batches) == 3
+    expected = first.clone()
+    for index, td_error, _ in batches:  # in order: a row drawn twice keeps its last error
+        expected[index] = (td_error + rb.sampler._eps) ** 0.7
+    assert torch.equal(torch.as_tensor(rb.sampler._sum_tree[torch.arange(N)]), expected)
+    assert not torch.equal(expected, first)
+    # the importance weights of the second batch are those of the first batch's priorities
+    index, _, weight = batches[1]
+    after_first = first.clone()
+    after_first[batches[0][0]] = (batches[0][1] + rb.sampler._eps) ** 0.7
+    torch.testing.assert_close(weight, (after_first[index] / after_first.min()) ** -0.5)
+
+
+def test_a_plain_replay_buffer_with_a_prioritized_sampler_is_refused_before_any_run_file(tmp_path, hopper_data,
+                                                                                     monkeypatch):
+    from segment_trees import use_python_trees
+    from torchrl.data import PrioritizedSampler, ReplayBuffer
+
+    use_python_trees(monkeypatch)
+    rb = ReplayBuffer(storage=LazyTensorStorage(N), sampler=PrioritizedSampler(N, alpha=0.7, beta=0.5))
+    rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+    cfg = tiny(tmp_path)
+    with pytest.raises(TypeError, match="has no update_tensordict_priority.*make it a TensorDictReplayBuffer"):
+        train(cfg, rb)
+    assert not RunFiles(cfg.run_dir()).dir.exists()
+
+
+@pytest.mark.parametrize("sampling", ["without_replacement", "generator", "prioritized"])
 def test_a_resumed_run_draws_on_from_its_buffers_sampler_and_generator(tmp_path, hopper_data, monkeypatch, sampling):
-    from torchrl.data import SamplerWithoutReplacement
+    from segment_trees import use_python_trees
+    from torchrl.data import PrioritizedSampler, SamplerWithoutReplacement
+
+    use_python_trees(monkeypatch)
 
     def fresh_buffer():  # what a new process makes: the same data, a sampler and a generator at their start
         kwargs = ({"sampler": SamplerWithoutReplacement()} if sampling == "without_replacement"
                   else {"generator": torch.Generator().manual_seed(7)})
+        if sampling == "prioritized":  # its trees change every step, drawn with the buffer's generator
+            kwargs["sampler"] = PrioritizedSampler(N, alpha=0.7, beta=0.5)
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), **kwargs)
         rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
         return rb
@@ -642,8 +702,10 @@ def test_a_resumed_run_draws_on_from_its_buffers_sampler_and_generator(tmp_path,
     other = TensorDictReplayBuffer(storage=LazyTensorStorage(N))
     other.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
     later = tiny(tmp_path / "killed", steps=60, checkpoint_interval=5)
-    expected_diff = ("sampler_type: saved 'SamplerWithoutReplacement' vs now 'RandomSampler'"
-                     if sampling == "without_replacement" else "generator: saved True vs now False")
+    expected_diff = {"without_replacement": "sampler_type: saved 'SamplerWithoutReplacement' vs now 'RandomSampler'",
+                     "generator": "generator: saved True vs now False",
+                     "prioritized": "sampler_type: saved 'PrioritizedSampler' vs now 'RandomSampler', generator: saved True"
+                     }[sampling]
     with pytest.raises(ConfigMismatchError, match=expected_diff):
         train(later, other)
 

@@ -449,7 +449,9 @@ def make_update(
     On steps with ``update_actor=False`` the actor's loss and optimiser are left out.
     With ``bf16`` the loss's forward runs under bfloat16 autocast on the loss's
     device (weights, gradients and optimiser state stay float32). A batch on
-    another device than the loss's (a CPU buffer, a GPU run) is moved to it.
+    another device than the loss's (a CPU buffer, a GPU run) is moved to it; the TD
+    errors the loss writes (its ``priority`` key) are left on ``batch`` in float32,
+    for a prioritized buffer to read.
 
     Examples:
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -469,10 +471,15 @@ def make_update(
     device = next(agent.loss.parameters()).device
 
     def update(batch: TensorDictBase, update_actor: bool) -> TensorDictBase:
+        data = batch
         if device.type != "cpu" and batch.device != device:  # a CPU buffer feeding a GPU run
-            batch = batch.to(device, non_blocking=True)
+            data = batch.to(device, non_blocking=True)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            out = agent.loss(batch)
+            out = agent.loss(data)
+        priority = data.get(agent.loss.tensor_keys.priority, None)
+        if priority is not None and (data is not batch or priority.dtype != torch.float32):
+            # the TD errors a prioritized buffer reads back from the batch it gave, in float32
+            batch.set(agent.loss.tensor_keys.priority, priority.to(batch.device, torch.float32))
         names = groups[update_actor]
         total = sum(out.get(k).float() for n in names for k in agent.loss_keys[n])
         for n in names:
@@ -636,6 +643,40 @@ def _buffer_duq(cfg: TrainConfig, replay_buffer):
     return transform
 
 
+def _is_prioritized(replay_buffer) -> bool:
+    """Whether a buffer samples by priority; refuses one whose priorities training cannot update.
+
+    Raises:
+        TypeError: a prioritized sampler in a buffer without ``update_tensordict_priority`` (a plain
+            ``ReplayBuffer``).
+    """
+    from torchrl.data import PrioritizedSampler
+
+    if not isinstance(getattr(replay_buffer, "sampler", None), PrioritizedSampler):
+        return False
+    if not hasattr(replay_buffer, "update_tensordict_priority"):
+        raise TypeError(
+            f"The replay buffer ({type(replay_buffer).__name__}) samples with a PrioritizedSampler but has no "
+            "update_tensordict_priority, so training could not update its priorities: make it a "
+            "TensorDictReplayBuffer (or TensorDictPrioritizedReplayBuffer) with the same sampler."
+        )
+    return True
+
+
+def _priority_updater(replay_buffer, loss) -> Callable[[TensorDictBase], None] | None:
+    """How the loop hands a prioritized buffer the TD errors of the batch it just trained on:
+    ``replay_buffer.update_tensordict_priority``, as TorchRL's own training scripts call it after
+    each loss, with the loss writing its errors where the buffer reads them (its
+    ``priority_key``). None for a buffer that samples otherwise.
+    """
+    if not _is_prioritized(replay_buffer):
+        return None
+    key = getattr(replay_buffer, "priority_key", "td_error")
+    if loss.tensor_keys.priority != key:
+        loss.set_keys(priority=key)
+    return replay_buffer.update_tensordict_priority
+
+
 def _sampling_state(replay_buffer) -> dict[str, Any]:
     """What a buffer's next draws depend on besides torch's global RNG: its sampler's state (a
     ``SamplerWithoutReplacement``'s permutation, a prioritized sampler's trees; empty for
@@ -786,6 +827,12 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
             already there is used as it is, and must have the config's ``n_clusters``,
             ``sigmoid_range``, ``weight_on`` and ``seed`` (or no seed). Load the dataset again
             for each seed's run. Without ``config.duq``, a buffer holding a DUQ is refused.
+            A buffer with a ``PrioritizedSampler`` gets the loss's TD errors as the
+            priorities of each batch after its update (``update_tensordict_priority``, as
+            TorchRL's training scripts do; the loss writes them under the buffer's
+            ``priority_key``). Give it a ``generator=`` for a run that draws the same
+            when resumed: without one, TorchRL's sampler draws from numpy's global RNG,
+            which the run neither seeds nor checkpoints.
 
     Examples:
         >>> import tempfile
@@ -805,6 +852,7 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
     env_info(cfg.env)  # an unknown environment errors here, before anything is written
     check_device_available(cfg.device)  # and a GPU run on a machine without one
     _buffer_duq(cfg, replay_buffer)  # and a caller's DUQ that the config does not describe
+    _is_prioritized(replay_buffer)  # and a prioritized buffer whose priorities cannot be updated
     files = RunFiles(cfg.run_dir())
     saved = files.read_config()
     if saved is not None:
@@ -849,6 +897,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     if ckpt is not None:
         check_same_settings(saved, settings, files.dir)
     update = make_update(agent, bf16=cfg.bf16)
+    update_priority = _priority_updater(replay_buffer, agent.loss)
     duq, duq_fit = _apply_duq(cfg, replay_buffer, ckpt and ckpt.get("duq")) if cfg.duq else (None, None)
     preprocess = _fit_preprocessing(cfg, replay_buffer, ckpt and ckpt.get("preprocess"))
     prepare = batch_transform(preprocess.get("state_loc"), preprocess.get("state_scale"), preprocess.get("reward_scale"))
@@ -986,6 +1035,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 prepare, prepare_device = prepare.to(batch.device), batch.device
             batch = prepare(batch)
         losses = update(batch, step % agent.actor_every == 0)
+        if update_priority is not None:
+            update_priority(batch)
         if step % agent.actor_every == 0:
             agent.updater.step()
         sums = losses if sums is None else sums + losses
