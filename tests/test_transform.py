@@ -48,7 +48,7 @@ def hand_built(seed=0):
 
 
 def full_buffer(td, cls=TensorDictReplayBuffer, storage=None):
-    rb = cls(storage=storage or LazyTensorStorage(len(td)), sampler=SamplerWithoutReplacement(), batch_size=len(td))
+    rb = cls(storage=storage if storage is not None else LazyTensorStorage(len(td)), sampler=SamplerWithoutReplacement(), batch_size=len(td))
     rb.extend(td)
     return rb
 
@@ -371,10 +371,14 @@ class TestCache:
 
     def test_memmap_storage_is_left_untouched(self, tmp_path):
         td, _, next_group = hand_built()
+        from tensordict import MemoryMappedTensor
+
         rb = full_buffer(td, storage=LazyMemmapStorage(100, scratch_dir=tmp_path))
+        assert isinstance(rb.storage._storage["next", "observation"], MemoryMappedTensor)
         files = sorted(p.name for p in tmp_path.rglob("*"))
         duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
         assert sorted(p.name for p in tmp_path.rglob("*")) == files
+        assert ("next", "duq_cluster") not in rb.storage._storage.keys(True)
         rb.append_transform(duq)
         batch = rb.sample()
         expected = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
@@ -530,6 +534,29 @@ class TestReplayBuffers:
         expected = duq.weights_[duq.predict(batch)]
         torch.testing.assert_close(w.squeeze(1), expected)
         assert sorted(set(round(v, 6) for v in w.squeeze(1).tolist())) == sorted(round(v, 6) for v in WEIGHTS)
+
+    @pytest.mark.parametrize("storage", [LazyTensorStorage, LazyMemmapStorage])
+    def test_a_buffer_saved_with_dumps_loads_back_its_fit(self, tmp_path, storage):
+        # TorchRL's rb.dumps saves the transforms' state_dict; rb.loads puts the fit back into an
+        # unfitted DUQ of a new buffer, and its cluster column (written on a tensor storage) with
+        # the storage
+        def new_storage(name):
+            return storage(100) if storage is LazyTensorStorage else storage(100, scratch_dir=tmp_path / name)
+
+        td, _, next_group = hand_built()
+        rb = full_buffer(td, storage=new_storage("saved"))
+        rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(rb))
+        rb.dumps(tmp_path / "rb")
+        loaded = TensorDictReplayBuffer(storage=new_storage("loaded"), sampler=SamplerWithoutReplacement(), batch_size=100)
+        loaded.append_transform(DUQTransform(n_clusters=3, seed=0))
+        loaded.loads(tmp_path / "rb")
+        duq = loaded.transform[0]
+        assert duq.is_fitted and sorted(duq.counts_.tolist()) == list(SIZES)
+        assert (("next", "duq_cluster") in loaded.storage[:].keys(True)) == (storage is LazyTensorStorage)
+        batch = loaded.sample()
+        idx = batch["index"]
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1),
+                                   td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
 
     def test_compose(self):
         td, _, next_group = hand_built()
