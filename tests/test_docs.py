@@ -5,13 +5,18 @@ import pytest
 
 import torchrl_duq
 import torchrl_duq.data
+import torchrl_duq.envs
 import torchrl_duq.functional
 import torchrl_duq.kmeans
 import torchrl_duq.objectives
 import torchrl_duq.sweep
 import torchrl_duq.train
 
-MODULES = [torchrl_duq, torchrl_duq.data, torchrl_duq.functional, torchrl_duq.kmeans, torchrl_duq.objectives, torchrl_duq.train, torchrl_duq.sweep]
+# every module whose public classes and functions each carry an example; torchrl_duq.report is
+# not among them: its functions read run directories, and tests/test_report.py checks each on
+# hand-built runs
+MODULES = [torchrl_duq, torchrl_duq.data, torchrl_duq.envs, torchrl_duq.functional, torchrl_duq.kmeans,
+           torchrl_duq.objectives, torchrl_duq.train, torchrl_duq.sweep]
 
 
 def public_callables():

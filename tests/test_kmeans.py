@@ -276,5 +276,11 @@ def test_cuda_matches_cpu():
     cpu = KMeans(4, seed=0).fit(x)
     gpu = KMeans(4, seed=0, device="cuda").fit(x)
     assert gpu.cluster_centers_.device.type == "cuda"
-    assert same_partition(gpu.labels_.cpu(), truth)
+    assert same_partition(gpu.labels_.cpu(), truth) and same_partition(gpu.labels_.cpu(), cpu.labels_)
     assert sorted(gpu.counts_.tolist()) == sorted(cpu.counts_.tolist())
+    # the centres DUQ assigns states with: each its cluster's mean, as on the CPU
+    labels = gpu.labels_.cpu()
+    for j in range(4):
+        torch.testing.assert_close(gpu.cluster_centers_[j].cpu(), x[labels == j].mean(0), atol=1e-4, rtol=1e-4)
+    assert gpu.inertia_ == pytest.approx(cpu.inertia_, rel=1e-4)
+    assert torch.equal(gpu.predict(x).cpu(), labels)

@@ -1,4 +1,5 @@
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -170,7 +171,9 @@ def test_report_command_on_real_runs(tmp_path, capsys):
             train(cfg, rb)
     assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "report")]) == 0
     out = capsys.readouterr().out
-    assert "| TD3+BC | original |" in out and "(n=2)" in out
+    # both seeds in each algorithm's hopper cell (BCQ's row could hold the n=2 of TD3+BC's)
+    for algo in ("TD3+BC", "BCQ"):
+        assert re.search(rf"\| {re.escape(algo)} \| original \| -?[0-9.]+ ± [0-9.]+ \(n=2\) \|", out), out
     assert (tmp_path / "report" / "curves_hopper.png").exists()
 
 

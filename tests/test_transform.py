@@ -386,12 +386,15 @@ class TestCache:
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
-def test_cuda_storage_matches_cpu():
+def test_cuda_storage_matches_cpu(monkeypatch):
     td, _, next_group = hand_built()
     rb = full_buffer(td.to("cuda"), storage=LazyTensorStorage(100, device="cuda"))
     duq = DUQTransform(n_clusters=3, seed=0).fit(rb)  # the cluster column's fingerprint runs on CUDA
     assert duq.cluster_centers_.device.type == "cuda"
+    assert rb.storage._storage["next", "duq_cluster"].device.type == "cuda"
     rb.append_transform(duq)
+    # every row's fingerprint checks out on CUDA: sampling reads the column and searches nothing
+    monkeypatch.setattr(DUQTransform, "_assign", lambda *a, **k: pytest.fail("a CUDA column's rows were searched"))
     batch = rb.sample()
     idx = batch["index"].cpu()
     expected = td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx])

@@ -54,19 +54,20 @@ def run_tutorial(monkeypatch, tmp_path):
 
 
 def test_duq_in_five_minutes(run_tutorial):
-    from torchrl_duq.functional import counts_to_weights
-
     ns = run_tutorial("duq_in_five_minutes.py")
     batch, duq, rb = ns["batch"], ns["duq"], ns["rb"]
     # the sampled reward is the original times the weight of s'
     expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1)
     torch.testing.assert_close(batch["next", "reward"], expected)
     assert not torch.equal(batch["next", "reward"], batch["next", "reward_original"])
-    # Figure 2 counts every dataset state once; Figure 3's weights are the transform's
-    assert int(duq.counts_.sum()) == len(rb) == ns["DATASET_SIZE"]
-    assert duq.counts_.numel() == ns["N_CLUSTERS"]
-    torch.testing.assert_close(duq.weights_, counts_to_weights(duq.counts_, (-10.0, 25.0)))
-    assert torch.equal(ns["counts"], torch.sort(duq.counts_).values)
+    # Figure 2 counts every dataset state once, in the region of its nearest centre; Figure 3's
+    # weights are the min-max scaled counts through the sigmoid on (-10, 25)
+    counted = torch.bincount(duq.predict(rb[:]["observation"]), minlength=ns["N_CLUSTERS"])
+    assert int(counted.sum()) == len(rb) == ns["DATASET_SIZE"]
+    assert torch.equal(ns["counts"], counted.sort().values.to(ns["counts"].dtype))
+    c = counted.double()
+    torch.testing.assert_close(duq.weights_.double(), torch.sigmoid(-10.0 + (c - c.min()) / (c.max() - c.min()) * 35.0),
+                               rtol=1e-6, atol=1e-7)
 
 
 def test_train_cql_with_duq(run_tutorial):

@@ -33,6 +33,11 @@ class EnvInfo:
         action_dim: the action size.
         gym_kwargs: extra keyword arguments for ``gymnasium.make``.
         max_episode_steps: the time limit of ``gym_id`` (Gymnasium's and D4RL's: 1000).
+
+    Examples:
+        >>> info = env_info("hopper")
+        >>> info.gym_id, info.obs_dim, info.action_dim
+        ('Hopper-v5', 11, 3)
     """
 
     name: str

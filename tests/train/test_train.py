@@ -813,7 +813,7 @@ def test_a_checkpoint_without_its_config_resumes_under_the_checkpoints_config(tm
     train(tiny(tmp_path, steps=15), hopper_data)
     saved = json.loads(files.config.read_text())
     files.config.unlink()
-    with pytest.raises(ConfigMismatchError):  # other settings than the checkpoint's
+    with pytest.raises(ConfigMismatchError, match="batch_size: saved 32 vs now 16"):  # not the checkpoint's
         train(tiny(tmp_path, steps=30, batch_size=16), hopper_data)
     assert not files.config.exists()
     result = train(tiny(tmp_path, steps=30), hopper_data)
@@ -985,6 +985,8 @@ def test_a_cuda_run_trains_there_and_resumes_exactly(tmp_path, hopper_data, algo
     train(tiny(tmp_path / "split", algo=algo, steps=30, device="cuda"), hopper_data)
     ckpt = torch.load(RunFiles(cfg.run_dir()).checkpoint, weights_only=False)
     assert ckpt["cuda_rng"] is not None
+    # the networks trained there (the checkpoint keeps their tensors' devices)
+    assert all(v.is_cuda for v in ckpt["loss"].values() if isinstance(v, torch.Tensor) and v.is_floating_point())
     got = RunFiles(cfg.run_dir()).read_evals()
     want = RunFiles(whole.run_dir()).read_evals()
     assert [r["returns"] for r in got] == [r["returns"] for r in want]
@@ -1209,9 +1211,12 @@ def test_resumed_duq_run_loads_its_fit(tmp_path, hopper_data, monkeypatch):
     monkeypatch.setattr(DUQTransform, "fit", lambda *a, **k: pytest.fail("refitted on resume"))
     resumed = fresh_buffer()
     result = train(cfg, resumed)
-    assert ("next", "duq_cluster") in resumed.storage._storage.keys(True)  # sampling stays a look-up
-    # sampling now searches the clusters instead of reading the fit's column: the same
-    # rewards, so the same evaluations as the run that was never stopped
+    # the loaded fit wrote its column: sampling reads each row's cluster, searching none
+    assert ("next", "duq_cluster") in resumed.storage._storage.keys(True)
+    with monkeypatch.context() as m:
+        m.setattr(DUQTransform, "_assign", lambda *a, **k: pytest.fail("a resumed run's sampling searched clusters"))
+        resumed.sample(32)
+    # the same rewards, so the same evaluations as the run that was never stopped
     got = RunFiles(cfg.run_dir()).read_evals()
     assert [row["step"] for row in got] == [15, 30, 45]
     assert without_timing(got) == without_timing(expected)
