@@ -33,6 +33,9 @@ class _Tree:
         if isinstance(index, torch.Tensor):
             index = index.cpu().numpy()
         if isinstance(value, torch.Tensor):
+            if value.numel() > 1 and value.dtype != torch.from_numpy(self.values[:0]).dtype:
+                # the compiled tree reads a tensor's memory as its own type
+                raise TypeError(f"a {value.dtype} tensor written to a tree of {self.values.dtype}")
             value = value.cpu().numpy()
         self.values[index] = value
 

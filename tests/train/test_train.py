@@ -656,18 +656,42 @@ def test_a_prioritized_buffers_priorities_become_the_td_errors_of_the_batches_tr
     torch.testing.assert_close(weight, (after_first[index] / after_first.min()) ** -0.5)
 
 
-def test_a_plain_replay_buffer_with_a_prioritized_sampler_is_refused_before_any_run_file(tmp_path, hopper_data,
-                                                                                     monkeypatch):
+def test_prioritized_buffers_whose_priorities_a_run_cannot_update_or_keep_are_refused_before_any_run_file(
+        tmp_path, hopper_data, monkeypatch):
     from segment_trees import use_python_trees
-    from torchrl.data import PrioritizedSampler, ReplayBuffer
+    from torchrl.data import PrioritizedSampler, ReplayBuffer, TensorDictPrioritizedReplayBuffer
 
     use_python_trees(monkeypatch)
-    rb = ReplayBuffer(storage=LazyTensorStorage(N), sampler=PrioritizedSampler(N, alpha=0.7, beta=0.5))
-    rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
     cfg = tiny(tmp_path)
-    with pytest.raises(TypeError, match="has no update_tensordict_priority.*make it a TensorDictReplayBuffer"):
-        train(cfg, rb)
-    assert not RunFiles(cfg.run_dir()).dir.exists()
+    plain = ReplayBuffer(storage=LazyTensorStorage(N), sampler=PrioritizedSampler(N, alpha=0.7, beta=0.5))
+    apart = TensorDictPrioritizedReplayBuffer(storage=LazyTensorStorage(N), alpha=0.7, beta=0.5, sync=False)
+    for rb, error, match in ((plain, TypeError, "has no update_tensordict_priority.*make it a TensorDictReplayBuffer"),
+                             (apart, ValueError, r"apart from its sampler \(sync=False\).*make it with sync=True")):
+        rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+        with pytest.raises(error, match=match):
+            train(cfg, rb)
+        assert not RunFiles(cfg.run_dir()).dir.exists()
+    # the default, sync=True, trains and updates its priorities
+    synced = TensorDictPrioritizedReplayBuffer(storage=LazyTensorStorage(N), alpha=0.7, beta=0.5)
+    synced.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+    first = torch.as_tensor(synced.sampler._sum_tree[torch.arange(N)])
+    train(tiny(tmp_path, steps=2, eval_interval=2, eval_episodes=1, eval_max_steps=5), synced)
+    assert not torch.equal(torch.as_tensor(synced.sampler._sum_tree[torch.arange(N)]), first)
+
+
+def test_an_update_keeps_the_losss_td_errors_on_the_batch_in_float32_only_when_asked(hopper_data):
+    # a prioritized run asks for them (a GPU batch's copy back costs a sync per step); a loss
+    # under autocast may write them in bfloat16, which the buffer's float32 trees cannot take
+    agent = make_agent(tiny(".", hidden=(16,)), make_env("hopper").action_spec, 11)
+
+    def to_bf16(module, args, output):
+        args[0].set("td_error", args[0].get("td_error").bfloat16())
+
+    agent.loss.register_forward_hook(to_bf16)
+    for keep, dtype in ((True, torch.float32), (False, torch.bfloat16)):
+        batch = hopper_data.sample(32)
+        make_update(agent, keep_priority=keep)(batch, True)
+        assert batch.get("td_error").dtype == dtype
 
 
 @pytest.mark.parametrize("sampling", ["without_replacement", "generator", "prioritized"])

@@ -440,7 +440,7 @@ def _check_values(replay_buffer) -> None:
 
 
 def make_update(
-    agent: Agent, *, bf16: bool = False
+    agent: Agent, *, bf16: bool = False, keep_priority: bool = False
 ) -> Callable[[TensorDictBase, bool], TensorDictBase]:
     """One gradient step on a batch: ``update(batch, update_actor) -> losses``.
 
@@ -449,9 +449,10 @@ def make_update(
     On steps with ``update_actor=False`` the actor's loss and optimiser are left out.
     With ``bf16`` the loss's forward runs under bfloat16 autocast on the loss's
     device (weights, gradients and optimiser state stay float32). A batch on
-    another device than the loss's (a CPU buffer, a GPU run) is moved to it; the TD
-    errors the loss writes (its ``priority`` key) are left on ``batch`` in float32,
-    for a prioritized buffer to read.
+    another device than the loss's (a CPU buffer, a GPU run) is moved to it. With
+    ``keep_priority`` the TD errors the loss writes (its ``priority`` key) are left on
+    ``batch`` in float32, for a prioritized buffer to read (from a GPU batch that is a
+    copy to the buffer's device at every step, so only a prioritized run asks for it).
 
     Examples:
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -476,10 +477,10 @@ def make_update(
             data = batch.to(device, non_blocking=True)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             out = agent.loss(data)
-        priority = data.get(agent.loss.tensor_keys.priority, None)
-        if priority is not None and (data is not batch or priority.dtype != torch.float32):
-            # the TD errors a prioritized buffer reads back from the batch it gave, in float32
-            batch.set(agent.loss.tensor_keys.priority, priority.to(batch.device, torch.float32))
+        if keep_priority:  # the TD errors a prioritized buffer reads back from the batch it gave
+            priority = data.get(agent.loss.tensor_keys.priority)
+            if data is not batch or priority.dtype != torch.float32:
+                batch.set(agent.loss.tensor_keys.priority, priority.to(batch.device, torch.float32))
         names = groups[update_actor]
         total = sum(out.get(k).float() for n in names for k in agent.loss_keys[n])
         for n in names:
@@ -649,10 +650,21 @@ def _is_prioritized(replay_buffer) -> bool:
     Raises:
         TypeError: a prioritized sampler in a buffer without ``update_tensordict_priority`` (a plain
             ``ReplayBuffer``).
+        ValueError: a prioritized buffer made with ``sync=False``, whose sampler is a
+            ``RandomSampler`` and whose priorities live apart.
     """
     from torchrl.data import PrioritizedSampler
 
-    if not isinstance(getattr(replay_buffer, "sampler", None), PrioritizedSampler):
+    sampler = getattr(replay_buffer, "sampler", None)
+    if getattr(type(replay_buffer), "prioritized_sampler", None) is not None and (
+        replay_buffer.prioritized_sampler is not sampler
+    ):
+        raise ValueError(
+            f"The replay buffer ({type(replay_buffer).__name__}) keeps its priorities apart from its sampler "
+            "(sync=False), so a run's checkpoint could not restore them: make it with sync=True (the "
+            "default); an offline run writes nothing to the buffer while it trains."
+        )
+    if not isinstance(sampler, PrioritizedSampler):
         return False
     if not hasattr(replay_buffer, "update_tensordict_priority"):
         raise TypeError(
@@ -896,8 +908,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     settings = json.loads(json.dumps(agent.settings))
     if ckpt is not None:
         check_same_settings(saved, settings, files.dir)
-    update = make_update(agent, bf16=cfg.bf16)
     update_priority = _priority_updater(replay_buffer, agent.loss)
+    update = make_update(agent, bf16=cfg.bf16, keep_priority=update_priority is not None)
     duq, duq_fit = _apply_duq(cfg, replay_buffer, ckpt and ckpt.get("duq")) if cfg.duq else (None, None)
     preprocess = _fit_preprocessing(cfg, replay_buffer, ckpt and ckpt.get("preprocess"))
     prepare = batch_transform(preprocess.get("state_loc"), preprocess.get("state_scale"), preprocess.get("reward_scale"))
