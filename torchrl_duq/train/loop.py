@@ -842,9 +842,10 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
             A buffer with a ``PrioritizedSampler`` gets the loss's TD errors as the
             priorities of each batch after its update (``update_tensordict_priority``, as
             TorchRL's training scripts do; the loss writes them under the buffer's
-            ``priority_key``). Give it a ``generator=`` for a run that draws the same
-            when resumed: without one, TorchRL's sampler draws from numpy's global RNG,
-            which the run neither seeds nor checkpoints.
+            ``priority_key``; one made with ``sync=False`` is refused). Give it a
+            ``generator=`` for a run that draws the same when resumed: without one,
+            TorchRL's sampler draws from numpy's global RNG, which the run neither seeds
+            nor checkpoints.
 
     Examples:
         >>> import tempfile
