@@ -1342,7 +1342,8 @@ def test_bf16_and_plain_kernels_train(tmp_path, hopper_data, monkeypatch, algo):
     for name, kwargs in (("bf16", {"bf16": True}), ("plain", {"fast_kernels": False})):
         result = train(tiny(tmp_path / name, algo, steps=15, **kwargs), hopper_data)
         assert result["all_finite"] and result["steps"] == 15
-    assert asked == [{"bf16": True}, {"bf16": False}]  # the run's switch reaches the update
+    # the run's switch reaches the update (and a buffer without priorities keeps no TD errors)
+    assert asked == [{"bf16": True, "keep_priority": False}, {"bf16": False, "keep_priority": False}]
 
 
 @pytest.mark.parametrize("algo", sorted(ALGOS))
