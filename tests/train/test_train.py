@@ -39,6 +39,11 @@ def hopper_data():
     return rollout_buffer()
 
 
+def rows_of(rb):
+    """A buffer's transitions as data for a new buffer: without the cluster column a DUQ fit wrote."""
+    return rb.storage[:N].exclude(("next", "duq_cluster"))
+
+
 def tiny(tmp_path, algo="td3bc", **kwargs):
     defaults = dict(
         algo=algo,
@@ -627,7 +632,7 @@ def test_a_prioritized_buffers_priorities_become_the_td_errors_of_the_batches_tr
     key = "td_error" if algo != "cql" else "my_priority"  # a buffer's own priority key: the loss writes there
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), sampler=PrioritizedSampler(N, alpha=0.7, beta=0.5),
                                 priority_key=key)
-    rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+    rb.extend(rows_of(hopper_data))
     first = torch.as_tensor(rb.sampler._sum_tree[torch.arange(N)])
     batches = []
 
@@ -667,13 +672,13 @@ def test_prioritized_buffers_whose_priorities_a_run_cannot_update_or_keep_are_re
     apart = TensorDictPrioritizedReplayBuffer(storage=LazyTensorStorage(N), alpha=0.7, beta=0.5, sync=False)
     for rb, error, match in ((plain, TypeError, "has no update_tensordict_priority.*make it a TensorDictReplayBuffer"),
                              (apart, ValueError, r"apart from its sampler \(sync=False\).*make it with sync=True")):
-        rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+        rb.extend(rows_of(hopper_data))
         with pytest.raises(error, match=match):
             train(cfg, rb)
         assert not RunFiles(cfg.run_dir()).dir.exists()
     # the default, sync=True, trains and updates its priorities
     synced = TensorDictPrioritizedReplayBuffer(storage=LazyTensorStorage(N), alpha=0.7, beta=0.5)
-    synced.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+    synced.extend(rows_of(hopper_data))
     first = torch.as_tensor(synced.sampler._sum_tree[torch.arange(N)])
     train(tiny(tmp_path, steps=2, eval_interval=2, eval_episodes=1, eval_max_steps=5), synced)
     assert not torch.equal(torch.as_tensor(synced.sampler._sum_tree[torch.arange(N)]), first)
@@ -707,7 +712,7 @@ def test_a_resumed_run_draws_on_from_its_buffers_sampler_and_generator(tmp_path,
         if sampling == "prioritized":  # its trees change every step, drawn with the buffer's generator
             kwargs["sampler"] = PrioritizedSampler(N, alpha=0.7, beta=0.5)
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), **kwargs)
-        rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+        rb.extend(rows_of(hopper_data))
         return rb
 
     whole = tiny(tmp_path / "whole", steps=45, checkpoint_interval=5)
@@ -724,7 +729,7 @@ def test_a_resumed_run_draws_on_from_its_buffers_sampler_and_generator(tmp_path,
     assert without_timing(RunFiles(cfg.run_dir()).read_evals()) == without_timing(expected)
     # a buffer that samples otherwise cannot resume it: it would not draw on as it did
     other = TensorDictReplayBuffer(storage=LazyTensorStorage(N))
-    other.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+    other.extend(rows_of(hopper_data))
     later = tiny(tmp_path / "killed", steps=60, checkpoint_interval=5)
     expected_diff = {"without_replacement": "sampler_type: saved 'SamplerWithoutReplacement' vs now 'RandomSampler'",
                      "generator": "generator: saved True vs now False",
@@ -1109,7 +1114,7 @@ def test_dataset_values_a_reader_got_wrong_error_before_training(tmp_path, hoppe
     monkeypatch.setattr(loop, "make_agent", lambda *a: pytest.fail("training started"))
 
     def buffer(edit):
-        data = hopper_data.storage[:N].exclude(("next", "duq_cluster")).clone()
+        data = rows_of(hopper_data).clone()
         edit(data)
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N))
         rb.extend(data)
@@ -1215,7 +1220,7 @@ def test_resumed_duq_run_loads_its_fit(tmp_path, hopper_data, monkeypatch):
 
     def fresh_buffer():  # the same transitions, without the transforms a run appends
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N))
-        rb.extend(hopper_data.storage[:N].exclude(("next", "duq_cluster")))
+        rb.extend(rows_of(hopper_data))
         return rb
 
     whole = tiny(tmp_path / "whole", "td3bc", duq=True, n_clusters=8, steps=45, checkpoint_interval=5)
