@@ -11,6 +11,8 @@ timed blocks so that a noisy neighbour on the CPU slows both alike.
 - ``ours``: :func:`torchrl_duq.train.make_update` on the factories' agent with
   ``fast_kernels`` (fused Adam, a loop over the Q networks, in-place ReLU);
   ``ours+bf16`` adds CPU bfloat16 autocast.
+- ``ours, full loss on delayed steps`` (TD3+BC): ours, but its delayed steps run the
+  whole loss and drop the actor's terms, as before the agent's ``critic_loss``.
 - ``--compile``: ours' update around ``torch.compile(loss)`` (forward and backward
   through AOTAutograd; the optimiser steps stay eager, as they graph-break), on
   TorchRL's default vmap networks, since with ``deactivate_vmap`` the compiled
@@ -107,21 +109,24 @@ def ours_step(agent, bf16: bool = False):
     return step
 
 
-def loss_trajectory(agent, update, batches) -> torch.Tensor:
-    """``[steps, losses]``: the losses of ``update`` over ``batches`` (seeded alike for every caller)."""
+def loss_trajectory(agent, update, batches) -> list[dict[str, float]]:
+    """Each step's losses of ``update`` over ``batches`` (seeded alike for every caller)."""
     torch.manual_seed(1)
     rows = []
     for i, batch in enumerate(batches):
         losses = update(batch.clone(), i % agent.actor_every == 0)
         if i % agent.actor_every == 0:
             agent.updater.step()
-        rows.append(torch.stack([losses[k].float().cpu() for k in sorted(losses.keys())]))
-    return torch.stack(rows)
+        rows.append({k: float(v) for k, v in losses.items()})
+    return rows
 
 
-def relative_difference(reference: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-    """The largest relative difference of each step's losses."""
-    return ((other - reference).abs() / reference.abs().clamp_min(1e-3)).amax(1)
+def relative_difference(reference: list[dict], other: list[dict]) -> torch.Tensor:
+    """The largest relative difference of each step's losses, over the terms both computed
+    (ours leaves the actor's out of TD3+BC's delayed steps; plain computes and drops it)."""
+    return torch.tensor([
+        max(abs(b[k] - a[k]) / max(abs(a[k]), 1e-3) for k in a.keys() & b.keys()) for a, b in zip(reference, other)
+    ])
 
 
 def equivalence(plain_cfg, cfg, spec, obs_dim, rb, steps: int, bf16: bool = False) -> str:
@@ -207,7 +212,12 @@ def main() -> None:
         torch.manual_seed(0)
         variants["plain"] = (plain_step(make_agent(plain_cfg, spec, info.obs_dim)), rb)
         torch.manual_seed(0)
-        variants["ours"] = (ours_step(make_agent(cfg, spec, info.obs_dim)), rb)
+        agent = make_agent(cfg, spec, info.obs_dim)
+        variants["ours"] = (ours_step(agent), rb)
+        if agent.critic_loss is not None:  # TD3+BC: its delayed steps as before, the full loss less the actor's terms
+            torch.manual_seed(0)
+            full = dataclasses.replace(make_agent(cfg, spec, info.obs_dim), critic_loss=None)
+            variants["ours, full loss on delayed steps"] = (ours_step(full), rb)
         if args.bf16:
             torch.manual_seed(0)
             variants["ours+bf16"] = (ours_step(make_agent(cfg, spec, info.obs_dim), bf16=True), rb)
@@ -235,6 +245,12 @@ def main() -> None:
             paired = [v / p for v, p in zip(values, speeds["plain"])]
             print(f"| {algo} | {name} | {med:.1f} ({', '.join(f'{v:.1f}' for v in values)}) | {med / base:.2f} "
                   f"(paired blocks {min(paired):.2f}–{max(paired):.2f}) |", flush=True)
+        full = speeds.get("ours, full loss on delayed steps")
+        if full:
+            paired = [v / f for v, f in zip(speeds["ours"], full)]
+            print(f"# {algo}: ours / ours with the full loss on delayed steps: "
+                  f"{statistics.median(speeds['ours']) / statistics.median(full):.2f} "
+                  f"(paired blocks {min(paired):.2f}–{max(paired):.2f}, median {statistics.median(paired):.2f})", flush=True)
         if duq_rb is not None:
             extra = duq_cost(rb, duq_rb)
             update_ms = 1e3 / statistics.median(speeds["ours"])

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import math
 import os
@@ -123,6 +124,39 @@ def test_update_trains_each_parameter_group(hopper_data):
     assert not all(torch.equal(a, p) for a, p in zip(actor, agent.optimizers["actor"].param_groups[0]["params"]))
 
 
+def test_td3bcs_delayed_steps_leave_the_actor_loss_out_and_train_as_the_full_loss(hopper_data):
+    # TorchRL's TD3+BC script runs qvalue_loss alone on the steps between actor updates; the
+    # loss's forward computed the actor's loss there too, only to drop it
+    cfg = tiny(".", "td3bc").validate()
+    spec = make_env("hopper").action_spec
+    torch.manual_seed(0)
+    ours = make_agent(cfg, spec, 11)
+    torch.manual_seed(0)
+    full = dataclasses.replace(make_agent(cfg, spec, 11), critic_loss=None)
+    actor_losses, actor_loss = [], ours.loss.actor_loss
+    ours.loss.actor_loss = lambda td: actor_losses.append(1) or actor_loss(td)
+    batches = [hopper_data.sample(32) for _ in range(6)]
+    runs = []
+    for agent in (ours, full):
+        update, rows, given = make_update(agent, keep_priority=True), [], [b.clone() for b in batches]
+        torch.manual_seed(1)
+        for i, batch in enumerate(given):
+            rows.append(update(batch, i % 2 == 0))
+            if i % 2 == 0:
+                agent.updater.step()
+        runs.append((rows, given, torch.get_rng_state()))
+    assert len(actor_losses) == 3  # steps 0, 2 and 4 only
+    (rows, given, _), (full_rows, full_given, _) = runs
+    assert [sorted(r.keys()) for r in rows] == [["loss_actor", "loss_qvalue"], ["loss_qvalue"]] * 3
+    for r, f in zip(rows, full_rows):  # the same losses, to the bit...
+        assert all(torch.equal(r[k], f[k]) for k in r.keys())
+    for b, f in zip(given, full_given):  # ...the same TD errors for a prioritized buffer...
+        assert torch.equal(b["td_error"], f["td_error"]) and b["td_error"].shape == (32,)
+    for (name, a), b in zip(ours.loss.state_dict().items(), full.loss.state_dict().values()):  # ...and weights
+        assert torch.equal(a, b), name
+    assert torch.equal(runs[0][2], runs[1][2])  # the same draws: later steps' noise is unchanged
+
+
 @pytest.mark.parametrize("algo", sorted(ALGOS))
 def test_the_loop_steps_every_optimiser_and_the_targets(tmp_path, hopper_data, monkeypatch, algo):
     # the loop's own bookkeeping: every optimiser steps each update but the actor's, which (with
@@ -190,13 +224,15 @@ def test_each_optimiser_minimises_the_loss_terms_of_its_parameters(hopper_data, 
             torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-def test_evaluation_rows_hold_the_intervals_numbers(tmp_path, hopper_data, monkeypatch):
-    # what Table 1 is made of: each row's epoch, returns, scores and interval-mean losses
+@pytest.mark.parametrize("algo", ["sac", "td3bc"])
+def test_evaluation_rows_hold_the_intervals_numbers(tmp_path, hopper_data, monkeypatch, algo):
+    # what Table 1 is made of: each row's epoch, returns, scores and interval-mean losses (each
+    # over the updates that computed it: TD3+BC's actor loss over its actor steps)
     from torchrl_duq.envs import normalized_score
 
     seen = []
     monkeypatch.setattr(loop, "make_update", counting_updates(seen))
-    cfg = tiny(tmp_path, "sac")
+    cfg = tiny(tmp_path, algo)
     train(cfg, hopper_data)
     evals = RunFiles(cfg.run_dir()).read_evals()
     assert [row["step"] for row in evals] == [15, 30] and len(seen) == 30
@@ -208,8 +244,13 @@ def test_evaluation_rows_hold_the_intervals_numbers(tmp_path, hopper_data, monke
         scores = normalized_score("hopper", row["returns"])
         assert row["score_mean"] == pytest.approx(float(torch.as_tensor(scores).double().mean()), rel=1e-6)
         interval = seen[15 * i : 15 * (i + 1)]
-        for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
-            assert row[key] == pytest.approx(np.mean([u[key] for u in interval]), rel=1e-5)
+        keys = [k for ks in LOSS_KEYS[algo].values() for k in ks]
+        assert sorted(k for k in row if k.startswith("loss_")) == sorted(keys)
+        for key in keys:
+            computed = [u[key] for u in interval if key in u]
+            # TD3+BC's actor steps are the even ones: 8 of steps 0-14, 7 of 15-29
+            assert len(computed) == (15 if algo == "sac" or key != "loss_actor" else [8, 7][i])
+            assert row[key] == pytest.approx(np.mean(computed), rel=1e-5)
 
 
 def test_evaluation_is_deterministic_and_seeded():
@@ -618,6 +659,27 @@ def test_run_killed_between_evaluations_resumes_from_its_last_checkpoint(tmp_pat
     # Same batches, same updates, same means over each interval as the run that was never stopped.
     assert without_timing(evals) == without_timing(expected)
     assert all(row["updates_per_s"] > 0 for row in evals)
+
+
+def test_a_checkpoint_from_before_per_term_counts_resumes_as_the_run_would_have_gone_on(tmp_path, hopper_data,
+                                                                                     monkeypatch):
+    # such a checkpoint holds its interval's loss sums as a TensorDict, each over "count" updates
+    from tensordict import TensorDict
+
+    whole = tiny(tmp_path / "whole", "sac", checkpoint_interval=5)
+    train(whole, hopper_data)
+    cfg = tiny(tmp_path / "killed", "sac", checkpoint_interval=5)
+    files = RunFiles(cfg.run_dir())
+    monkeypatch.setattr(loop, "make_update", counting_updates([], die_after=22))
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, hopper_data)
+    ckpt = torch.load(files.checkpoint, weights_only=False)
+    assert ckpt.pop("terms") == {"loss_actor": 5, "loss_alpha": 5, "loss_qvalue": 5}
+    ckpt["sums"] = TensorDict(ckpt["sums"], [])
+    torch.save(ckpt, files.checkpoint)
+    monkeypatch.setattr(loop, "make_update", make_update)
+    train(cfg, hopper_data)
+    assert without_timing(files.read_evals()) == without_timing(RunFiles(whole.run_dir()).read_evals())
 
 
 @pytest.mark.parametrize("algo", ALGOS)

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import TensorSpec
@@ -57,6 +58,10 @@ class Agent:
         updater: the :class:`~torchrl.objectives.SoftUpdate` of the target networks.
         actor_every: the actor optimiser (and the target update) runs every this
             many steps (TD3+BC's policy delay); 1 elsewhere.
+        critic_loss: with ``actor_every > 1``, the loss of the steps between: the
+            critics' terms alone, without computing the actor's (which those steps do
+            not minimise), and the TD errors under the loss's ``priority`` key, as
+            ``loss`` writes them. None: such steps run ``loss`` and drop the actor's terms.
         settings: the algorithm's settings that are not :class:`TrainConfig` fields
             (the loss's keyword arguments, the temperature's learning rate...): run
             files record them, and a run resumes only under the same ones.
@@ -76,6 +81,7 @@ class Agent:
     updater: SoftUpdate
     actor_every: int = 1
     settings: dict = field(default_factory=dict)
+    critic_loss: Callable[[TensorDictBase], TensorDictBase] | None = None
 
 
 def _params(*groups) -> list[nn.Parameter]:
@@ -274,8 +280,17 @@ def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
         "critic": _adam(_params(loss.qvalue_network_params), critic_lr, cfg),
     }
     keys = {"actor": ("loss_actor",), "critic": ("loss_qvalue",)}
+
+    def critic_loss(batch: TensorDictBase) -> TensorDictBase:
+        # TorchRL's TD3+BC script on its delayed steps: qvalue_loss alone. The actor's loss
+        # draws no random numbers, so leaving it out changes no later draw.
+        value, metadata = loss.qvalue_loss(batch)
+        batch.set(loss.tensor_keys.priority, metadata["td_error"].detach().max(0)[0])
+        return TensorDict({"loss_qvalue": value})
+
     return Agent(
-        loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), actor_every=2, settings=_settings(kwargs, actor_every=2)
+        loss, actor, optimizers, keys, SoftUpdate(loss, tau=cfg.tau), actor_every=2,
+        settings=_settings(kwargs, actor_every=2), critic_loss=critic_loss,
     )
 
 

@@ -446,7 +446,9 @@ def make_update(
 
     The losses of all optimisers are summed and back-propagated once (TorchRL's
     losses detach what each optimiser must not move), then every optimiser steps.
-    On steps with ``update_actor=False`` the actor's loss and optimiser are left out.
+    On steps with ``update_actor=False`` the actor's loss and optimiser are left out:
+    the agent's ``critic_loss`` runs instead of its loss where it has one (TD3+BC's
+    delayed steps then compute no actor loss), and ``losses`` lack the actor's terms.
     With ``bf16`` the loss's forward runs under bfloat16 autocast on the loss's
     device (weights, gradients and optimiser state stay float32). A batch on
     another device than the loss's (a CPU buffer, a GPU run) is moved to it. With
@@ -469,14 +471,16 @@ def make_update(
     """
     groups = {True: list(agent.optimizers), False: [n for n in agent.optimizers if n != "actor"]}
     loss_names = sorted({k for keys in agent.loss_keys.values() for k in keys})
+    critic_names = sorted({k for n in groups[False] for k in agent.loss_keys[n]})
     device = next(agent.loss.parameters()).device
 
     def update(batch: TensorDictBase, update_actor: bool) -> TensorDictBase:
         data = batch
         if device.type != "cpu" and batch.device != device:  # a CPU buffer feeding a GPU run
             data = batch.to(device, non_blocking=True)
+        critic_only = not update_actor and agent.critic_loss is not None
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            out = agent.loss(data)
+            out = agent.critic_loss(data) if critic_only else agent.loss(data)
         if keep_priority:  # the TD errors a prioritized buffer reads back from the batch it gave
             priority = data.get(agent.loss.tensor_keys.priority)
             if data is not batch or priority.dtype != torch.float32:
@@ -488,7 +492,7 @@ def make_update(
         total.backward()
         for n in names:
             agent.optimizers[n].step()
-        return out.select(*loss_names).detach()
+        return out.select(*(critic_names if critic_only else loss_names)).detach()
 
     return update
 
@@ -920,8 +924,9 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
 
     step, evals, logger_state = 0, [], None
     cpu = cpu_model()
-    # running loss sums since the last evaluation, and the training seconds they took
-    sums, count, interval_s = None, 0, 0.0
+    # running loss sums since the last evaluation and the updates each was summed over (TD3+BC's
+    # actor loss: its own steps only), the updates, and the training seconds they took
+    sums, terms, count, interval_s = {}, {}, 0, 0.0
     if ckpt is not None:
         agent.loss.load_state_dict(ckpt["loss"])
         for name, opt in agent.optimizers.items():
@@ -934,7 +939,9 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         step, evals, logger_state = ckpt["step"], ckpt["evals"], ckpt["logger"]
         if cfg.logger not in RESUMABLE_LOGGERS or ckpt.get("logger_type", cfg.logger) != cfg.logger:
             logger_state = None  # TorchRL resumes only these loggers, each from its own state
-        sums, count, interval_s = ckpt.get("sums"), ckpt.get("count", 0), ckpt.get("interval_s", 0.0)
+        count, interval_s = ckpt.get("count", 0), ckpt.get("interval_s", 0.0)
+        sums = {} if ckpt.get("sums") is None else dict(ckpt["sums"].items())  # a TensorDict before "terms"
+        terms = ckpt.get("terms", dict.fromkeys(sums, count))  # before "terms": every term on every update
         _keep_rows_the_checkpoint_lacks(files, evals, saved)
         files.write_evals(evals)
     else:
@@ -987,6 +994,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 "logger": None if logger is None else logger.state_dict(),
                 "logger_type": cfg.logger,
                 "sums": sums,
+                "terms": terms,
                 "count": count,
                 "interval_s": interval_s + time.perf_counter() - tic,
                 "duq": None if duq is None else {"state": duq.state_dict(), "summary": duq_fit},
@@ -995,7 +1003,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         )
 
     def evaluate_here() -> None:  # the evaluation row of ``step``, then a checkpoint and the rows
-        nonlocal sums, count, interval_s, tic
+        nonlocal sums, terms, count, interval_s, tic
         train_time = interval_s + time.perf_counter() - tic
         returns = evaluate(
             agent.policy,
@@ -1021,12 +1029,12 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             "cpu": cpu,
             "threads": torch.get_num_threads(),
             "device": torch.device(cfg.device).type,
-            **{k: float(v) / count for k, v in sums.items()},
+            **{k: float(v) / terms[k] for k, v in sums.items()},
         }
         evals.append(row)
         if not other_data:
             _compare_with_previous(files, row)
-        sums, count, interval_s, tic = None, 0, 0.0, time.perf_counter()
+        sums, terms, count, interval_s, tic = {}, {}, 0, 0.0, time.perf_counter()
         checkpoint()
         files.write_evals(evals)
         if logger is not None:  # after the checkpoint: a run resumed from it logs each step once
@@ -1052,7 +1060,9 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             update_priority(batch)
         if step % agent.actor_every == 0:
             agent.updater.step()
-        sums = losses if sums is None else sums + losses
+        for key, value in losses.items():
+            sums[key] = sums[key] + value if key in sums else value
+            terms[key] = terms.get(key, 0) + 1
         count += 1
         step += 1
         bar.update(1)
