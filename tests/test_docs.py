@@ -9,13 +9,13 @@ import torchrl_duq.envs
 import torchrl_duq.functional
 import torchrl_duq.kmeans
 import torchrl_duq.objectives
+import torchrl_duq.report
 import torchrl_duq.sweep
 import torchrl_duq.train
 
-# every module whose public classes and functions each carry an example; torchrl_duq.report is
-# not among them: its functions read run directories, and tests/test_report.py checks each on
-# hand-built runs
-MODULES = [torchrl_duq, torchrl_duq.data, torchrl_duq.envs, torchrl_duq.functional, torchrl_duq.kmeans,
+# every module whose public classes and functions each carry an example (report's add_arguments
+# and run are the protocol torchrl_duq.cli calls on each command module, left out of __all__ as sweep's are)
+MODULES = [torchrl_duq, torchrl_duq.data, torchrl_duq.envs, torchrl_duq.functional, torchrl_duq.kmeans, torchrl_duq.report,
            torchrl_duq.objectives, torchrl_duq.train, torchrl_duq.sweep]
 
 

@@ -37,7 +37,6 @@ from torchrl_duq.train.loop import RunFiles
 
 __all__ = [
     "PAPER_TABLE1",
-    "add_arguments",
     "collect_grid_runs",
     "collect_runs",
     "grid_status",
@@ -46,7 +45,6 @@ __all__ = [
     "paper_epochs",
     "plot_curves",
     "readme",
-    "run",
     "sweep_table",
     "table1",
     "update_speeds",
@@ -126,7 +124,23 @@ def _stale_settings(config: dict) -> str | None:
 
 
 def collect_runs(runs_dir: str | Path) -> list[dict]:
-    """Every run under ``runs_dir``: ``{"dir", "config", "evals", "result"}`` (``result`` None if unfinished)."""
+    """Every run under ``runs_dir``: ``{"dir", "config", "evals", "result"}`` (``result`` None if unfinished).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_duq import make_env
+        >>> from torchrl_duq.train import TrainConfig, train
+        >>> data = make_env("hopper", seed=0).rollout(200, break_when_any_done=False)
+        >>> out = tempfile.mkdtemp()
+        >>> for seed in (0, 1):
+        ...     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200))
+        ...     _ = rb.extend(data)
+        ...     _ = train(TrainConfig(algo="td3bc", dataset="hopper-random", seed=seed, steps=20, batch_size=32,
+        ...         hidden=(16,), eval_interval=10, eval_episodes=1, eval_max_steps=20, out_dir=out, progress=False), rb)
+        >>> [(run["config"]["seed"], run["result"]["steps"], len(run["evals"])) for run in collect_runs(out)]
+        [(0, 20, 2), (1, 20, 2)]
+    """
     runs = [_read_run(config.parent) for config in sorted(Path(runs_dir).rglob("config.json"))]
     return [run for run in runs if run is not None]
 
@@ -262,6 +276,18 @@ def table1(runs: list[dict], *, file_decimals: dict[str, int] | None = None) -> 
 
     ``file_decimals`` (per environment) prints the dataset files' return means in the mixed-file
     warnings; by default the decimals that tell ``runs``' files apart.
+
+    Examples:
+        >>> from torchrl_duq.train import TrainConfig
+        >>> def run(duq, seed, score):
+        ...     cfg = TrainConfig(algo="cql", dataset="hopper-medium", duq=duq, seed=seed).validate().to_dict()
+        ...     return {"config": cfg, "result": {"steps": 50000, "final_score": score}}
+        >>> print(table1([run(False, 0, 20.0), run(False, 1, 30.0), run(True, 0, 33.0), {**run(True, 1, 0.0), "result": None}]))
+        | Algorithm | Reward | hopper-medium |
+        |---|---|---|
+        | CQL | original | 25.00 ± 5.00 (n=2) |
+        | CQL | DUQ | **33.00 (n=1)** |
+        <BLANKLINE>
     """
     finished = [run for run in runs if run["result"] is not None]
     if not finished:
@@ -386,7 +412,23 @@ def _curve_key(run: dict) -> tuple:
 
 
 def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> list[Path]:
-    """One learning-curve PNG per environment; returns their paths."""
+    """One learning-curve PNG per environment; returns their paths.
+
+    Each curve is one algorithm and reward (and DUQ setting and dataset): the mean over its
+    seeds at the steps all of them reached, a moving average of ``window`` evaluations, with
+    a band of one SD where there are two seeds or more.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_duq.train import TrainConfig
+        >>> def run(duq, seed, scores):
+        ...     cfg = TrainConfig(algo="cql", dataset="hopper-medium", duq=duq, seed=seed).validate().to_dict()
+        ...     rows = [{"step": 5000 * (i + 1), "epoch": 1.28 * (i + 1), "score_mean": s} for i, s in enumerate(scores)]
+        ...     return {"config": cfg, "evals": rows, "result": None}
+        >>> runs = [run(False, 0, [10.0, 20.0]), run(False, 1, [12.0, 24.0]), run(True, 0, [15.0, 30.0])]
+        >>> [path.name for path in plot_curves(runs, tempfile.mkdtemp())]
+        ['curves_hopper.png']
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -450,6 +492,15 @@ def grid_status(grid_path: str | Path) -> dict:
         (counted from their last evaluation, as a resumed run may redo the steps after it);
         ``stale`` lists ``(run_dir, how)`` for the runs finished under other algorithm settings than
         this code's (counted as not started: they train again from step 0 once moved away).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> grid = Path(tempfile.mkdtemp()) / "grid.yaml"
+        >>> _ = grid.write_text(f"out_dir: {grid.parent}\\nbase:\\n  steps: 1000\\ngrid:\\n  algo: [cql, iql]\\n  seed: [0, 1]\\n")
+        >>> status = grid_status(grid)
+        >>> status["runs"], status["finished"], status["not_started"], status["steps_left"]
+        (4, 0, 4, {'cql': 2000, 'iql': 2000})
     """
     from torchrl_duq.sweep import expand_grid, load_grid
 
@@ -651,6 +702,25 @@ def sweep_table(runs: list[dict], value: str = "score") -> str:
 
     ``value="score"``: mean ± SD (n) of the final normalised score; ``value="kept"``: the
     mean (n) of the fits' weight per dataset state, the share of the reward DUQ keeps.
+
+    Examples:
+        >>> from torchrl_duq.train import TrainConfig
+        >>> def run(score, **setting):
+        ...     cfg = TrainConfig(algo="iql", dataset="hopper-medium", duq=True, **setting).validate().to_dict()
+        ...     return {"config": cfg, "result": {"final_score": score, "duq_fit": {"state_weight_mean": score / 100}}}
+        >>> runs = [run(30.0, n_clusters=256), run(34.0, n_clusters=256, seed=1), run(28.0, sigmoid_range=(-5.0, 5.0))]
+        >>> print(sweep_table(runs))
+        | clusters | range [-10, 25] | range [-5, 5] |
+        |---|---|---|
+        | 256 | 32.00 ± 2.00 (n=2) | – |
+        | 1024 | – | 28.00 (n=1) |
+        <BLANKLINE>
+        >>> print(sweep_table(runs, "kept"))
+        | clusters | range [-10, 25] | range [-5, 5] |
+        |---|---|---|
+        | 256 | 0.320 (n=2) | – |
+        | 1024 | – | 0.280 (n=1) |
+        <BLANKLINE>
     """
     scores = _by_setting(runs, value)
     fmt = (lambda v: _mean_sd(v)[1]) if value == "score" else _mean_n
@@ -1071,7 +1141,26 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
 
 def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), command: str = "torchrl-duq report") -> str:
     """The results page (``README.md``) of ``runs`` (Table 1 runs) and ``sweeps`` (DUQ-settings sweeps,
-    the runs of each; one section each)."""
+    the runs of each; one section each), with the progress of ``grids`` (grid files).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_duq import make_env
+        >>> from torchrl_duq.train import TrainConfig, train
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200))
+        >>> _ = rb.extend(make_env("hopper", seed=0).rollout(200, break_when_any_done=False))
+        >>> out = tempfile.mkdtemp()
+        >>> _ = train(TrainConfig(algo="td3bc", dataset="hopper-random", steps=20, batch_size=32, hidden=(16,),
+        ...     eval_interval=10, eval_episodes=1, eval_max_steps=20, out_dir=out, progress=False), rb)
+        >>> page = readme(collect_runs(out))
+        >>> print("\\n".join(page.splitlines()[:3]))
+        # Results: DUQ on our medium datasets
+        <BLANKLINE>
+        Generated by `torchrl-duq report` from the run files (1 run, 1 finished). Do not edit by hand: rerun the command.
+        >>> "| TD3+BC | original |" in page
+        True
+    """
     stale = list({Path(r["dir"]).resolve(): r for r in [*runs, *(r for sweep in sweeps for r in sweep)]
                   if _is_stale(r)}.values())
     runs, sweeps = _current(runs), [_current(sweep) for sweep in sweeps]
@@ -1212,6 +1301,22 @@ def write_report(
 
     Returns:
         ``{"table": markdown, "table_path": Path, "readme_path": Path, "plots": [Path, ...], "runs": int}``.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_duq import make_env
+        >>> from torchrl_duq.train import TrainConfig, train
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200))
+        >>> _ = rb.extend(make_env("hopper", seed=0).rollout(200, break_when_any_done=False))
+        >>> out = tempfile.mkdtemp()
+        >>> _ = train(TrainConfig(algo="td3bc", dataset="hopper-random", steps=20, batch_size=32, hidden=(16,),
+        ...     eval_interval=10, eval_episodes=1, eval_max_steps=20, out_dir=out, progress=False), rb)
+        >>> report = write_report(out, f"{out}/report")
+        >>> report["runs"], report["table_path"].name, report["readme_path"].name, [p.name for p in report["plots"]]
+        (1, 'table1.md', 'README.md', ['curves_hopper.png'])
+        >>> print(report["table"].splitlines()[0])
+        | Algorithm | Reward | hopper-random |
     """
     moving_average([], window)  # a bad window is refused before anything is written
     runs = collect_runs(runs_dir)
