@@ -1055,10 +1055,11 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             if batch.device != prepare_device:  # a buffer on a GPU: the statistics go where its batches are
                 prepare, prepare_device = prepare.to(batch.device), batch.device
             batch = prepare(batch)
-        losses = update(batch, step % agent.actor_every == 0)
+        update_actor = step % agent.actor_every == 0
+        losses = update(batch, update_actor)
         if update_priority is not None:
             update_priority(batch)
-        if step % agent.actor_every == 0:
+        if update_actor:
             agent.updater.step()
         for key, value in losses.items():
             sums[key] = sums[key] + value if key in sums else value
