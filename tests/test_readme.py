@@ -15,7 +15,7 @@ def test_usage_example_runs(capsys):
     exec(compile(block, "README.md", "exec"), namespace)
     batch, duq = namespace["batch"], namespace["duq"]
     # every sampled reward is the original times its next state's weight
-    expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(1)
+    expected = batch["next", "reward_original"] * duq.weight(batch["next", "observation"]).unsqueeze(1)
     torch.testing.assert_close(batch["next", "reward"], expected)
     assert "tensor(" in capsys.readouterr().out
 

@@ -57,6 +57,12 @@ def expected_weight(groups):
     return torch.tensor(WEIGHTS)[groups]
 
 
+def hand_built_rows(batch):
+    """The hand-built rows a batch holds, told apart by their original rewards (``linspace(-1, 2, 100)``):
+    for buffers that return no ``"index"``, or may store rows in another order."""
+    return ((batch["next", "reward_original"].squeeze(-1) + 1.0) * 33.0).round().long()
+
+
 class TestExactValues:
     def test_counts_weights_and_reward(self):
         td, group, next_group = hand_built()
@@ -293,7 +299,9 @@ class TestCache:
         rb.append_transform(duq)
         with pytest.warns(UserWarning, match="None of the 100 sampled rows.*If the stored data were replaced, the weights are right"):
             batch = rb.sample()
-        expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(1)
+        # the new rows' s' (fitted on the old rows' states, whose groups the new ones share)
+        new_next_group = hand_built(seed=1)[2].flip(0)
+        expected = batch["next", "reward_original"] * expected_weight(new_next_group[batch["index"]]).unsqueeze(1)
         torch.testing.assert_close(batch["next", "reward"], expected)
         assert not torch.equal(duq.weight(batch), duq.weight(td[batch["index"]]))
 
@@ -307,6 +315,8 @@ class TestCache:
         batch = rb.sample()
         expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(1)
         torch.testing.assert_close(batch["next", "reward"], expected)
+        if features == "state":  # W(s): the group of each row's own state
+            torch.testing.assert_close(duq.weight(batch), expected_weight(group[batch["index"]]))
         searched = DUQTransform(n_clusters=3, weight_on="current", features=features, cache_key=None)
         searched.load_state_dict(duq.state_dict())
         torch.testing.assert_close(searched(td[batch["index"]].clone())["next", "reward"], batch["next", "reward"])
@@ -532,10 +542,10 @@ class TestReplayBuffers:
         duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
         rb.append_transform(duq)
         batch = rb.sample()
-        # weights are recovered from s' whichever rows were drawn
+        # weights are recovered from s' whichever rows were drawn (a ReplayBuffer returns no
+        # "index": each row is told by its original reward)
         w = batch["next", "reward"] / batch["next", "reward_original"]
-        expected = duq.weights_[duq.predict(batch)]
-        torch.testing.assert_close(w.squeeze(1), expected)
+        torch.testing.assert_close(w.squeeze(1), expected_weight(next_group[hand_built_rows(batch)]))
         assert sorted(set(round(v, 6) for v in w.squeeze(1).tolist())) == sorted(round(v, 6) for v in WEIGHTS)
 
     @pytest.mark.parametrize("storage", [LazyTensorStorage, LazyMemmapStorage])
@@ -1382,7 +1392,7 @@ class TestTorchRLDatasets:
 
         from torchrl_duq.data import write_d4rl
 
-        td, _, _ = hand_built()
+        td, _, next_group = hand_built()
         path = write_d4rl(
             tmp_path / "tiny.hdf5",
             {
@@ -1402,11 +1412,12 @@ class TestTorchRLDatasets:
         assert ("next", "duq_cluster") not in rb.storage._storage.keys(True)  # locked memmap: left alone
         rb.append_transform(duq)
         batch = rb.sample()
-        expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(1)
-        torch.testing.assert_close(batch["next", "reward"], expected)
         # counts 10, 30, 59: x = -10 + (c - 10) / 49 * 35
         shaped = [sigmoid(-10.0), sigmoid(-10.0 + 20 / 49 * 35), sigmoid(25.0)]
         assert sorted(duq.weights_.tolist()) == pytest.approx(shaped, rel=1e-6)
+        # each row weighed by its s' (the file's next_observations), told by its original reward
+        expected = batch["next", "reward_original"] * torch.tensor(shaped)[next_group[hand_built_rows(batch)]].unsqueeze(1)
+        torch.testing.assert_close(batch["next", "reward"], expected)
 
 
 def test_fit_command_prints_the_fit_and_saves_it(hopper_rollout_file, tmp_path, capsys):

@@ -57,7 +57,7 @@ def test_duq_in_five_minutes(run_tutorial):
     ns = run_tutorial("duq_in_five_minutes.py")
     batch, duq, rb = ns["batch"], ns["duq"], ns["rb"]
     # the sampled reward is the original times the weight of s'
-    expected = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1)
+    expected = batch["next", "reward_original"] * duq.weight(batch["next", "observation"]).unsqueeze(-1)
     torch.testing.assert_close(batch["next", "reward"], expected)
     assert not torch.equal(batch["next", "reward"], batch["next", "reward_original"])
     # Figure 2 counts every dataset state once, in the region of its nearest centre; Figure 3's
@@ -83,7 +83,7 @@ def test_train_cql_with_duq(run_tutorial):
     # only the DUQ buffer reshapes rewards
     batch = ns["rb_duq"].sample()
     torch.testing.assert_close(
-        batch["next", "reward"], batch["next", "reward_original"] * ns["duq"].weight(batch).unsqueeze(-1)
+        batch["next", "reward"], batch["next", "reward_original"] * ns["duq"].weight(batch["next", "observation"]).unsqueeze(-1)
     )
     assert ("next", "reward_original") not in ns["rb_original"].sample().keys(True)
 

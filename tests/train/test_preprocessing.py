@@ -125,7 +125,7 @@ def test_sampled_dataset_is_what_sampling_gives_and_leaves_the_storage(hopper_ro
     data = sampled_dataset(rb, ["observation", ("next", "reward")])
     assert data.batch_size == torch.Size([N])
     # DUQ's shaped reward, in storage order
-    torch.testing.assert_close(data["next", "reward"], hopper_rollout["next", "reward"] * duq.weight(hopper_rollout).unsqueeze(-1))
+    torch.testing.assert_close(data["next", "reward"], hopper_rollout["next", "reward"] * duq.weight(hopper_rollout["next", "observation"]).unsqueeze(-1))
     torch.testing.assert_close(data["observation"], hopper_rollout["observation"])
     assert (rb.storage._storage == stored).all()
 
@@ -194,7 +194,7 @@ def test_iql_scales_the_shaped_reward_by_its_return_range(tmp_path, hopper_rollo
     rb = buffer(hopper_rollout)
     result = train(tiny(tmp_path, "iql", duq=True, n_clusters=8), rb)
     (duq,) = [t for t in rb.transform if isinstance(t, DUQTransform)]
-    returns = hand_returns(hopper_rollout, duq.weight(hopper_rollout))
+    returns = hand_returns(hopper_rollout, duq.weight(hopper_rollout["next", "observation"]))
     assert len(returns) > 2
     factor = 1000.0 / (max(returns) - min(returns))
     prep = result["preprocess"]
@@ -203,11 +203,11 @@ def test_iql_scales_the_shaped_reward_by_its_return_range(tmp_path, hopper_rollo
     assert "state_loc" not in prep
     for batch in seen[:3]:
         # the reward the losses saw: the original one, times its next state's weight, times the scale
-        want = batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1) * factor
+        want = batch["next", "reward_original"] * duq.weight(batch["next", "observation"]).unsqueeze(-1) * factor
         torch.testing.assert_close(batch["next", "reward"], want)
     # the buffer itself is not changed: sampling still gives DUQ's reward, unscaled
     sample = rb.sample(8)
-    torch.testing.assert_close(sample["next", "reward"], sample["next", "reward_original"] * duq.weight(sample).unsqueeze(-1))
+    torch.testing.assert_close(sample["next", "reward"], sample["next", "reward_original"] * duq.weight(sample["next", "observation"]).unsqueeze(-1))
 
 
 def test_resumed_run_reuses_its_fitted_preprocessing(tmp_path, hopper_rollout, monkeypatch):

@@ -1224,7 +1224,7 @@ def test_duq_run(tmp_path, hopper_data):
 
     (duq,) = [t for t in rb.transform if isinstance(t, DUQTransform)]
     # what the run trained on: each sampled reward times its next state's weight
-    torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1))
+    torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * duq.weight(batch["next", "observation"]).unsqueeze(-1))
     assert duq.n_clusters == 8 and duq.sigmoid_range == (-10.0, 25.0)
     fit = result["duq_fit"]
     assert fit["fit_seconds"] > 0
@@ -1325,6 +1325,8 @@ def test_weight_on_reaches_the_transform_and_the_run_files(tmp_path, weight_on):
     transform, _ = loop._apply_duq(cfg, rb)
     batch = rb.sample(64)
     state = batch["next", "observation"] if weight_on == "next" else batch["observation"]
+    other = batch["observation"] if weight_on == "next" else batch["next", "observation"]
+    assert not torch.equal(transform.weight(state), transform.weight(other))  # so the check can fail
     torch.testing.assert_close(
         batch["next", "reward"], batch["next", "reward_original"] * transform.weight(state).unsqueeze(-1)
     )
