@@ -1,5 +1,4 @@
 import json
-import re
 from pathlib import Path
 
 import pytest
@@ -171,9 +170,14 @@ def test_report_command_on_real_runs(tmp_path, capsys):
             train(cfg, rb)
     assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "report")]) == 0
     out = capsys.readouterr().out
-    # both seeds in each algorithm's hopper cell (BCQ's row could hold the n=2 of TD3+BC's)
-    for algo in ("TD3+BC", "BCQ"):
-        assert re.search(rf"\| {re.escape(algo)} \| original \| -?[0-9.]+ ± [0-9.]+ \(n=2\) \|", out), out
+    # both seeds in each algorithm's hopper cell: the mean and SD (ddof=0) of their result.json scores
+    for algo, name in (("td3bc", "TD3+BC"), ("bcq", "BCQ")):
+        scores = [
+            json.loads((tmp_path / "runs" / "hopper" / f"{algo}-original" / f"seed{seed}" / "result.json").read_text())["final_score"]
+            for seed in (0, 1)
+        ]
+        mean, sd = sum(scores) / 2, abs(scores[0] - scores[1]) / 2
+        assert f"| {name} | original | {mean:.2f} ± {sd:.2f} (n=2) |" in out, out
     assert (tmp_path / "report" / "curves_hopper.png").exists()
 
 

@@ -362,7 +362,13 @@ class TestRun:
         finally:
             ray.shutdown()
         assert sorted(r["status"] for r in records) == ["done", "done"]
-        assert all(RunFiles(c.run_dir()).read_result()["steps"] == 20 for c in configs)
+        by_run = {r["run"]: r for r in records}
+        for cfg in configs:  # each record is the run it names, trained to its budget
+            files = RunFiles(cfg.run_dir())
+            result = files.read_result()
+            assert result["steps"] == 20 and result["duq"] == cfg.duq
+            assert by_run[str(cfg.run_dir())]["final_score"] == result["final_score"] == files.read_evals()[-1]["score_mean"]
+            assert [row["step"] for row in files.read_evals()] == [10, 20]
 
 
 PARENT = """

@@ -1464,7 +1464,7 @@ def test_code_version_is_dirty_only_for_code_changes(tmp_path):
     import subprocess
 
     def git(*args):
-        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+        return subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True, text=True).stdout
 
     version = loop.code_version.__wrapped__  # uncached: the tree changes within the test
     (tmp_path / "torchrl_duq").mkdir()
@@ -1475,7 +1475,7 @@ def test_code_version_is_dirty_only_for_code_changes(tmp_path):
     git("add", ".")
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
     clean = version(tmp_path)
-    assert len(clean["git_commit"]) == 40 and clean["git_dirty"] is False
+    assert clean["git_commit"] == git("rev-parse", "HEAD").strip() and clean["git_dirty"] is False
     # a sweep rewriting its run files leaves the code clean
     (tmp_path / "results" / "evals.jsonl").write_text("{}\n{}\n")
     (tmp_path / "results" / "new.json").write_text("{}")
