@@ -106,6 +106,10 @@ class TestLloyd:
         assert torch.equal(km.counts_, torch.bincount(km.labels_, minlength=256))
         ref = (x - km.cluster_centers_[km.labels_]).square().sum().item()
         assert km.inertia_ == pytest.approx(ref, rel=1e-5)
+        # converged before max_iter: Lloyd's fixed point, each centre the mean of its points
+        assert km.n_iter_ < km.max_iter and (km.counts_ > 0).all()
+        means = torch.stack([x[km.labels_ == j].mean(0) for j in range(256)])
+        torch.testing.assert_close(km.cluster_centers_, means, atol=1e-5, rtol=0)
 
     def test_seed_determinism(self):
         x = torch.randn(2000, 3, generator=torch.Generator().manual_seed(2))

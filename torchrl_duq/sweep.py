@@ -468,8 +468,8 @@ def run_sweep(
         >>> configs = expand_grid({"out_dir": tempfile.mkdtemp(), "grid": {"algo": ["cql"]}})
         >>> run_sweep([], progress=False)  # nothing to run
         []
-        >>> [c.algo for c in configs]  # doctest: +SKIP
-        ['cql']
+        >>> [(c.algo, c.duq, c.seed) for c in configs]  # one setting, on TrainConfig's defaults
+        [('cql', False, 0)]
         >>> run_sweep(configs, parallel=2)  # trains the grid; see tests/test_sweep.py  # doctest: +SKIP
     """
     from tqdm.auto import tqdm

@@ -110,12 +110,18 @@ def test_terminated_and_truncated_kept_apart(d4rl_file):
 def test_minari_id_found_under_root(tmp_path, minari_dir):
     rb = load_dataset("tiny-hopper-v0", root=tmp_path)
     assert len(rb) == 16
+    # the dataset its directory gives, value for value
+    assert (_storage(rb) == _storage(load_dataset(minari_dir))).all()
 
 
 def test_sampling_and_metadata(d4rl_file):
     rb = load_dataset(d4rl_file, batch_size=4)
     batch = rb.sample()
     assert batch["observation"].shape == (4, OBS) and batch["next", "reward"].shape == (4, 1)
+    with h5py.File(d4rl_file, "r") as f:  # each sampled row is the file's row at its index
+        rows = batch["index"].numpy()
+        torch.testing.assert_close(batch["observation"], torch.from_numpy(f["observations"][()][rows]), rtol=0, atol=0)
+        torch.testing.assert_close(batch["next", "reward"][:, 0], torch.from_numpy(f["rewards"][()][rows]), rtol=0, atol=0)
     assert rb.metadata["env"] == "hopper" and rb.metadata["format"] == "d4rl"
 
 

@@ -226,8 +226,15 @@ def test_policy_in_env_rollout():
     qvalue = ValueOperator(MLP(info.obs_dim + info.action_dim, 1, num_cells=(16,)), in_keys=["observation", "action"])
     vae = BCQVAE(info.obs_dim, info.action_dim, num_cells=(16,))
     loss = BCQLoss(actor, qvalue, vae, action_spec=env.action_spec)
-    td = env.rollout(5, loss.make_policy())
+    policy = loss.make_policy()
+    torch.manual_seed(0)
+    td = env.rollout(5, policy)
     assert env.action_spec.is_in(td["action"])
+    # each step's action is the policy's choice at the state the env gave (the same latent draws)
+    torch.manual_seed(0)
+    again = torch.stack([policy(TensorDict({"observation": obs}, []))["action"] for obs in td["observation"]])
+    torch.testing.assert_close(td["action"], again, rtol=0, atol=0)
+    assert not torch.equal(td["observation"][0], td["observation"][1])  # the env moved between steps
 
 
 @pytest.mark.parametrize("target_rows", [7, 64])
