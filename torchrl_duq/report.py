@@ -64,8 +64,9 @@ PAPER_TABLE1: dict[tuple[str, str], dict[str, tuple[float, float]]] = {
     ("sac", "original"): {"hopper": (0.71, 0.04), "halfcheetah": (10.96, 3.03), "walker2d": (1.89, 1.61), "ant": (-46.72, 0.17)},
     ("sac", "DUQ"): {"hopper": (0.75, 0.02), "halfcheetah": (41.63, 1.64), "walker2d": (1.61, 1.42), "ant": (-46.62, 0.13)},
 }
-#: The paper's training budget (Table 2), in epochs over the 1M-transition dataset;
-#: on ant every algorithm ran 250 (Table 2 gives no epochs for ant's original rows).
+#: The paper's training budget (Table 2), in epochs over the 1M-transition dataset; on ant,
+#: 250 for every algorithm: Table 2 gives 250 for ant's DUQ rows and no epochs for its original
+#: rows, which are taken to have run as long (an assumption; the page says so).
 PAPER_EPOCHS = {"cql": 400, "bcq": 400, "sac": 250}
 PAPER_EPOCHS_ANT = 250
 
@@ -1132,6 +1133,18 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
             "The paper also writes the weight of the current state s (its Algorithm 2 and Section 4.3); "
             "`weight_on=\"current\"` is that reading."
         )
+        iters = sorted({
+            fit["n_iter"] for run in budget_runs if run["config"].get("duq")
+            for fit in [(run.get("result") or {}).get("duq_fit") or {}] if "n_iter" in fit
+        })
+        if iters:
+            out.append(
+                "- Clusters: each DUQ run fits its own k-means with our torch solver (a k-means++ start, 20 Lloyd "
+                "iterations on a subsample, then 20 on all states; the fits recorded "
+                + ", ".join(map(str, iters)) + " iterations), not scikit-learn's `KMeans` run to convergence "
+                "as the paper's; on hopper-medium's states at k = 1024 its inertia was within 1% of scikit-learn's "
+                "(benchmarks/README.md, section 1)."
+            )
     out.append(
         "- Our datasets are made here by our own SAC behaviour policies (see Datasets), not D4RL's files: "
         "the absolute scores are not comparable with the paper's, only the direction of DUQ's effect is."
