@@ -10,7 +10,7 @@ from torchrl_duq.report import PAPER_TABLE1, TABLE1_CAPTION, collect_runs, grid_
 from torchrl_duq.train import RunFiles, TrainConfig, train
 
 
-def fake_run(root, env, algo, duq, seed, scores, finished=True, speeds=None, kept=None, n_iter=None, **fields):
+def fake_run(root, env, algo, duq, seed, scores, finished=True, speeds=None, kept=None, n_iter=None, solver=None, **fields):
     cfg = TrainConfig(algo=algo, dataset=f"{env}-medium", duq=duq, seed=seed, out_dir=str(root), **fields).validate()
     files = RunFiles(cfg.run_dir())
     files.write_json(files.config, {**cfg.to_dict(), "dataset_size": 1000,
@@ -20,7 +20,7 @@ def fake_run(root, env, algo, duq, seed, scores, finished=True, speeds=None, kep
         row["updates_per_s"] = speed
     files.write_evals(rows)
     if finished:
-        duq_fit = {k: v for k, v in (("state_weight_mean", kept), ("n_iter", n_iter)) if v is not None} or None
+        duq_fit = {k: v for k, v in (("state_weight_mean", kept), ("n_iter", n_iter), ("solver", solver)) if v is not None} or None
         files.write_json(files.result, {"final_score": scores[-1], "steps": 10 * len(scores), "duq_fit": duq_fit})
 
 
@@ -251,7 +251,7 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert "our runs train for 1/156 to 1/78 of the paper's epochs" in reading  # 400 / 2.56, 400 / 5.12
     # 3 + 2 DUQ runs of Table 1 and the sweep's 2, all weighed by s' (the default)
     assert "- Which state's weight: all 7 DUQ runs weigh a transition by its next state s' (the paper's Eq. 7). " in reading
-    assert "- Clusters:" not in reading  # no fit recorded its iterations
+    assert "- Clusters, by the solver each DUQ run's fit recorded: not recorded 7. Our torch Lloyd" in reading
     # Each algorithm's best cell against the dataset's own score: 42 / 40, 50 / 60.
     assert ("- CQL's best cell scores 42.00 (hopper, DUQ, n=2), 105% of that dataset's own score (40.0); "
             "its 2 cells range from 15.00 to 42.00.") in reading
@@ -309,9 +309,11 @@ def test_sweep_reading_ranges_the_kept_share():
 def test_sweep_given_as_a_grid_shares_table1_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     # Table 1's DUQ runs use 1024 clusters; the sweep's 1024 setting points at them.
-    fake_run("runs", "hopper", "cql", True, 0, [1.0, 20.0], steps=20, n_clusters=1024, n_iter=40)
+    fake_run("runs", "hopper", "cql", True, 0, [1.0, 20.0], steps=20, n_clusters=1024, n_iter=40,
+             solver={"backend": "torch", "algorithm": "lloyd", "kmeans_kwargs": {}})
     fake_run("runs", "hopper", "cql", False, 0, [1.0, 5.0], steps=20)
-    fake_run("sweep/k256", "hopper", "cql", True, 0, [1.0, 8.0], steps=20, n_clusters=256, n_iter=33)
+    fake_run("sweep/k256", "hopper", "cql", True, 0, [1.0, 8.0], steps=20, n_clusters=256, n_iter=33,
+             solver={"backend": "sklearn", "algorithm": "lloyd", "kmeans_kwargs": {"n_init": 3}})
     fake_run("sweep/k64", "hopper", "cql", True, 0, [1.0], steps=20, n_clusters=64)  # not in the grid
     grid = tmp_path / "sweep.yaml"
     grid.write_text(
@@ -330,7 +332,8 @@ def test_sweep_given_as_a_grid_shares_table1_runs(tmp_path, monkeypatch):
     assert "from the run files (3 runs, 3 finished)" in lines[2]
     assert any(line.startswith("| CQL | 3 | 20 |") for line in lines)
     assert "- Which state's weight: all 2 DUQ runs weigh" in page
-    assert "20 on all states; the fits recorded 33, 40 iterations), not scikit-learn's `KMeans`" in page
+    assert ("- Clusters, by the solver each DUQ run's fit recorded: sklearn lloyd (n_init=3) 1, torch lloyd 1; "
+            "the fits that recorded their iterations ran 33, 40. Our torch Lloyd solver") in page
     # A folder still works, and reads every run under it.
     page = write_report("runs", "out", sweep_dir="sweep")["readme_path"].read_text()
     assert "| 64 | 1.00 (n=1) |" in page.splitlines() and "| 1024 |" not in page

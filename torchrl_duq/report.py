@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Sequence
 
@@ -1133,23 +1133,32 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
             "The paper also writes the weight of the current state s (its Algorithm 2 and Section 4.3); "
             "`weight_on=\"current\"` is that reading."
         )
-        iters = sorted({
-            fit["n_iter"] for run in budget_runs if run["config"].get("duq")
-            for fit in [(run.get("result") or {}).get("duq_fit") or {}] if "n_iter" in fit
-        })
-        if iters:
-            out.append(
-                "- Clusters: each DUQ run fits its own k-means with our torch solver (a k-means++ start, 20 Lloyd "
-                "iterations on a subsample, then 20 on all states; the fits recorded "
-                + ", ".join(map(str, iters)) + " iterations), not scikit-learn's `KMeans` run to convergence "
-                "as the paper's; on hopper-medium's states at k = 1024 its inertia was within 1% of scikit-learn's "
-                "(benchmarks/README.md, section 1)."
-            )
+        fits = [(run.get("result") or {}).get("duq_fit") or {} for run in budget_runs if run["config"].get("duq")]
+        iters = sorted({fit["n_iter"] for fit in fits if "n_iter" in fit})
+        solvers = Counter(_solver_name(fit.get("solver")) for fit in fits)
+        out.append(
+            "- Clusters, by the solver each DUQ run's fit recorded: "
+            + ", ".join(f"{name} {n}" for name, n in sorted(solvers.items(), key=lambda kv: (kv[0] == "not recorded", kv[0])))
+            + (f"; the fits that recorded their iterations ran {', '.join(map(str, iters))}" if iters else "")
+            + ". Our torch Lloyd solver starts from k-means++ and runs 20 iterations on a subsample, then 20 on "
+            "all states; the paper ran scikit-learn's `KMeans` to convergence. On hopper-medium's states at "
+            "k = 1024 ours came within 1% of its inertia (benchmarks/README.md, section 1)."
+        )
     out.append(
         "- Our datasets are made here by our own SAC behaviour policies (see Datasets), not D4RL's files: "
         "the absolute scores are not comparable with the paper's, only the direction of DUQ's effect is."
     )
     return "\n".join(out) + "\n"
+
+
+def _solver_name(solver: dict | None) -> str:
+    """A fit's recorded ``solver`` in words: ``"torch lloyd"``, with its ``kmeans_kwargs`` if any;
+    ``"not recorded"`` for runs from before fits recorded it."""
+    if not solver:
+        return "not recorded"
+    kwargs = solver.get("kmeans_kwargs") or {}
+    extra = " (" + ", ".join(f"{k}={v}" for k, v in kwargs.items()) + ")" if kwargs else ""
+    return f"{solver['backend']} {solver['algorithm']}{extra}"
 
 
 def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), command: str = "torchrl-duq report") -> str:

@@ -1228,7 +1228,8 @@ def test_duq_run(tmp_path, hopper_data):
     assert duq.n_clusters == 8 and duq.sigmoid_range == (-10.0, 25.0)
     fit = result["duq_fit"]
     assert fit["fit_seconds"] > 0
-    assert {k: v for k, v in fit.items() if k != "fit_seconds"} == duq.fit_summary()
+    assert {k: v for k, v in fit.items() if k not in ("fit_seconds", "solver")} == duq.fit_summary()
+    assert fit["solver"] == {"backend": "torch", "algorithm": "lloyd", "kmeans_kwargs": {}}  # the run's own fit
     assert fit["n_clusters"] == 8 and fit["counts_max"] == int(duq.counts_.max())
     # A buffer that already holds a fitted DUQ transform is used as it is.
     again = train(tiny(tmp_path / "again", "td3bc", duq=True, n_clusters=8), rb)
@@ -1271,10 +1272,14 @@ def test_a_buffers_duq_that_the_config_does_not_describe_is_refused_before_any_r
     (duq,) = [t for t in rb.transform if isinstance(t, DUQTransform)]
     assert torch.equal(duq.counts_, counts)
     # a DUQ made without a seed is the caller's choice: used as it is, whatever the run's seed
+    # (here clustered by scikit-learn with its own options, which the run's fit summary records)
     seedless = rollout_buffer()
-    seedless.append_transform(DUQTransform(n_clusters=8).fit(seedless))
+    seedless.append_transform(
+        DUQTransform(n_clusters=8, backend="sklearn", kmeans_kwargs={"n_init": 2, "max_iter": 50}).fit(seedless)
+    )
     result = train(tiny(tmp_path, duq=True, n_clusters=8, seed=1), seedless)
     assert result["duq_fit"]["fit_seconds"] is None and result["duq_fit"]["counts_max"] == int(seedless.transform[-1].counts_.max())
+    assert result["duq_fit"]["solver"] == {"backend": "sklearn", "algorithm": "lloyd", "kmeans_kwargs": {"n_init": 2, "max_iter": 50}}
 
 
 def test_resumed_duq_run_loads_its_fit(tmp_path, hopper_data, monkeypatch):
@@ -1294,8 +1299,13 @@ def test_resumed_duq_run_loads_its_fit(tmp_path, hopper_data, monkeypatch):
     monkeypatch.setattr(loop, "make_update", counting_updates([], die_after=22))
     with pytest.raises(KeyboardInterrupt):
         train(cfg, fresh_buffer())
-    saved = torch.load(RunFiles(cfg.run_dir()).checkpoint, weights_only=False)["duq"]
+    path = RunFiles(cfg.run_dir()).checkpoint
+    ckpt = torch.load(path, weights_only=False)
+    saved = ckpt["duq"]
     assert saved["summary"]["n_clusters"] == 8 and saved["state"]["counts_"].sum() == N
+    # as a checkpoint saved before fits recorded their solver: the resumed run adds its own fit's
+    assert saved["summary"].pop("solver") == {"backend": "torch", "algorithm": "lloyd", "kmeans_kwargs": {}}
+    torch.save(ckpt, path)
 
     # the resumed run clusters nothing: it loads the checkpoint's fit
     monkeypatch.setattr(loop, "make_update", make_update)
@@ -1311,7 +1321,7 @@ def test_resumed_duq_run_loads_its_fit(tmp_path, hopper_data, monkeypatch):
     got = RunFiles(cfg.run_dir()).read_evals()
     assert [row["step"] for row in got] == [15, 30, 45]
     assert without_timing(got) == without_timing(expected)
-    assert result["duq_fit"] == saved["summary"]
+    assert result["duq_fit"] == {**saved["summary"], "solver": {"backend": "torch", "algorithm": "lloyd", "kmeans_kwargs": {}}}
     assert {k: v for k, v in result["duq_fit"].items() if k != "fit_seconds"} == {
         k: v for k, v in whole_result["duq_fit"].items() if k != "fit_seconds"
     }

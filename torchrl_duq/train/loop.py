@@ -634,7 +634,8 @@ def _buffer_duq(cfg: TrainConfig, replay_buffer):
             "between seeds, make the transform with seed=None."
         )
     # what TrainConfig cannot say: a run with them would be filed as the paper's DUQ (the solver's
-    # options, backend, algorithm and kmeans_kwargs, fit the same clusters' method and pass)
+    # options, backend, algorithm and kmeans_kwargs, fit the same clusters' method and pass; the
+    # run's fit summary records them)
     method = {"features": "state", "normalize": True, "state_key": "observation", "reward_key": ("next", "reward")}
     other = {k: getattr(transform, k) for k, v in method.items() if getattr(transform, k) != v}
     if other:
@@ -753,26 +754,42 @@ def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     here beside two busy trainers).
 
     Returns the transform and its fit's summary (:meth:`DUQTransform.fit_summary`)
-    with ``fit_seconds`` (``None`` when the caller's buffer came with a fitted transform).
+    with ``fit_seconds`` (``None`` when the caller's buffer came with a fitted transform)
+    and ``solver`` (:func:`_solver`).
     """
     from torchrl_duq.transform import DUQTransform
 
     transform = _buffer_duq(cfg, replay_buffer)
     if transform is not None:  # the caller's, fitted (_buffer_duq refuses it otherwise)
-        return transform, {**transform.fit_summary(), "fit_seconds": None}
+        return transform, {**transform.fit_summary(), "fit_seconds": None, "solver": _solver(transform)}
     transform = DUQTransform(
         n_clusters=cfg.n_clusters, sigmoid_range=cfg.sigmoid_range, weight_on=cfg.weight_on, seed=cfg.seed
     )
     if saved is not None:
         transform.load_state_dict(saved["state"])
         transform.label(replay_buffer)
-        summary = saved["summary"]
+        # a checkpoint from before the solver was recorded: the run's own fit, made as this one
+        summary = {**saved["summary"], "solver": saved["summary"].get("solver", _solver(transform))}
     else:
         tic = time.perf_counter()
         transform.fit(replay_buffer)
-        summary = {**transform.fit_summary(), "fit_seconds": time.perf_counter() - tic}
+        summary = {**transform.fit_summary(), "fit_seconds": time.perf_counter() - tic, "solver": _solver(transform)}
     replay_buffer.append_transform(transform)
     return transform, summary
+
+
+def _solver(transform) -> dict[str, Any]:
+    """How a DUQ transform clusters, for the run files: its ``backend`` (an estimator by its class
+    name), ``algorithm`` and ``kmeans_kwargs`` (values JSON cannot hold by their ``repr``).
+
+    Examples:
+        >>> from torchrl_duq import DUQTransform
+        >>> _solver(DUQTransform(backend="sklearn", kmeans_kwargs={"n_init": 3}))
+        {'backend': 'sklearn', 'algorithm': 'lloyd', 'kmeans_kwargs': {'n_init': 3}}
+    """
+    backend = transform.backend if isinstance(transform.backend, str) else type(transform.backend).__name__
+    kwargs = json.loads(json.dumps(transform.kmeans_kwargs, default=repr))
+    return {"backend": backend, "algorithm": transform.algorithm, "kmeans_kwargs": kwargs}
 
 
 def _fit_preprocessing(cfg: TrainConfig, replay_buffer, saved: dict | None = None) -> dict[str, Any]:
