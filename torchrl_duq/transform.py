@@ -70,9 +70,10 @@ class DUQTransform(Transform):
     shares ``td``'s tensors except the shaped reward (and the kept original);
     ``td`` itself is left as it was, as the stored rows are when TorchRL hands
     a transform the storage's own TensorDict. Use the returned TensorDict.
-    In an env, ``weight_on="current"`` records :math:`W(s)` of each state under
-    :attr:`state_weight_key` (``"duq_state_weight"``, an observation entry) at reset
-    and in each step's output, where DUQ sees the state, and weighs the next step by it.
+    In an env, ``weight_on="current"`` with state features records :math:`W(s)` of each
+    state under :attr:`state_weight_key` (``"duq_state_weight"``, an observation entry) at
+    reset and in each step's output, where DUQ sees the state, and weighs the next step by
+    it; with state-action features it reads :math:`(s, a)` from the step's input.
     ``in_keys`` and ``out_keys`` follow from ``state_key``, ``action_key``,
     ``reward_key`` and ``original_reward_key``; set those instead.
 

@@ -192,7 +192,9 @@ def code_version(root: str | Path | None = None, paths: tuple[str, ...] = CODE_P
 
 
 class DatasetMismatchError(ValueError):
-    """Raised when a dataset's keys or shapes do not fit the evaluation environment.
+    """Raised when a dataset does not fit the evaluation environment (keys, shapes) or holds
+    values a run cannot train on (an empty buffer, NaN or infinite states or rewards, all-zero
+    states, zeroed next states at episode ends): see :func:`check_dataset`.
 
     Examples:
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
