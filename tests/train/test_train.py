@@ -109,6 +109,23 @@ def test_every_algorithm_trains(tmp_path, hopper_data, algo):
     assert len((files.dir / "logs" / "scalars" / "score_mean.csv").read_text().splitlines()) == 2
 
 
+def test_a_run_moved_with_its_checkpoint_logs_into_its_new_directory(tmp_path, hopper_data, monkeypatch):
+    import shutil
+
+    cfg = tiny(tmp_path / "here", checkpoint_interval=5)
+    monkeypatch.setattr(loop, "make_update", counting_updates([], die_after=22))
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, hopper_data)
+    monkeypatch.setattr(loop, "make_update", counting_updates([]))
+    shutil.move(tmp_path / "here", tmp_path / "there")  # as a run copied elsewhere with its checkpoint
+    moved = tiny(tmp_path / "there")
+    assert train(moved, hopper_data)["steps"] == 30
+    # both evaluations' rows in the moved run's CSV log; the old directory is not made again
+    log = RunFiles(moved.run_dir()).dir / "logs" / "scalars" / "score_mean.csv"
+    assert [line.split(",")[0] for line in log.read_text().splitlines()] == ["15", "30"]
+    assert not (tmp_path / "here").exists()
+
+
 def test_update_trains_each_parameter_group(hopper_data):
     torch.manual_seed(0)
     cfg = tiny(".", "td3bc")

@@ -1266,4 +1266,9 @@ def _make_logger(cfg: TrainConfig, files: RunFiles, state: dict | None):
         return None
     from torchrl.record.loggers import get_logger
 
+    if state is not None and state.get("log_dir") is not None:
+        # TorchRL's state holds the absolute directory it logged to, and a resumed logger writes
+        # there: a run directory moved since (copied to another checkout or machine with its
+        # checkpoint) logs into its own directory, not back into where it was
+        state = {**state, "log_dir": os.path.abspath(files.dir)}
     return get_logger(cfg.logger, logger_name=str(files.dir), experiment_name="logs", state_dict=state)
