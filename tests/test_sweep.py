@@ -144,6 +144,29 @@ class TestSelect:
         assert capsys.readouterr().out.splitlines() == lines
 
 
+@pytest.mark.parametrize("parallel,threads,expected", [
+    (None, None, (4, 1)),  # one run per core
+    (None, 2, (2, 2)),  # threads given alone: the runs their threads fit in the 4 cores
+    (None, 3, (1, 3)),
+    (2, None, (2, 2)),  # parallel given alone: the cores shared between its runs
+    (3, 3, (3, 3)),  # both given: as asked
+])
+def test_local_runs_side_by_side_fit_the_cores(monkeypatch, tmp_path, parallel, threads, expected):
+    import torchrl_duq.sweep as sweep
+
+    seen = []
+
+    def run_processes(jobs, n, admit=None):
+        seen.append((n, {args[1] for _, args in jobs}))
+        return iter(())
+
+    monkeypatch.setattr(sweep.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    monkeypatch.setattr(sweep, "_run_processes", run_processes)
+    configs = expand_grid({"out_dir": str(tmp_path), "grid": {"seed": list(range(6))}})
+    run_sweep(configs, parallel=parallel, threads=threads, progress=False)
+    assert seen == [(expected[0], {expected[1]})]
+
+
 class TestRun:
     def test_local_runs_then_skips(self, tmp_path, hopper_file):
         configs = expand_grid(tiny_grid(tmp_path, hopper_file))
@@ -189,7 +212,7 @@ class TestRun:
         assert record["status"] == "done"
         assert [row["step"] for row in RunFiles(cfg.run_dir()).read_evals()] == [10, 20, 30]
 
-    def test_cli_prints_the_summary_and_fails_when_a_run_failed(self, tmp_path, hopper_file, capsys):
+    def test_cli_prints_the_summary_and_fails_when_a_run_failed(self, tmp_path, hopper_file, capsys, monkeypatch):
         import yaml
 
         from torchrl_duq.cli import main
@@ -200,6 +223,14 @@ class TestRun:
         out = capsys.readouterr().out.splitlines()
         assert "1 done, 0 already finished, 0 being trained by another process, 1 failed" in out
         assert [line.split(":")[0] for line in out if line.startswith("FAILED")] == [f"FAILED {tmp_path}/runs/walker2d/td3bc-original/seed0"]
+        assert out[-1] == "(TORCHRL_DUQ_TRACEBACK=1 shows each failed run's traceback)"
+        # asked for, the worker's traceback follows its FAILED line
+        monkeypatch.setenv("TORCHRL_DUQ_TRACEBACK", "1")
+        assert main(["sweep", str(grid)]) == 1
+        out = capsys.readouterr().out
+        failed = out[out.index("FAILED "):]
+        assert "\nTraceback (most recent call last):\n" in failed and failed.splitlines()[-1].endswith("Is this the dataset of another environment?")
+        monkeypatch.delenv("TORCHRL_DUQ_TRACEBACK")
         # each run trained with the threads it was given (the config's default is 1), and torch used them
         files = RunFiles(tmp_path / "runs/hopper/td3bc-original/seed0")
         assert files.read_config()["num_threads"] == 2

@@ -444,7 +444,8 @@ def run_sweep(
 
     Keyword Args:
         backend (str): ``"local"`` (worker processes) or ``"ray"``. Default: ``"local"``.
-        parallel (int, optional): local runs side by side; default: the CPU count.
+        parallel (int, optional): local runs side by side; default: the CPU count, divided
+            by ``threads`` when that is given.
         threads (int, optional): torch threads per run; default: CPU count // parallel
             (locally), 1 (Ray, which reserves that many CPUs per task).
         ray_address (str, optional): an existing Ray cluster; default: a local one.
@@ -483,7 +484,8 @@ def run_sweep(
     if time_limit is not None and backend != "local":
         raise ValueError("time_limit (--time-limit) schedules local runs; on Ray, use the cluster's own job time limits.")
     if backend == "local":
-        parallel = max(1, min(parallel or cores, len(todo) or 1))
+        # threads given alone: as many runs side by side as their threads fit in the cores
+        parallel = max(1, min(parallel or max(1, cores // (threads or 1)), len(todo) or 1))
         threads = threads or max(1, cores // parallel)
         jobs = [(_run_one, (c.to_dict(), threads)) for c in todo]
         admit = None
@@ -540,7 +542,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--backend", choices=("local", "ray"), default="local",
         help="local: processes on this machine (default); ray: tasks on a Ray cluster",
     )
-    parser.add_argument("--parallel", type=int, default=None, help="local runs side by side (default: CPU count)")
+    parser.add_argument("--parallel", type=int, default=None, help="local runs side by side (default: CPU count, / --threads when given)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: CPU count / --parallel locally, 1 on Ray)")
     parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
@@ -620,6 +622,11 @@ def run(args: argparse.Namespace) -> int:
     for r in records:
         if r["status"] == "deferred":
             print(f"deferred {r['run']}: {r['error']}")
+    show = bool(os.environ.get("TORCHRL_DUQ_TRACEBACK"))
     for r in failed:
         print(f"FAILED {r['run']}: {r['error']}")
+        if show and r.get("traceback"):
+            print(r["traceback"].rstrip())
+    if failed and not show and any(r.get("traceback") for r in failed):
+        print("(TORCHRL_DUQ_TRACEBACK=1 shows each failed run's traceback)")
     return 1 if failed else 0
