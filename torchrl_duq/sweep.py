@@ -520,7 +520,9 @@ def run_sweep(
         except ImportError:
             raise ImportError("backend='ray' needs Ray: pip install 'torchrl_duq[ray]'.") from None
         if not ray.is_initialized():
-            ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
+            # the workers' output reaches the driver, as the local backend's does: a run's
+            # warnings (a restart that did not reproduce its rows, other data) are the user's to see
+            ray.init(address=ray_address, include_dashboard=False, log_to_driver=True)
         threads = threads or 1
 
         # a GPU run asks Ray for a GPU, so that Ray places it on a node that has one
