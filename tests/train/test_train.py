@@ -593,6 +593,19 @@ def test_restart_cut_off_without_checkpoint_adds_the_rows_beyond_the_earlier_one
     assert not files.previous.exists()
 
 
+def test_rows_kept_apart_twice_stay_in_one_file(tmp_path):
+    # a run killed after keeping another training's rows apart, before rewriting the file they
+    # came from, keeps the same rows again when resumed: they stay where they are
+    files = RunFiles(tmp_path)
+    rows, other = [{"step": 15, "score_mean": 1.5}], [{"step": 15, "score_mean": 2.5}]
+    first = loop._keep_apart(files, rows, {"seed": 0})
+    assert loop._keep_apart(files, rows, {"seed": 0}) == first == tmp_path / "evals.previous.1.jsonl"
+    assert loop._keep_apart(files, other, {"seed": 1}) == tmp_path / "evals.previous.2.jsonl"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "config.previous.1.json", "config.previous.2.json", "evals.previous.1.jsonl", "evals.previous.2.jsonl"]
+    assert files._read_rows(first) == rows and json.loads((tmp_path / "config.previous.2.json").read_text()) == {"seed": 1}
+
+
 def test_restart_cut_off_without_checkpoint_that_differs_keeps_its_rows_apart(tmp_path, hopper_data):
     cfg = tiny(tmp_path, steps=45)
     train(cfg, hopper_data)

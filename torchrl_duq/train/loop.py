@@ -1202,14 +1202,21 @@ def _keep_rows_of_an_earlier_restart(files: RunFiles, rows: list[dict], config: 
 
 def _keep_apart(files: RunFiles, rows: list[dict], config: dict | None) -> Path:
     """Writes another training's ``rows`` (and ``config``) to the first free ``evals.previous.N.jsonl``
-    (and ``config.previous.N.json``), which no later training is compared with; returns the file."""
+    (and ``config.previous.N.json``), which no later training is compared with; returns the file.
+
+    Rows already kept so (a run killed after keeping them, before it rewrote the file they came
+    from, keeps them again when resumed) stay in their file, not copied to a second one.
+    """
     n = 1
-    while (files.dir / f"evals.previous.{n}.jsonl").exists():
+    while (kept := files.dir / f"evals.previous.{n}.jsonl").exists():
+        if files._read_rows(kept) == json.loads(json.dumps(rows)):
+            break
         n += 1
-    kept = files.dir / f"evals.previous.{n}.jsonl"
-    files.write_evals(rows, kept)
-    if config:
-        files.write_json(files.dir / f"config.previous.{n}.json", config)
+    else:
+        files.write_evals(rows, kept)
+    config_path = files.dir / f"config.previous.{n}.json"
+    if config and not config_path.exists():
+        files.write_json(config_path, config)
     return kept
 
 
