@@ -1056,7 +1056,9 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         sums, terms, count, interval_s, tic = {}, {}, 0, 0.0, time.perf_counter()
         checkpoint()
         files.write_evals(evals)
-        if logger is not None:  # after the checkpoint: a run resumed from it logs each step once
+        if logger is not None:
+            # after the checkpoint: a run resumed from it logs each step at most once (killed
+            # between the two, the evaluation's log line is lost; evals.jsonl keeps its row)
             for key, value in row.items():
                 if key not in ("step", "returns", *_TIMED_ON_KEYS):
                     logger.log_scalar(key, value, step=step)
