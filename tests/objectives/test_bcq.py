@@ -298,11 +298,27 @@ def test_priority_weights_weigh_each_sample_and_reduction_none_gives_them():
         assert per_sample[key].shape == (64,)
         torch.testing.assert_close(per_sample[key].mean(), mean[key])
     w = torch.linspace(0.0, 2.0, 64)
-    got = losses(weighted, data.set("priority_weight", w))
+    got = losses(weighted, data.clone().set("priority_weight", w))
     for key in ("loss_qvalue", "loss_actor", "loss_vae"):
         torch.testing.assert_close(got[key], (per_sample[key] * w).sum() / w.sum())
+    # use_prioritized_weights=False, as TorchRL's losses take it: the weights are not read
+    unweighted = make_loss(use_prioritized_weights=False)
+    unweighted.load_state_dict(weighted.state_dict())
+    unweighted.make_value_estimator(gamma=0.99)
+    got = losses(unweighted, data.clone().set("priority_weight", w))
+    for key in ("loss_qvalue", "loss_actor", "loss_vae"):
+        torch.testing.assert_close(got[key], mean[key])
     with pytest.raises(ValueError, match="reduction must be 'mean', 'sum' or 'none', got 'max'"):
         make_loss(reduction="max")
+
+
+def test_gamma_belongs_to_the_value_estimator():
+    # as TorchRL's CQLLoss, the loss refuses a discount of its own and says where it goes
+    with pytest.raises(TypeError, match=r"BCQLoss takes no gamma.*loss\.make_value_estimator\(gamma=\.\.\.\)"):
+        make_loss(gamma=0.9)
+    loss = make_loss()
+    loss.make_value_estimator(gamma=0.9)
+    assert loss.value_estimator.gamma == pytest.approx(0.9)
 
 
 def test_td_error_is_the_largest_absolute_error_over_the_q_networks():

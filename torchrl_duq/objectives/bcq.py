@@ -243,7 +243,8 @@ class BCQLoss(LossModule):
             ``action_spec``.
         num_qvalue_nets (int, optional): number of Q networks. Default: ``2``.
         lmbda (float, optional): weight of the minimum in the soft clipped
-            double-Q target. Default: ``0.75``.
+            double-Q target (Fujimoto's :math:`\lambda`, not TD(:math:`\lambda`)'s, which BCQ's
+            TD(0) target does not use). Default: ``0.75``.
         num_samples (int, optional): VAE actions sampled per next state for the
             target (and per state by :meth:`make_policy`). Default: ``10``
             (Fujimoto et al.; d3rlpy uses 100).
@@ -251,17 +252,21 @@ class BCQLoss(LossModule):
             Default: ``0.5``.
         loss_function (str, optional): distance of the Q regression,
             ``"l2"``, ``"l1"`` or ``"smooth_l1"``. Default: ``"l2"``.
-        gamma (float, optional): discount; otherwise set through
-            :meth:`make_value_estimator`.
+        gamma: refused, as TorchRL's losses refuse it: set the discount with
+            :meth:`make_value_estimator` (``loss.make_value_estimator(gamma=0.99)``).
         delay_actor (bool, optional): keep target actor parameters. Default: ``True``.
         delay_qvalue (bool, optional): keep target Q parameters. Default: ``True``.
         deactivate_vmap (bool, optional): loop over the Q networks instead of
             ``vmap``-ing them (faster on CPU). Default: ``False``.
         reduction (str, optional): ``"mean"``, ``"sum"`` or ``"none"`` (per-sample
             losses), as in TorchRL's losses. Default: ``"mean"``.
+        use_prioritized_weights (str or bool, optional): weigh the per-sample losses by a
+            batch's ``"priority_weight"`` (``True`` or ``"auto"``: when it holds one) or never
+            (``False``), as in TorchRL's losses. Default: ``"auto"``.
 
     As TorchRL's losses do, the per-sample losses are weighted by a prioritised
-    replay buffer's ``"priority_weight"`` entry when the batch holds one, the
+    replay buffer's ``"priority_weight"`` entry when the batch holds one (see
+    ``use_prioritized_weights``), the
     target discounts by :math:`\gamma^n` when it holds ``"steps_to_next_obs"``
     (n-step data from :class:`~torchrl.data.postprocs.MultiStep`), and
     ``"td_error"`` (:math:`|Q_j - y|`, the largest over the Q networks) is written
@@ -363,8 +368,15 @@ class BCQLoss(LossModule):
         delay_qvalue: bool = True,
         deactivate_vmap: bool = False,
         reduction: str | None = None,
+        use_prioritized_weights: str | bool = "auto",
     ) -> None:
+        if gamma is not None:  # before anything is built, as TorchRL's CQLLoss refuses it
+            raise TypeError(
+                "BCQLoss takes no gamma: the discount belongs to the value estimator, as in TorchRL's "
+                "losses. Call loss.make_value_estimator(gamma=...) after building the loss."
+            )
         super().__init__()
+        self.use_prioritized_weights = use_prioritized_weights
         reduction = "mean" if reduction is None else reduction
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
@@ -384,8 +396,6 @@ class BCQLoss(LossModule):
         self.num_samples = int(num_samples)
         self.kl_weight = float(kl_weight)
         self.loss_function = loss_function
-        if gamma is not None:
-            self.gamma = gamma
         self._vmap_qvalue = _vmap_func(
             self.qvalue_network, randomness=self.vmap_randomness, pseudo_vmap=deactivate_vmap
         )
