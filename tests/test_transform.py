@@ -395,6 +395,29 @@ class TestCache:
         torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
 
 
+def test_a_transform_moved_before_its_fit_fits_where_it_was_moved(monkeypatch):
+    # duq.to(device).fit(rb), the PyTorch habit: its empty buffers went there, so the fit goes
+    # there too ("meta" stands in for a GPU; the k-means is stopped before it would compute)
+    import torchrl_duq.transform as transform_mod
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def fit_centers(z, n_clusters, *, device=None, **kwargs):
+        seen.append((z.device.type, torch.device(device).type))
+        raise Stop
+
+    monkeypatch.setattr(transform_mod, "fit_centers", fit_centers)
+    td, _, _ = hand_built()
+    for duq, where in ((DUQTransform(n_clusters=3).to("meta"), "meta"), (DUQTransform(n_clusters=3), "cpu"),
+                       (DUQTransform(n_clusters=3, device="cpu").to("meta"), "cpu")):  # device= wins
+        with pytest.raises(Stop):
+            duq.fit(td)
+        assert seen.pop() == (where, where) and not duq.is_fitted
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
 def test_cuda_storage_matches_cpu(monkeypatch):
     td, _, next_group = hand_built()

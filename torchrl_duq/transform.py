@@ -115,7 +115,8 @@ class DUQTransform(Transform):
             otherwise; scikit-learn runs with its own defaults. Default: ``None``.
         seed (int, optional): seed of the k-means. Default: ``None``.
         device (torch.device, optional): where to fit; the fitted buffers then
-            live there (move them with ``.to``). Default: the data's device.
+            live there (move them with ``.to``). Default: where the transform was moved
+            (``duq.to("cuda").fit(rb)`` fits on the GPU), else the data's device.
 
     Attributes:
         sigmoid_range (tuple of float): the sigmoid's input range; setting it
@@ -479,6 +480,14 @@ class DUQTransform(Transform):
         )
 
     # -------------------------------------------------------------------- fit
+    def _fit_device_for(self, x: torch.Tensor) -> torch.device:
+        # ``device``; else where the transform was moved (``duq.to("cuda").fit(rb)``, the
+        # PyTorch habit: its buffers, empty until fit, went there); else the data's
+        if self.fit_device is not None:
+            return torch.device(self.fit_device)
+        here = self._buffers["loc_"].device  # empty before a fit, and moved with the module
+        return here if here.type != "cpu" else x.device
+
     def fit(self, data) -> "DUQTransform":
         """Fits the clusters, counts and weights on the offline dataset and returns ``self``.
 
@@ -507,7 +516,7 @@ class DUQTransform(Transform):
         check_finite(x, "states")
         self._check_reward_dtype(data)
         cache_features = self._column_features(x, storage_td)
-        device = torch.device(self.fit_device) if self.fit_device is not None else x.device
+        device = self._fit_device_for(x)
         # Centring is always applied: it leaves the Voronoi regions unchanged and
         # keeps float32 distances exact for states far from the origin;
         # normalize=False only skips the scaling.
