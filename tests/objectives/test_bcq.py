@@ -2,6 +2,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import SoftUpdate
@@ -153,14 +154,38 @@ def test_make_value_estimator():
 def test_bounds_validation():
     actor = TensorDictModule(BCQPerturbation(N_OBS, N_ACT, num_cells=(8,)), ["observation", "action"], ["action"])
     qvalue = ValueOperator(MLP(N_OBS + N_ACT, 1, num_cells=(8,)), in_keys=["observation", "action"])
-    with pytest.raises(ValueError, match="exactly one"):
-        BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)))
+    # neither given: the bounds the BCQ modules clip to, (-1, 1) by default
+    loss = BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)))
+    assert loss.min_action.tolist() == [-1.0, -1.0] and loss.max_action.tolist() == [1.0, 1.0]
+    # ... and with modules of no known bounds, the loss asks for them
+    plain = TensorDictModule(nn.Linear(N_OBS + N_ACT, N_ACT), ["observation", "action"], ["action"])
+    with pytest.raises(ValueError, match="exactly one of 'action_spec' and 'bounds'"):
+        BCQLoss(plain, qvalue, nn.Identity())
+    with pytest.raises(ValueError, match="exactly one of 'action_spec' and 'bounds'"):
+        BCQPerturbation(N_OBS, N_ACT, bounds=(-1.0, 1.0), action_spec=Bounded(-1.0, 1.0, shape=(N_ACT,)))
     # the modules clip the actions: the loss's bounds must be theirs
     with pytest.raises(ValueError, match=r"bounds \(-2.0, 2.0\).*BCQPerturbation was built with \(\[-1.0, -1.0\], \[1.0, 1.0\]\)"):
         BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,), bounds=(-2.0, 2.0)), bounds=(-2.0, 2.0))
     actor2 = TensorDictModule(BCQPerturbation(N_OBS, N_ACT, num_cells=(8,), bounds=(-2.0, 2.0)), ["observation", "action"], ["action"])
     with pytest.raises(ValueError, match="BCQVAE was built with"):
         BCQLoss(actor2, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)), bounds=(-2.0, 2.0))
+    with pytest.raises(ValueError, match="BCQVAE was built with"):  # neither given: the modules disagree
+        BCQLoss(actor2, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)))
+
+
+def test_modules_take_the_env_action_spec_once():
+    # as TorchRL's modules take a spec: the bounds of one action spec, for the modules and the loss
+    spec = Bounded(torch.tensor([-2.0, 0.0]), torch.tensor([1.0, 3.0]), shape=(N_ACT,))
+    actor = TensorDictModule(BCQPerturbation(N_OBS, N_ACT, num_cells=(8,), action_spec=spec), ["observation", "action"], ["action"])
+    vae = BCQVAE(N_OBS, N_ACT, num_cells=(8,), action_spec=spec)
+    assert actor.module.action_low.tolist() == [-2.0, 0.0] and actor.module.action_high.tolist() == [1.0, 3.0]
+    assert vae.action_center.tolist() == [-0.5, 1.5] and vae.action_scale.tolist() == [1.5, 1.5]
+    qvalue = ValueOperator(MLP(N_OBS + N_ACT, 1, num_cells=(8,)), in_keys=["observation", "action"])
+    loss = BCQLoss(actor, qvalue, vae)
+    assert loss.min_action.tolist() == [-2.0, 0.0] and loss.max_action.tolist() == [1.0, 3.0]
+    torch.manual_seed(0)
+    action = loss.make_policy()(TensorDict({"observation": torch.randn(32, N_OBS)}, [32]))["action"]
+    assert spec.is_in(action)
 
 
 def test_actor_loss_is_minus_the_first_q():

@@ -25,7 +25,7 @@ from torchrl.objectives.value import ValueEstimatorBase
 __all__ = ["BCQLoss", "BCQPerturbation", "BCQPolicy", "BCQVAE"]
 
 
-def _bounds(action_spec: TensorSpec | None, bounds, action_key: NestedKey):
+def _bounds(action_spec: TensorSpec | None, bounds, action_key: NestedKey = "action"):
     """Low and high action bounds from a spec or a ``(low, high)`` pair."""
     if (action_spec is None) == (bounds is None):
         raise ValueError(
@@ -47,22 +47,35 @@ def _bounds(action_spec: TensorSpec | None, bounds, action_key: NestedKey):
     return low, high
 
 
-def _check_module_bounds(modules, low: torch.Tensor, high: torch.Tensor) -> None:
-    """The loss's bounds must be the ones its BCQ modules clip to (they do the clipping)."""
+def _module_bounds(modules) -> list[tuple[nn.Module, tuple[torch.Tensor, torch.Tensor]]]:
+    """Each BCQ module (perturbation, VAE) among ``modules`` with the ``(low, high)`` it clips to."""
+    found = []
     for module in modules:
         for sub in module.modules():
             if isinstance(sub, BCQPerturbation):
-                mine = (sub.action_low, sub.action_high)
+                found.append((sub, (sub.action_low, sub.action_high)))
             elif isinstance(sub, BCQVAE):
-                mine = (sub.action_center - sub.action_scale, sub.action_center + sub.action_scale)
-            else:
-                continue
-            if not all(torch.allclose(m, b.expand_as(m)) for m, b in zip(mine, (low, high))):
-                raise ValueError(
-                    f"BCQLoss has action bounds ({low.tolist()}, {high.tolist()}) but its "
-                    f"{type(sub).__name__} was built with ({mine[0].tolist()}, {mine[1].tolist()}), and it is the "
-                    f"modules that clip actions; build {type(sub).__name__} with bounds=(low, high) of the action spec."
-                )
+                found.append((sub, (sub.action_center - sub.action_scale, sub.action_center + sub.action_scale)))
+    return found
+
+
+def _module_bounds_or_default(action_spec, bounds, action_dim: int):
+    """A BCQ module's ``(low, high)``: from ``action_spec`` or ``bounds`` (one of them), else ``(-1, 1)``."""
+    if action_spec is None and bounds is None:
+        bounds = (-1.0, 1.0)
+    return (b.expand(action_dim) for b in _bounds(action_spec, bounds))
+
+
+def _check_module_bounds(modules, low: torch.Tensor, high: torch.Tensor) -> None:
+    """The loss's bounds must be the ones its BCQ modules clip to (they do the clipping)."""
+    for sub, mine in _module_bounds(modules):
+        if not all(torch.allclose(m, b.expand_as(m)) for m, b in zip(mine, (low, high))):
+            raise ValueError(
+                f"BCQLoss has action bounds ({low.tolist()}, {high.tolist()}) but its "
+                f"{type(sub).__name__} was built with ({mine[0].tolist()}, {mine[1].tolist()}), and it is the "
+                f"modules that clip actions; build {type(sub).__name__} with the action spec (action_spec=) "
+                "or its bounds=(low, high)."
+            )
 
 
 class BCQVAE(nn.Module):
@@ -83,7 +96,9 @@ class BCQVAE(nn.Module):
             and the decoder. Default: ``(750, 750)`` (Fujimoto et al.; d3rlpy uses
             ``(256, 256)``).
         bounds (tuple of float or Tensor, optional): action bounds ``(low, high)``.
-            Default: ``(-1.0, 1.0)``.
+            Exclusive with ``action_spec``. Default: ``(-1.0, 1.0)``.
+        action_spec (TensorSpec, optional): a bounded action spec (an env's
+            ``action_spec``), whose bounds are taken. Exclusive with ``bounds``.
         inplace (bool, optional): ReLUs in place (one allocation less per layer; the same
             arithmetic, as Linear's backward needs its input, not its output). Default: ``True``.
 
@@ -103,7 +118,8 @@ class BCQVAE(nn.Module):
         *,
         latent_dim: int | None = None,
         num_cells: Sequence[int] = (750, 750),
-        bounds=(-1.0, 1.0),
+        bounds=None,
+        action_spec: TensorSpec | None = None,
         inplace: bool = True,
     ) -> None:
         super().__init__()
@@ -122,7 +138,7 @@ class BCQVAE(nn.Module):
             activation_class=nn.ReLU,
             activation_kwargs={"inplace": inplace},
         )
-        low, high = (torch.as_tensor(b, dtype=torch.float32).expand(action_dim) for b in bounds)
+        low, high = _module_bounds_or_default(action_spec, bounds, action_dim)
         self.register_buffer("action_center", (high + low) / 2)
         self.register_buffer("action_scale", (high - low) / 2)
 
@@ -162,7 +178,9 @@ class BCQPerturbation(nn.Module):
             of the action range. Default: ``0.05``.
         num_cells (sequence of int, optional): hidden sizes. Default: ``(256, 256)``.
         bounds (tuple of float or Tensor, optional): action bounds ``(low, high)``.
-            Default: ``(-1.0, 1.0)``.
+            Exclusive with ``action_spec``. Default: ``(-1.0, 1.0)``.
+        action_spec (TensorSpec, optional): a bounded action spec (an env's
+            ``action_spec``), whose bounds are taken. Exclusive with ``bounds``.
         inplace (bool, optional): ReLUs in place (one allocation less per layer; the same
             arithmetic, as Linear's backward needs its input, not its output). Default: ``True``.
 
@@ -180,7 +198,8 @@ class BCQPerturbation(nn.Module):
         *,
         phi: float = 0.05,
         num_cells: Sequence[int] = (256, 256),
-        bounds=(-1.0, 1.0),
+        bounds=None,
+        action_spec: TensorSpec | None = None,
         inplace: bool = True,
     ) -> None:
         super().__init__()
@@ -192,7 +211,7 @@ class BCQPerturbation(nn.Module):
             activation_class=nn.ReLU,
             activation_kwargs={"inplace": inplace},
         )
-        low, high = (torch.as_tensor(b, dtype=torch.float32).expand(action_dim) for b in bounds)
+        low, high = _module_bounds_or_default(action_spec, bounds, action_dim)
         self.register_buffer("action_low", low.clone())
         self.register_buffer("action_high", high.clone())
 
@@ -240,7 +259,8 @@ class BCQLoss(LossModule):
         action_spec (TensorSpec, optional): a bounded action spec. Exclusive
             with ``bounds``.
         bounds (tuple, optional): ``(low, high)`` action bounds. Exclusive with
-            ``action_spec``.
+            ``action_spec``. Default (neither): the bounds the actor's and VAE's BCQ modules
+            were built with, which must agree; they do the clipping.
         num_qvalue_nets (int, optional): number of Q networks. Default: ``2``.
         lmbda (float, optional): weight of the minimum in the soft clipped
             double-Q target (Fujimoto's :math:`\lambda`, not TD(:math:`\lambda`)'s, which BCQ's
@@ -382,6 +402,9 @@ class BCQLoss(LossModule):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
         self.reduction = reduction
         self._in_keys = None
+        if action_spec is None and bounds is None and _module_bounds((actor_network, vae_network)):
+            # the modules' own: they do the clipping (checked to agree below)
+            bounds = _module_bounds((actor_network, vae_network))[0][1]
         low, high = _bounds(action_spec, bounds, self.tensor_keys.action)
         _check_module_bounds((actor_network, vae_network), low, high)
         self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)

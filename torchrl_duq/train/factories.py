@@ -306,15 +306,14 @@ def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     act_dim = spec.shape[-1]
     kwargs = {**_no_vmap(cfg), "phi": 0.05, "lmbda": 0.75, "num_samples": BCQ_SAMPLES, **cfg.loss_kwargs}
     settings = _settings(kwargs, eval_samples=BCQ_SAMPLES, vae_lr="critic_lr")
-    bounds = (spec.space.low, spec.space.high)
     actor = TensorDictModule(
         BCQPerturbation(
-            obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, bounds=bounds, inplace=cfg.fast_kernels
+            obs_dim, act_dim, phi=kwargs.pop("phi"), num_cells=cfg.hidden, action_spec=spec, inplace=cfg.fast_kernels
         ).to(cfg.device),
         in_keys=["observation", "action"],
         out_keys=["action"],
     )
-    vae = BCQVAE(obs_dim, act_dim, num_cells=cfg.vae_hidden, bounds=bounds, inplace=cfg.fast_kernels).to(cfg.device)
+    vae = BCQVAE(obs_dim, act_dim, num_cells=cfg.vae_hidden, action_spec=spec, inplace=cfg.fast_kernels).to(cfg.device)
     loss = BCQLoss(actor, _qvalue(cfg, obs_dim, act_dim), vae, action_spec=spec, **kwargs)
     loss.make_value_estimator(gamma=cfg.gamma)
     actor_lr, critic_lr = cfg.lr()
