@@ -905,10 +905,11 @@ class DUQTransform(Transform):
     # ---------------------------------------------------------- replay buffer
     @dispatch(source="in_keys", dest="out_keys")
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Rewrites the reward of a sampled batch (replay-buffer use).
+        """Returns a sampled batch with its reward rewritten; the input is left as it was (use the result).
 
-        Returns a new TensorDict holding the input's tensors, the shaped reward and the kept
-        original: the input is not written to.
+        Unlike most TorchRL transforms, which write into the TensorDict they are given, it returns
+        a new TensorDict holding the input's tensors, the shaped reward and the kept original:
+        ``duq(batch); loss(batch)`` would train on the unshaped reward, ``loss(duq(batch))`` does not.
         TorchRL 0.15's ``rb[:]`` on a full buffer hands the transforms the storage's own TensorDict,
         and shaping it in place would change the stored rewards.
         """
