@@ -252,9 +252,25 @@ def test_truncated_file(tmp_path, d4rl_file):
         load_dataset(cut, env="hopper")
 
 
-def test_shape_mismatch(d4rl_file):
+def test_shape_mismatch(tmp_path, episodes):
+    anonymous = write_d4rl(tmp_path / "anonymous.hdf5", episodes_to_transitions(episodes))  # records no env
     with pytest.raises(DatasetError, match=r"observations has shape \(16, 11\), but walker2d"):
-        load_dataset(d4rl_file, env="walker2d")
+        load_dataset(anonymous, env="walker2d")
+
+
+def test_env_given_against_the_one_the_file_records(tmp_path):
+    # halfcheetah and walker2d both have 17-dim states and 6-dim actions: no shape check tells them
+    # apart, so env= may name the domain of a file that records none, never overrule the file's
+    n = 4
+    arrays = dict(observations=np.zeros((n, 17), np.float32), actions=np.zeros((n, 6), np.float32),
+                  rewards=np.ones(n, np.float32), terminals=np.zeros(n, bool), timeouts=np.eye(n, dtype=bool)[-1],
+                  next_observations=np.zeros((n, 17), np.float32))
+    path = write_d4rl(tmp_path / "cheetah.hdf5", arrays, {"env": "halfcheetah"})
+    with pytest.raises(DatasetError, match=r"records its environment as 'halfcheetah', but env='walker2d' was given"):
+        load_dataset(path, env="walker2d")
+    for same in ("halfcheetah", "HalfCheetah-v5", None):
+        assert load_dataset(path, env=same).metadata["env"] == "halfcheetah"
+    assert load_dataset(write_d4rl(tmp_path / "anonymous.hdf5", arrays), env="walker2d").metadata["env"] == "walker2d"
 
 
 def test_missing_keys(tmp_path):

@@ -97,15 +97,23 @@ def _minari_format(folder: Path) -> str | None:
         return None
 
 
-def _env_of(metadata: dict, name_or_path, env: str | None) -> str:
-    if env is not None:
-        return env
+def _recorded_env(metadata: dict) -> str | None:
+    """The environment a file's metadata names, if it names one."""
     if "env" in metadata:
         return metadata["env"]
     if "torchrl_duq" in metadata:
         return metadata["torchrl_duq"]["env"]
     if metadata.get("env_spec"):  # (a null one says nothing: the name may)
         return json.loads(metadata["env_spec"])["id"]
+    return None
+
+
+def _env_of(metadata: dict, name_or_path, env: str | None) -> str:
+    if env is not None:
+        return env
+    recorded = _recorded_env(metadata)
+    if recorded is not None:
+        return recorded
     # D4RL's own files carry no metadata; their names do ("hopper_medium-v2.hdf5").
     return Path(str(name_or_path)).name
 
@@ -114,10 +122,24 @@ def _env_info_of(path: Path, metadata: dict, name_or_path, env: str | None):
     from torchrl_duq.envs import env_info
 
     try:
-        return env_info(_env_of(metadata, name_or_path, env))
+        info = env_info(_env_of(metadata, name_or_path, env))
     except ValueError as err:
         raise DatasetError(f"Cannot tell the environment of {path}; pass env='hopper' (or another domain; "
                            f"--env on the command line). {err}") from err
+    recorded = _recorded_env(metadata) if env is not None else None
+    if recorded is not None:
+        try:
+            theirs = env_info(recorded).name
+        except ValueError:  # a domain we do not know: the caller's env= is the one to go by
+            theirs = info.name
+        if theirs != info.name:
+            # shapes cannot tell them apart (halfcheetah and walker2d: 17 states, 6 actions)
+            raise DatasetError(
+                f"{path} records its environment as {recorded!r}, but env={env!r} was given: the run would "
+                f"evaluate in {info.name} and score against its reference returns. Leave env out (it names "
+                "the domain of a file that records none), or load that environment's dataset."
+            )
+    return info
 
 
 def _lacks_only_timeouts(path: Path) -> bool:
