@@ -448,6 +448,31 @@ def test_d4rl_v0_without_timeouts_is_cut_at_the_time_limit(tmp_path):
     assert arrays["episode"].tolist() == [0, 0, 1, 1, 2, 2]
 
 
+def test_a_file_whose_timeouts_miss_episode_ends_is_cut_at_the_time_limit(tmp_path):
+    # some of D4RL's v1 files hold a timeouts key that is never set (D4RL issue #86) and no next
+    # states: a 2,500-row run without terminal is three episodes, not one whose row 999 leads to
+    # the next episode's first state (row 1000)
+    n = 2500
+    path = _v0_file(tmp_path / "hopper-medium-v1.hdf5", np.zeros(n, bool))
+    with h5py.File(path, "a") as f:
+        f["timeouts"] = np.zeros(n, bool)
+    with pytest.warns(RuntimeWarning, match=r"2 runs of rows reach the time limit of 1000 steps"):
+        td = _storage(load_dataset(path))
+    # cut at rows 999 and 1999 (and the data's end, 2499): those rows have no next state in the
+    # file and are dropped, and the rows before them end their episodes, truncated
+    assert td["next", "truncated"][:, 0].nonzero().squeeze(-1).tolist() == [998, 1997, 2496]
+    assert td["episode"].unique().tolist() == [0, 1, 2]
+    obs, nxt = td["observation"][:, 0], td["next", "observation"][:, 0]
+    assert torch.equal(nxt, obs + 1)  # every next state is its row's successor in the file
+    assert 999 not in obs.tolist() and 1999 not in obs.tolist()
+    # a file whose timeouts mark every end loads without a warning, as before
+    with h5py.File(path, "a") as f:
+        f["timeouts"][[999, 1999]] = True
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(_storage(load_dataset(path))) == n - 3
+
+
 def test_load_dataset_takes_a_v0_file_s_time_limit_from_its_environment(tmp_path, monkeypatch):
     import gymnasium as gym
 

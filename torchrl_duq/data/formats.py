@@ -198,7 +198,9 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
 
     Files without ``timeouts`` (some of D4RL's v0 files) need ``max_episode_steps``:
     an episode that has not terminated is cut at its ``max_episode_steps``-th step,
-    counted from each episode's first row (:func:`count_timeouts`). D4RL's
+    counted from each episode's first row (:func:`count_timeouts`). Given it, a file
+    without ``next_observations`` whose timeouts miss some cuts (a run of rows longer
+    than the limit: some v1 files record no timeouts) is cut there too, with a warning. D4RL's
     ``qlearning_dataset`` counts the episode after a termination from 1, so it cuts
     that episode one row early and joins its last row to the next episode's first
     state; we do not copy that. The rule is D4RL's, and only as good as the file's
@@ -208,7 +210,7 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     Args:
         path (str or Path): the ``.hdf5`` file.
         max_episode_steps (int, optional): the time limit, for a file without
-            ``timeouts`` (ignored when the file has them).
+            ``timeouts``, or without ``next_observations`` whose timeouts miss some.
 
     Returns:
         ``(transitions, metadata)``; ``metadata`` is the ``"torchrl_duq"``
@@ -255,6 +257,22 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     if "timeouts" not in out:
         out["timeouts"] = count_timeouts(out["terminals"], max_episode_steps)
     out["timeouts"] = out["timeouts"].astype(bool)
+    if "next_observations" not in out and max_episode_steps is not None:
+        # timeouts recorded, but not every one (some of D4RL's v1 files record none, D4RL issue
+        # #86): a run longer than the time limit holds several episodes, and the next row of its
+        # cut step is the next episode's first state, not that step's next state
+        missed = count_timeouts(out["terminals"] | out["timeouts"], max_episode_steps)
+        if missed.any():
+            import warnings
+
+            warnings.warn(
+                f"{path}: {int(missed.sum())} runs of rows reach the time limit of {max_episode_steps} steps "
+                "without a terminal or timeout, so the file's timeouts miss some episodes' ends: they are cut "
+                "at the limit, as a file without timeouts is.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            out["timeouts"] = out["timeouts"] | missed
     if "episode" not in out:
         ends = out["terminals"] | out["timeouts"]
         out["episode"] = np.concatenate([[0], np.cumsum(ends[:-1])]).astype(np.int64)

@@ -142,13 +142,15 @@ def _env_info_of(path: Path, metadata: dict, name_or_path, env: str | None):
     return info
 
 
-def _lacks_only_timeouts(path: Path) -> bool:
-    """A D4RL file with every key but ``timeouts`` (a v0 file); anything else is read_d4rl's to name."""
+def _needs_time_limit(path: Path) -> bool:
+    """A D4RL file with the other keys but no ``timeouts`` or no ``next_observations`` (v0, v1 files),
+    which read_d4rl cuts at the time limit; anything else is read_d4rl's to name."""
     import h5py
 
     try:
         with h5py.File(path, "r") as f:
-            return "timeouts" not in f and all(k in f for k in TRANSITION_KEYS if k not in ("timeouts", "next_observations"))
+            optional = ("timeouts", "next_observations")
+            return any(k not in f for k in optional) and all(k in f for k in TRANSITION_KEYS if k not in optional)
     except OSError:
         return False
 
@@ -172,8 +174,8 @@ def load_transitions(name_or_path: str | Path, *, root=None, env: str | None = N
     """
     kind, path = _resolve(name_or_path, root)
     if kind == "d4rl":
-        # a D4RL v0 file without timeouts is cut at its environment's time limit
-        steps = _env_info_of(path, {}, name_or_path, env).max_episode_steps if _lacks_only_timeouts(path) else None
+        # a D4RL v0 file without timeouts (or next states) is cut at its environment's time limit
+        steps = _env_info_of(path, {}, name_or_path, env).max_episode_steps if _needs_time_limit(path) else None
         transitions, metadata = read_d4rl(path, max_episode_steps=steps)
     else:
         transitions, metadata = read_minari(path)
