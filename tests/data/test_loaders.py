@@ -598,7 +598,7 @@ def test_small_dataset_cached(tmp_path):
 
 
 def test_writers_refuse_what_their_readers_would_and_keep_the_old_file(tmp_path, d4rl_file, episodes):
-    from torchrl_duq.data.formats import read_minari
+    from torchrl_duq.data.formats import read_d4rl, read_minari
 
     tr = episodes_to_transitions(episodes)
     before = d4rl_file.read_bytes()
@@ -607,6 +607,13 @@ def test_writers_refuse_what_their_readers_would_and_keep_the_old_file(tmp_path,
         write_d4rl(d4rl_file, short)
     with pytest.raises(DatasetError, match=r"lack \['timeouts'\]"):
         write_d4rl(d4rl_file, {k: v for k, v in tr.items() if k != "timeouts"})
+    # two files' transitions joined, each numbered from 0: the reader trusts the column over the
+    # flags, so it would merge episode 0 of each (episodes of 5, 7 and 4 rows: row 16 is the 4th)
+    joined = {k: np.concatenate([v, v]) for k, v in tr.items()}
+    with pytest.raises(DatasetError, match=r"'episode' column does not number .*row 16: 0, where the flags give 3"):
+        write_d4rl(d4rl_file, joined)
+    renumbered = dict(joined, episode=np.concatenate([tr["episode"], tr["episode"] + 3]))
+    assert read_d4rl(write_d4rl(tmp_path / "joined.hdf5", renumbered))[0]["episode"].tolist() == renumbered["episode"].tolist()
     assert d4rl_file.read_bytes() == before and not list(tmp_path.glob("*.tmp"))
     # float flags are stored as D4RL's bool
     flags = dict(tr, terminals=tr["terminals"].astype(np.float32))

@@ -153,6 +153,8 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
     lengths = {k: len(v) for k, v in arrays.items()}
     if len(set(lengths.values())) != 1:
         raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths) + " Nothing was written.")
+    if "episode" in arrays:
+        _check_episode_column(path, arrays)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     try:
@@ -173,6 +175,24 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
         raise
     tmp.replace(path)  # a crash mid-write never leaves a half file under the real name
     return path
+
+
+def _check_episode_column(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """An ``episode`` column, which read_d4rl trusts over the flags, must number the flags' episodes:
+    it steps by one right after each terminal or timeout row, and nowhere else."""
+    episode = arrays["episode"].reshape(-1)
+    if len(episode) == 0:
+        return
+    ends = np.asarray(arrays["terminals"]).reshape(-1).astype(bool) | np.asarray(arrays["timeouts"]).reshape(-1).astype(bool)
+    expected = episode[0] + np.concatenate([[0], np.cumsum(ends[:-1])])
+    if not np.array_equal(episode, expected):
+        row = int(np.flatnonzero(episode != expected)[0])
+        raise DatasetError(
+            f"write_d4rl({path}): the 'episode' column does not number the episodes its terminals and "
+            f"timeouts delimit (row {row}: {int(episode[row])}, where the flags give {int(expected[row])}; "
+            "transitions joined from several files each numbered from 0?). Drop the column (the reader "
+            "numbers episodes from the flags) or renumber it. Nothing was written."
+        )
 
 
 #: the rule by which read_d4rl derives the next states of a file that has none (recorded in the
