@@ -628,6 +628,12 @@ def test_writers_refuse_what_their_readers_would_and_keep_the_old_file(tmp_path,
     with pytest.raises(DatasetError, match="episode 0 has 7 rewards but \\{'truncations': 6\\}"):
         write_minari(folder, bad, dataset_id="bad-v0", observation_space=_box(OBS), action_space=_box(ACT))
     assert not folder.exists() or not list(folder.rglob("*.hdf5")) and not list(folder.rglob("*.tmp"))
+    # an id Minari could not parse or find there
+    with pytest.raises(DatasetError, match=r"dataset_id='bad' must end in a name with a version.*<root>/NAME-v0"):
+        write_minari(tmp_path / "minari" / "bad", episodes, dataset_id="bad", observation_space=_box(OBS), action_space=_box(ACT))
+    with pytest.raises(DatasetError, match=r"name the folder it is written to: write it to <root>/ns/good-v1"):
+        write_minari(folder, episodes, dataset_id="ns/good-v1", observation_space=_box(OBS), action_space=_box(ACT))
+    assert not (tmp_path / "minari" / "bad").exists() and not list(folder.rglob("*.hdf5"))
     with pytest.raises(FileNotFoundError):
         read_minari(folder)
 

@@ -412,6 +412,17 @@ def write_minari(
     import h5py
 
     data_dir = Path(dataset_dir) / "data"
+    # Minari finds a dataset by its id's path under its root and parses "name-vN" from it
+    # (an id without a version breaks MinariDataset.spec, which TorchRL's reader calls)
+    versioned = r"[\w:.-]+-v\d+"
+    name = dataset_id.rsplit("/", 1)[-1]
+    if re.fullmatch(versioned, name) is None or Path(dataset_dir).name != name:
+        where = dataset_id if re.fullmatch(versioned, name) else "NAME-v0"
+        raise DatasetError(
+            f"write_minari({dataset_dir}): dataset_id={dataset_id!r} must end in a name with a version, "
+            f"'NAME-vN' (e.g. 'hopper-medium-v0'), and name the folder it is written to: write it to "
+            f"<root>/{where}, as minari.load_dataset and TorchRL look for it there. Nothing was written."
+        )
     for i, ep in enumerate(episodes):  # before anything is written
         _check_episode(ep, f"write_minari({dataset_dir}): episode {i}")
     if not episodes:
