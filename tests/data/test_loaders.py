@@ -722,3 +722,33 @@ def test_make_dataset_records_its_generator_and_checks_the_policy_first(tmp_path
     # a policy given by name, as load_policy takes it
     by_name = make_dataset("hopper-medium", size=30, root=tmp_path / "n", format="d4rl", policy="hopper-medium", progress=False)
     assert json.loads(h5py.File(by_name, "r").attrs["torchrl_duq"])["policy_file"] == "hopper-medium.pt"
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")  # Minari's advice on authors and permalinks
+def test_a_dataset_minari_itself_wrote_loads_value_for_value(tmp_path, monkeypatch):
+    # not our writer's layout: Minari's own, with filled infos, a namespaced id in nested folders
+    minari = pytest.importorskip("minari")
+    import gymnasium as gym
+    from minari.data_collector import EpisodeBuffer
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    rng = np.random.default_rng(0)
+    obs = [rng.standard_normal((T + 1, OBS)) for T in (5, 3)]
+    actions = [rng.uniform(-1, 1, (T, ACT)).astype(np.float32) for T in (5, 3)]
+    buffers = [
+        EpisodeBuffer(id=0, observations=obs[0], actions=actions[0], rewards=[0.0, 1.0, 2.0, 3.0, 4.0],
+                      terminations=[False] * 4 + [True], truncations=[False] * 5, infos={"x": np.zeros(6)}),
+        EpisodeBuffer(id=1, observations=obs[1], actions=actions[1], rewards=[10.0, 11.0, 12.0],
+                      terminations=[False] * 3, truncations=[False, False, True], infos={"x": np.zeros(4)}),
+    ]
+    minari.create_dataset_from_buffers("test/hopper-real-v0", buffers, env=gym.make("Hopper-v5"), algorithm_name="hand")
+    rb = load_dataset("test/hopper-real-v0")
+    td = _storage(rb)
+    assert rb.metadata["env"] == "hopper" and len(rb) == 8
+    torch.testing.assert_close(td["observation"], torch.from_numpy(np.concatenate([o[:-1] for o in obs])).float(), rtol=0, atol=0)
+    torch.testing.assert_close(td["next", "observation"], torch.from_numpy(np.concatenate([o[1:] for o in obs])).float(), rtol=0, atol=0)
+    torch.testing.assert_close(td["action"], torch.from_numpy(np.concatenate(actions)), rtol=0, atol=0)
+    assert td["next", "reward"][:, 0].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0, 10.0, 11.0, 12.0]
+    assert td["next", "terminated"][:, 0].nonzero().squeeze(-1).tolist() == [4]
+    assert td["next", "truncated"][:, 0].nonzero().squeeze(-1).tolist() == [7]
+    assert td["episode"].tolist() == [0] * 5 + [1] * 3
