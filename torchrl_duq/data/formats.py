@@ -177,6 +177,11 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
     return path
 
 
+def _episodes_of(ends: np.ndarray) -> np.ndarray:
+    """Episode ids from 0 of rows whose episode ``ends`` (a terminal or timeout) mark: each row after an end starts the next."""
+    return np.concatenate([[0], np.cumsum(ends[:-1])]).astype(np.int64)
+
+
 def _check_episode_column(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """An ``episode`` column, which read_d4rl trusts over the flags, must number the flags' episodes:
     it steps by one right after each terminal or timeout row, and nowhere else."""
@@ -184,7 +189,7 @@ def _check_episode_column(path: Path, arrays: dict[str, np.ndarray]) -> None:
     if len(episode) == 0:
         return
     ends = np.asarray(arrays["terminals"]).reshape(-1).astype(bool) | np.asarray(arrays["timeouts"]).reshape(-1).astype(bool)
-    expected = episode[0] + np.concatenate([[0], np.cumsum(ends[:-1])])
+    expected = episode[0] + _episodes_of(ends)
     if not np.array_equal(episode, expected):
         row = int(np.flatnonzero(episode != expected)[0])
         raise DatasetError(
@@ -295,7 +300,7 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
             out["timeouts"] = out["timeouts"] | missed
     if "episode" not in out:
         ends = out["terminals"] | out["timeouts"]
-        out["episode"] = np.concatenate([[0], np.cumsum(ends[:-1])]).astype(np.int64)
+        out["episode"] = _episodes_of(ends)
     if "next_observations" not in out:
         same_episode = np.append(out["episode"][1:] == out["episode"][:-1], False)
         nxt = np.append(out["observations"][1:], out["observations"][-1:], axis=0)

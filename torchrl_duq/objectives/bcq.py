@@ -66,9 +66,9 @@ def _module_bounds_or_default(action_spec, bounds, action_dim: int):
     return (b.expand(action_dim) for b in _bounds(action_spec, bounds))
 
 
-def _check_module_bounds(modules, low: torch.Tensor, high: torch.Tensor) -> None:
-    """The loss's bounds must be the ones its BCQ modules clip to (they do the clipping)."""
-    for sub, mine in _module_bounds(modules):
+def _check_module_bounds(found, low: torch.Tensor, high: torch.Tensor) -> None:
+    """The loss's bounds must be the ones its BCQ modules (:func:`_module_bounds`) clip to (they do the clipping)."""
+    for sub, mine in found:
         if not all(torch.allclose(m, b.expand_as(m)) for m, b in zip(mine, (low, high))):
             raise ValueError(
                 f"BCQLoss has action bounds ({low.tolist()}, {high.tolist()}) but its "
@@ -402,11 +402,11 @@ class BCQLoss(LossModule):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
         self.reduction = reduction
         self._in_keys = None
-        if action_spec is None and bounds is None and _module_bounds((actor_network, vae_network)):
-            # the modules' own: they do the clipping (checked to agree below)
-            bounds = _module_bounds((actor_network, vae_network))[0][1]
+        found = _module_bounds((actor_network, vae_network))
+        if action_spec is None and bounds is None and found:
+            bounds = found[0][1]  # the modules' own: they do the clipping (checked to agree below)
         low, high = _bounds(action_spec, bounds, self.tensor_keys.action)
-        _check_module_bounds((actor_network, vae_network), low, high)
+        _check_module_bounds(found, low, high)
         self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
         self.convert_to_functional(
             qvalue_network, "qvalue_network", num_qvalue_nets, create_target_params=delay_qvalue

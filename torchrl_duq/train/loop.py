@@ -770,14 +770,14 @@ def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     if saved is not None:
         transform.load_state_dict(saved["state"])
         transform.label(replay_buffer)
-        # a checkpoint from before the solver was recorded: the run's own fit, made as this one
-        summary = {**saved["summary"], "solver": saved["summary"].get("solver", _solver(transform))}
+        summary = saved["summary"]
     else:
         tic = time.perf_counter()
         transform.fit(replay_buffer)
-        summary = {**transform.fit_summary(), "fit_seconds": time.perf_counter() - tic, "solver": _solver(transform)}
+        summary = {**transform.fit_summary(), "fit_seconds": time.perf_counter() - tic}
     replay_buffer.append_transform(transform)
-    return transform, summary
+    # (a checkpoint from before the solver was recorded: the run's own fit, made as this one)
+    return transform, {**summary, "solver": summary.get("solver", _solver(transform))}
 
 
 def _solver(transform) -> dict[str, Any]:
@@ -1209,9 +1209,9 @@ def _keep_apart(files: RunFiles, rows: list[dict], config: dict | None) -> Path:
     Rows already kept so (a run killed after keeping them, before it rewrote the file they came
     from, keeps them again when resumed) stay in their file, not copied to a second one.
     """
-    n = 1
+    n, as_read = 1, json.loads(json.dumps(rows))  # the rows as a file gives them back
     while (kept := files.dir / f"evals.previous.{n}.jsonl").exists():
-        if files._read_rows(kept) == json.loads(json.dumps(rows)):
+        if files._read_rows(kept) == as_read:
             break
         n += 1
     else:
