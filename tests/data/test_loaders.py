@@ -114,6 +114,21 @@ def test_minari_id_found_under_root(tmp_path, minari_dir):
     assert (_storage(rb) == _storage(load_dataset(minari_dir))).all()
 
 
+def test_write_minari_over_a_dataset_replaces_both_files(minari_dir, episodes):
+    from torchrl_duq.data.formats import minari_data_file, read_minari
+
+    # the same folder written again with two of the three episodes: data and metadata both new
+    write_minari(
+        minari_dir, episodes[1:], dataset_id="tiny-hopper-v0", observation_space=_box(OBS),
+        action_space=_box(ACT, -1.0, 1.0, np.float32), metadata={"env": "hopper"},
+    )
+    arrays, meta = read_minari(minari_dir)
+    assert len(arrays["rewards"]) == 7 + 4 and meta["total_steps"] == 11 and meta["total_episodes"] == 2
+    np.testing.assert_array_equal(arrays["rewards"], np.concatenate([ep["rewards"] for ep in episodes[1:]]))
+    assert meta["dataset_size"] == round(minari_data_file(minari_dir).stat().st_size / 1e6, 1)
+    assert sorted(p.name for p in (minari_dir / "data").iterdir()) == ["main_data.hdf5", "metadata.json"]
+
+
 def test_sampling_and_metadata(d4rl_file):
     rb = load_dataset(d4rl_file, batch_size=4)
     batch = rb.sample()

@@ -452,7 +452,6 @@ def write_minari(
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    tmp.replace(h5_path)
     meta = {
         "dataset_id": dataset_id,
         "total_episodes": len(episodes),
@@ -465,7 +464,7 @@ def write_minari(
         "minari_version": MINARI_VERSION,
         "author": ["torchrl_duq"],
         "algorithm_name": "SAC (medium, stochastic rollouts)",
-        "dataset_size": round(h5_path.stat().st_size / 1e6, 1),
+        "dataset_size": round(tmp.stat().st_size / 1e6, 1),
     }
     if env_spec_json is not None:
         meta["env_spec"] = env_spec_json
@@ -474,7 +473,18 @@ def write_minari(
         for key in ("ref_min_score", "ref_max_score"):
             if key in metadata:
                 meta[key] = metadata[key]
-    (data_dir / "metadata.json").write_text(json.dumps(meta))
+    # both files are complete on disk before either replaces an older dataset's, so an
+    # interrupted write leaves the old pair or (between two renames) the new data file
+    meta_path = data_dir / "metadata.json"
+    meta_tmp = meta_path.with_suffix(".tmp")
+    try:
+        meta_tmp.write_text(json.dumps(meta))
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        meta_tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(h5_path)
+    meta_tmp.replace(meta_path)
     return Path(dataset_dir)
 
 
