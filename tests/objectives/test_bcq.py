@@ -143,6 +143,30 @@ def test_set_keys_renames():
     assert policy(TensorDict({"obs": torch.randn(3, N_OBS)}, [3]))["act"].shape == (3, N_ACT)
 
 
+def test_modules_keyed_apart_from_the_loss_are_named_before_any_loss():
+    data = make_data(obs_key="obs", action_key="act")
+    loss = make_loss(obs_key="obs", action_key="act")  # tensor_keys left at observation / action
+    loss.make_value_estimator(gamma=0.99)
+    with pytest.raises(KeyError, match=r"feeds actor_network 'observation' and 'action' only .* reads \['obs', 'act'\]: .*set_keys"):
+        loss(data)
+    with pytest.raises(KeyError, match="feeds actor_network"):
+        loss.make_policy()
+    loss.set_keys(observation="obs")  # half the fix: the action key still differs
+    with pytest.raises(KeyError, match=r"feeds actor_network 'obs' and 'action' only .* reads \['act'\]"):
+        loss(data)
+    loss.set_keys(action="act")
+    assert torch.isfinite(loss(data)["loss_qvalue"])
+    # a Q network writing elsewhere than tensor_keys.state_action_value
+    actor = TensorDictModule(BCQPerturbation(N_OBS, N_ACT, num_cells=(8,)), ["observation", "action"], ["action"])
+    qvalue = ValueOperator(MLP(N_OBS + N_ACT, 1, num_cells=(8,)), in_keys=["observation", "action"], out_keys=["q"])
+    loss = BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)))
+    loss.make_value_estimator(gamma=0.99)
+    with pytest.raises(KeyError, match=r"reads qvalue_network's output at 'state_action_value' .* writes \['q'\]: call loss.set_keys\(state_action_value=...\)"):
+        loss(make_data())
+    loss.set_keys(state_action_value="q")
+    assert torch.isfinite(loss(make_data())["loss_qvalue"])
+
+
 def test_make_value_estimator():
     loss = make_loss()
     loss.make_value_estimator(ValueEstimators.TD0, gamma=0.5)

@@ -7,7 +7,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, dispatch
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
 from torchrl.data.tensor_specs import Bounded, Composite, TensorSpec
@@ -250,7 +250,9 @@ class BCQLoss(LossModule):
             writing ``action``.
         qvalue_network (TensorDictModule): a Q network reading
             ``[observation, action]`` and writing ``"state_action_value"``;
-            copied ``num_qvalue_nets`` times.
+            copied ``num_qvalue_nets`` times. Both networks read the loss's
+            ``tensor_keys.observation`` and ``.action`` (rename them with
+            :meth:`set_keys`); the first call names a module keyed otherwise.
         vae_network (BCQVAE): the behaviour model; any module with
             ``forward(observation, action) -> (reconstruction, mean, std)`` and
             ``decode(observation) -> action`` fits.
@@ -402,6 +404,7 @@ class BCQLoss(LossModule):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
         self.reduction = reduction
         self._in_keys = None
+        self._keys_checked = False
         found = _module_bounds((actor_network, vae_network))
         if action_spec is None and bounds is None and found:
             bounds = found[0][1]  # the modules' own: they do the clipping (checked to agree below)
@@ -432,6 +435,36 @@ class BCQLoss(LossModule):
                 terminated=self.tensor_keys.terminated,
             )
         self._in_keys = None
+        self._keys_checked = False
+
+    def _check_network_keys(self) -> None:
+        """The loss feeds its actor and Q networks ``(observation, action)`` under its
+        ``tensor_keys`` and reads ``action`` / ``state_action_value`` back: a module keyed
+        otherwise is named here, with the fix, rather than failing on a missing key deep in
+        the target."""
+        if self._keys_checked:
+            return
+        keys = self.tensor_keys
+        fed = [unravel_key(keys.observation), unravel_key(keys.action)]
+        networks = (
+            ("actor_network", self.actor_network, keys.action, "action"),
+            ("qvalue_network", self.qvalue_network, keys.state_action_value, "state_action_value"),
+        )
+        for name, module, out_key, out_name in networks:
+            unread = [k for k in map(unravel_key, module.in_keys) if k not in fed]
+            if unread:
+                raise KeyError(
+                    f"BCQLoss feeds {name} {fed[0]!r} and {fed[1]!r} only (its tensor_keys.observation and "
+                    f".action), but it reads {unread}: name the keys it reads with loss.set_keys(observation=..., "
+                    "action=...), or build the module on those keys."
+                )
+            if unravel_key(out_key) not in map(unravel_key, module.out_keys):
+                raise KeyError(
+                    f"BCQLoss reads {name}'s output at {out_key!r} (tensor_keys.{out_name}), but it writes "
+                    f"{list(module.out_keys)}: call loss.set_keys({out_name}=...) with its output key, or have "
+                    f"the module write {out_key!r}."
+                )
+        self._keys_checked = True
 
     @property
     def in_keys(self):
@@ -564,6 +597,7 @@ class BCQLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Computes :meth:`vae_loss`, :meth:`qvalue_loss` and :meth:`actor_loss`."""
+        self._check_network_keys()
         loss_vae, meta_vae = self.vae_loss(tensordict)
         loss_qvalue, meta_q = self.qvalue_loss(tensordict)
         loss_actor, _ = self.actor_loss(tensordict)
@@ -596,6 +630,7 @@ class BCQLoss(LossModule):
 
     def make_policy(self, num_samples: int | None = None) -> BCQPolicy:
         """The evaluation policy that shares this loss's (current, not target) parameters."""
+        self._check_network_keys()
         return BCQPolicy(self, num_samples=num_samples)
 
 
