@@ -1,6 +1,6 @@
 # A second DUQ settings sweep (issue 5): n_clusters in {256, 1024, 4096} x two sigmoid ranges, IQL on
 # hopper-medium. The first sweep (results/grid_clusters.yaml, SAC on halfcheetah) follows the paper's
-# largest DUQ effect, but offline SAC learns almost nothing on our data (every SAC cell scores 0-2), so
+# largest DUQ effect, but offline SAC learns almost nothing on our data (every SAC cell scores between -1 and 2.1), so
 # its settings cannot be told apart. IQL learns on hopper (27-34 normalised), with DUQ's largest
 # difference there (+7, still within the sample SDs of 3 seeds), and it runs ~12 minutes a run here, so
 # this sweep says what the settings do.

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Commit-ready snapshot of the experiment while trainers keep writing: stage the run files as they
 # are now, regenerate the results page from exactly the staged files (in an export of the index),
-# check it there with tests/test_results.py, then stage the page. `git commit` afterwards.
+# and the archive's page, check both there with tests/test_results.py, then stage the pages. `git commit` afterwards.
 # Usage (from anywhere in the repository, with its .venv installed): bash results/snapshot.sh
 set -euo pipefail
 root=$(git rev-parse --show-toplevel)
@@ -15,8 +15,12 @@ git checkout-index -a --prefix="$exp/"
     --sweep results/grid_clusters.yaml --sweep results/grid_clusters_iql.yaml --grid results/grid.yaml \
     --grid results/grid_extra.yaml --grid results/grid_weight_on.yaml --grid results/grid_clusters.yaml \
     --grid results/grid_clusters_iql.yaml --out results > /dev/null)
+(cd "$exp" && PYTHONPATH="$exp" MPLBACKEND=Agg "$python" -m torchrl_duq.cli report \
+    results/archive/cql-penalty-summed/runs --out results/archive/cql-penalty-summed --any-settings > /dev/null)
 cp "$exp"/results/README.md "$exp"/results/table1.md results/
+cp "$exp"/results/archive/cql-penalty-summed/README.md "$exp"/results/archive/cql-penalty-summed/table1.md \
+    results/archive/cql-penalty-summed/
 cp "$exp"/results/curves_*.png results/
 (cd "$exp" && PYTHONPATH="$exp" MPLBACKEND=Agg "$python" -m pytest -q -p no:cacheprovider tests/test_results.py | tail -1)
-git add results/README.md results/table1.md results/curves_*.png
+git add results/README.md results/table1.md results/curves_*.png results/archive/cql-penalty-summed/*.md
 git status --short results | head -20

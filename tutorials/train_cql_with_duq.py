@@ -322,8 +322,12 @@ print("final normalised scores:", {k: round(v, 1) for k, v in final.items()})
 # Where to go next
 # ----------------
 #
-# * ``torchrl-duq train --algo cql --dataset hopper-medium --duq`` runs this
-#   with checkpoints, resumption and a results file; ``torchrl-duq report``
+# * ``torchrl-duq train --algo cql --dataset hopper-medium --duq`` runs the
+#   full-size version of this loop with checkpoints, resumption and a results
+#   file: on the 1M-transition ``hopper-medium`` (make it first with
+#   ``torchrl-duq dataset make hopper-medium``), with 1024 clusters, 1M
+#   gradient steps and an evaluation every 10k unless ``--n-clusters``,
+#   ``--steps`` and ``--eval-interval`` say otherwise. ``torchrl-duq report``
 #   turns a folder of such runs into the paper's Table 1.
 # * :doc:`choosing_clusters_and_range` explains how to pick ``n_clusters``
 #   (which the paper tunes per task) and the sigmoid range.
