@@ -198,6 +198,30 @@ class TestExactValues:
         b = DUQTransform(n_clusters=64, seed=3).fit(x)
         assert torch.equal(a.cluster_centers_, b.cluster_centers_)
         assert torch.equal(a.counts_, b.counts_)
+        other = DUQTransform(n_clusters=64, seed=4).fit(x)  # the seed is used: another lands elsewhere
+        assert not torch.equal(a.cluster_centers_, other.cluster_centers_)
+
+    def test_float64_states_far_from_the_origin_keep_their_groups(self):
+        # a float64 column near 1.7e9 (float32's spacing there is 128) in groups 100 apart:
+        # rounded before centring, the groups would mix
+        g = torch.Generator().manual_seed(0)
+        group = torch.arange(300) % 3
+        x = 1.7e9 + 100.0 * group.double().unsqueeze(1) + 5.0 * torch.randn(300, 1, generator=g, dtype=torch.float64)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(x)
+        assert duq.counts_.tolist() == [100, 100, 100]
+        labels = duq.predict(x)
+        assert all(len(set(labels[group == i].tolist())) == 1 for i in range(3))
+        assert len(set(labels.tolist())) == 3
+
+    def test_a_refit_keeps_the_modules_float_dtype(self):
+        td, _, _ = hand_built()
+        single = DUQTransform(n_clusters=3, seed=0).fit(td)
+        for duq in (DUQTransform(n_clusters=3, seed=0).double(), copy.deepcopy(single).double()):
+            duq.fit(td)  # .double() before the first fit, or between two
+            for name in ("loc_", "scale_", "cluster_centers_", "weights_"):
+                assert getattr(duq, name).dtype == torch.float64, name
+                torch.testing.assert_close(getattr(duq, name), getattr(single, name).double())
+            assert torch.equal(duq.counts_, single.counts_)
 
     def test_sklearn_backend_matches(self):
         td, _, next_group = hand_built()
@@ -378,6 +402,66 @@ class TestCache:
         wrapped = (bits * mult).sum(-1)
         assert torch.equal(_hash_rows(bits.clone(), mult, matmul=True), wrapped)
         assert torch.equal(_hash_rows(bits.clone(), mult, matmul=False), wrapped)
+
+    def test_split_trajectories_padding_is_no_state(self):
+        # TorchRL's padded-trajectory layout (split_trajectories; split_trajs=True of its datasets and
+        # collectors): [trajectories, max_len] with zeros after each end and a "mask". Fitted as
+        # states, the zeros would make a region of their own; DUQ fits the valid rows only.
+        from torchrl.collectors.utils import split_trajectories
+
+        td, _, next_group = hand_built()
+        td["next", "done"][[9, 19, 99]] = True  # episodes of 10, 10 and 80 steps
+        split = split_trajectories(td)
+        assert split.shape == (3, 80) and int(split["mask"].sum()) == 100
+        flat = DUQTransform(n_clusters=3, seed=0).fit(td)
+        for data in (split, full_buffer(split)):
+            duq = DUQTransform(n_clusters=3, seed=0).fit(data)
+            assert torch.equal(duq.counts_, flat.counts_) and duq.counts_.sum() == 100
+            torch.testing.assert_close(duq.loc_, flat.loc_, rtol=0, atol=0)
+            torch.testing.assert_close(duq.weights_, flat.weights_, rtol=0, atol=0)
+        rb = full_buffer(split)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        assert ("next", "duq_cluster") not in rb.storage._storage.keys(True)  # its rows hold padding
+        rb.append_transform(duq)
+        batch = rb.sample()  # whole trajectories; each valid step weighed by W(s') of its s'
+        mask = batch["mask"]
+        rows = hand_built_rows(batch[mask])
+        expected = td["next", "reward"][rows].squeeze(1) * expected_weight(next_group[rows])
+        torch.testing.assert_close(batch["next", "reward"][mask].squeeze(1), expected)
+        assert not batch["next", "reward"][~mask].any()
+
+    def test_bad_next_states_are_named_at_fit_without_a_column(self, tmp_path):
+        td, _, _ = hand_built()
+        td["next", "observation"][7, 1] = float("nan")
+        for data, kwargs in ((full_buffer(td, storage=LazyMemmapStorage(100, scratch_dir=tmp_path)), {}),
+                             (full_buffer(td), {"cache_key": None}), (td, {})):
+            duq = DUQTransform(n_clusters=3, seed=0, **kwargs)
+            with pytest.raises(ValueError, match=r"1 of 100 next states contain NaN or inf \(first at row 7\)"):
+                duq.fit(data)
+            assert not duq.is_fitted
+        # weighing s (weight_on="current"), s' is never read
+        assert DUQTransform(n_clusters=3, seed=0, weight_on="current").fit(td).is_fitted
+
+    def test_extended_rows_of_another_buffers_unwritten_column_are_coded(self):
+        # a DUQ fitted on a TensorDict leaves rows without codes (0) in a buffer's column; a slice
+        # of them extended into another DUQ buffer is its own kind of column, not the user's
+        td, _, next_group = hand_built()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        part = td[:10].clone()
+        part["next", "duq_cluster"] = torch.zeros(10, dtype=torch.int64)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=10, sampler=SamplerWithoutReplacement())
+        rb.append_transform(duq)
+        rb.extend(part)
+        codes = rb.storage._storage["next", "duq_cluster"]
+        assert (codes != 0).all()
+        torch.testing.assert_close(codes % 3, duq.predict(td["next", "observation"][:10]))
+        batch = rb.sample()
+        expected = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
+        # a non-zero integer column that is no DUQ code stays refused
+        part["next", "duq_cluster"] = torch.arange(10)
+        with pytest.raises(ValueError, match="data being extended hold .* not a DUQ cluster column"):
+            rb.extend(part)
 
     def test_memmap_storage_is_left_untouched(self, tmp_path):
         td, _, next_group = hand_built()
@@ -984,7 +1068,7 @@ class TestErrors:
         assert not duq.is_fitted and (rb.storage._storage == before).all()
         fitted = DUQTransform(n_clusters=3, seed=0).fit(full_buffer(hand_built()[0]))
         rb.append_transform(fitted.clone())
-        with pytest.raises(ValueError, match="already holds"):
+        with pytest.raises(ValueError, match="data being extended hold \\('next', 'duq_cluster'\\) \\(torch.float32"):
             rb.extend(td[:5])  # the inverse pass would write the column into these rows
         assert (rb.storage._storage == before).all()
 

@@ -85,12 +85,15 @@ def standardization_stats(
 
 
 def standardize(x: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """Returns ``(x - loc) / scale`` in float32.
+    """Returns ``(x - loc) / scale`` in float32. Float64 ``x`` is centred in float64 and rounded
+    after: rounding first would merge states float32 cannot tell apart far from the origin.
 
     Examples:
         >>> standardize(torch.tensor([[3.0]]), torch.tensor([1.0]), torch.tensor([2.0]))
         tensor([[1.]])
     """
+    if x.dtype == torch.float64:
+        return ((x - loc.to(torch.float64)) / scale.to(torch.float64)).to(torch.float32)
     return (x.to(torch.float32) - loc.to(torch.float32)) / scale.to(torch.float32)
 
 

@@ -459,9 +459,16 @@ class DUQTransform(Transform):
                 storage_td = stored
             data = stored[:rows] if rows < stored.shape[0] else stored
         if isinstance(data, TensorDictBase):
-            if data.batch_dims != 1:
-                data = data.reshape(-1)
+            if _padding_mask(data) is not None:
+                storage_td = None  # the column's rows are the storage's, padding included; x's are not
+            data = _real_rows(data)
             x = self._features(data, self.state_key)
+            if self.weight_on == "next" and (storage_td is None or self.cache_key is None):
+                # no column to write, whose making checks them: check s' here, not at the first sample
+                next_key = self._feature_key(self.state_key)
+                if data.get(next_key, None) is not None:
+                    nxt = self._features(data, next_key)
+                    check_finite(nxt.reshape(-1, nxt.shape[-1]), "next states")
             if x.ndim > 2:
                 # per-agent states of a nested TensorDict: one row per agent, and no column (the
                 # storage's rows hold several agents each)
@@ -496,6 +503,8 @@ class DUQTransform(Transform):
                 ``MinariExperienceReplay``), its storage, a ``TensorDict`` of
                 transitions, or a ``[N, D]`` tensor of features (states, or
                 states and actions concatenated for ``features="state_action"``).
+                Trajectories padded to one length (``split_trajs=True``, TorchRL's
+                ``split_trajectories``) count only the steps their ``"mask"`` marks.
 
         A second call replaces the first fit. Nothing is changed, in the
         transform or in the data, before every check has passed.
@@ -556,12 +565,15 @@ class DUQTransform(Transform):
                 standardize(cache_features.to(device), loc, scale), augment_centers(centers)
             )
             codes = self._column(storage_td, cache_features, cache_labels, int(token))
-        # Everything is computed: only now are the transform and the storage changed.
-        self.loc_ = loc
-        self.scale_ = scale
-        self.cluster_centers_ = centers
+        # Everything is computed: only now are the transform and the storage changed. The float
+        # buffers keep the module's dtype (float32, or float64 after .double(), fitted or not)
+        weights = counts_to_weights(counts, self.sigmoid_range)
+        kept = {name: self._buffers[name].dtype for name in ("loc_", "scale_", "cluster_centers_", "weights_")}
+        self.loc_ = loc.to(kept["loc_"])
+        self.scale_ = scale.to(kept["scale_"])
+        self.cluster_centers_ = centers.to(kept["cluster_centers_"])
         self.counts_ = counts
-        self.weights_ = counts_to_weights(counts, self.sigmoid_range).to(device)
+        self.weights_ = weights.to(device=device, dtype=kept["weights_"])
         self.inertia_ = torch.tensor(inertia, dtype=torch.float64, device=device)
         self.n_iter_ = torch.tensor(n_iter, device=device)
         self.fit_token_ = token
@@ -620,26 +632,29 @@ class DUQTransform(Transform):
         chunks = []
         for chunk in _stored_copies(rb.storage):
             out = self._through(before_me, chunk)
-            features = self._features(out.reshape(-1), self.state_key)
+            features = self._features(_real_rows(out), self.state_key)
             chunks.append(features.reshape(-1, features.shape[-1]))  # per-agent states: a row each
         return torch.cat(chunks)
 
-    def _check_cache_target(self, storage_td) -> None:
+    def _check_cache_target(self, storage_td, extended: bool = False) -> None:
         # the cluster column may replace its own earlier column, nothing of the user's: a DUQ
         # column is int64 of the storage's shape, each written code at least the mark (see
-        # _code_mark), and 0 in the rows never written
+        # _code_mark), and 0 in the rows never written; data being extended may carry rows of
+        # such a column that were never written, all 0 (a slice of another DUQ buffer)
         if storage_td is None or self.cache_key is None:
             return
         existing = storage_td.get(self._cache_entry(), None)
-        if existing is not None and (
-            existing.dtype != torch.int64 or tuple(existing.shape) != tuple(storage_td.shape)
-            or not _is_code_column(existing)
+        if existing is None or (
+            existing.dtype == torch.int64 and tuple(existing.shape) == tuple(storage_td.shape)
+            and (_is_code_column(existing) or (extended and not existing.any()))
         ):
-            raise ValueError(
-                f"The storage already holds {self._cache_entry()!r} ({existing.dtype}, shape "
-                f"{tuple(existing.shape)}), which is not a DUQ cluster column: writing the column would "
-                f"overwrite it. Pass another cache_key (now {self.cache_key!r}), or cache_key=None."
-            )
+            return
+        holder = "The data being extended hold" if extended else "The storage already holds"
+        raise ValueError(
+            f"{holder} {self._cache_entry()!r} ({existing.dtype}, shape "
+            f"{tuple(existing.shape)}), which is not a DUQ cluster column: writing the column would "
+            f"overwrite it. Pass another cache_key (now {self.cache_key!r}), or cache_key=None."
+        )
 
     def _check_reward_dtype(self, data) -> None:
         # A buffer's stored integer rewards would fail on its first sample: say so at fit.
@@ -938,7 +953,7 @@ class DUQTransform(Transform):
             self.is_fitted and self.cache_key is not None and self.parent is None
             and not self.__dict__.get("_states_transformed") and not self._inverse_after_me()
         ):
-            self._check_cache_target(tensordict)
+            self._check_cache_target(tensordict, extended=True)
             features = self._features(tensordict, self._feature_key(self.state_key))
             if features.shape[:-1] != tensordict.batch_size:
                 return tensordict  # per-agent states (nested): no column, as fit writes none
@@ -1304,6 +1319,38 @@ def _stored_copies(storage, chunk: int = _TRANSFORM_CHUNK) -> Iterator[TensorDic
     stored, n = storage._storage, _written_rows(storage)
     for start in range(0, n, chunk):
         yield stored[start : min(n, start + chunk)].clone()
+
+
+def _padding_mask(td: TensorDictBase) -> torch.Tensor | None:
+    """The ``"mask"`` of TorchRL's padded-trajectory layout (``split_trajectories``, the
+    ``split_trajs=True`` of its offline datasets and collectors: ``[trajectories, max_len]``
+    padded with zeros), under the root or a prefix such as ``"collector"``; None otherwise."""
+    if td.batch_dims < 2:
+        return None
+    masks = {}
+    for key in td.keys(include_nested=True, leaves_only=True):
+        if (key if isinstance(key, str) else key[-1]) == "mask" and (not isinstance(key, tuple) or key[0] != "next"):
+            value = td.get(key)
+            if isinstance(value, torch.Tensor) and value.dtype == torch.bool and value.shape == td.batch_size:
+                masks[key] = value
+    if not masks:
+        return None
+    first = next(iter(masks.values()))
+    if any(not torch.equal(mask, first) for mask in masks.values()):
+        raise ValueError(
+            f"The data hold several trajectory masks that disagree ({sorted(map(str, masks))}): DUQ cannot tell "
+            "which rows are padding. Keep the one split_trajectories wrote, or store the transitions unsplit."
+        )
+    return first
+
+
+def _real_rows(td: TensorDictBase) -> TensorDictBase:
+    """The transitions of ``td`` along one batch dimension: its rows, or, in the padded-trajectory
+    layout, the rows its mask marks valid (the padding's zeros are no states of the dataset)."""
+    mask = _padding_mask(td)
+    if mask is not None:
+        return td[mask]
+    return td if td.batch_dims == 1 else td.reshape(-1)
 
 
 def _written(storage_td: TensorDictBase, n: int) -> TensorDictBase:
