@@ -311,6 +311,27 @@ class TestCache:
             assert torch.equal(codes[47:] % 3, duq.predict(td[49:99]))
             assert messages == []
 
+    def test_per_step_weights_in_an_n_step_sum_by_shaping_before_folding(self):
+        # the documented way to weigh each step of an n-step reward by W of its own s' (the
+        # paper's Eq. 7 per step): shape the transitions (duq(td)) and extend them into the
+        # buffer whose MultiStepTransform folds them
+        from torchrl.envs.transforms import MultiStepTransform
+
+        td, _, next_group = hand_built()
+        td["next", "terminated"] = td["next", "done"].clone()
+        td["next", "truncated"] = td["next", "done"].clone()
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=SamplerWithoutReplacement(), batch_size=97,
+                                    transform=MultiStepTransform(n_steps=3, gamma=0.9))
+        rb.extend(duq(td))
+        shaped = td["next", "reward"].squeeze(1) * expected_weight(next_group)
+        t = torch.arange(97)
+        batch = rb.sample()
+        i = batch["index"]
+        torch.testing.assert_close(
+            batch["next", "reward"].squeeze(1), (shaped[t] + 0.9 * shaped[t + 1] + 0.81 * shaped[t + 2])[i]
+        )
+
     def test_circular_overwrite_without_inverse_pass(self):
         # rows rewritten before the transform is on the buffer keep old codes:
         # their fingerprints no longer match, so they are searched, not trusted

@@ -64,7 +64,10 @@ class DUQTransform(Transform):
     the n-step sum, and DUQ weighs it by :math:`W` of the state n steps on (the row's
     ``("next", state_key)``). Appended after it, DUQ writes no column on ``extend`` (the
     transform runs after DUQ there, and holds rows back and folds them; a warning says so,
-    once); insert DUQ first (``rb.insert_transform(0, duq)``) to keep the column.
+    once); insert DUQ first (``rb.insert_transform(0, duq)``) to keep the column. To weigh
+    each step of the sum by :math:`W` of its own next state, shape the transitions before
+    they are folded: ``rb.extend(duq(td))`` into a buffer holding the
+    ``MultiStepTransform`` and no DUQ.
 
     Called on a TensorDict (``duq(td)``), the transform returns a new one that
     shares ``td``'s tensors except the shaped reward (and the kept original);
