@@ -660,9 +660,29 @@ def test_cql_multiplier_at_the_end_is_read_from_the_results():
     assert _multiplier_reading(runs) == [
         "- CQL's Lagrange multiplier α' at the end of training (1 at the start; it weighs the conservative penalty "
         "and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as offline SAC does): "
-        "hopper original 0.5 (n=2), DUQ 0.867 (n=1); halfcheetah original 0.0126 (n=1)."
+        "hopper original 0.5 (n=2), DUQ 0.867 (n=1); halfcheetah original 0.0126 (n=1). It is tuned as in "
+        "d3rlpy's default CQL, whose learning rates are the paper's; d3rlpy's own D4RL script fixes α' at 1 instead "
+        "(alpha_learning_rate=0), which these runs do not."
     ]
     assert _multiplier_reading(runs[-1:]) == []
+
+
+def test_reward_scale_is_read_from_the_results_per_cell():
+    from torchrl_duq.report import _reward_scale_reading
+
+    def run(env, duq, scale, algo="iql"):
+        result = {"final_score": 1.0, "preprocess": {} if scale is None else {"reward_scale": scale}}
+        return {"config": {"algo": algo, "env": env, "duq": duq, "weight_on": "next"}, "result": result}
+
+    runs = [run("walker2d", True, 0.5), run("hopper", False, 0.3), run("hopper", False, 0.2), run("hopper", True, 0.731),
+            run("ant", False, None), run("hopper", False, None, algo="td3bc")]
+    assert _reward_scale_reading(runs) == [
+        "- IQL's reward scale (1000 over the range of episode returns of the reward it trains on, so fitted after "
+        "DUQ's shaping, as a user of the algorithm on a shaped dataset would fit it; a larger scale also sharpens the "
+        "advantage weights, whose temperature acts on the scaled advantage, so a DUQ cell differs from the original "
+        "in that too): hopper original 0.25 (n=2), DUQ 0.731 (n=1); walker2d DUQ 0.5 (n=1)."
+    ]
+    assert _reward_scale_reading(runs[-2:]) == []
 
 
 def test_sweep_reading_takes_the_best_settings_own_files_and_names_other_files_of_the_original():

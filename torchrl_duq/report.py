@@ -986,7 +986,32 @@ def _multiplier_reading(runs: list[dict]) -> list[str]:
     )
     return [f"- CQL's Lagrange multiplier α' at the end of training (1 at the start; it weighs the conservative "
             f"penalty and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as "
-            f"offline SAC does): {cells}."]
+            f"offline SAC does): {cells}. It is tuned as in d3rlpy's default CQL, whose learning rates are the "
+            f"paper's; d3rlpy's own D4RL script fixes α' at 1 instead (alpha_learning_rate=0), which these runs do not."]
+
+
+def _reward_scale_reading(runs: list[dict]) -> list[str]:
+    """The reward scale the runs that scale their reward (IQL) fitted, per environment and reward."""
+    scales = defaultdict(list)
+    for run in runs:
+        scale = ((run["result"] or {}).get("preprocess") or {}).get("reward_scale")
+        if scale is not None:
+            scales[run["config"]["algo"], run["config"]["env"], _reward(run)].append(scale)
+    out = []
+    for algo in dict.fromkeys(a for a, _, _ in scales):
+        cells = "; ".join(
+            f"{env} " + ", ".join(f"{reward} {float(np.mean(scales[algo, env, reward])):.3g} "
+                                  f"(n={len(scales[algo, env, reward])})"
+                                  for reward in REWARDS if (algo, env, reward) in scales)
+            for env in ENVS if any((algo, env, r) in scales for r in REWARDS)
+        )
+        out.append(
+            f"- {ALGO_NAMES.get(algo, algo)}'s reward scale (1000 over the range of episode returns of the reward it "
+            f"trains on, so fitted after DUQ's shaping, as a user of the algorithm on a shaped dataset would fit it; "
+            f"a larger scale also sharpens the advantage weights, whose temperature acts on the scaled advantage, "
+            f"so a DUQ cell differs from the original in that too): {cells}."
+        )
+    return out
 
 
 def _sweep_reading(sweep_runs: list[dict], scores: dict, table_runs: Sequence[dict] = ()) -> list[str]:
@@ -1294,7 +1319,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     if curve_envs:
         parts.append("## Learning curves\n")
         parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
-    extra = _level_reading(finished, scores) + _multiplier_reading(finished)
+    extra = _level_reading(finished, scores) + _multiplier_reading(finished) + _reward_scale_reading(finished)
     extra += [line for sweep in sweeps for line in _sweep_reading(list(sweep), scores, finished)]
     extra += _restart_reading(all_runs)
     parts += ["## Reading\n", _reading(rows, statuses, all_runs, extra)]
