@@ -4,7 +4,8 @@
 # runs, ~2 h each here, go first so that a time-limited machine starts them early), then the DUQ
 # settings sweep of IQL on hopper (results/grid_clusters_iql.yaml, the sweep on an algorithm
 # that learns on our data; ~13 minutes a run), the extra IQL and TD3+BC rows (results/grid_extra.yaml)
-# and TD3+BC weighing the current state (results/grid_weight_on.yaml); two trainers at a time, one
+# and TD3+BC weighing the current state (results/grid_weight_on.yaml), then IQL's DUQ row at the
+# original reward's scale (results/grid_iql_scale.yaml); two trainers at a time, one
 # torch thread each.
 # Finished runs are skipped and interrupted ones resume from their checkpoints, so after any stop:
 #   nohup setsid bash results/run_grid.sh > runs/grid.out 2>&1 &
@@ -44,4 +45,6 @@ echo "=== $(date -u +%FT%T) extra rows (IQL, TD3+BC)"
 sweep results/grid_extra.yaml
 echo "=== $(date -u +%FT%T) TD3+BC weighing the current state"
 sweep results/grid_weight_on.yaml
+echo "=== $(date -u +%FT%T) IQL's DUQ row at the original reward's scale"
+sweep results/grid_iql_scale.yaml
 echo "=== $(date -u +%FT%T) grid done"

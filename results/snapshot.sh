@@ -13,7 +13,7 @@ trap 'rm -rf "$exp"' EXIT
 git checkout-index -a --prefix="$exp/"
 (cd "$exp" && PYTHONPATH="$exp" MPLBACKEND=Agg "$python" -m torchrl_duq.cli report results/runs \
     --sweep results/grid_clusters.yaml --sweep results/grid_clusters_iql.yaml --grid results/grid.yaml \
-    --grid results/grid_extra.yaml --grid results/grid_weight_on.yaml --grid results/grid_clusters.yaml \
+    --grid results/grid_extra.yaml --grid results/grid_weight_on.yaml --grid results/grid_iql_scale.yaml --grid results/grid_clusters.yaml \
     --grid results/grid_clusters_iql.yaml --out results > /dev/null)
 (cd "$exp" && PYTHONPATH="$exp" MPLBACKEND=Agg "$python" -m torchrl_duq.cli report \
     results/archive/cql-penalty-summed/runs --out results/archive/cql-penalty-summed --any-settings > /dev/null)

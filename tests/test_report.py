@@ -101,6 +101,25 @@ def test_duq_weighing_the_current_state_gets_its_own_rows(tmp_path):
     assert kept_share_table(runs).splitlines()[2:] == ["| TD3+BC | 0.500 (n=1) |", "| TD3+BC W(s) | 0.500 (n=2) |"]
 
 
+def test_duq_at_the_original_rewards_scale_gets_its_own_rows(tmp_path):
+    from torchrl_duq.report import kept_share_table
+
+    for seed, score in enumerate([10.0, 14.0]):
+        fake_run(tmp_path, "hopper", "iql", False, seed, [score], steps=10)
+        fake_run(tmp_path, "hopper", "iql", True, seed, [score + 20.0], steps=10, kept=0.5)
+        fake_run(tmp_path, "hopper", "iql", True, seed, [score + 2.0], steps=10, kept=0.5, reward_scale_on="original")
+    assert {p.name for p in (tmp_path / "hopper").iterdir()} == {"iql-original", "iql-duq", "iql-duq-scale-original"}
+    page = write_report(tmp_path, tmp_path / "out")["readme_path"].read_text()
+    lines = page.splitlines()
+    # not pooled into the DUQ cell: a row of its own, named and explained under the table
+    assert "| IQL | DUQ | **32.00 ± 2.00 (n=2)** |" in lines
+    assert "| IQL | DUQ, original's scale | 14.00 ± 2.00 (n=2) |" in lines
+    assert any(line.startswith("DUQ, original's scale: DUQ with the reward scale fitted on the original reward") for line in lines)
+    assert "| IQL (original's scale) | +2.00 (within seed SDs) / – |" in lines
+    assert "- DUQ, original's scale − original: IQL on hopper +2.00 (n=2 / 2, within the seeds' spread)." in lines
+    assert kept_share_table(collect_runs(tmp_path)).splitlines()[2:] == ["| IQL | 0.500 (n=2) |", "| IQL (original's scale) | 0.500 (n=2) |"]
+
+
 def test_a_cell_whose_seeds_recorded_other_algorithm_settings_is_flagged(tmp_path):
     import json
 

@@ -7,7 +7,7 @@ from torchrl_duq.report import write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 SWEEPS = ["results/grid_clusters.yaml", "results/grid_clusters_iql.yaml"]
-GRIDS = ["results/grid.yaml", "results/grid_extra.yaml", "results/grid_weight_on.yaml", *SWEEPS]
+GRIDS = ["results/grid.yaml", "results/grid_extra.yaml", "results/grid_weight_on.yaml", "results/grid_iql_scale.yaml", *SWEEPS]
 COMMAND = " ".join(
     ["torchrl-duq report results/runs", *(f"--sweep {s}" for s in SWEEPS), *(f"--grid {g}" for g in GRIDS), "--out results"]
 )

@@ -190,13 +190,19 @@ def _sweeps(sweep_dir) -> list[list[dict]]:
 #: Table 1's rows per algorithm: the original reward, DUQ weighing s' (the paper's Eq. 7) and, where
 #: such runs exist, DUQ weighing s (``weight_on="current"``, its Algorithm 2)
 DUQ_CURRENT = "DUQ W(s)"
-REWARDS = ("original", "DUQ", DUQ_CURRENT)
+#: DUQ with the reward scale of the original reward (reward_scale_on="original"), a control of IQL's
+DUQ_SCALED = "DUQ, original's scale"
+REWARDS = ("original", "DUQ", DUQ_CURRENT, DUQ_SCALED)
+#: what a row of a variant of DUQ adds to the algorithm's name, where rows are named by algorithm
+_VARIANT = {"DUQ": "", DUQ_CURRENT: " W(s)", DUQ_SCALED: " (original's scale)"}
 
 
 def _reward(run: dict) -> str:
     cfg = run["config"]
     if not cfg["duq"]:
         return "original"
+    if cfg.get("reward_scale_on", "shaped") == "original":
+        return DUQ_SCALED
     return DUQ_CURRENT if cfg.get("weight_on", "next") == "current" else "DUQ"
 
 
@@ -236,8 +242,8 @@ def _markdown_table1(cells: dict, envs: list[str], header: list[str], fmt) -> st
     lines = ["| Algorithm | Reward | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(envs)]
     algos = [a for a in ALGO_ORDER if any(key[0] == a for key in cells)]
     for algo in algos:
-        # the W(s) row only where such runs exist
-        rewards = [r for r in REWARDS if r != DUQ_CURRENT or any(k[:2] == (algo, r) for k in cells)]
+        # the rows of DUQ's variants (W(s), the original's scale) only where such runs exist
+        rewards = [r for r in REWARDS if r in ("original", "DUQ") or any(k[:2] == (algo, r) for k in cells)]
         for reward in rewards:
             row = []
             for env in envs:
@@ -302,6 +308,10 @@ def table1(runs: list[dict], *, file_decimals: dict[str, int] | None = None) -> 
         f"\n{DUQ_CURRENT}: DUQ weighing each transition by its state s (`weight_on=\"current\"`, the paper's "
         "Algorithm 2); DUQ weighs its next state s' (Eq. 7).\n"
         if any(_reward(run) == DUQ_CURRENT for run in finished) else ""
+    ) + (
+        f"\n{DUQ_SCALED}: DUQ with the reward scale fitted on the original reward (`reward_scale_on=\"original\"`, "
+        "the original-reward run's scale), where DUQ fits it on the shaped reward.\n"
+        if any(_reward(run) == DUQ_SCALED for run in finished) else ""
     )
     return (_markdown_table1(final_scores(finished), envs, header, _mean_sd) + note
             + _mixed_settings(finished, decimals=file_decimals) + _mixed_rewards(finished, file_decimals))
@@ -643,7 +653,7 @@ def kept_share_table(runs: list[dict]) -> str | None:
     kinds = sorted({k for k, _ in cells}, key=lambda k: (ALGO_ORDER.index(k[0]) if k[0] in ALGO_ORDER else len(ALGO_ORDER), k))
     for algo, reward in kinds:
         row = [_mean_n(cells[(algo, reward), env]) if cells.get(((algo, reward), env)) else "–" for env in envs]
-        name = ALGO_NAMES.get(algo, algo) + (" W(s)" if reward == DUQ_CURRENT else "")
+        name = ALGO_NAMES.get(algo, algo) + _VARIANT[reward]
         lines.append(f"| {name} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
@@ -911,7 +921,7 @@ def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
                              "paper": paper, "one_seed": one_seed, "n": (len(duq), len(orig))})
                 note = " (one seed)" if one_seed else "" if clear else " (within seed SDs)"
                 cells.append(f"{delta:+.2f}{note} / {paper_text}")
-            name = ALGO_NAMES.get(algo, algo) + ("" if reward == "DUQ" else " W(s)")
+            name = ALGO_NAMES.get(algo, algo) + _VARIANT[reward]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n", rows
 
@@ -1121,7 +1131,7 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
     for r in current:
         note = "one seed" if r.get("one_seed") else ("beyond" if r["clear"] else "within") + " the seeds' spread"
         n = f"n={r['n'][0]} / {r['n'][1]}"
-        out.append(f"- DUQ W(s) − original: {ALGO_NAMES.get(r['algo'], r['algo'])} on {r['env']} "
+        out.append(f"- {r['reward']} − original: {ALGO_NAMES.get(r['algo'], r['algo'])} on {r['env']} "
                    f"{r['delta']:+.2f} ({n}, {note}).")
     shared = [r for r in rows if r["paper"] is not None]
     out.append(

@@ -210,6 +210,40 @@ def test_iql_scales_the_shaped_reward_by_its_return_range(tmp_path, hopper_rollo
     torch.testing.assert_close(sample["next", "reward"], sample["next", "reward_original"] * duq.weight(sample["next", "observation"]).unsqueeze(-1))
 
 
+def test_a_duq_run_may_take_the_original_rewards_scale(tmp_path, hopper_rollout, monkeypatch):
+    # reward_scale_on="original": the scale of the original-reward run, on DUQ's shaped reward
+    seen = []
+    capture_batches(monkeypatch, seen)
+    original = train(tiny(tmp_path, "iql"), buffer(hopper_rollout))
+    returns = hand_returns(hopper_rollout, torch.ones(len(hopper_rollout)))
+    factor = 1000.0 / (max(returns) - min(returns))
+    assert original["preprocess"]["reward_scale"] == pytest.approx(factor, rel=1e-9)
+    cfg = tiny(tmp_path, "iql", duq=True, n_clusters=8, reward_scale_on="original")
+    assert cfg.run_dir().parent.name == "iql-duq-scale-original"
+    seen.clear()
+    rb = buffer(hopper_rollout)
+    result = train(cfg, rb)
+    assert result["preprocess"] == original["preprocess"]
+    (duq,) = [t for t in rb.transform if isinstance(t, DUQTransform)]
+    for batch in seen[:3]:
+        want = batch["next", "reward_original"] * duq.weight(batch["next", "observation"]).unsqueeze(-1) * factor
+        torch.testing.assert_close(batch["next", "reward"], want)
+    # only a run that scales its reward takes it, and only with its original reward kept
+    with pytest.raises(ValueError, match="reward_scale_on='original' sets the reward scale of a run that scales its reward, but this td3bc run does not"):
+        TrainConfig(algo="td3bc", dataset="hopper-medium", duq=True, reward_scale_on="original").validate()
+    with pytest.raises(ValueError, match="reward_scale_on must be 'shaped' or 'original', got 'both'"):
+        TrainConfig(algo="iql", dataset="hopper-medium", duq=True, reward_scale_on="both").validate()
+    from torchrl_duq.train.loop import _original_reward_key
+
+    rb = buffer(hopper_rollout)
+    rb.append_transform(DUQTransform(n_clusters=8, original_reward_key=None))
+    with pytest.raises(ValueError, match="keeps none \\(original_reward_key=None\\)"):
+        _original_reward_key(rb)
+    # a field added after a run started reads as its default: older runs are the same runs
+    old = {k: v for k, v in TrainConfig(algo="iql", duq=True).to_dict().items() if k != "reward_scale_on"}
+    assert TrainConfig(algo="iql", duq=True).differences(old) == {}
+
+
 def test_resumed_run_reuses_its_fitted_preprocessing(tmp_path, hopper_rollout, monkeypatch):
     whole = tiny(tmp_path / "whole", "td3bc", steps=40, eval_interval=20, checkpoint_interval=5)
     expected = train(whole, buffer(hopper_rollout))

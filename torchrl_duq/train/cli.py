@@ -53,6 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--reward-scale", action=argparse.BooleanOptionalAction, default=None,
         help="scale rewards by 1000 / the dataset's episode-return range (default: as the paper, IQL only)",
     )
+    parser.add_argument(
+        "--reward-scale-on", choices=("shaped", "original"), default=defaults.reward_scale_on,
+        help="DUQ runs: fit that scale on the shaped reward (default) or on the original one, "
+        "as the original-reward run does",
+    )
     parser.add_argument("--eval-interval", type=int, default=defaults.eval_interval, help="steps between evaluations")
     parser.add_argument(
         "--checkpoint-interval", type=int, default=defaults.checkpoint_interval,

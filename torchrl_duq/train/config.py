@@ -115,6 +115,10 @@ class TrainConfig:
     # Scale rewards by 1000 / (largest - smallest episode return of the dataset, after DUQ's
     # shaping), IQL's preprocessing on MuJoCo. None: as the algorithm's paper does (IQL only).
     reward_scale: bool | None = None
+    # Which reward a DUQ run's reward scale is fitted on: "shaped" (the reward it trains on, as on a
+    # shaped dataset) or "original" (the dataset's own, the scale its original-reward run uses:
+    # a control that keeps DUQ from changing the scale, and with it IQL's effective temperature).
+    reward_scale_on: str = "shaped"
     # Gradient steps between evaluations (each one is also a checkpoint).
     eval_interval: int = 10_000
     # Gradient steps between the checkpoints taken between evaluations (0: at evaluations only).
@@ -159,7 +163,7 @@ class TrainConfig:
     #: fields only some algorithms read: another algorithm's run is the same run whatever they hold
     ALGO_FIELDS = {"vae_hidden": frozenset({"bcq"})}
     #: fields only DUQ runs read: a run of the original reward is the same run whatever they hold
-    DUQ_FIELDS = frozenset({"n_clusters", "sigmoid_range", "weight_on"})
+    DUQ_FIELDS = frozenset({"n_clusters", "sigmoid_range", "weight_on", "reward_scale_on"})
     #: the algorithms whose paper prescribes each preprocessing: what ``None`` stands for
     PAPER_PREPROCESSING = {"state_norm": frozenset({"td3bc"}), "reward_scale": frozenset({"iql"})}
 
@@ -183,6 +187,14 @@ class TrainConfig:
             raise ValueError(f"weight_on must be 'next' or 'current', got {self.weight_on!r}.")
         if not low < high:
             raise ValueError(f"sigmoid_range must be (low, high) with low < high, got {self.sigmoid_range}.")
+        if self.reward_scale_on not in ("shaped", "original"):
+            raise ValueError(f"reward_scale_on must be 'shaped' or 'original', got {self.reward_scale_on!r}.")
+        if self.duq and self.reward_scale_on == "original" and not self.uses("reward_scale"):
+            raise ValueError(
+                f"reward_scale_on='original' sets the reward scale of a run that scales its reward, but this "
+                f"{self.algo} run does not (IQL does by default; --reward-scale turns it on): drop it, or "
+                "pass reward_scale=True."
+            )
         for name in ("steps", "batch_size", "eval_interval", "eval_episodes", "eval_max_steps", "n_clusters"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}.")
@@ -237,10 +249,14 @@ class TrainConfig:
     def run_dir(self) -> Path:
         """The run's directory, ``<out_dir>/<env>/<algo>-<duq|duq-current|original>/seed<seed>``.
 
-        ``duq-current``: DUQ weighing by the current state (``weight_on="current"``).
+        ``duq-current``: DUQ weighing by the current state (``weight_on="current"``); a
+        ``-scale-original`` suffix: its reward scale fitted on the original reward
+        (``reward_scale_on="original"``).
         """
         env = self.env or env_info(Path(str(self.dataset)).name.split(".")[0]).name
         reward = ("duq" if self.weight_on == "next" else "duq-current") if self.duq else "original"
+        if self.duq and self.reward_scale_on == "original":
+            reward += "-scale-original"
         return Path(self.out_dir) / env / f"{self.algo}-{reward}" / f"seed{self.seed}"
 
     def to_dict(self) -> dict[str, Any]:

@@ -805,16 +805,37 @@ def _fit_preprocessing(cfg: TrainConfig, replay_buffer, saved: dict | None = Non
         return {}
     if saved is not None:
         return saved
-    data = sampled_dataset(replay_buffer, ["observation", ("next", "observation"), ("next", "reward"), ("next", "done")])
+    reward_key = ("next", "reward")
+    if cfg.duq and cfg.reward_scale_on == "original" and cfg.uses("reward_scale"):
+        reward_key = _original_reward_key(replay_buffer)
+    keys = ["observation", ("next", "observation"), ("next", "reward"), ("next", "done")]
+    data = sampled_dataset(replay_buffer, list(dict.fromkeys([*keys, reward_key])))
     out: dict[str, Any] = {}
     if cfg.uses("state_norm"):
         # on the CPU, as a checkpoint loads them; the loop moves them to the batches' device
         out["state_loc"], out["state_scale"] = (t.cpu() for t in state_stats(data["observation"]))
     if cfg.uses("reward_scale"):
-        returns = episode_returns(data)
+        returns = episode_returns(data, reward_key)
         out["reward_scale"] = return_scale(returns)
         out.update(return_min=float(returns.min()), return_max=float(returns.max()), episodes=returns.numel())
     return out
+
+
+def _original_reward_key(replay_buffer):
+    # where the buffer's DUQTransform keeps the reward it shapes, for a scale fitted on it
+    from torchrl_duq.transform import DUQTransform
+
+    duq = next((t for t in replay_buffer.transform if isinstance(t, DUQTransform)), None)
+    if duq is None or duq.original_reward_key is None:
+        raise ValueError(
+            "reward_scale_on='original' fits the reward scale on the reward DUQ shapes, which the buffer's "
+            "DUQTransform keeps under its original_reward_key; "
+            + ("the buffer has no DUQTransform." if duq is None else "this one keeps none (original_reward_key=None).")
+            + " Give it an original_reward_key, or use reward_scale_on='shaped'."
+        )
+    from tensordict.utils import unravel_key
+
+    return unravel_key(duq.original_reward_key)
 
 
 def settings_differences(saved: dict, settings: dict) -> dict[str, tuple]:
