@@ -697,7 +697,8 @@ def test_reward_scale_is_read_from_the_results_per_cell():
             run("ant", False, None), run("hopper", False, None, algo="td3bc")]
     assert _reward_scale_reading(runs) == [
         "- IQL's reward scale (1000 over the range of episode returns of the reward it trains on, so fitted after "
-        "DUQ's shaping, as a user of the algorithm on a shaped dataset would fit it; a larger scale also sharpens the "
+        "DUQ's shaping, as a user of the algorithm on a shaped dataset would fit it, except in the rows at the original "
+        "reward's scale; a larger scale also sharpens the "
         "advantage weights, whose temperature acts on the scaled advantage, so a DUQ cell differs from the original "
         "in that too): hopper original 0.25 (n=2), DUQ 0.731 (n=1); walker2d DUQ 0.5 (n=1)."
     ]

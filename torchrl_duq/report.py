@@ -1017,7 +1017,8 @@ def _reward_scale_reading(runs: list[dict]) -> list[str]:
         )
         out.append(
             f"- {ALGO_NAMES.get(algo, algo)}'s reward scale (1000 over the range of episode returns of the reward it "
-            f"trains on, so fitted after DUQ's shaping, as a user of the algorithm on a shaped dataset would fit it; "
+            f"trains on, so fitted after DUQ's shaping, as a user of the algorithm on a shaped dataset would fit it, "
+            f"except in the rows at the original reward's scale; "
             f"a larger scale also sharpens the advantage weights, whose temperature acts on the scaled advantage, "
             f"so a DUQ cell differs from the original in that too): {cells}."
         )
