@@ -462,8 +462,10 @@ class DUQTransform(Transform):
                 storage_td = stored
             data = stored[:rows] if rows < stored.shape[0] else stored
         if isinstance(data, TensorDictBase):
-            if _padding_mask(data) is not None:
+            mask = _padding_mask(data)
+            if mask is not None:
                 storage_td = None  # the column's rows are the storage's, padding included; x's are not
+                data = data[mask]
             data = _real_rows(data)
             x = self._features(data, self.state_key)
             if self.weight_on == "next" and (storage_td is None or self.cache_key is None):
