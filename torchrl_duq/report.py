@@ -979,6 +979,16 @@ def _level_reading(runs: list[dict], scores: dict) -> list[str]:
     return out
 
 
+def _env_reward_means(values: dict) -> str:
+    """``{(env, reward): [values]}`` as "env reward mean (n=..), reward mean (n=..); env ...", in
+    the report's order of environments and rewards."""
+    return "; ".join(
+        f"{env} " + ", ".join(f"{reward} {float(np.mean(values[env, reward])):.3g} (n={len(values[env, reward])})"
+                              for reward in REWARDS if (env, reward) in values)
+        for env in ENVS if any((env, reward) in values for reward in REWARDS)
+    )
+
+
 def _multiplier_reading(runs: list[dict]) -> list[str]:
     """CQL's Lagrange multiplier at the end of its runs that recorded it, per environment and reward."""
     ends = defaultdict(list)
@@ -988,41 +998,28 @@ def _multiplier_reading(runs: list[dict]) -> list[str]:
             ends[run["config"]["env"], _reward(run)].append(coefficients["alpha_prime"])
     if not ends:
         return []
-    envs = [env for env in ENVS if any(e == env for e, _ in ends)]
-    cells = "; ".join(
-        f"{env} " + ", ".join(f"{reward} {float(np.mean(ends[env, reward])):.3g} (n={len(ends[env, reward])})"
-                              for reward in REWARDS if (env, reward) in ends)
-        for env in envs
-    )
     return [f"- CQL's Lagrange multiplier α' at the end of training (1 at the start; it weighs the conservative "
             f"penalty and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as "
-            f"offline SAC does): {cells}. It is tuned as in d3rlpy's default CQL, whose learning rates are the "
-            f"paper's; d3rlpy's own D4RL script fixes α' at 1 instead (alpha_learning_rate=0), which these runs do not."]
+            f"offline SAC does): {_env_reward_means(ends)}. It is tuned as in d3rlpy's default CQL, whose learning "
+            f"rates are the paper's; d3rlpy's own D4RL script fixes α' at 1 instead (alpha_learning_rate=0), which "
+            f"these runs do not."]
 
 
 def _reward_scale_reading(runs: list[dict]) -> list[str]:
     """The reward scale the runs that scale their reward (IQL) fitted, per environment and reward."""
-    scales = defaultdict(list)
+    scales = defaultdict(lambda: defaultdict(list))
     for run in runs:
         scale = ((run["result"] or {}).get("preprocess") or {}).get("reward_scale")
         if scale is not None:
-            scales[run["config"]["algo"], run["config"]["env"], _reward(run)].append(scale)
-    out = []
-    for algo in dict.fromkeys(a for a, _, _ in scales):
-        cells = "; ".join(
-            f"{env} " + ", ".join(f"{reward} {float(np.mean(scales[algo, env, reward])):.3g} "
-                                  f"(n={len(scales[algo, env, reward])})"
-                                  for reward in REWARDS if (algo, env, reward) in scales)
-            for env in ENVS if any((algo, env, r) in scales for r in REWARDS)
-        )
-        out.append(
-            f"- {ALGO_NAMES.get(algo, algo)}'s reward scale (1000 over the range of episode returns of the reward it "
-            f"trains on, so fitted after DUQ's shaping, as a user of the algorithm on a shaped dataset would fit it, "
-            f"except in the rows at the original reward's scale; "
-            f"a larger scale also sharpens the advantage weights, whose temperature acts on the scaled advantage, "
-            f"so a DUQ cell differs from the original in that too): {cells}."
-        )
-    return out
+            scales[run["config"]["algo"]][run["config"]["env"], _reward(run)].append(scale)
+    return [
+        f"- {ALGO_NAMES.get(algo, algo)}'s reward scale (1000 over the range of episode returns of the reward it "
+        f"trains on, so fitted after DUQ's shaping, as a user of the algorithm on a shaped dataset would fit it, "
+        f"except in the rows at the original reward's scale; "
+        f"a larger scale also sharpens the advantage weights, whose temperature acts on the scaled advantage, "
+        f"so a DUQ cell differs from the original in that too): {_env_reward_means(cells)}."
+        for algo, cells in scales.items()
+    ]
 
 
 def _sweep_reading(sweep_runs: list[dict], scores: dict, table_runs: Sequence[dict] = ()) -> list[str]:
