@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# Issue 5's grid on this 2-core machine, in the background, resumable: first the CQL and BCQ rows
-# of results/grid.yaml seed by seed (every cell gets a seed before any gets three; the longest
-# runs, ~2 h each here, go first so that a time-limited machine starts them early), then the DUQ
-# settings sweep of IQL on hopper (results/grid_clusters_iql.yaml, the issue's sweep on an algorithm
-# that learns on our data; ~13 minutes a run), the extra IQL and TD3+BC rows (results/grid_extra.yaml)
-# and TD3+BC weighing the current state (results/grid_weight_on.yaml), then IQL's DUQ row at the
-# original reward's scale (results/grid_iql_scale.yaml); two trainers at a time, one
-# torch thread each.
+# Issue 5's grid on this 2-core machine, in the background, resumable: first the CQL rows of
+# results/grid.yaml seed by seed (every cell gets a seed before any gets three), then CQL with
+# alpha' fixed at 1 on halfcheetah and walker2d (results/grid_cql_fixed_alpha.yaml, a diagnostic of
+# the CQL row: ~2 h 20 min a pair here, like the CQL runs), then the BCQ rows seed by seed (~4 h a
+# pair here), then the DUQ settings sweep of IQL on hopper (results/grid_clusters_iql.yaml, the
+# issue's sweep on an algorithm that learns on our data; ~13 minutes a run), the extra IQL and
+# TD3+BC rows (results/grid_extra.yaml) and TD3+BC weighing the current state
+# (results/grid_weight_on.yaml), then IQL's DUQ row at the original reward's scale
+# (results/grid_iql_scale.yaml); two trainers at a time, one torch thread each.
 # Finished runs are skipped and interrupted ones resume from their checkpoints, so after any stop:
 #   nohup setsid bash results/run_grid.sh > runs/grid.out 2>&1 &
 # On a machine held for a fixed time, TIME_LIMIT (e.g. TIME_LIMIT=2h40m) is passed on to each sweep
@@ -33,11 +34,15 @@ sweep() {  # sweep GRID [ARGS...], within what is left of TIME_LIMIT
   fi
   "$cli" sweep "$@" --parallel 2 --threads 1 "${limit[@]}"
 }
-for seed in 0 1 2; do
-  for algo in cql bcq; do
+for algo in cql bcq; do
+  for seed in 0 1 2; do
     echo "=== $(date -u +%FT%T) $algo seed $seed"
     sweep results/grid.yaml --only algo=$algo --only seed=$seed
   done
+  if [ "$algo" = cql ]; then
+    echo "=== $(date -u +%FT%T) CQL with alpha' fixed at 1 (halfcheetah, walker2d)"
+    sweep results/grid_cql_fixed_alpha.yaml
+  fi
 done
 echo "=== $(date -u +%FT%T) DUQ settings, IQL on hopper"
 sweep results/grid_clusters_iql.yaml
