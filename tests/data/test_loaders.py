@@ -644,9 +644,9 @@ def test_writers_refuse_what_their_readers_would_and_keep_the_old_file(tmp_path,
         write_minari(folder, bad, dataset_id="bad-v0", observation_space=_box(OBS), action_space=_box(ACT))
     assert not folder.exists() or not list(folder.rglob("*.hdf5")) and not list(folder.rglob("*.tmp"))
     # an id Minari could not parse or find there
-    with pytest.raises(DatasetError, match=r"dataset_id='bad' must end in a name with a version.*<root>/NAME-v0"):
+    with pytest.raises(DatasetError, match=r"dataset_id='bad' must be Minari's '\(NAMESPACE/\)NAME-vN'.*<root>/NAME-v0"):
         write_minari(tmp_path / "minari" / "bad", episodes, dataset_id="bad", observation_space=_box(OBS), action_space=_box(ACT))
-    with pytest.raises(DatasetError, match=r"name the folder it is written to: write it to <root>/ns/good-v1"):
+    with pytest.raises(DatasetError, match=r"name the folders it is written to: write it to <root>/ns/good-v1"):
         write_minari(folder, episodes, dataset_id="ns/good-v1", observation_space=_box(OBS), action_space=_box(ACT))
     assert not (tmp_path / "minari" / "bad").exists() and not list(folder.rglob("*.hdf5"))
     with pytest.raises(FileNotFoundError):
@@ -767,3 +767,94 @@ def test_a_dataset_minari_itself_wrote_loads_value_for_value(tmp_path, monkeypat
     assert td["next", "terminated"][:, 0].nonzero().squeeze(-1).tolist() == [4]
     assert td["next", "truncated"][:, 0].nonzero().squeeze(-1).tolist() == [7]
     assert td["episode"].tolist() == [0] * 5 + [1] * 3
+
+
+def test_write_minari_takes_minari_s_id_grammar_namespace_and_all(tmp_path, episodes):
+    from torchrl_duq.data.formats import read_minari
+
+    spaces = dict(observation_space=_box(OBS), action_space=_box(ACT))
+    # "." is not in Minari's DATASET_ID_RE: minari.load_dataset would raise "Malformed dataset ID"
+    with pytest.raises(DatasetError, match=r"dataset_id='hop.per-v0' must be Minari's.*<root>/NAME-v0"):
+        write_minari(tmp_path / "hop.per-v0", episodes, dataset_id="hop.per-v0", **spaces)
+    # a namespaced id names every folder of its path, not only the last
+    with pytest.raises(DatasetError, match=r"write it to <root>/mujoco/hopper/medium-v0"):
+        write_minari(tmp_path / "other" / "hopper" / "medium-v0", episodes, dataset_id="mujoco/hopper/medium-v0", **spaces)
+    assert not (tmp_path / "hop.per-v0").exists() and not (tmp_path / "other").exists()
+    folder = write_minari(tmp_path / "mujoco" / "hopper" / "medium-v0", episodes, dataset_id="mujoco/hopper/medium-v0", **spaces)
+    arrays, metadata = read_minari(folder)
+    assert metadata["dataset_id"] == "mujoco/hopper/medium-v0" and len(arrays["rewards"]) == 16
+
+
+def test_an_episode_without_an_end_flag_ends_with_a_timeout(tmp_path, episodes):
+    from torchrl_duq.data.formats import read_d4rl, read_minari
+
+    # episode 1 (7 steps, rows 5-11) stored with no flag at its last step, as Minari's
+    # create_dataset_from_buffers allows: its collector would truncate it there
+    unflagged = [episodes[0], dict(episodes[1], truncations=np.zeros(7, bool)), episodes[2]]
+    tr = episodes_to_transitions(unflagged)
+    assert np.flatnonzero(tr["timeouts"]).tolist() == [11, 15] and np.flatnonzero(tr["terminals"]).tolist() == [4]
+    flagged = episodes_to_transitions(episodes)  # the same episodes with their end flagged
+    assert all(np.array_equal(tr[k], flagged[k]) for k in flagged) and set(tr) == set(flagged)
+    assert not unflagged[1]["truncations"].any()  # the caller's episode is left as it was
+    folder = write_minari(tmp_path / "unflagged-v0", unflagged, dataset_id="unflagged-v0",
+                          observation_space=_box(OBS), action_space=_box(ACT))
+    with h5py.File(folder / "data" / "main_data.hdf5", "r") as f:  # written as given
+        assert not f["episode_1"]["truncations"][()].any()
+    arrays, _ = read_minari(folder)
+    # and it converts to D4RL's layout, whose episode column must agree with the flags
+    back, _ = read_d4rl(write_d4rl(tmp_path / "from-minari.hdf5", arrays))
+    assert back["episode"].tolist() == [0] * 5 + [1] * 7 + [2] * 4
+    assert np.flatnonzero(back["timeouts"]).tolist() == [11, 15]
+
+
+def test_read_minari_refuses_a_data_file_its_metadata_does_not_describe(tmp_path, minari_dir):
+    import shutil
+
+    from torchrl_duq.data.formats import read_minari
+
+    def copy_with(edit_meta=None, edit_data=None):
+        folder = tmp_path / f"case{len(list(tmp_path.glob('case*')))}"
+        shutil.copytree(minari_dir, folder)
+        meta = folder / "data" / "metadata.json"
+        if edit_meta:
+            meta.write_text(json.dumps({**json.loads(meta.read_text()), **edit_meta}))
+        if edit_data:
+            with h5py.File(folder / "data" / "main_data.hdf5", "a") as f:
+                edit_data(f)
+        return folder
+
+    assert len(read_minari(copy_with())[0]["rewards"]) == 16
+    with pytest.raises(DatasetError, match=r"holds episodes 0-2 \(3 episodes, 16 steps\), the metadata records "
+                                           r"\{'total_episodes': 5, 'total_steps': 16\}.*Write the dataset again"):
+        read_minari(copy_with({"total_episodes": 5}))
+    with pytest.raises(DatasetError, match=r"'total_steps': 99"):
+        read_minari(copy_with({"total_steps": 99}))
+
+    def renumber(f):
+        f.move("episode_2", "episode_5")
+
+    # episodes 0, 1 and 5: Minari reads ids 0 to total_episodes - 1 and would miss the last
+    with pytest.raises(DatasetError, match=r"holds episodes 0-1, 5 \(3 episodes, 16 steps\)"):
+        read_minari(copy_with(edit_data=renumber))
+
+
+def test_a_caller_s_minari_metadata_without_env_leaves_the_env_to_the_caller(tmp_path, episodes):
+    folder = write_minari(tmp_path / "no-env-v0", episodes, dataset_id="no-env-v0",
+                          observation_space=_box(OBS), action_space=_box(ACT), metadata={"seed": 0})
+    rb = load_dataset(folder, env="hopper")  # was KeyError: 'env'
+    assert len(rb) == 16
+    with pytest.raises(DatasetError, match="Cannot tell the environment of"):
+        load_dataset(folder)  # the folder's name says nothing either
+
+
+def test_a_big_endian_d4rl_file_loads_value_for_value(tmp_path, episodes):
+    tr = episodes_to_transitions(episodes)
+    path = tmp_path / "big-endian.hdf5"
+    with h5py.File(path, "w") as f:
+        for k in ("observations", "actions", "rewards", "next_observations"):
+            f[k] = tr[k].astype(">f4")
+        f["terminals"], f["timeouts"] = tr["terminals"], tr["timeouts"]
+    rb = load_dataset(path, env="hopper")
+    data = _storage(rb)
+    torch.testing.assert_close(data["observation"], torch.from_numpy(tr["observations"].astype(np.float32)), rtol=0, atol=0)
+    torch.testing.assert_close(data["next", "reward"][:, 0], torch.from_numpy(tr["rewards"].astype(np.float32)), rtol=0, atol=0)

@@ -85,6 +85,11 @@ def episodes_to_transitions(episodes: list[dict]) -> dict[str, np.ndarray]:
             ``actions`` ``[T, act]``, ``rewards``, ``terminations`` and
             ``truncations`` ``[T]``.
 
+    An episode whose last step has neither flag (Minari's ``create_dataset_from_buffers``
+    stores such episodes; its ``DataCollector`` truncates them) ends there all the same: its
+    last transition is a timeout, as Minari's collector marks it, so that each episode ends
+    with a done.
+
     Examples:
         >>> ep = dict(observations=np.arange(4.0)[:, None], actions=np.zeros((3, 1)),
         ...           rewards=np.ones(3), terminations=np.array([0, 0, 1], bool),
@@ -94,12 +99,16 @@ def episodes_to_transitions(episodes: list[dict]) -> dict[str, np.ndarray]:
         (array([1., 2., 3.]), array([0, 0, 0, 1, 1, 1]))
     """
     cat = np.concatenate
+    terminals = cat([e["terminations"] for e in episodes]).astype(bool)
+    timeouts = cat([e["truncations"] for e in episodes]).astype(bool)
+    last = np.cumsum([len(e["rewards"]) for e in episodes]) - 1
+    timeouts[last[~terminals[last]]] = True
     return {
         "observations": cat([e["observations"][:-1] for e in episodes]),
         "actions": cat([e["actions"] for e in episodes]),
         "rewards": cat([e["rewards"] for e in episodes]),
-        "terminals": cat([e["terminations"] for e in episodes]).astype(bool),
-        "timeouts": cat([e["truncations"] for e in episodes]).astype(bool),
+        "terminals": terminals,
+        "timeouts": timeouts,
         "next_observations": cat([e["observations"][1:] for e in episodes]),
         "episode": cat([np.full(len(e["rewards"]), i, dtype=np.int64) for i, e in enumerate(episodes)]),
     }
@@ -417,15 +426,18 @@ def write_minari(
     import h5py
 
     data_dir = Path(dataset_dir) / "data"
-    # Minari finds a dataset by its id's path under its root and parses "name-vN" from it
-    # (an id without a version breaks MinariDataset.spec, which TorchRL's reader calls)
-    versioned = r"[\w:.-]+-v\d+"
-    name = dataset_id.rsplit("/", 1)[-1]
-    if re.fullmatch(versioned, name) is None or Path(dataset_dir).name != name:
-        where = dataset_id if re.fullmatch(versioned, name) else "NAME-v0"
+    # Minari finds a dataset by its id's path under its root and parses "(namespace/)name-vN" from
+    # it with its DATASET_ID_RE (letters, digits, "_" and "-"; an id without a version breaks
+    # MinariDataset.spec, which TorchRL's reader calls)
+    versioned = r"(?:[-_\w][-_\w/]*[-_\w]/)?[-_\w]+-v\d+"
+    parts = dataset_id.split("/")
+    folder = Path(dataset_dir).parts[-len(parts):]
+    if re.fullmatch(versioned, dataset_id) is None or tuple(parts) != tuple(folder):
+        where = dataset_id if re.fullmatch(versioned, dataset_id) else "NAME-v0"
         raise DatasetError(
-            f"write_minari({dataset_dir}): dataset_id={dataset_id!r} must end in a name with a version, "
-            f"'NAME-vN' (e.g. 'hopper-medium-v0'), and name the folder it is written to: write it to "
+            f"write_minari({dataset_dir}): dataset_id={dataset_id!r} must be Minari's "
+            f"'(NAMESPACE/)NAME-vN' (letters, digits, '_' and '-', e.g. 'hopper-medium-v0' or "
+            f"'mujoco/hopper/medium-v0') and name the folders it is written to: write it to "
             f"<root>/{where}, as minari.load_dataset and TorchRL look for it there. Nothing was written."
         )
     for i, ep in enumerate(episodes):  # before anything is written
@@ -542,7 +554,30 @@ def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
             episodes.append(ep)
     if not episodes:
         raise DatasetError(f"{h5_path} holds no episode_* groups.")
+    ids = [int(k.split("_")[-1]) for k in keys]
+    found = {"total_episodes": len(episodes), "total_steps": int(sum(len(e["rewards"]) for e in episodes))}
+    recorded = {k: metadata[k] for k in found if k in metadata}
+    if ids != list(range(len(ids))) or any(recorded[k] != found[k] for k in recorded):
+        # Minari reads episodes by id, 0 to total_episodes - 1: it would miss or fail on some
+        raise DatasetError(
+            f"{h5_path} does not match its metadata.json: it holds episodes {_id_ranges(ids)} "
+            f"({found['total_episodes']} episodes, {found['total_steps']} steps), the metadata records "
+            f"{recorded or 'no totals'}; Minari numbers a dataset's episodes 0 to total_episodes - 1. "
+            "Was one of the two files replaced or cut? Write the dataset again (write_minari)."
+        )
     return episodes_to_transitions(episodes), metadata
+
+
+def _id_ranges(ids: list[int]) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
+    out, start = [], None
+    for i, n in enumerate(ids):
+        if start is None:
+            start = n
+        if i + 1 == len(ids) or ids[i + 1] != n + 1:
+            out.append(f"{start}" if start == n else f"{start}-{n}")
+            start = None
+    return ", ".join(out)
 
 
 _EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
@@ -620,8 +655,8 @@ def transitions_to_tensordict(transitions: dict[str, np.ndarray]):
     import torch
     from tensordict import TensorDict
 
-    def f32(x):
-        return torch.from_numpy(np.ascontiguousarray(x)).to(torch.float32)
+    def f32(x):  # (numpy's cast also brings another byte order's arrays to the machine's)
+        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
     n = len(transitions["rewards"])
     term = torch.from_numpy(transitions["terminals"].astype(bool)).reshape(n, 1)

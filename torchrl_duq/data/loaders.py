@@ -101,7 +101,7 @@ def _recorded_env(metadata: dict) -> str | None:
     """The environment a file's metadata names, if it names one."""
     if "env" in metadata:
         return metadata["env"]
-    if "torchrl_duq" in metadata:
+    if (metadata.get("torchrl_duq") or {}).get("env") is not None:  # (a caller's metadata may lack it)
         return metadata["torchrl_duq"]["env"]
     if metadata.get("env_spec"):  # (a null one says nothing: the name may)
         return json.loads(metadata["env_spec"])["id"]
