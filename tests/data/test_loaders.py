@@ -783,6 +783,12 @@ def test_write_minari_takes_minari_s_id_grammar_namespace_and_all(tmp_path, epis
     folder = write_minari(tmp_path / "mujoco" / "hopper" / "medium-v0", episodes, dataset_id="mujoco/hopper/medium-v0", **spaces)
     arrays, metadata = read_minari(folder)
     assert metadata["dataset_id"] == "mujoco/hopper/medium-v0" and len(arrays["rewards"]) == 16
+    # Minari's author and algorithm_name are the caller's to give, not stamped on any episodes
+    assert "author" not in metadata and "algorithm_name" not in metadata
+    folder = write_minari(tmp_path / "credited-v0", episodes, dataset_id="credited-v0", author="me",
+                          algorithm_name="hand-made", **spaces)
+    _, metadata = read_minari(folder)
+    assert (metadata["author"], metadata["algorithm_name"]) == (["me"], "hand-made")
 
 
 def test_an_episode_without_an_end_flag_ends_with_a_timeout(tmp_path, episodes):

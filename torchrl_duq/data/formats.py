@@ -392,6 +392,8 @@ def write_minari(
     action_space,
     env_spec_json: str | None = None,
     metadata: dict | None = None,
+    author: str | list[str] | None = None,
+    algorithm_name: str | None = None,
 ) -> Path:
     """Writes episodes in Minari's HDF5 layout, readable by ``minari.load_dataset``
     and by :class:`~torchrl.data.datasets.MinariExperienceReplay` with
@@ -408,6 +410,8 @@ def write_minari(
         observation_space, action_space (gymnasium.spaces.Box): the env's spaces.
         env_spec_json (str, optional): ``env.spec.to_json()``, for ``recover_environment``.
         metadata (dict, optional): our metadata, stored under ``"torchrl_duq"``.
+        author (str or list of str, optional), algorithm_name (str, optional): Minari's
+            fields of the same names; left out when not given.
 
     Examples:
         >>> import tempfile
@@ -474,10 +478,12 @@ def write_minari(
         ),
         "action_space": _box_json(action_space.low, action_space.high, str(action_space.dtype)),
         "minari_version": MINARI_VERSION,
-        "author": ["torchrl_duq"],
-        "algorithm_name": "SAC (medium, stochastic rollouts)",
         "dataset_size": round(tmp.stat().st_size / 1e6, 1),
     }
+    if author is not None:
+        meta["author"] = [author] if isinstance(author, str) else list(author)
+    if algorithm_name is not None:
+        meta["algorithm_name"] = algorithm_name
     if env_spec_json is not None:
         meta["env_spec"] = env_spec_json
     if metadata is not None:

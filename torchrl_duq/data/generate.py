@@ -335,6 +335,8 @@ def make_dataset(
             action_space=env.action_space,
             env_spec_json=env.spec.to_json(),
             metadata=metadata,
+            author="torchrl_duq",
+            algorithm_name="SAC (medium, stochastic rollouts)",
         )
     if "d4rl" in targets:
         write_d4rl(targets["d4rl"], episodes_to_transitions(episodes), metadata)
