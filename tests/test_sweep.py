@@ -50,6 +50,55 @@ class TestExpand:
         with pytest.raises(ValueError, match=r"overrides\[0\] must have exactly the keys 'match' and 'set', got \['match'\]"):
             expand_grid({"grid": {"seed": [0]}, "overrides": [{"match": {"seed": 0}}]})
 
+    def test_a_grid_file_of_the_wrong_shape_is_named(self, tmp_path):
+        cases = {
+            "empty.yaml": ("", r"empty.yaml holds nothing; a grid file is a mapping of out_dir, base, grid and overrides"),
+            "list.yaml": ("- grid: {seed: [0]}\n", r"list.yaml holds list \[\{'grid'"),
+            "bad.yaml": ("grid: {seed: [0\n", r"bad.yaml is not valid YAML \("),
+            "bad.json": ('{"grid": ', r"bad.json is not valid JSON \("),
+        }
+        for name, (text, message) in cases.items():
+            (tmp_path / name).write_text(text)
+            with pytest.raises(ValueError, match=message):
+                load_grid(tmp_path / name)
+        with pytest.raises(ValueError, match=r"The grid's base must be a mapping of TrainConfig fields, e.g. base: "
+                                             r"\{steps: 50000\}; got \[\{'steps': 10\}\]"):
+            expand_grid({"base": [{"steps": 10}], "grid": {"seed": [0]}})
+        with pytest.raises(ValueError, match=r"The grid's grid must be a mapping"):
+            expand_grid({"grid": [{"seed": [0]}]})
+        with pytest.raises(ValueError, match=r"The grid's overrides must be a list of \{match: \{...\}, set: \{...\}\} rules"):
+            expand_grid({"grid": {"seed": [0]}, "overrides": {"match": {"seed": 0}, "set": {"steps": 5}}})
+        with pytest.raises(ValueError, match=r"overrides\[0\].set must be a mapping of TrainConfig fields, got \['steps'\]"):
+            expand_grid({"grid": {"seed": [0]}, "overrides": [{"match": {"seed": 0}, "set": ["steps"]}]})
+
+    def test_an_override_that_matches_no_run_is_refused(self):
+        grid = {"dataset": ["hopper-medium", "walker2d-medium"], "algo": ["cql"], "duq": [True]}
+        typo = {"match": {"dataset": "walker2d-meduim"}, "set": {"n_clusters": 512}}
+        with pytest.raises(ValueError, match=r"overrides\[1\] \(match \{'dataset': 'walker2d-meduim'\}\) matches no "
+                                             r"run of the grid, so its set \{'n_clusters': 512\} would change nothing"):
+            expand_grid({"grid": grid, "overrides": [{"match": {"algo": "cql"}, "set": {"steps": 10}}, typo]})
+        # each rule matches the grid point as written, not what an earlier rule set
+        rules = [{"match": {"dataset": "walker2d-medium"}, "set": {"n_clusters": 8}},
+                 {"match": {"n_clusters": 8}, "set": {"steps": 10}}]
+        with pytest.raises(ValueError, match=r"overrides\[1\] \(match \{'n_clusters': 8\}\) matches no run"):
+            expand_grid({"grid": grid, "overrides": rules})
+
+    def test_an_override_that_makes_two_grid_points_one_run_is_refused(self):
+        with pytest.raises(ValueError, match=r"The overrides make two points of the grid \(seed: 0 vs 1\) the same run, "
+                                             r".*seed1: an override's set takes the place of a value the grid varies"):
+            expand_grid({"grid": {"seed": [0, 1]}, "overrides": [{"match": {"seed": 0}, "set": {"seed": 1}}]})
+        # a field the run does not read still makes one run (weight_on of the original reward)
+        runs = expand_grid({"grid": {"duq": [False], "weight_on": ["next", "current"]}})
+        assert [(c.duq, c.weight_on) for c in runs] == [(False, "next")]
+
+    def test_only_and_overrides_read_a_field_left_to_the_algorithm_as_it_does(self):
+        runs = expand_grid({"grid": {"algo": ["td3bc", "sac"]},
+                            "overrides": [{"match": {"state_norm": True}, "set": {"steps": 10}}]})
+        # TD3+BC normalises its states (its paper's preprocessing; state_norm: null leaves it to the algorithm)
+        assert [(c.algo, c.steps == 10, c.state_norm) for c in runs] == [("td3bc", True, None), ("sac", False, None)]
+        assert [c.algo for c in select(runs, {"state_norm": [True]})] == ["td3bc"]
+        assert [c.algo for c in select(runs, {"state_norm": [None]})] == ["td3bc", "sac"]
+
     def test_a_missing_grid_file_and_an_unknown_backend(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="No grid file at .*nowhere.yaml"):
             load_grid(tmp_path / "nowhere.yaml")
@@ -78,9 +127,9 @@ class TestExpand:
         )
         runs = expand_grid(load_grid(path))
         assert [(c.actor_lr, c.out_dir, c.n_clusters) for c in runs] == [(1e-4, "lr-a", 1024), (3e-4, "lr-b", 512)]
-        # a flag is not a number: {seed: true} matched seed 1
-        runs = expand_grid({"grid": {"seed": [0, 1]}, "overrides": [{"match": {"seed": True}, "set": {"n_clusters": 512}}]})
-        assert [c.n_clusters for c in runs] == [1024, 1024]
+        # a flag is not a number: {seed: true} matched seed 1; it matches no run
+        with pytest.raises(ValueError, match=r"overrides\[0\] \(match \{'seed': True\}\) matches no run"):
+            expand_grid({"grid": {"seed": [0, 1]}, "overrides": [{"match": {"seed": True}, "set": {"n_clusters": 512}}]})
 
     def test_yaml_file(self, tmp_path):
         path = tmp_path / "grid.yaml"

@@ -39,7 +39,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-from torchrl_duq.train.config import TrainConfig, yaml_number
+from torchrl_duq.train.config import TrainConfig, _resolved, yaml_number
 
 __all__ = ["expand_grid", "expected_seconds", "load_grid", "measured_speeds", "parse_duration", "parse_only", "run_sweep", "select"]
 
@@ -61,10 +61,23 @@ def load_grid(path: str | Path) -> dict:
         raise FileNotFoundError(f"No grid file at {path}.")
     text = path.read_text()
     if path.suffix == ".json":
-        return json.loads(text)
-    import yaml
+        try:
+            spec = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path} is not valid JSON ({err}).") from None
+    else:
+        import yaml
 
-    return yaml.safe_load(text)
+        try:
+            spec = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ValueError(f"{path} is not valid YAML ({err}).") from None
+    if not isinstance(spec, dict):
+        raise ValueError(
+            f"{path} holds {'nothing' if spec is None else type(spec).__name__ + ' ' + repr(spec)[:60]}; a grid file "
+            "is a mapping of out_dir, base, grid and overrides, e.g. 'grid: {algo: [cql, bcq], seed: [0, 1]}'."
+        )
+    return spec
 
 
 def _check_fields(fields, where: str) -> None:
@@ -79,7 +92,11 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
     """The validated :class:`TrainConfig` of every run of a grid, in grid order.
 
     Raises before anything runs if a field is unknown, a value is invalid, or
-    two different runs would share a run directory.
+    two different runs would share a run directory. Each of ``overrides``' rules
+    matches the grid point as written (its base and grid values, with the fields the
+    algorithm fills in, e.g. ``state_norm``, read as it reads them), not what an earlier
+    rule set; a rule that matches no run, or whose ``set`` makes two grid points one
+    run, is refused.
 
     Examples:
         >>> runs = expand_grid({
@@ -93,14 +110,25 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
     unknown_top = sorted(set(spec) - {"out_dir", "base", "grid", "overrides"})
     if unknown_top:
         raise ValueError(f"Unknown grid section(s) {unknown_top}; use out_dir, base, grid and overrides.")
+    for name, example in (("base", "{steps: 50000}"), ("grid", "{seed: [0, 1, 2]}")):
+        if not isinstance(spec.get(name) or {}, dict):
+            raise ValueError(f"The grid's {name} must be a mapping of TrainConfig fields, e.g. {name}: {example}; "
+                             f"got {spec[name]!r}.")
+    if not isinstance(spec.get("overrides") or [], list):
+        raise ValueError("The grid's overrides must be a list of {match: {...}, set: {...}} rules, e.g. "
+                         f"overrides: [{{match: {{algo: bcq}}, set: {{n_clusters: 2048}}}}]; got {spec['overrides']!r}.")
     base = dict(spec.get("base") or {})
     grid = dict(spec.get("grid") or {})
     overrides = list(spec.get("overrides") or [])
     _check_fields(base, "base")
     _check_fields(grid, "grid")
     for i, rule in enumerate(overrides):
-        if set(rule) != {"match", "set"}:
-            raise ValueError(f"overrides[{i}] must have exactly the keys 'match' and 'set', got {sorted(rule)}.")
+        if not isinstance(rule, dict) or set(rule) != {"match", "set"}:
+            got = sorted(rule) if isinstance(rule, dict) else repr(rule)
+            raise ValueError(f"overrides[{i}] must have exactly the keys 'match' and 'set', got {got}.")
+        for part in ("match", "set"):
+            if not isinstance(rule[part], dict):
+                raise ValueError(f"overrides[{i}].{part} must be a mapping of TrainConfig fields, got {rule[part]!r}.")
         _check_fields(rule["match"], f"overrides[{i}].match")
         _check_fields(rule["set"], f"overrides[{i}].set")
     if "out_dir" in spec:
@@ -108,27 +136,56 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
     for name, values in grid.items():
         if not isinstance(values, list) or not values:
             raise ValueError(f"grid.{name} must be a non-empty list, got {values!r}.")
-    configs, seen = [], {}
+    configs, seen, matched = [], {}, set()
     for combo in itertools.product(*grid.values()):
         fields = {**base, **dict(zip(grid, combo))}
-        # match on the validated config, so derived fields (env from the dataset) match too
-        resolved = TrainConfig.from_dict(fields).validate().to_dict()
-        for rule in overrides:
-            # the values as --only reads them: YAML's 1e-4 is a number, true is not 1
-            if all(_same(resolved[k], _jsonable(yaml_number(v))) for k, v in rule["match"].items()):
+        # each rule matches the grid point as written (not what an earlier rule set), validated, so
+        # derived fields (env from the dataset) match too
+        written = TrainConfig.from_dict(fields).validate()
+        for i, rule in enumerate(overrides):
+            if _matches(written.to_dict(), rule["match"]):
                 fields.update(rule["set"])
+                matched.add(i)
         cfg = TrainConfig.from_dict(fields).validate()
         run_dir = str(cfg.run_dir())
-        # one run where the grid varies a field the run does not read (weight_on of the original reward)
-        if run_dir in seen and seen[run_dir].differences(cfg.to_dict(), resumable=True):
-            raise ValueError(
-                f"Two different runs of the grid share the run directory {run_dir} "
-                f"({_diff(seen[run_dir], cfg)}); give one of them another out_dir."
-            )
-        if run_dir not in seen:
-            seen[run_dir] = cfg
-            configs.append(cfg)
+        if run_dir in seen:
+            first, first_written = seen[run_dir]
+            if first.differences(cfg.to_dict(), resumable=True):
+                raise ValueError(
+                    f"Two different runs of the grid share the run directory {run_dir} "
+                    f"({_diff(first, cfg)}); give one of them another out_dir."
+                )
+            # one run where the grid varies a field the run does not read (weight_on of the
+            # original reward); but not two runs that an override made one
+            made_one = first_written.differences(written.to_dict(), resumable=True)
+            if made_one:
+                raise ValueError(
+                    f"The overrides make two points of the grid ({_diff(first_written, written)}) the same run, "
+                    f"{run_dir}: an override's set takes the place of a value the grid varies. Match the rule to "
+                    "one of the two points only, or leave that value out of the grid."
+                )
+            continue
+        seen[run_dir] = (cfg, written)
+        configs.append(cfg)
+    unmatched = [i for i in range(len(overrides)) if i not in matched]
+    if unmatched:
+        i = unmatched[0]
+        raise ValueError(
+            f"overrides[{i}] (match {overrides[i]['match']}) matches no run of the grid, so its set "
+            f"{overrides[i]['set']} would change nothing: check the rule's values against the grid's "
+            "(a typo in a dataset's name?), or drop the rule."
+        )
     return configs
+
+
+def _matches(fields: dict, match: dict) -> bool:
+    # the values as --only reads them: YAML's 1e-4 is a number, true is not 1; a field left to the
+    # algorithm (state_norm: null) matches both as written and as the algorithm reads it
+    resolved = _resolved(fields)
+    return all(
+        _same(fields[k], value) or _same(resolved[k], value)
+        for k, value in ((k, _jsonable(yaml_number(v))) for k, v in match.items())
+    )
 
 
 def parse_only(items: list[str]) -> dict[str, list[Any]]:
@@ -173,7 +230,7 @@ def select(configs: list[TrainConfig], only: dict[str, list[Any]]) -> list[Train
 
     def keep(cfg: TrainConfig) -> bool:
         fields = cfg.to_dict()
-        return all(any(_same(fields[k], _jsonable(v)) for v in values) for k, values in only.items())
+        return all(any(_matches(fields, {k: v}) for v in values) for k, values in only.items())
 
     return [cfg for cfg in configs if keep(cfg)]
 
