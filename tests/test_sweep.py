@@ -545,8 +545,9 @@ class TestTimeLimit:
         configs = expand_grid(tiny_grid(tmp_path, hopper_file, algo=["td3bc"], seed=[0, 1]))
         real, seen = sweep.measured_speeds, []
 
-        def slowed(cfgs):  # the speeds the run files hold, as if a million times slower
-            speeds = real(cfgs)
+        def slowed(cfgs, threads=None):  # the speeds the run files hold, as if a million times slower
+            assert threads == 1  # the sweep's own count
+            speeds = real(cfgs, threads)
             seen.append(speeds)
             return {algo: v / 1e6 for algo, v in speeds.items()}
 
@@ -557,7 +558,7 @@ class TestTimeLimit:
         assert first["status"] == "done" and second["status"] == "deferred"
         assert second["error"].startswith("expected to need ") and "updates/s" in second["error"]
         # with the time spent, an algorithm of unknown speed waits too
-        monkeypatch.setattr(sweep, "measured_speeds", lambda cfgs: {})
+        monkeypatch.setattr(sweep, "measured_speeds", lambda cfgs, threads=None: {})
         (record,) = run_sweep(configs[1:], parallel=1, threads=1, progress=False, time_limit=1e-9, speeds={})
         assert record == {"run": str(configs[1].run_dir()), "status": "deferred",
                           "error": "no td3bc speed measured yet, and the time limit is spent"}
@@ -585,6 +586,37 @@ class TestTimeLimit:
         RunFiles(by_run["cql", 0].run_dir()).checkpoint.write_bytes(b"")  # resumes after step 20
         assert expected_seconds(by_run["cql", 0], speeds) == pytest.approx(80 / 7.0 * 1.1)
         assert expected_seconds(by_run["cql", 0], {}) is None
+
+    def test_measured_speeds_prefer_rows_at_the_sweeps_thread_count(self, tmp_path, capsys):
+        # rows timed alone at 16 threads would time a --parallel 16 --threads 1 sweep several times
+        # too fast: the rows at the sweep's own count time it where there are any
+        import yaml
+
+        from torchrl_duq._machine import cpu_model
+        from torchrl_duq.cli import main
+        from torchrl_duq.sweep import measured_speeds
+
+        grid = tmp_path / "grid.yaml"
+        grid.write_text(yaml.safe_dump({"out_dir": str(tmp_path / "runs"), "base": {"steps": 36000},
+                                        "grid": {"algo": ["cql", "bcq"], "seed": [0, 1]}}))
+        by_run = {(c.algo, c.seed): c for c in expand_grid(load_grid(grid))}
+        rows = {("cql", 0): [(20.0, 16), (30.0, 16)], ("cql", 1): [(5.0, 1), (6.0, 1)], ("bcq", 0): [(40.0, 16)],
+                ("bcq", 1): [(10.0, None)]}
+        for key, timed in rows.items():
+            RunFiles(by_run[key].run_dir()).write_evals(
+                [{"step": 5000 * (i + 1), "updates_per_s": v, "cpu": cpu_model(), **({"threads": n} if n else {})}
+                 for i, (v, n) in enumerate(timed)])
+        configs = list(by_run.values())
+        assert measured_speeds(configs, 1) == {"cql": 5.5, "bcq": 25.0}  # bcq: no row at 1 thread, so all (40, 10)
+        assert measured_speeds(configs, 16) == {"cql": 25.0, "bcq": 40.0}
+        assert measured_speeds(configs) == {"cql": 13.0, "bcq": 25.0}  # no count given: every row (5, 6, 20, 30)
+        assert main(["sweep", str(grid), "--dry-run", "--threads", "1"]) == 0
+        out = capsys.readouterr().out.splitlines()
+        assert out[0] == ("note: bcq is timed by rows at other torch thread counts (16, threads not recorded), none at "
+                          "this sweep's 1 per run; the time limit's estimates for it are rough until a run of it at "
+                          "that count records its own rows")
+        assert not any(line.startswith("note: cql") for line in out)
+        assert f"restart      {tmp_path}/runs/hopper/cql-original/seed0  ~2.0 h" in out  # 36,000 steps at 5.5, plus 10%
 
     def test_measured_speeds_count_only_rows_of_the_device_a_run_trains_on(self, tmp_path):
         # a GPU's speed does not time a CPU run, nor the reverse; rows before rows recorded their

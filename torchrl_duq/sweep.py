@@ -395,12 +395,13 @@ def _steps_left(cfg: TrainConfig) -> int:
     return max(0, cfg.steps - max((row["step"] for row in rows), default=0))
 
 
-def measured_speeds(configs: list[TrainConfig]) -> dict[str, float]:
+def measured_speeds(configs: list[TrainConfig], threads: int | None = None) -> dict[str, float]:
     """``algo -> median updates/s`` over the evaluation rows of ``configs``' runs trained on the
     kind of device each config now names (rows record it since 2026-12-21; older rows, their
-    run's ``config.json``'s first device), those timed on this CPU where there are any (rows
-    recorded their CPU since 2026-12-20), else all of them. One speed per algorithm: a grid
-    whose runs of one algorithm name different devices gets one median of both; sweep them
+    run's ``config.json``'s first device); of those, the rows timed at ``threads`` torch threads
+    per run where there are any (rows record their threads), and of those the rows timed on this
+    CPU where there are any (rows recorded their CPU since 2026-12-20). One speed per algorithm: a
+    grid whose runs of one algorithm name different devices gets one median of both; sweep them
     apart (``--only``, ``--device``).
 
     Examples:
@@ -408,25 +409,31 @@ def measured_speeds(configs: list[TrainConfig]) -> dict[str, float]:
         >>> measured_speeds(expand_grid({"out_dir": tempfile.mkdtemp(), "grid": {"algo": ["cql"]}}))
         {}
     """
-    return _median_speeds(_timed_rows(configs))
+    return _median_speeds(_timed_rows(configs), threads)
 
 
-def _median_speeds(rows: dict[str, list[tuple[str, str | None, float]]]) -> dict[str, float]:
-    # measured_speeds of _timed_rows' rows: this CPU's where there are any, else all
+#: one timed evaluation row: (device type, the CPU it was timed on or None before rows recorded
+#: it, its torch threads or None, updates/s)
+_Timed = tuple[str, str | None, int | None, float]
+
+
+def _median_speeds(rows: dict[str, list[_Timed]], threads: int | None = None) -> dict[str, float]:
+    # measured_speeds of _timed_rows' rows: those at `threads` where there are any, and of those
+    # this CPU's where there are any
     import statistics
 
     from torchrl_duq._machine import cpu_model
 
     here, out = cpu_model(), {}
     for algo, timed in rows.items():
-        mine = [v for _, cpu, v in timed if cpu == here]
-        out[algo] = statistics.median(mine or [v for _, _, v in timed])
+        timed = [row for row in timed if threads is not None and row[2] == threads] or timed
+        mine = [v for _, cpu, _, v in timed if cpu == here]
+        out[algo] = statistics.median(mine or [v for *_, v in timed])
     return out
 
 
-def _timed_rows(configs: list[TrainConfig]) -> dict[str, list[tuple[str, str | None, float]]]:
-    # algo -> (the device type, the CPU a row was timed on or None before rows recorded it, its
-    # updates/s), over the rows of the kind of device each config now names
+def _timed_rows(configs: list[TrainConfig]) -> dict[str, list[_Timed]]:
+    # algo -> _Timed rows, over the rows of the kind of device each config now names
     import torch
 
     from torchrl_duq.train import RunFileError, RunFiles
@@ -442,11 +449,11 @@ def _timed_rows(configs: list[TrainConfig]) -> dict[str, list[tuple[str, str | N
         device = torch.device(cfg.device).type  # a GPU's speed does not time a CPU run, nor the reverse
         for row in evals:
             if "updates_per_s" in row and torch.device(row.get("device", saved)).type == device:
-                rows.setdefault(cfg.algo, []).append((device, row.get("cpu"), row["updates_per_s"]))
+                rows.setdefault(cfg.algo, []).append((device, row.get("cpu"), row.get("threads"), row["updates_per_s"]))
     return rows
 
 
-def _timed_elsewhere(rows: dict[str, list[tuple[str, str | None, float]]], algos) -> list[str]:
+def _timed_elsewhere(rows: dict[str, list[_Timed]], algos, threads: int | None = None) -> list[str]:
     """One line per algorithm of ``algos`` whose CPU-trained runs :func:`measured_speeds` times by
     other CPUs' rows only (``rows``: :func:`_timed_rows`'). A processor can be slower than another
     for one algorithm and not for another (its matrix-product kernels differ, and the algorithms'
@@ -456,9 +463,17 @@ def _timed_elsewhere(rows: dict[str, list[tuple[str, str | None, float]]], algos
 
     here, lines = cpu_model(), []
     for algo in sorted(algos):
-        timed = [cpu for device, cpu, _ in rows.get(algo, ()) if device == "cpu"]
-        if timed and here not in timed:
-            others = ", ".join(sorted({cpu or "CPU not recorded" for cpu in timed}))
+        timed = [row for row in rows.get(algo, ()) if row[0] == "cpu"]
+        counts = {n for _, _, n, _ in timed}
+        if threads is not None and timed and threads not in counts:
+            others = ", ".join(sorted(str(n) if n is not None else "threads not recorded" for n in counts))
+            lines.append(f"note: {algo} is timed by rows at other torch thread counts ({others}), none at this "
+                         f"sweep's {threads} per run; the time limit's estimates for it are rough until a run of "
+                         "it at that count records its own rows")
+        timed = [row for row in timed if threads is not None and row[2] == threads] or timed
+        cpus = [cpu for _, cpu, _, _ in timed]
+        if cpus and here not in cpus:
+            others = ", ".join(sorted({cpu or "CPU not recorded" for cpu in cpus}))
             lines.append(f"note: {algo} is timed by rows of other CPUs ({others}), none of this one ({here}); "
                          "its speed here may differ, so the time limit's estimates for it are rough until a run "
                          "of it here records its own rows")
@@ -481,6 +496,11 @@ def expected_seconds(cfg: TrainConfig, speeds: dict[str, float]) -> float | None
     if not speed:
         return None
     return _steps_left(cfg) / speed * (1.0 + EXPECTED_OVERHEAD)
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def run_sweep(
@@ -536,7 +556,7 @@ def run_sweep(
     records = [{"run": str(c.run_dir()), "status": "skipped"} for c, done in zip(configs, finished) if done]
     todo = [c for c, done in zip(configs, finished) if not done]
     # the cores this process may use (a container's or taskset's share), not the machine's
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = _cores()
     bar = tqdm(total=len(configs), initial=len(records), disable=not progress, desc="sweep", unit="run")
     if time_limit is not None and backend != "local":
         raise ValueError("time_limit (--time-limit) schedules local runs; on Ray, use the cluster's own job time limits.")
@@ -547,12 +567,13 @@ def run_sweep(
         jobs = [(_run_one, (c.to_dict(), threads)) for c in todo]
         admit = None
         if time_limit is not None:
-            deadline, known = time.monotonic() + time_limit, dict(speeds if speeds is not None else measured_speeds(configs))
+            deadline = time.monotonic() + time_limit
+            known = dict(speeds if speeds is not None else measured_speeds(configs, threads))
 
             def admit(index: int) -> dict | None:
                 cfg, left = todo[index], deadline - time.monotonic()
                 if cfg.algo not in known:  # timed by now, perhaps, by this sweep's first runs of it
-                    known.update({a: v for a, v in measured_speeds(configs).items() if a not in known})
+                    known.update({a: v for a, v in measured_speeds(configs, threads).items() if a not in known})
                 need = expected_seconds(cfg, known)
                 if need is None:  # no speed to judge by: it starts while there is time left
                     if left > 0:
@@ -657,9 +678,14 @@ def run(args: argparse.Namespace) -> int:
     # the whole grid's rows, whatever --only selects, on the device the runs will train on
     timed = [dataclasses.replace(cfg, device=args.device) for cfg in grid] if getattr(args, "device", None) else grid
     rows = _timed_rows(timed)  # the run files are read once, for the speeds and the notes
-    speeds = _median_speeds(rows)
+    # the torch threads each local run will take, where the command says (--threads, or the cores
+    # shared by --parallel)
+    threads = args.threads or (max(1, _cores() // args.parallel) if args.parallel else None)
+    threads = threads if args.backend == "local" else args.threads
+    speeds = _median_speeds(rows, threads)
     statuses = [_status(cfg) for cfg in configs] if args.dry_run or time_limit is not None else []
-    for line in _timed_elsewhere(rows, {cfg.algo for cfg, status in zip(configs, statuses) if status != "finished"}):
+    unfinished = {cfg.algo for cfg, status in zip(configs, statuses) if status != "finished"}
+    for line in _timed_elsewhere(rows, unfinished, threads):
         print(line)
     if args.dry_run:
         for cfg, status in zip(configs, statuses):
