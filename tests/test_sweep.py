@@ -415,6 +415,12 @@ class TestRun:
         record = _run_one(cfg.to_dict(), torch.get_num_threads(), str(tmp_path))
         assert seen == [(str(tmp_path), "runs", "hopper-mine.hdf5")]
         assert record == {"run": "runs/hopper/cql-original/seed0", "status": "done", "final_score": 1.0}
+        # a node without the driver's folder fails that run, saying so (not as a dead worker)
+        record = _run_one(cfg.to_dict(), torch.get_num_threads(), str(tmp_path / "elsewhere"))
+        assert record["status"] == "failed" and len(seen) == 1
+        assert record["error"].startswith(f"FileNotFoundError: this node has no {tmp_path}/elsewhere, the driver's "
+                                          "folder ([Errno 2] No such file or directory")
+        assert "a shared filesystem" in record["error"]
 
     def test_a_dead_ray_worker_is_recorded_not_raised(self):
         from concurrent.futures.process import BrokenProcessPool

@@ -298,11 +298,18 @@ def _run_one(config: dict, threads: int, cwd: str | None = None) -> dict:
 
     from torchrl_duq.train import RunLockedError, train
 
-    if cwd is not None:
-        os.chdir(cwd)
-    torch.set_num_threads(threads)
     cfg = TrainConfig.from_dict({**config, "num_threads": threads, "progress": False})
     try:
+        # everything the task does is in here: a Ray task that raises reads as a dead worker
+        if cwd is not None:
+            try:
+                os.chdir(cwd)
+            except OSError as err:
+                raise FileNotFoundError(
+                    f"this node has no {cwd}, the driver's folder ({err}): a Ray cluster's nodes need the "
+                    "grid's folder at the same path (a shared filesystem), as its out_dir and datasets are there"
+                ) from None
+        torch.set_num_threads(threads)
         result = train(cfg)
         return {"run": str(cfg.run_dir()), "status": "done", "final_score": result["final_score"]}
     except RunLockedError as err:  # another sweep (or a hand-started train) has it
@@ -310,6 +317,18 @@ def _run_one(config: dict, threads: int, cwd: str | None = None) -> dict:
     except Exception as err:  # one failed run must not stop the grid
         return {"run": str(cfg.run_dir()), "status": "failed", "error": f"{type(err).__name__}: {err}",
                 "traceback": traceback.format_exc()}
+
+
+def _ray_config(cfg: TrainConfig) -> dict:
+    """What a Ray task gets of ``cfg``: Ray shows a task only the GPU it assigned it, as
+    ``cuda:0``, so a run of ``cuda:N`` trains on ``cuda``, that one (the device is not part of a
+    run's identity).
+
+    Examples:
+        >>> _ray_config(TrainConfig(device="cuda:1"))["device"], _ray_config(TrainConfig())["device"]
+        ('cuda', 'cpu')
+    """
+    return {**cfg.to_dict(), "device": "cuda" if cfg.device.startswith("cuda") else cfg.device}
 
 
 def _collect(get, cfg: TrainConfig) -> dict:
@@ -605,7 +624,7 @@ def run_sweep(
 
         # a GPU run asks Ray for a GPU, so that Ray places it on a node that has one
         remote = {gpus: ray.remote(num_cpus=threads, num_gpus=gpus)(_run_one) for gpus in (0, 1)}
-        pending = {remote[int(c.device.startswith("cuda"))].remote(c.to_dict(), threads, os.getcwd()): c for c in todo}
+        pending = {remote[int(c.device.startswith("cuda"))].remote(_ray_config(c), threads, os.getcwd()): c for c in todo}
         while pending:
             (done,), _ = ray.wait(list(pending), num_returns=1)
             records.append(_collect(lambda: ray.get(done), pending.pop(done)))
