@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import pytest
@@ -193,14 +194,16 @@ class TestSelect:
         assert capsys.readouterr().out.splitlines() == lines
 
 
-@pytest.mark.parametrize("parallel,threads,expected", [
-    (None, None, (4, 1)),  # one run per core
-    (None, 2, (2, 2)),  # threads given alone: the runs their threads fit in the 4 cores
-    (None, 3, (1, 3)),
-    (2, None, (2, 2)),  # parallel given alone: the cores shared between its runs
-    (3, 3, (3, 3)),  # both given: as asked
+@pytest.mark.parametrize("parallel,threads,expected,device", [
+    (None, None, (4, 1), "cpu"),  # one run per core
+    (None, 2, (2, 2), "cpu"),  # threads given alone: the runs their threads fit in the 4 cores
+    (None, 3, (1, 3), "cpu"),
+    (2, None, (2, 2), "cpu"),  # parallel given alone: the cores shared between its runs
+    (3, 3, (3, 3), "cpu"),  # both given: as asked
+    (None, None, (1, 4), "cuda"),  # GPU runs: one at a time on the one device they name, not one per core
+    (2, None, (2, 2), "cuda"),  # unless --parallel says how many share it
 ])
-def test_local_runs_side_by_side_fit_the_cores(monkeypatch, tmp_path, parallel, threads, expected):
+def test_local_runs_side_by_side_fit_the_cores(monkeypatch, tmp_path, parallel, threads, expected, device):
     import torchrl_duq.sweep as sweep
 
     seen = []
@@ -212,6 +215,7 @@ def test_local_runs_side_by_side_fit_the_cores(monkeypatch, tmp_path, parallel, 
     monkeypatch.setattr(sweep.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
     monkeypatch.setattr(sweep, "_run_processes", run_processes)
     configs = expand_grid({"out_dir": str(tmp_path), "grid": {"seed": list(range(6))}})
+    configs = [dataclasses.replace(c, device=device) for c in configs]  # (no GPU needed to schedule them)
     run_sweep(configs, parallel=parallel, threads=threads, progress=False)
     assert seen == [(expected[0], {expected[1]})]
 

@@ -541,7 +541,8 @@ def run_sweep(
     Keyword Args:
         backend (str): ``"local"`` (worker processes) or ``"ray"``. Default: ``"local"``.
         parallel (int, optional): local runs side by side; default: the CPU count, divided
-            by ``threads`` when that is given.
+            by ``threads`` when that is given, and 1 when a run trains on a GPU (its runs all
+            name the same device).
         threads (int, optional): torch threads per run; default: CPU count // parallel
             (locally), 1 (Ray, which reserves that many CPUs per task).
         ray_address (str, optional): an existing Ray cluster; default: a local one.
@@ -579,6 +580,8 @@ def run_sweep(
     bar = tqdm(total=len(configs), initial=len(records), disable=not progress, desc="sweep", unit="run")
     if time_limit is not None and backend != "local":
         raise ValueError("time_limit (--time-limit) schedules local runs; on Ray, use the cluster's own job time limits.")
+    if backend == "local" and parallel is None and any(c.device.startswith("cuda") for c in todo):
+        parallel = 1  # not one run per core on one GPU; --parallel says how many share it
     if backend == "local":
         # threads given alone: as many runs side by side as their threads fit in the cores
         parallel = max(1, min(parallel or max(1, cores // (threads or 1)), len(todo) or 1))
@@ -641,7 +644,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--backend", choices=("local", "ray"), default="local",
         help="local: processes on this machine (default); ray: tasks on a Ray cluster",
     )
-    parser.add_argument("--parallel", type=int, default=None, help="local runs side by side (default: CPU count, / --threads when given)")
+    parser.add_argument("--parallel", type=int, default=None,
+                        help="local runs side by side (default: CPU count, / --threads when given; 1 for GPU runs)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: CPU count / --parallel locally, 1 on Ray)")
     parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
