@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import warnings
 
 import pytest
 import torch
@@ -99,6 +100,17 @@ class TestExpand:
         assert [(c.algo, c.steps == 10, c.state_norm) for c in runs] == [("td3bc", True, None), ("sac", False, None)]
         assert [c.algo for c in select(runs, {"state_norm": [True]})] == ["td3bc"]
         assert [c.algo for c in select(runs, {"state_norm": [None]})] == ["td3bc", "sac"]
+
+    def test_ray_refusals_and_warnings_come_before_any_run_file_is_read(self, tmp_path, monkeypatch):
+        import torchrl_duq.sweep as sweep
+
+        configs = expand_grid({"out_dir": str(tmp_path), "grid": {"seed": [0]}})
+        monkeypatch.setattr(sweep, "_status", lambda cfg: pytest.fail("read a run's files first"))
+        with pytest.raises(ValueError, match=r"time_limit \(--time-limit\) schedules local runs"):
+            run_sweep(configs, backend="ray", time_limit=60.0, progress=False)
+        with pytest.warns(UserWarning, match=r"parallel \(--parallel\) sets the local backend's runs"):
+            with pytest.raises(pytest.fail.Exception, match="read a run's files first"):
+                run_sweep(configs, backend="ray", parallel=4, progress=False)
 
     def test_a_missing_grid_file_and_an_unknown_backend(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="No grid file at .*nowhere.yaml"):
@@ -216,7 +228,14 @@ def test_local_runs_side_by_side_fit_the_cores(monkeypatch, tmp_path, parallel, 
     monkeypatch.setattr(sweep, "_run_processes", run_processes)
     configs = expand_grid({"out_dir": str(tmp_path), "grid": {"seed": list(range(6))}})
     configs = [dataclasses.replace(c, device=device) for c in configs]  # (no GPU needed to schedule them)
-    run_sweep(configs, parallel=parallel, threads=threads, progress=False)
+    if expected[0] * expected[1] > 4:
+        with pytest.warns(UserWarning, match=r"3 runs side by side at 3 torch threads each take 9 threads on 4 cores: "
+                                             r"they slow each other.*product is at most 4"):
+            run_sweep(configs, parallel=parallel, threads=threads, progress=False)
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            run_sweep(configs, parallel=parallel, threads=threads, progress=False)
     assert seen == [(expected[0], {expected[1]})]
 
 
@@ -272,7 +291,7 @@ class TestRun:
 
         grid = tmp_path / "grid.yaml"
         grid.write_text(yaml.safe_dump(tiny_grid(tmp_path / "runs", hopper_file, algo=["td3bc"], env=["hopper", "walker2d"])))
-        assert main(["sweep", str(grid), "--parallel", "2", "--threads", "2"]) == 1  # walker2d cannot read hopper data
+        assert main(["sweep", str(grid), "--parallel", "2", "--threads", "1"]) == 1  # walker2d cannot read hopper data
         out = capsys.readouterr().out.splitlines()
         assert "1 done, 0 already finished, 0 being trained by another process, 1 failed" in out
         assert [line.split(":")[0] for line in out if line.startswith("FAILED")] == [f"FAILED {tmp_path}/runs/walker2d/td3bc-original/seed0"]

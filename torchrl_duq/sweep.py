@@ -570,22 +570,35 @@ def run_sweep(
         [('cql', False, 0)]
         >>> run_sweep(configs, parallel=2)  # trains the grid; see tests/test_sweep.py  # doctest: +SKIP
     """
+    import warnings
+
     from tqdm.auto import tqdm
 
+    # what the arguments get wrong, before any run file is read
+    if backend not in ("local", "ray"):
+        raise ValueError(f"Unknown sweep backend {backend!r}: use 'local' or 'ray'.")
+    if time_limit is not None and backend != "local":
+        raise ValueError("time_limit (--time-limit) schedules local runs; on Ray, use the cluster's own job time limits.")
+    if backend == "ray" and parallel is not None:
+        warnings.warn("parallel (--parallel) sets the local backend's runs side by side; Ray places its tasks by "
+                      "the CPUs (threads) and GPUs each asks for, so it is not used.", UserWarning, stacklevel=2)
     finished = [_status(c) == "finished" for c in configs]
     records = [{"run": str(c.run_dir()), "status": "skipped"} for c, done in zip(configs, finished) if done]
     todo = [c for c, done in zip(configs, finished) if not done]
     # the cores this process may use (a container's or taskset's share), not the machine's
     cores = _cores()
-    bar = tqdm(total=len(configs), initial=len(records), disable=not progress, desc="sweep", unit="run")
-    if time_limit is not None and backend != "local":
-        raise ValueError("time_limit (--time-limit) schedules local runs; on Ray, use the cluster's own job time limits.")
     if backend == "local" and parallel is None and any(c.device.startswith("cuda") for c in todo):
         parallel = 1  # not one run per core on one GPU; --parallel says how many share it
     if backend == "local":
         # threads given alone: as many runs side by side as their threads fit in the cores
         parallel = max(1, min(parallel or max(1, cores // (threads or 1)), len(todo) or 1))
         threads = threads or max(1, cores // parallel)
+        if parallel * threads > cores:
+            warnings.warn(f"{parallel} runs side by side at {threads} torch threads each take {parallel * threads} "
+                          f"threads on {cores} cores: they slow each other, and their timed rows with them. "
+                          f"Give --parallel and --threads whose product is at most {cores}.", UserWarning, stacklevel=2)
+    bar = tqdm(total=len(configs), initial=len(records), disable=not progress, desc="sweep", unit="run")
+    if backend == "local":
         jobs = [(_run_one, (c.to_dict(), threads)) for c in todo]
         admit = None
         if time_limit is not None:
@@ -614,7 +627,7 @@ def run_sweep(
                           "error": f"worker died (exit code {exitcode}); the run resumes from its checkpoint next time"}
             records.append(record)
             bar.update(1)
-    elif backend == "ray":
+    else:  # ray
         try:
             import ray
         except ImportError:
@@ -632,8 +645,6 @@ def run_sweep(
             (done,), _ = ray.wait(list(pending), num_returns=1)
             records.append(_collect(lambda: ray.get(done), pending.pop(done)))
             bar.update(1)
-    else:
-        raise ValueError(f"Unknown sweep backend {backend!r}: use 'local' or 'ray'.")
     bar.close()
     return records
 

@@ -58,7 +58,7 @@ def _storage(rb):
     return rb[:]
 
 
-def test_d4rl_values_match_file(d4rl_file):
+def test_d4rl_values_match_file(d4rl_file, episodes):
     rb = load_dataset(d4rl_file)
     td = _storage(rb)
     with h5py.File(d4rl_file, "r") as f:
@@ -71,6 +71,14 @@ def test_d4rl_values_match_file(d4rl_file):
     assert td["next", "terminated"][:, 0].tolist() == raw["terminals"].tolist()
     assert td["next", "truncated"][:, 0].tolist() == raw["timeouts"].tolist()
     assert td["next", "done"][:, 0].tolist() == (raw["terminals"] | raw["timeouts"]).tolist()
+    # and the file holds the episodes it was written from, in their order (float32, as D4RL's)
+    source = {
+        "observation": np.concatenate([e["observations"][:-1] for e in episodes]),
+        ("next", "observation"): np.concatenate([e["observations"][1:] for e in episodes]),
+        "action": np.concatenate([e["actions"] for e in episodes]),
+    }
+    for key, value in source.items():
+        torch.testing.assert_close(td[key], torch.from_numpy(value.astype(np.float32)), rtol=0, atol=0, msg=str(key))
 
 
 def test_minari_values_match_file(minari_dir, episodes):

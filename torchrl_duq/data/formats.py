@@ -165,7 +165,7 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
     if "episode" in arrays:
         _check_episode_column(path, arrays)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(path.name + ".tmp")  # (x.hdf5 and x.h5 apart)
     try:
         with h5py.File(tmp, "w") as f:
             for key in TRANSITION_KEYS:
