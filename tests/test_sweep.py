@@ -291,7 +291,7 @@ class TestRun:
 
         grid = tmp_path / "grid.yaml"
         grid.write_text(yaml.safe_dump(tiny_grid(tmp_path / "runs", hopper_file, algo=["td3bc"], env=["hopper", "walker2d"])))
-        assert main(["sweep", str(grid), "--parallel", "2", "--threads", "1"]) == 1  # walker2d cannot read hopper data
+        assert main(["sweep", str(grid), "--parallel", "1", "--threads", "2"]) == 1  # walker2d cannot read hopper data
         out = capsys.readouterr().out.splitlines()
         assert "1 done, 0 already finished, 0 being trained by another process, 1 failed" in out
         assert [line.split(":")[0] for line in out if line.startswith("FAILED")] == [f"FAILED {tmp_path}/runs/walker2d/td3bc-original/seed0"]
