@@ -1,5 +1,7 @@
 import dataclasses
 import json
+import os
+import socket
 import warnings
 
 import pytest
@@ -198,6 +200,17 @@ class TestSelect:
                          f"restart      {tmp_path}/hopper/sac-original/seed1", "2 runs"]
         with pytest.raises(ValueError, match="No run of .* matches --only algo=iql"):
             main(["sweep", str(grid), "--dry-run", "--only", "algo=iql"])
+        # a run another process trains now is listed as running, by the pid its lock names
+        from torchrl_duq.train.loop import run_lock
+
+        with run_lock(tmp_path / "hopper/sac-original/seed0"):
+            assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac"]) == 0
+            assert capsys.readouterr().out.splitlines()[0] == (
+                f"running      {tmp_path}/hopper/sac-original/seed0  (being trained by pid {os.getpid()})")
+        # a lock file a killed process left names no one
+        (tmp_path / "hopper/sac-original/seed0/.lock").write_text(json.dumps({"pid": 2**22 + 1, "host": socket.gethostname()}))
+        assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac"]) == 0
+        assert capsys.readouterr().out.splitlines() == lines
         # --device moves the runs, not their directories (a run's device is not part of it)
         assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac", "--device", "cpu"]) == 0
         assert capsys.readouterr().out.splitlines() == lines

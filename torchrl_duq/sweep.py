@@ -722,9 +722,13 @@ def run(args: argparse.Namespace) -> int:
     for line in _timed_elsewhere(rows, unfinished, threads):
         print(line)
     if args.dry_run:
+        from torchrl_duq.train.loop import lock_holder
+
         for cfg, status in zip(configs, statuses):
             need = expected_seconds(cfg, speeds) if status not in ("finished", "mismatch", "unreadable") else None
-            print(f"{status:12s} {cfg.run_dir()}" + (f"  ~{need / 3600:.1f} h" if need is not None else ""))
+            holder = lock_holder(cfg.run_dir()) if status != "finished" else None
+            line = f"{'running' if holder else status:12s} {cfg.run_dir()}" + (f"  ~{need / 3600:.1f} h" if need is not None else "")
+            print(line + (f"  (being trained by pid {holder['pid']})" if holder else ""))
         print(f"{len(configs)} runs")
         return 0
     records = run_sweep(

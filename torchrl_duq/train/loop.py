@@ -151,6 +151,37 @@ def run_lock(run_dir: str | Path):
         os.close(fd)
 
 
+def lock_holder(run_dir: str | Path) -> dict | None:
+    """``{"pid": ..., "host": ...}`` of the process of this host training ``run_dir`` now, else
+    ``None``: read from its :func:`run_lock` file without taking the lock (a look never makes a
+    starting run fail as locked). A file a killed process left (its pid gone) names no one; one
+    of another host's process cannot be checked from here and gives ``None`` too.
+
+    Examples:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> lock_holder(d) is None
+        True
+        >>> with run_lock(d):
+        ...     lock_holder(d)["pid"] == os.getpid()
+        True
+    """
+    try:
+        holder = json.loads((Path(run_dir) / ".lock").read_text() or "{}")
+        pid = int(holder["pid"])
+    except (OSError, ValueError, KeyError, TypeError):  # none, or its holder is writing it
+        return None
+    if holder.get("host") != socket.gethostname():
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:  # alive, another user's
+        pass
+    return holder
+
+
 #: What ``git_dirty`` looks at: the code a run executes, not the run files a sweep keeps writing.
 CODE_PATHS = ("torchrl_duq", "pyproject.toml")
 
