@@ -116,7 +116,9 @@ def test_duq_at_the_original_rewards_scale_gets_its_own_rows(tmp_path):
     assert "| IQL | DUQ, original's scale | 14.00 ± 2.00 (n=2) |" in lines
     assert any(line.startswith("DUQ, original's scale: DUQ with the reward scale fitted on the original reward") for line in lines)
     assert "| IQL (original's scale) | +2.00 (within seed SDs) / – |" in lines
-    assert "- DUQ, original's scale − original: IQL on hopper +2.00 (n=2 / 2, within the seeds' spread)." in lines
+    # a variant of DUQ is read against DUQ too: 14 against 32
+    assert ("- DUQ, original's scale − original: IQL on hopper +2.00 (n=2 / 2, within the seeds' spread); -18.00 "
+            "from DUQ's own row (DUQ − original +20.00).") in lines
     assert kept_share_table(collect_runs(tmp_path)).splitlines()[2:] == ["| IQL | 0.500 (n=2) |", "| IQL (original's scale) | 0.500 (n=2) |"]
 
 
@@ -246,7 +248,7 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert "| BCQ | original | – | 50.00 ± 0.00 (n=2) |" in lines
     # DUQ - original next to the paper's: 42 - 15 = +27 beyond 2 + 5; 0 within 1 + 0.
     paper_hopper = PAPER_TABLE1["cql", "DUQ"]["hopper"][0] - PAPER_TABLE1["cql", "original"]["hopper"][0]
-    assert f"| CQL | +27.00 / {paper_hopper:+.2f} | – / +5.62 |" in lines
+    assert f"| CQL | +27.00 (beyond seed SDs) / {paper_hopper:+.2f} | – / +5.62 |" in lines
     assert "| BCQ | – / -44.23 | +0.00 (within seed SDs) / +2.62 |" in lines
     # The settings sweep: one row per cluster count.
     assert "| 256 | 30.00 (n=1) |" in lines and "| 1024 | 35.00 (n=1) |" in lines
@@ -258,8 +260,9 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     reading = page[page.index("## Reading"):]
     assert f"`{grid}` is not complete: 4 of 6 runs finished, 2 in progress, 0 not started." in reading
     assert "DUQ scores higher than the original reward in 1 of 2 cells" in reading
-    assert ("exceeds the sum of the two cells' sample SDs (ddof = 1) in 1 of those and, the other way, DUQ is "
-            "clearly lower in 0. With 2-3 seeds this is a screen, not a significance test.") in reading
+    assert ("exceeds the sum of the two cells' sample SDs (ddof = 1, cells of 2 or more seeds each) in 1 of those "
+            "and, the other way, DUQ is clearly lower in 0. With 2-3 seeds this is a screen, not a significance "
+            "test.") in reading
     assert "DUQ helps beyond the seeds' spread: CQL on hopper (+27.0)." in reading
     # CQL on hopper is beyond the spread (+27 against the paper's -0.18); BCQ on walker2d within it
     # (+0.00, not the paper's sign +2.62)
@@ -270,7 +273,8 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert "our runs train for 1/156 to 1/78 of the paper's epochs" in reading  # 400 / 2.56, 400 / 5.12
     # 3 + 2 DUQ runs of Table 1 and the sweep's 2, all weighed by s' (the default)
     assert "- Which state's weight: all 7 DUQ runs weigh a transition by its next state s' (the paper's Eq. 7). " in reading
-    assert "- Clusters, by the solver each DUQ run's fit recorded: not recorded 7. Our torch Lloyd" in reading
+    # (the solvers of finished runs: the DUQ run in progress has recorded no fit yet)
+    assert "- Clusters, by the solver each finished DUQ run's fit recorded: not recorded 6. Our torch Lloyd" in reading
     # Each algorithm's best cell against the dataset's own score: 42 / 40, 50 / 60.
     assert ("- CQL's best cell scores 42.00 (hopper, DUQ, n=2), 105% of that dataset's own score (40.0); "
             "its 2 cells range from 15.00 to 42.00.") in reading
@@ -281,7 +285,8 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
             "range [-10, 25]), worst 30.00 (256 clusters, range [-10, 25]); the original reward 15.00 "
             "(best − original +20.00, one seed; the best of 2 settings, picked after the fact, so biased upward); "
             "the best is 88% of the dataset's own score (40.0).") in reading
-    assert ("- DUQ keeps 75.0% of the dataset's reward with 256 clusters, range [-10, 25] "
+    assert ("- DUQ keeps 75.0% of the dataset's reward (where reward and weight are uncorrelated across states) "
+            "with 256 clusters, range [-10, 25] "
             "(the only setting whose runs recorded their fit).") in reading
     assert "![hopper](curves_hopper.png)" in lines and (tmp_path / "out" / "curves_hopper.png").exists()
 
@@ -289,8 +294,15 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
 def test_paper_table_is_the_papers():
     lines = paper_table1().splitlines()
     assert lines[0] == "| Algorithm | Reward | hopper-medium | halfcheetah-medium | walker2d-medium | ant-medium |"
-    assert lines[3] == "| CQL | DUQ | 30.01 ± 0.03 | **40.21 ± 5.42** | **81.35 ± 0.26** | **18.33 ± 3.25** |"
-    assert lines[6] == "| SAC | original | 0.71 ± 0.04 | 10.96 ± 3.03 | **1.89 ± 1.61** | -46.72 ± 0.17 |"
+    # every cell of the paper's Table 1 (its text: "CQL original 79.84 \\pm 4.98 24.38 \\pm 1.69 ...")
+    assert lines[2:] == [
+        "| CQL | original | **79.84 ± 4.98** | 24.38 ± 1.69 | 75.73 ± 0.92 | 4.77 ± 0.16 |",
+        "| CQL | DUQ | 30.01 ± 0.03 | **40.21 ± 5.42** | **81.35 ± 0.26** | **18.33 ± 3.25** |",
+        "| BCQ | original | **74.48 ± 2.95** | 41.09 ± 0.07 | 69.55 ± 2.90 | 75.99 ± 3.46 |",
+        "| BCQ | DUQ | 30.25 ± 0.05 | **43.29 ± 0.02** | **72.17 ± 1.70** | **90.35 ± 0.43** |",
+        "| SAC | original | 0.71 ± 0.04 | 10.96 ± 3.03 | **1.89 ± 1.61** | -46.72 ± 0.17 |",
+        "| SAC | DUQ | **0.75 ± 0.02** | **41.63 ± 1.64** | 1.61 ± 1.42 | **-46.62 ± 0.13** |",
+    ]
 
 
 def test_work_left_in_cpu_hours():
@@ -316,7 +328,7 @@ def test_sweep_reading_ranges_the_kept_share():
         "- Settings sweep (SAC on halfcheetah, 2 settings with finished runs): best 5.00 (256 clusters, "
         "range [-25, 10]), worst 1.00 (4096 clusters, range [-25, 10]).",
         "- DUQ keeps from 5.0% (4096 clusters, range [-25, 10]) to 70.0% (256 clusters, range [-25, 10]) "
-        "of the dataset's reward across those settings.",
+        "of the dataset's reward across those settings (where reward and weight are uncorrelated across states).",
     ]
     # beside the original reward: 5.0 +- 1.0 against 0.1 +- 0.1 is beyond the seeds' spread
     with_base = _sweep_reading([run(256, 4.0, 0.6), run(256, 6.0, 0.8)], {("sac", "original", "halfcheetah"): [0.0, 0.2]})
@@ -351,7 +363,7 @@ def test_sweep_given_as_a_grid_shares_table1_runs(tmp_path, monkeypatch):
     assert "from the run files (3 runs, 3 finished)" in lines[2]
     assert any(line.startswith("| CQL | 3 | 20 |") for line in lines)
     assert "- Which state's weight: all 2 DUQ runs weigh" in page
-    assert ("- Clusters, by the solver each DUQ run's fit recorded: sklearn lloyd (n_init=3) 1, torch lloyd 1; "
+    assert ("- Clusters, by the solver each finished DUQ run's fit recorded: sklearn lloyd (n_init=3) 1, torch lloyd 1; "
             "the fits that recorded their iterations ran 33, 40. Our torch Lloyd solver") in page
     # A folder still works, and reads every run under it.
     page = write_report("runs", "out", sweep_dir="sweep")["readme_path"].read_text()
@@ -650,10 +662,12 @@ def test_rewards_on_different_files_and_the_current_state_variant_are_named(tmp_
             run["config"]["dataset_metadata"].pop("return_mean")
     assert _mixed_rewards([r for r in runs if r["result"] is not None]) == ""
     # DUQ - original: 30 beyond 7.07 + 7.07 (ddof = 1); W(s) - original: 1 within
-    assert "| IQL | +30.00 / – |" in lines and "| IQL W(s) | +1.00 (within seed SDs) / – |" in lines
+    assert "| IQL | +30.00 (beyond seed SDs) / – |" in lines and "| IQL W(s) | +1.00 (within seed SDs) / – |" in lines
     reading = page[page.index("## Reading"):]
     assert "- DUQ helps beyond the seeds' spread: IQL on hopper (+30.0)." in reading
-    assert "- DUQ W(s) − original: IQL on hopper +1.00 (n=2 / 2, within the seeds' spread)." in reading
+    # W(s) trained on the original's file (DUQ on another): nothing said of files in its line
+    assert ("- DUQ W(s) − original: IQL on hopper +1.00 (n=2 / 2, within the seeds' spread); -29.00 from DUQ's own "
+            "row (DUQ − original +30.00).") in reading
     assert "DUQ scores higher than the original reward in 1 of 1 cells with both rewards finished;" in reading
     # none beyond the spread where the paper has the cell: said so, not "0 of 0"
     from torchrl_duq.report import _reading
@@ -743,7 +757,7 @@ def test_reading_counts_one_seed_cells_among_the_higher_and_the_cells_shared_wit
             "and 2 of the 4, with one seed of a reward);") in text
     # IQL is not in the paper: of the 3 shared cells the paper's DUQ is higher in 2 (ant, BCQ hopper), ours in 2
     assert ("- The paper reports DUQ higher in 9 of its 12 cells, on D4RL's datasets, over 2 seeds; on the 3 of them "
-            "where both our rewards have finished, the paper's DUQ is higher in 2 and ours in 2.") in text.splitlines()
+            "where both our rewards have finished, the paper's DUQ is higher in 2 and ours in 2 (both in 1).") in text.splitlines()
     assert "- The paper reports DUQ higher in 9 of its 12 cells, on D4RL's datasets, over 2 seeds." in _reading([], [], []).splitlines()
 
 
@@ -764,3 +778,59 @@ def test_table1_of_no_finished_run_says_so(tmp_path):
     assert table1(collect_runs(tmp_path)) == "No finished runs yet.\n"
     write_report(tmp_path, tmp_path / "out")
     assert (tmp_path / "out" / "table1.md").read_text() == TABLE1_CAPTION + "No finished runs yet.\n"
+
+
+def test_a_curve_is_its_finished_seeds_where_some_have_finished(tmp_path, monkeypatch):
+    # a seed still training would cut the curve to the steps it has reached (here 1 of 3)
+    import matplotlib.axes
+
+    drawn = []
+    real_plot = matplotlib.axes.Axes.plot
+
+    def plot(self, x, y, *args, **kwargs):
+        drawn.append((list(x), list(y), kwargs.get("label")))
+        return real_plot(self, x, y, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", plot)
+    fake_run(tmp_path, "hopper", "cql", False, 0, [1.0, 2.0, 3.0])
+    fake_run(tmp_path, "hopper", "cql", False, 1, [3.0, 4.0, 5.0])
+    fake_run(tmp_path, "hopper", "cql", False, 2, [9.0], finished=False)
+    fake_run(tmp_path, "hopper", "cql", True, 0, [7.0], finished=False)  # none finished: the seeds there are
+    write_report(tmp_path, tmp_path / "out", window=1)
+    assert drawn == [
+        ([1.0], [7.0], "CQL – DUQ [-10,25] – 1024 clusters (1 seed)"),
+        ([1.0, 2.0, 3.0], [2.0, 3.0, 4.0], "CQL – original (2 seeds; 1 in progress not drawn)"),
+    ]
+
+
+def test_reading_sentences_hold_for_equal_shares_a_zero_score_and_no_gain():
+    from torchrl_duq.report import _level_reading, _reading, _sweep_reading
+
+    def run(k, score, kept, own=30.0, scale=None, duq=True):
+        cfg = {"algo": "iql", "env": "hopper", "duq": duq, "n_clusters": k, "sigmoid_range": [-10.0, 25.0],
+               "weight_on": "next", "dataset_metadata": {"normalized_score": own}}
+        result = {"final_score": score, "duq_fit": {"state_weight_mean": kept}, "preprocess": {"reward_scale": scale}}
+        return {"config": cfg, "result": result}
+
+    # two settings keeping the same share: a range from it to it, not "the only setting"
+    lines = _sweep_reading([run(256, 4.0, 0.5), run(1024, 6.0, 0.5)], {})
+    assert lines[1] == ("- DUQ keeps from 50.0% (256 clusters, range [-10, 25]) to 50.0% (256 clusters, range "
+                        "[-10, 25]) of the dataset's reward across those settings (where reward and weight are "
+                        "uncorrelated across states).")
+    # a dataset at (or below) the random policy's score: no share of it, and no division by 0
+    assert _level_reading([run(256, 4.0, 0.5, own=0.0)], {("iql", "DUQ", "hopper"): [4.0]}) == [
+        "- IQL's only cell scores 4.00 (hopper, DUQ, n=1)."]
+    # IQL's scale fitted on the shaped reward is named beside the best setting
+    original = [run(1024, 20.0, None, scale=0.3, duq=False), run(1024, 22.0, None, scale=0.3, duq=False)]
+    (line, _) = _sweep_reading([run(4096, 60.0, 0.015, scale=43.0)], {("iql", "original", "hopper"): [20.0, 22.0]},
+                               original)
+    assert line.endswith("; its reward scale is 43 against the original's 0.3 (fitted on the shaped reward), which "
+                         "also sharpens the advantage weights, so the difference is not DUQ's reweighting alone.")
+    # DUQ higher nowhere, with one-seed cells: no "0 of the 0"
+    rows = [{"algo": "cql", "env": "hopper", "reward": "DUQ", "delta": -2.0, "clear": False, "paper": 1.0, "one_seed": True},
+            {"algo": "cql", "env": "ant", "reward": "DUQ", "delta": -6.0, "clear": True, "paper": 1.0, "one_seed": False}]
+    text = _reading(rows, [], [])
+    assert ("- DUQ scores higher than the original reward in 0 of 2 cells with both rewards finished (1 of the 2 "
+            "with one seed of a reward); the difference exceeds the sum of the two cells' sample SDs (ddof = 1, "
+            "cells of 2 or more seeds each) in 0 of those and, the other way, DUQ is clearly lower in 1.") in text
+    assert "- DUQ hurts beyond the seeds' spread: CQL on ant (-6.0)." in text

@@ -349,6 +349,22 @@ def _mixed_rewards(finished: list[dict], decimals: dict[str, int] | None = None)
     return "".join(lines)
 
 
+def _on_other_files(finished: list[dict]) -> set[tuple[str, str, str]]:
+    """``(algo, env, reward)`` of the DUQ rows whose seeds' recorded dataset files are not those of
+    the same algorithm's original-reward seeds on that environment (files not recorded, by runs of
+    older code, cannot be told apart and are not counted)."""
+    files = defaultdict(lambda: defaultdict(set))
+    for run in finished:
+        files[run["config"]["algo"], run["config"]["env"]][_reward(run)].add(_data_instance(run))
+    return {
+        (algo, env, reward)
+        for (algo, env), by_reward in files.items()
+        for reward, theirs in by_reward.items()
+        if reward != "original" and "original" in by_reward
+        and None not in theirs | by_reward["original"] and theirs != by_reward["original"]
+    }
+
+
 #: What the seeds of one cell must share to be averaged together.
 _CELL_SETTINGS = ("dataset", "batch_size", "n_clusters", "sigmoid_range", "weight_on")
 
@@ -427,7 +443,9 @@ def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> li
 
     Each curve is one algorithm and reward (and DUQ setting and dataset): the mean over its
     seeds at the steps all of them reached, a moving average of ``window`` evaluations, with
-    a band of one SD where there are two seeds or more.
+    a band of one SD where there are two seeds or more. Where some of its seeds have finished,
+    the curve is theirs: a seed still training would cut it to the steps that seed has reached
+    (its label counts the seeds left out).
 
     Examples:
         >>> import tempfile
@@ -458,7 +476,8 @@ def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> li
         colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
         for key, group in sorted(groups.items(), key=lambda kv: (ALGO_ORDER.index(kv[0][0]), kv[0][1:])):
             algo, reward, duq, dataset = key
-            epochs, scores, spread = _mean_curve(group)
+            drawn = [run for run in group if run["result"] is not None] or group
+            epochs, scores, spread = _mean_curve(drawn)
             color = colors[ALGO_ORDER.index(algo) % len(colors)]
             label = f"{ALGO_NAMES[algo]} – {reward}"
             if duq:
@@ -466,15 +485,17 @@ def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> li
                 label += f" [{low:g},{high:g}] – {n_clusters} clusters"
             label += f" – {Path(dataset).name}" if len(datasets) > 1 else ""
             mean = moving_average(scores, window)
+            left_out = len(group) - len(drawn)
             ax.plot(
                 epochs,
                 mean,
-                linestyle={"original": "--", "DUQ": "-"}.get(reward, ":"),
+                linestyle={"original": "--", "DUQ": "-", DUQ_SCALED: "-."}.get(reward, ":"),
                 marker="o" if len(epochs) == 1 else None,  # one evaluation is a point, not a line
                 color=color,
-                label=f"{label} ({len(group)} seed{'s' if len(group) > 1 else ''})",
+                label=f"{label} ({len(drawn)} seed{'s' if len(drawn) > 1 else ''}"
+                      + (f"; {left_out} in progress not drawn" if left_out else "") + ")",
             )
-            if len(group) > 1:
+            if len(drawn) > 1:
                 sd = moving_average(spread, window)
                 ax.fill_between(epochs, mean - sd, mean + sd, color=color, alpha=0.12, linewidth=0)
         ax.set_xlabel("epoch (passes over the dataset)")
@@ -919,7 +940,7 @@ def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
                 one_seed = min(len(orig), len(duq)) < 2
                 rows.append({"algo": algo, "env": env, "reward": reward, "delta": delta, "clear": clear,
                              "paper": paper, "one_seed": one_seed, "n": (len(duq), len(orig))})
-                note = " (one seed)" if one_seed else "" if clear else " (within seed SDs)"
+                note = " (one seed)" if one_seed else " (beyond seed SDs)" if clear else " (within seed SDs)"
                 cells.append(f"{delta:+.2f}{note} / {paper_text}")
             name = ALGO_NAMES.get(algo, algo) + _VARIANT[reward]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
@@ -970,7 +991,7 @@ def _level_reading(runs: list[dict], scores: dict) -> list[str]:
         n = len(scores[algo, reward, env])
         line = f"- {ALGO_NAMES.get(algo, algo)}'s {which} scores {means[best]:.2f} ({env}, {reward}, n={n})"
         own = sorted(behaviour.get((algo, reward, env), ()))
-        if own:
+        if own and float(np.mean(own)) > 0:  # (a share of a score at or below the random policy's says nothing)
             text = f"{own[0]:.1f}" if f"{own[0]:.1f}" == f"{own[-1]:.1f}" else f"{own[0]:.1f}–{own[-1]:.1f}: its seeds' files"
             line += f", {means[best] / float(np.mean(own)):.0%} of that dataset's own score ({text})"
         if len(means) > 1:
@@ -1053,20 +1074,39 @@ def _sweep_reading(sweep_runs: list[dict], scores: dict, table_runs: Sequence[di
         line += (f"; the original reward {float(np.mean(base)):.2f} ({'DUQ' if single else 'best'} − original "
                  f"{delta:+.2f}, {spread}{picked}{files})")
     own = [score for run in best_runs if (score := (run["config"].get("dataset_metadata") or {}).get("normalized_score")) is not None]
-    if own and np.mean(own) != 0:  # the best setting's own files' score (no share of a zero score)
+    if own and np.mean(own) > 0:  # the best setting's own files' score (no share of a score at or below random)
         line += (f"; {'that' if single else 'the best'} is {means[best] / float(np.mean(own)):.0%} of the dataset's "
                  f"own score ({float(np.mean(own)):.1f})")
+    line += _scale_note(best_runs, [r for r in table_runs if r["result"] is not None
+                                    and _table1_cell(r) == (cfg["algo"], "original", cfg["env"])], single)
     out = [line + "."]
     if kept:
         shares = {key: float(np.mean(v)) for key, v in kept.items()}
         low, high = min(shares, key=shares.get), max(shares, key=shares.get)
-        if low == high:
-            out.append(f"- DUQ keeps {shares[low]:.1%} of the dataset's reward with {_setting_name(low)} "
+        uncorrelated = "where reward and weight are uncorrelated across states"
+        if len(shares) == 1:
+            out.append(f"- DUQ keeps {shares[low]:.1%} of the dataset's reward ({uncorrelated}) with {_setting_name(low)} "
                        "(the only setting whose runs recorded their fit).")
         else:
             out.append(f"- DUQ keeps from {shares[low]:.1%} ({_setting_name(low)}) to {shares[high]:.1%} ({_setting_name(high)}) "
-                       "of the dataset's reward across those settings.")
+                       f"of the dataset's reward across those settings ({uncorrelated}).")
     return out
+
+
+def _scale_note(duq_runs: list[dict], original_runs: list[dict], single: bool) -> str:
+    """Where the algorithm fits a reward scale (IQL), the setting's against the original reward's:
+    DUQ's shaping narrows the returns' range, and the larger scale also sharpens the advantage
+    weights, so the setting's difference is not DUQ's reweighting alone."""
+    def scale(runs):
+        found = [v for run in runs if (v := ((run["result"] or {}).get("preprocess") or {}).get("reward_scale")) is not None]
+        return float(np.mean(found)) if found else None
+
+    mine, theirs = scale(duq_runs), scale(original_runs)
+    if mine is None or theirs is None or abs(mine - theirs) <= 0.1 * abs(theirs):
+        return ""
+    whose = "its" if single else "the best setting's"
+    return (f"; {whose} reward scale is {mine:.3g} against the original's {theirs:.3g} (fitted on the shaped "
+            "reward), which also sharpens the advantage weights, so the difference is not DUQ's reweighting alone")
 
 
 def _sign(x: float) -> int:
@@ -1098,12 +1138,15 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
         clear_down = [r for r in rows if r["delta"] < 0 and r["clear"]]
         one_seed = sum(r.get("one_seed", False) for r in rows)
         one_up = sum(r.get("one_seed", False) for r in up)
+        seeds = ""
+        if one_seed:
+            seeds = (f" ({one_up} of the {len(up)}, and {one_seed} of the {len(rows)}, with one seed of a reward)"
+                     if up else f" ({one_seed} of the {len(rows)} with one seed of a reward)")
         out.append(
             f"- DUQ scores higher than the original reward in {len(up)} of {len(rows)} cells with both rewards "
-            f"finished{f' ({one_up} of the {len(up)}, and {one_seed} of the {len(rows)}, with one seed of a reward)' if one_seed else ''}; the difference "
-            f"exceeds the sum of the two cells' sample SDs (ddof = 1) in {len(clear_up)} of those "
-            f"and, the other way, DUQ is clearly lower in {len(clear_down)}. With 2-3 seeds this is a screen, "
-            "not a significance test."
+            f"finished{seeds}; the difference exceeds the sum of the two cells' sample SDs (ddof = 1, cells of "
+            f"2 or more seeds each) in {len(clear_up)} of those and, the other way, DUQ is clearly lower in "
+            f"{len(clear_down)}. With 2-3 seeds this is a screen, not a significance test."
         )
         for label, group in (("helps", clear_up), ("hurts", clear_down)):
             if group:
@@ -1129,14 +1172,21 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
     for r in current:
         note = "one seed" if r.get("one_seed") else ("beyond" if r["clear"] else "within") + " the seeds' spread"
         n = f"n={r['n'][0]} / {r['n'][1]}"
-        out.append(f"- {r['reward']} − original: {ALGO_NAMES.get(r['algo'], r['algo'])} on {r['env']} "
-                   f"{r['delta']:+.2f} ({n}, {note}).")
+        line = (f"- {r['reward']} − original: {ALGO_NAMES.get(r['algo'], r['algo'])} on {r['env']} "
+                f"{r['delta']:+.2f} ({n}, {note}")
+        if r.get("other_files"):
+            line += "; the two trained on different files of the dataset, see the warnings under Table 1"
+        duq = next((d for d in rows if (d["algo"], d["env"]) == (r["algo"], r["env"])), None)
+        if duq is not None:  # a variant of DUQ is read against DUQ too
+            line += f"); {r['delta'] - duq['delta']:+.2f} from DUQ's own row (DUQ − original {duq['delta']:+.2f})"
+        out.append(line + (")." if duq is None else "."))
     shared = [r for r in rows if r["paper"] is not None]
     out.append(
         f"- The paper reports DUQ higher in {paper_up} of its {len(paper_cells)} cells, on D4RL's datasets, "
         "over 2 seeds" + (
             f"; on the {len(shared)} of them where both our rewards have finished, the paper's DUQ is higher in "
-            f"{sum(r['paper'] > 0 for r in shared)} and ours in {sum(r['delta'] > 0 for r in shared)}"
+            f"{sum(r['paper'] > 0 for r in shared)} and ours in {sum(r['delta'] > 0 for r in shared)} (both in "
+            f"{sum(r['paper'] > 0 and r['delta'] > 0 for r in shared)})"
             if shared else "") + "."
     )
     out += more
@@ -1166,11 +1216,12 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
             "The paper also writes the weight of the current state s (its Algorithm 2 and Section 4.3); "
             "`weight_on=\"current\"` is that reading."
         )
-        fits = [(run.get("result") or {}).get("duq_fit") or {} for run in budget_runs if run["config"].get("duq")]
+        fits = [run["result"].get("duq_fit") or {} for run in budget_runs
+                if run["config"].get("duq") and run.get("result") is not None]
         iters = sorted({fit["n_iter"] for fit in fits if "n_iter" in fit})
         solvers = Counter(_solver_name(fit.get("solver")) for fit in fits)
         out.append(
-            "- Clusters, by the solver each DUQ run's fit recorded: "
+            "- Clusters, by the solver each finished DUQ run's fit recorded: "
             + ", ".join(f"{name} {n}" for name, n in sorted(solvers.items(), key=lambda kv: (kv[0] == "not recorded", kv[0])))
             + (f"; the fits that recorded their iterations ran {', '.join(map(str, iters))}" if iters else "")
             + ". Our torch Lloyd solver starts from k-means++ and runs 20 iterations on a subsample, then 20 on "
@@ -1178,8 +1229,10 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
             "k = 1024 ours came within 1% of its inertia (benchmarks/README.md, section 1)."
         )
     out.append(
-        "- Our datasets are made here by our own SAC behaviour policies (see Datasets), not D4RL's files: "
-        "the absolute scores are not comparable with the paper's, only the direction of DUQ's effect is."
+        "- Our datasets are made here by our own SAC behaviour policies (see Datasets), not D4RL's files, in "
+        "Gymnasium's v5 environments, at a fraction of the paper's budget: the absolute scores are not "
+        "comparable with the paper's, and only the direction of DUQ's effect can be set beside the paper's, "
+        "where it may not carry over either."
     )
     return "\n".join(out) + "\n"
 
@@ -1221,6 +1274,9 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     envs = _envs(finished)
     scores = final_scores(finished)
     diff_table, rows = _differences(scores, envs)
+    other_files = _on_other_files(finished)
+    for row in rows:
+        row["other_files"] = (row["algo"], row["env"], row["reward"]) in other_files
     # a sweep setting may point at Table 1's own runs (grid_clusters.yaml): count each run once
     all_runs = list({Path(run["dir"]).resolve(): run for run in [*runs, *(r for sweep in sweeps for r in sweep)]}.values())
     file_decimals = _page_decimals(runs, sweeps)  # one way to print each file, wherever the page names it
@@ -1286,8 +1342,9 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         paper_table1(),
         "## DUQ − original\n",
         "Mean difference of the final score; \"within seed SDs\" when it is no larger than the sum of the two "
-        "cells' sample SDs (ddof = 1, a screen for 2-3 seeds, not a significance test), \"one seed\" when a "
-        "reward has a single finished seed (nothing can be read from it yet).\n",
+        "cells' sample SDs (ddof = 1, a screen for 2-3 seeds, not a significance test), \"beyond seed SDs\" "
+        "when it is larger, \"one seed\" when a reward has a single finished seed (nothing can be read from it "
+        "yet).\n",
         diff_table if envs else "No cell has finished runs yet.\n",
     ]
     kept = kept_share_table(runs)
