@@ -239,6 +239,23 @@ class TestErrors:
             km = KMeans(4, seed=0).fit(x)
         assert sorted(km.counts_.tolist()) == [0, 1, 2, 2]
 
+    @pytest.mark.filterwarnings("ignore::torchrl_duq.kmeans.DegenerateFitWarning")
+    def test_duplicate_centres_count_where_predict_looks(self):
+        # 100 distinct states, each 10 times, in 128 clusters: twin centres. Lloyd's blocks (k a
+        # multiple of 32, >= 128) broke a point's tie by their own order, predict by the lowest
+        # index: its counts sat on a twin predict never picks, whose weight DUQ then read as 0
+        from torchrl_duq.functional import counts_to_weights
+
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(100, 3, generator=g).repeat_interleave(10, 0)
+        km = KMeans(128, seed=0, coarse_size=10**9).fit(x)
+        assert torch.unique(km.cluster_centers_, dim=0).shape[0] < 128  # (the case)
+        assert torch.equal(km.predict(x), km.labels_)
+        assert torch.equal(km.counts_, torch.bincount(km.predict(x), minlength=128))
+        # every state sits in a region of its 10 copies: the densest, so weight sigmoid(25)
+        weights = counts_to_weights(km.counts_)[km.predict(x)]
+        assert torch.allclose(weights, torch.sigmoid(torch.tensor(25.0)).expand(1000))
+
     def test_input_and_backend_errors_name_the_fix(self, monkeypatch):
         import torchrl_duq.kmeans as km
         from sklearn.cluster import KMeans as SkKMeans

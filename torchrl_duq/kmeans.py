@@ -437,6 +437,13 @@ class KMeans:
             # they started in (centre i grew from init[i], as in scikit-learn)
             origin = order[again]  # centres[j] grew from init[origin[j]]
             centers, labels = centers[torch.argsort(origin)], origin[labels]
+            if torch.unique(centers, dim=0).shape[0] < k:
+                # duplicate centres (fewer distinct points than clusters): _lloyd gave a point
+                # equally near several the first in its block order; predict (and DUQ's
+                # weighting) gives it the lowest index. Label as predict does, so that counts_
+                # sit where the weights are read, not on a twin that predict never picks.
+                aug = augment_centers(centers)
+                labels = torch.cat([nearest_center(x[sl], aug) for sl in iter_chunks(n, _READ_CHUNK)])
             dist = torch.cat(
                 [(x[sl] - centers[labels[sl]]).square().sum(1) for sl in iter_chunks(n, _READ_CHUNK)]
             )
