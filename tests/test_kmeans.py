@@ -67,6 +67,11 @@ def test_float64_points_far_from_the_origin_keep_their_spread():
     true_inertia = sum(float((x[group == i] - x[group == i].mean(0)).square().sum()) for i in (0, 1))
     assert km.inertia_ == pytest.approx(true_inertia, rel=1e-2)
     assert torch.equal(km.predict(x), km.labels_)
+    # scikit-learn's backend too: centred before float32 and before the assignment
+    centers, labels, inertia, _ = fit_centers(x, 2, backend="sklearn", seed=0)
+    assert len(set(zip(group.tolist(), labels.tolist()))) == 2
+    assert inertia == pytest.approx(true_inertia, rel=1e-2)
+    torch.testing.assert_close(centers.double(), torch.stack([x[labels == j].mean(0) for j in (0, 1)]), rtol=0, atol=0.01)
 
 
 def test_parameter_errors():

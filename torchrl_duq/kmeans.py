@@ -687,16 +687,24 @@ def fit_centers(
         km = KMeans(n_clusters, algorithm=algorithm, seed=seed, device=device, **kwargs).fit(x)
         return km.cluster_centers_.float(), km.labels_, km.inertia_, km.n_iter_
     estimator = backend if cls is None else cls(n_clusters=n_clusters, random_state=seed, **kwargs)
-    estimator.fit(x.detach().cpu().float().numpy())
-    centers = torch.as_tensor(np.asarray(estimator.cluster_centers_), dtype=torch.float32)
-    if centers.shape != (n_clusters, x.shape[1]):
+    # the points in their own precision (far from the origin a float32 cast of float64 points
+    # merges nearby ones; scikit-learn centres them itself), and its centres as it gives them
+    points = x.detach().cpu()
+    estimator.fit((points if points.dtype in (torch.float32, torch.float64) else points.float()).numpy())
+    fitted = torch.as_tensor(np.asarray(estimator.cluster_centers_), dtype=torch.float64)
+    if fitted.shape != (n_clusters, x.shape[1]):
         raise ValueError(
-            f"The backend returned centres of shape {tuple(centers.shape)}, expected "
+            f"The backend returned centres of shape {tuple(fitted.shape)}, expected "
             f"{(n_clusters, x.shape[1])}: build the estimator with n_clusters={n_clusters} (the "
             "transform's own), and give it the points' features unchanged."
         )
-    centers = centers.to(out_device)
+    # assigned centred (in float64, then float32): the |c|^2 - 2 x.c form loses the points'
+    # differences far from the origin
+    shift = points.double().mean(0)
     labels, dist = nearest_center(
-        x.to(out_device, torch.float32), augment_centers(centers), return_distances=True
+        (points.double() - shift).float().to(out_device),
+        augment_centers((fitted - shift).float().to(out_device)),
+        return_distances=True,
     )
-    return centers, labels, float(dist.sum(dtype=torch.float64)), int(getattr(estimator, "n_iter_", 0))
+    inertia = float(dist.sum(dtype=torch.float64))
+    return fitted.float().to(out_device), labels, inertia, int(getattr(estimator, "n_iter_", 0))
