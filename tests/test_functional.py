@@ -102,3 +102,11 @@ class TestNearestCenter:
     def test_dimension_mismatch(self):
         with pytest.raises(ValueError, match="3 features but the centroids have 2"):
             F.nearest_center(torch.zeros(4, 3), F.augment_centers(torch.zeros(5, 2)))
+
+    def test_a_single_point_and_a_dtype_mismatch_name_the_fix(self):
+        aug = F.augment_centers(torch.zeros(5, 2))
+        with pytest.raises(ValueError, match=r"takes \[N, D\] points .* got shapes \(2,\) and \(3, 5\); a single "
+                                             r"point is x.unsqueeze\(0\)"):
+            F.nearest_center(torch.zeros(2), aug)
+        with pytest.raises(TypeError, match="Points are torch.float64 but the centroids torch.float32: cast one"):
+            F.nearest_center(torch.zeros(4, 2, dtype=torch.float64), aug)

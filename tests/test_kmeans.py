@@ -261,6 +261,12 @@ class TestErrors:
         weights = counts_to_weights(km.counts_)[km.predict(x)]
         assert torch.allclose(weights, torch.sigmoid(torch.tensor(25.0)).expand(1000))
 
+    def test_kmeans_plusplus_draws_at_most_one_centre_per_point(self):
+        from torchrl_duq.kmeans import kmeans_plusplus
+
+        with pytest.raises(ValueError, match=r"draws n_clusters=5 centres from 3 points: give 1 to 3 clusters"):
+            kmeans_plusplus(torch.randn(3, 2), 5, torch.Generator().manual_seed(0))
+
     def test_input_and_backend_errors_name_the_fix(self, monkeypatch):
         import torchrl_duq.kmeans as km
         from sklearn.cluster import KMeans as SkKMeans

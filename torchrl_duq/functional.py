@@ -173,10 +173,20 @@ def nearest_center(
         >>> nearest_center(x, augment_centers(centers), return_distances=True)
         (tensor([0, 1, 0]), tensor([ 2.,  2., 16.]))
     """
+    if x.dim() != 2 or centers_aug.dim() != 2:
+        raise ValueError(
+            f"nearest_center takes [N, D] points and [D + 1, K] augmented centroids, got shapes "
+            f"{tuple(x.shape)} and {tuple(centers_aug.shape)}; a single point is x.unsqueeze(0)."
+        )
     if x.shape[-1] + 1 != centers_aug.shape[0]:
         raise ValueError(
             f"Points have {x.shape[-1]} features but the centroids have "
             f"{centers_aug.shape[0] - 1}; pass points of the dimension the centroids were fitted on."
+        )
+    if x.dtype != centers_aug.dtype:
+        raise TypeError(
+            f"Points are {x.dtype} but the centroids {centers_aug.dtype}: cast one to the other's dtype "
+            "(float32 points, centred or standardised first if they lie far from the origin)."
         )
     n, k = x.shape[0], centers_aug.shape[1]
     if chunk_size is None:

@@ -204,6 +204,8 @@ def kmeans_plusplus(
         [0, 10]
     """
     n, _ = x.shape
+    if not 1 <= n_clusters <= n:
+        raise ValueError(f"k-means++ draws n_clusters={n_clusters} centres from {n} points: give 1 to {n} clusters.")
     if n_local_trials is None:
         n_local_trials = 2 + int(math.log(n_clusters))
     x_sq = x.square().sum(1)
