@@ -71,6 +71,10 @@ class TestStandardization:
         assert scale[1].item() == 1.0
         assert F.standardize(x, loc, scale)[:, 1].tolist() == [0.0, 0.0, 0.0]
 
+    def test_no_rows(self):
+        with pytest.raises(ValueError, match=r"No rows to standardise \(shape \(0, 3\)\)"):
+            F.standardization_stats(torch.zeros(0, 3))
+
     def test_integer_input(self):
         loc, scale = F.standardization_stats(torch.tensor([[0], [2]]))
         assert loc.tolist() == [1.0] and scale.tolist() == [1.0]

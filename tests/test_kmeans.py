@@ -261,6 +261,17 @@ class TestErrors:
         weights = counts_to_weights(km.counts_)[km.predict(x)]
         assert torch.allclose(weights, torch.sigmoid(torch.tensor(25.0)).expand(1000))
 
+    def test_numpy_ints_a_featureless_input_and_a_graph_input(self):
+        import numpy as np
+
+        x = torch.tensor([[0.0], [0.2], [9.0], [9.2]], requires_grad=True)  # detached, not refused
+        km = KMeans(np.int64(2), max_iter=np.int64(5), batch_size=np.int32(4), seed=0).fit(x)
+        assert sorted(km.counts_.tolist()) == [2, 2] and not km.cluster_centers_.requires_grad
+        with pytest.raises(ValueError, match=r"max_iter must be a positive int, got True"):
+            KMeans(2, max_iter=True).fit(x)
+        with pytest.raises(ValueError, match=r"Expected points of shape \[N, D\] with D >= 1 features, got shape \(4, 0\)"):
+            KMeans(2).fit(torch.zeros(4, 0))
+
     def test_kmeans_plusplus_draws_at_most_one_centre_per_point(self):
         from torchrl_duq.kmeans import kmeans_plusplus
 

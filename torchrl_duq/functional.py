@@ -72,6 +72,8 @@ def standardization_stats(
         (tensor([1., 5.]), tensor([1., 1.]))
     """
     n = x.shape[0]
+    if n == 0:
+        raise ValueError(f"No rows to standardise (shape {tuple(x.shape)}): a mean and a spread need data.")
     total = torch.zeros(x.shape[-1], dtype=torch.float64, device=x.device)
     for sl in iter_chunks(n, chunk_size):
         total += x[sl].to(torch.float64).sum(0)

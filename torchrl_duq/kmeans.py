@@ -44,11 +44,11 @@ def _as_tensor(x: Any) -> torch.Tensor:
         x = torch.from_numpy(x)
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"Expected a tensor or numpy array of points, got {type(x).__name__}.")
-    if x.ndim != 2:
-        raise ValueError(f"Expected points of shape [N, D], got shape {tuple(x.shape)}.")
+    if x.ndim != 2 or x.shape[1] == 0:
+        raise ValueError(f"Expected points of shape [N, D] with D >= 1 features, got shape {tuple(x.shape)}.")
     if x.dtype == torch.bool or x.is_complex():
         raise TypeError(f"Expected real-valued points, got dtype {x.dtype}.")
-    return x
+    return x.detach()  # (clustering is not differentiated through)
 
 
 def check_finite(x: torch.Tensor, what: str = "points") -> None:
@@ -316,14 +316,17 @@ class KMeans:
         verbose: bool = False,
     ):
         # any integer type counts (numpy's too, as in scikit-learn); a bool does not
-        integral = isinstance(n_clusters, numbers.Integral) and not isinstance(n_clusters, bool)
-        self.n_clusters = int(n_clusters) if integral else n_clusters
+        def as_int(value):
+            integral = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+            return int(value) if integral else value
+
+        self.n_clusters = as_int(n_clusters)
         self.init = torch.from_numpy(init) if isinstance(init, np.ndarray) else init
         self.algorithm = algorithm
-        self.max_iter = max_iter
+        self.max_iter = as_int(max_iter)
         self.tol = tol
         self.init_size = init_size
-        self.batch_size = batch_size
+        self.batch_size = as_int(batch_size)
         self.max_no_improvement = max_no_improvement
         self.coarse_size = coarse_size
         self.seed = seed
@@ -352,7 +355,7 @@ class KMeans:
             )
         for name in ("max_iter", "batch_size"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}.")
         if self.coarse_size is not None and self.coarse_size < self.n_clusters:
             raise ValueError(
