@@ -321,14 +321,22 @@ def _files_text(means, decimals: int) -> str:
     return " / ".join(sorted(_instance_text(mean, decimals) for mean in means))
 
 
+def _files_by_reward(runs: list[dict]) -> dict[tuple[str, str], dict[str, set]]:
+    """``(algo, env) -> reward -> {dataset file}``: the recorded files each reward's seeds trained on
+    (``None`` for a run of older code, which did not record its file)."""
+    files = defaultdict(lambda: defaultdict(set))
+    for run in runs:
+        files[run["config"]["algo"], run["config"]["env"]][_reward(run)].add(_data_instance(run))
+    return files
+
+
 def _mixed_rewards(finished: list[dict], decimals: dict[str, int] | None = None) -> str:
     """A warning line per algorithm and environment whose rewards' seeds trained for different budgets
     (steps and batch size: Table 1 counts each run finished at its own budget, whatever a grid asks now)
     or on different files of the dataset (a comparison of DUQ with the original across samples of the
     data), else nothing."""
-    files, budgets = defaultdict(lambda: defaultdict(set)), defaultdict(lambda: defaultdict(set))
+    files, budgets = _files_by_reward(finished), defaultdict(lambda: defaultdict(set))
     for run in finished:
-        files[run["config"]["algo"], run["config"]["env"]][_reward(run)].add(_data_instance(run))
         budgets[run["config"]["algo"], run["config"]["env"]][_reward(run)].add(
             f"{run['result']['steps']:,} steps of {run['config']['batch_size']}")
     decimals = {**_mean_decimals(finished), **(decimals or {})}
@@ -353,12 +361,9 @@ def _on_other_files(finished: list[dict]) -> set[tuple[str, str, str]]:
     """``(algo, env, reward)`` of the DUQ rows whose seeds' recorded dataset files are not those of
     the same algorithm's original-reward seeds on that environment (files not recorded, by runs of
     older code, cannot be told apart and are not counted)."""
-    files = defaultdict(lambda: defaultdict(set))
-    for run in finished:
-        files[run["config"]["algo"], run["config"]["env"]][_reward(run)].add(_data_instance(run))
     return {
         (algo, env, reward)
-        for (algo, env), by_reward in files.items()
+        for (algo, env), by_reward in _files_by_reward(finished).items()
         for reward, theirs in by_reward.items()
         if reward != "original" and "original" in by_reward
         and None not in theirs | by_reward["original"] and theirs != by_reward["original"]
@@ -1026,12 +1031,16 @@ def _multiplier_reading(runs: list[dict]) -> list[str]:
             f"these runs do not."]
 
 
+def _reward_scale(run: dict) -> float | None:
+    """The reward scale ``run``'s algorithm fitted (IQL), ``None`` where it fits none or has not finished."""
+    return ((run["result"] or {}).get("preprocess") or {}).get("reward_scale")
+
+
 def _reward_scale_reading(runs: list[dict]) -> list[str]:
     """The reward scale the runs that scale their reward (IQL) fitted, per environment and reward."""
     scales = defaultdict(lambda: defaultdict(list))
     for run in runs:
-        scale = ((run["result"] or {}).get("preprocess") or {}).get("reward_scale")
-        if scale is not None:
+        if (scale := _reward_scale(run)) is not None:
             scales[run["config"]["algo"]][run["config"]["env"], _reward(run)].append(scale)
     return [
         f"- {ALGO_NAMES.get(algo, algo)}'s reward scale (1000 over the range of episode returns of the reward it "
@@ -1098,7 +1107,7 @@ def _scale_note(duq_runs: list[dict], original_runs: list[dict], single: bool) -
     DUQ's shaping narrows the returns' range, and the larger scale also sharpens the advantage
     weights, so the setting's difference is not DUQ's reweighting alone."""
     def scale(runs):
-        found = [v for run in runs if (v := ((run["result"] or {}).get("preprocess") or {}).get("reward_scale")) is not None]
+        found = [v for run in runs if (v := _reward_scale(run)) is not None]
         return float(np.mean(found)) if found else None
 
     mine, theirs = scale(duq_runs), scale(original_runs)

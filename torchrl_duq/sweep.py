@@ -37,7 +37,7 @@ import os
 import time
 import traceback
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 from torchrl_duq.train.config import TrainConfig, _resolved, yaml_number
 
@@ -431,9 +431,13 @@ def measured_speeds(configs: list[TrainConfig], threads: int | None = None) -> d
     return _median_speeds(_timed_rows(configs), threads)
 
 
-#: one timed evaluation row: (device type, the CPU it was timed on or None before rows recorded
-#: it, its torch threads or None, updates/s)
-_Timed = tuple[str, str | None, int | None, float]
+class _Timed(NamedTuple):
+    """One timed evaluation row of a run's ``evals.jsonl``."""
+
+    device: str  #: the kind of device it trained on ("cpu", "cuda")
+    cpu: str | None  #: the CPU it was timed on; None in rows written before they recorded it
+    threads: int | None  #: its torch threads; None in rows written before they recorded them
+    updates_per_s: float
 
 
 def _median_speeds(rows: dict[str, list[_Timed]], threads: int | None = None) -> dict[str, float]:
@@ -445,9 +449,9 @@ def _median_speeds(rows: dict[str, list[_Timed]], threads: int | None = None) ->
 
     here, out = cpu_model(), {}
     for algo, timed in rows.items():
-        timed = [row for row in timed if threads is not None and row[2] == threads] or timed
-        mine = [v for _, cpu, _, v in timed if cpu == here]
-        out[algo] = statistics.median(mine or [v for *_, v in timed])
+        timed = [row for row in timed if threads is not None and row.threads == threads] or timed
+        mine = [row.updates_per_s for row in timed if row.cpu == here]
+        out[algo] = statistics.median(mine or [row.updates_per_s for row in timed])
     return out
 
 
@@ -468,7 +472,7 @@ def _timed_rows(configs: list[TrainConfig]) -> dict[str, list[_Timed]]:
         device = torch.device(cfg.device).type  # a GPU's speed does not time a CPU run, nor the reverse
         for row in evals:
             if "updates_per_s" in row and torch.device(row.get("device", saved)).type == device:
-                rows.setdefault(cfg.algo, []).append((device, row.get("cpu"), row.get("threads"), row["updates_per_s"]))
+                rows.setdefault(cfg.algo, []).append(_Timed(device, row.get("cpu"), row.get("threads"), row["updates_per_s"]))
     return rows
 
 
@@ -482,15 +486,15 @@ def _timed_elsewhere(rows: dict[str, list[_Timed]], algos, threads: int | None =
 
     here, lines = cpu_model(), []
     for algo in sorted(algos):
-        timed = [row for row in rows.get(algo, ()) if row[0] == "cpu"]
-        counts = {n for _, _, n, _ in timed}
+        timed = [row for row in rows.get(algo, ()) if row.device == "cpu"]
+        counts = {row.threads for row in timed}
         if threads is not None and timed and threads not in counts:
             others = ", ".join(sorted(str(n) if n is not None else "threads not recorded" for n in counts))
             lines.append(f"note: {algo} is timed by rows at other torch thread counts ({others}), none at this "
                          f"sweep's {threads} per run; the time limit's estimates for it are rough until a run of "
                          "it at that count records its own rows")
-        timed = [row for row in timed if threads is not None and row[2] == threads] or timed
-        cpus = [cpu for _, cpu, _, _ in timed]
+        timed = [row for row in timed if threads is not None and row.threads == threads] or timed
+        cpus = [row.cpu for row in timed]
         if cpus and here not in cpus:
             others = ", ".join(sorted({cpu or "CPU not recorded" for cpu in cpus}))
             lines.append(f"note: {algo} is timed by rows of other CPUs ({others}), none of this one ({here}); "
