@@ -1182,6 +1182,15 @@ def test_a_run_killed_while_checkpointing_an_evaluation_logs_it_once(tmp_path, h
     assert logged == [15, 30] and [row["step"] for row in files.read_evals()] == [15, 30]
 
 
+def test_a_failed_checkpoint_write_keeps_the_old_checkpoint_and_leaves_no_part_file(tmp_path):
+    files = RunFiles(tmp_path)
+    files.save_checkpoint({"step": 10})
+    with pytest.raises(Exception, match="lambda"):  # torch.save cannot pickle it: the write fails midway
+        files.save_checkpoint({"step": 20, "fn": lambda: None})
+    assert torch.load(files.checkpoint, weights_only=False) == {"step": 10}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+
+
 def test_unknown_algorithm_and_environment():
     with pytest.raises(ValueError, match="Unknown algorithm 'dqn'"):
         TrainConfig(algo="dqn").validate()

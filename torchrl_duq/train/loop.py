@@ -243,11 +243,15 @@ class DatasetMismatchError(ValueError):
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     # written aside, flushed to disk, then renamed: a process killed, or a machine that goes
     # down, leaves the old file or the new one, never a part of either
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}.tmp")  # a kill mid-write leaves it: the next write replaces it
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a failed or interrupted write (a full disk, Ctrl-C) leaves no part file behind
+        tmp.unlink(missing_ok=True)
+        raise
     with contextlib.suppress(OSError):  # the rename itself (not every file system lets a folder be opened)
         fd = os.open(path.parent, os.O_RDONLY)
         try:
