@@ -156,7 +156,10 @@ def nearest_center(
 
     Args:
         x (Tensor): ``[N, D]`` float32 points (already standardised if the
-            centroids were fitted on standardised data).
+            centroids were fitted on standardised data). Rows must be finite:
+            a row holding NaN is labelled 0 without error (its distance is NaN),
+            since checking every call would cost a device sync; the DUQ
+            transform and :meth:`KMeans.predict` refuse such rows first.
         centers_aug (Tensor): ``[D + 1, K]`` from :func:`augment_centers`.
 
     Keyword Args:
