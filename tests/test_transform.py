@@ -729,6 +729,28 @@ class TestReplayBuffers:
         fresh = batch.exclude(("next", "reward_original"))
         torch.testing.assert_close(duq(fresh.clone())["next", "reward"], fresh["next", "reward"] * duq.weight(fresh).unsqueeze(1))
 
+    def test_shaped_data_extended_into_a_duq_buffer_are_refused_before_anything_is_written(self):
+        # stored, the kept-original column made every later sample fail as shaped before (the rows
+        # written earlier holding 0 there), so that one extend broke the buffer
+        td, _, next_group = hand_built()
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), sampler=SamplerWithoutReplacement(), batch_size=10)
+        rb.extend(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        rb.append_transform(duq)
+        shaped = duq(td[:5])
+        for data in (shaped, rb.sample()):
+            with pytest.raises(ValueError, match=r"hold \('next', 'reward_original'\).*nothing was written.*td.exclude"):
+                rb.extend(data)
+        assert len(rb) == 100 and ("next", "reward_original") not in rb.storage._storage.keys(True)
+        restored = shaped.set(("next", "reward"), shaped["next", "reward_original"]).exclude(("next", "reward_original"))
+        rb.extend(restored)  # the fix the error names
+        assert len(rb) == 105
+        batch = rb.sample()
+        idx = batch["index"]
+        rows = torch.cat([td["next", "reward"], td["next", "reward"][:5]])[idx].squeeze(1)
+        groups = torch.cat([next_group, next_group[:5]])[idx]
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), rows * expected_weight(groups))
+
     def test_storage_unchanged_by_sampling(self):
         td, _, _ = hand_built()
         rb = full_buffer(td)

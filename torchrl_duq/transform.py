@@ -45,8 +45,9 @@ class DUQTransform(Transform):
 
     The original reward is kept under ``original_reward_key`` so nothing is
     lost; a sampled batch that already holds it was shaped before (the
-    transform appended twice, or shaped data stored again) and is refused
-    rather than weighed twice. Stored values are never modified; when :meth:`fit` is given a
+    transform appended twice) and is refused rather than weighed twice, as
+    are shaped data extended into a buffer with DUQ, before they are written.
+    Stored values are never modified; when :meth:`fit` is given a
     replay buffer with an in-memory storage, it adds one integer column
     (``("next", cache_key)``, or ``cache_key`` for ``weight_on="current"``)
     holding each transition's cluster code, so that sampling costs a table
@@ -935,22 +936,41 @@ class DUQTransform(Transform):
         """
         self._check_fitted()
         reward = _get(tensordict, self.reward_key)  # a missing reward fails before anything is written
-        if self.original_reward_key is not None and tensordict.get(self.original_reward_key, None) is not None:
+        if self._shaped_before(tensordict):
             key = self.original_reward_key
             raise ValueError(
                 f"The batch already holds {key!r}: its reward {self.reward_key!r} was shaped before "
                 "(this transform appended twice, or data stored after shaping, e.g. rollouts of an env "
                 "with DUQ), and weighing it again would compound the weights and overwrite the kept "
                 "original. Append the transform once; sample already shaped data without DUQ; or "
-                f"restore the original reward before storing it (td.set({self.reward_key!r}, "
-                f"td.get({key!r})), then td.exclude({key!r}))."
+                f"{self._restore_hint()} before storing it."
             )
         if self.original_reward_key is None:
             self._check_once(None, "replay buffer")  # no column marks a shaped batch: look for another DUQ before this one
         weights = self._weights_for(tensordict)
         return self._reshape_reward(tensordict.copy(), reward, self.reward_key, self.original_reward_key, weights)
 
+    def _shaped_before(self, td: TensorDictBase) -> bool:
+        # the kept original marks a reward this transform (or another DUQ) already shaped
+        return self.original_reward_key is not None and td.get(self.original_reward_key, None) is not None
+
+    def _restore_hint(self) -> str:
+        key = self.original_reward_key
+        return (f"restore the original reward (td.set({self.reward_key!r}, td.get({key!r})), then "
+                f"td.exclude({key!r}))")
+
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.parent is None and self._shaped_before(tensordict):
+            # stored, its column would mark the buffer's every later batch shaped (and zero the
+            # original reward of the rows written before), so that every sample fails
+            raise ValueError(
+                f"The data being written hold {self.original_reward_key!r}: their reward "
+                f"{self.reward_key!r} was shaped by DUQ already (a batch sampled from a buffer with "
+                "DUQ, the output of duq(td), or rollouts of an env with DUQ). Stored in this buffer, "
+                "whose DUQ shapes the reward on sampling, they would be weighed twice and every later "
+                f"sample would fail; nothing was written. {self._restore_hint().capitalize()} before "
+                "extending."
+            )
         # Data written to a buffer after the fit get their cluster column, so
         # that sampling them stays a look-up. In an env the inverse pass
         # carries actions in, and there is nothing to label.
