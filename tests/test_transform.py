@@ -803,12 +803,57 @@ class TestReplayBuffers:
             Compose(duq.clone())(rb.sample())  # the column matches the stored states: no warning
         rb.append_transform(ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")]))
         rb.append_transform(duq)
-        with pytest.warns(UserWarning, match="None of the 100 sampled rows has the states its cluster column was written for.*fit again after adding it") as record:
+        with pytest.warns(UserWarning, match=r"ObservationNorm comes before this DUQTransform.*writes \('next', 'observation'\), but.*Fit again after adding it") as record:
             rb.sample()
-        assert record[0].filename == __file__
+        assert len(record) == 1 and record[0].filename == __file__  # (the column's own check says no more)
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             rb.sample()  # once per transform
+
+    @pytest.mark.parametrize("fit_on", ["buffer", "storage"])
+    def test_a_state_changing_transform_added_after_fit_warns_without_a_column(self, tmp_path, fit_on):
+        # a memory-mapped storage holds no cluster column, whose check was the only one: the weights
+        # of normalised states against centroids of raw ones came without a word
+        td, _, _ = hand_built()
+        rb = full_buffer(td, storage=LazyMemmapStorage(100, scratch_dir=tmp_path))
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb if fit_on == "buffer" else rb.storage)
+        assert ("next", "duq_cluster") not in rb.storage._storage.keys(True)
+        rb.append_transform(ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")]))
+        rb.append_transform(duq)
+        with pytest.warns(UserWarning, match="ObservationNorm comes before this DUQTransform.*clustered the states as stored"):
+            rb.sample()
+
+    def test_a_fit_through_the_buffers_transforms_is_not_warned_about_and_loads_as_such(self, tmp_path):
+        # fitted as sampling gives the states, it writes no column; a loaded copy of it wrote one of
+        # the stored states, which never matched, and warned on every new buffer that the weights were wrong
+        td, _, next_group = hand_built()
+        norm = lambda: ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")])
+        rb = full_buffer(td)
+        rb.append_transform(norm())
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        loaded = DUQTransform(n_clusters=3, seed=0)
+        loaded.load_state_dict(duq.state_dict())
+        for transform in (duq, loaded):
+            again = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=SamplerWithoutReplacement(), batch_size=100)
+            again.append_transform(norm())
+            again.append_transform(transform)
+            again.extend(td)
+            assert ("next", "duq_cluster") not in again.storage._storage.keys(True)
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                batch = again.sample()
+            idx = batch["index"]
+            torch.testing.assert_close(batch["next", "reward"].squeeze(1), td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
+        # a fit of a TensorDict says nothing of its states' units: not checked
+        normalised = norm()(td.clone())
+        rb = full_buffer(td)
+        rb.append_transform(norm())
+        rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(normalised))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            batch = rb.sample()
+        idx = batch["index"]
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
 
     def test_keyword_call_as_torchrl_transforms(self):
         # TorchRL's Transform.forward dispatches keyword tensors named after its keys

@@ -345,6 +345,9 @@ class DUQTransform(Transform):
             "features": self.features,
             "normalize": self.normalize,
             "sigmoid_range": self.sigmoid_range,
+            # a fit of a buffer's states: "stored", or "transformed" by its transforms before this
+            # one; None for a fit of a TensorDict or tensor (whose states' units are not known)
+            "fit_states": self.__dict__.get("_fit_states"),
         }
 
     def set_extra_state(self, state: dict) -> None:
@@ -360,12 +363,16 @@ class DUQTransform(Transform):
                 stacklevel=_user_stacklevel(),
             )
         self.__dict__["_sigmoid_range"] = loaded
+        fitted_on = state.get("fit_states")  # (absent from the fits of older code: not known)
+        self.__dict__["_fit_states"] = fitted_on
+        self.__dict__["_states_transformed"] = fitted_on == "transformed"
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         extra = state_dict.get(prefix + "_extra_state")
         if extra is not None:
             mine = self.get_extra_state()
-            wrong = {k: (v, mine[k]) for k, v in extra.items() if k != "sigmoid_range" and mine.get(k) != v}
+            wrong = {k: (v, mine[k]) for k, v in extra.items()
+                     if k not in ("sigmoid_range", "fit_states") and mine.get(k) != v}
             if wrong:
                 details = ", ".join(f"{k}={v!r} (this transform: {m!r})" for k, (v, m) in wrong.items())
                 raise ValueError(
@@ -515,7 +522,11 @@ class DUQTransform(Transform):
         A second call replaces the first fit. Nothing is changed, in the
         transform or in the data, before every check has passed.
         """
+        from torchrl.data import ReplayBuffer
+        from torchrl.data.replay_buffers.storages import Storage
+
         x, storage_td, transformed = self._fit_features(data)
+        from_buffer = isinstance(data, (ReplayBuffer, Storage))  # whose states are the stored ones, or transformed
         self._check_cache_target(storage_td)
         if x.shape[0] == 0:
             raise ValueError("The dataset is empty: fit needs at least n_clusters states.")
@@ -584,9 +595,10 @@ class DUQTransform(Transform):
         self.n_iter_ = torch.tensor(n_iter, device=device)
         self.fit_token_ = token
         # states the buffer's transforms change: a column of the stored ones would never match
-        # what sampling weighs, so extend writes none either (a clone or a loaded fit forgets
-        # this and writes one, which sampling then checks and searches)
+        # what sampling weighs, so extend writes none either (kept by a clone and in the state_dict)
         self.__dict__["_states_transformed"] = transformed
+        self.__dict__["_fit_states"] = ("transformed" if transformed else "stored") if from_buffer else None
+        self.__dict__.pop("_warned_units", None)
         if codes is not None:
             storage_td.set(self._cache_entry(), codes)
         return self
@@ -947,6 +959,7 @@ class DUQTransform(Transform):
             )
         if self.original_reward_key is None:
             self._check_once(None, "replay buffer")  # no column marks a shaped batch: look for another DUQ before this one
+        self._check_units_before_me()
         weights = self._weights_for(tensordict)
         return self._reshape_reward(tensordict.copy(), reward, self.reward_key, self.original_reward_key, weights)
 
@@ -1063,6 +1076,34 @@ class DUQTransform(Transform):
                         f"{sorted(map(str, written & keys))}: s would be weighed in other units than the "
                         f"s' it was fitted on. Append the DUQTransform after {type(t).__name__}."
                     )
+
+    def _check_units_before_me(self) -> None:
+        # A fit of a buffer's stored states, now behind a transform that writes the states it
+        # weighs (an ObservationNorm appended before it after the fit): the weights would place
+        # transformed states among centroids of the stored ones. The cluster column's check
+        # catches it where there is a column; this catches it without one (memory-mapped and
+        # locked storages, a buffer extended with labels off), from the transforms' out_keys.
+        # Said once per fit; a fit through those transforms, or of a TensorDict, is not checked.
+        if self.__dict__.get("_fit_states") != "stored" or self.__dict__.get("_warned_units"):
+            return
+        keys = {unravel_key(self._feature_key(self.state_key))}
+        if self.features == "state_action":
+            keys.add(unravel_key(self.action_key))
+        for container, node in self._holding_composes():
+            for t in _walk_siblings(container, node, before=True):
+                written = {unravel_key(k) for k in getattr(t, "out_keys", None) or ()} & keys
+                if written and not isinstance(t, DUQTransform):
+                    self.__dict__["_warned_units"] = self.__dict__["_warned_stale"] = True
+                    warnings.warn(
+                        f"{type(t).__name__} comes before this DUQTransform in the buffer's transforms "
+                        f"and writes {', '.join(sorted(map(repr, written)))}, but the fit clustered the states as "
+                        "stored: the weights place transformed states among centroids of untransformed "
+                        "ones. Fit again after adding it (fit(rb) clusters the states as the buffer's "
+                        "transforms give them), or put it after DUQ.",
+                        UserWarning,
+                        stacklevel=_user_stacklevel(),
+                    )
+                    return
 
     def _holding_composes(self) -> Iterator[tuple[Any, Any]]:
         # (compose, node) for each Compose holding this transform, innermost first: node is this
