@@ -1321,6 +1321,35 @@ def test_a_buffers_duq_that_the_config_does_not_describe_is_refused_before_any_r
     assert result["duq_fit"]["solver"] == {"backend": "sklearn", "algorithm": "lloyd", "kmeans_kwargs": {"n_init": 2, "max_iter": 50}}
 
 
+def test_a_resumed_duq_run_refuses_a_buffer_fitted_otherwise(tmp_path, hopper_data, monkeypatch):
+    # a seedless DUQ, fitted again in a new process, clustered otherwise: the resumed run trained
+    # on its weights from then on, without a word, and its files described the new fit
+    from torchrl_duq.transform import DUQTransform
+
+    def fitted_buffer(seed):
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N))
+        rb.extend(rows_of(hopper_data))
+        rb.append_transform(DUQTransform(n_clusters=8, seed=seed).fit(rb))
+        return rb
+
+    cfg = tiny(tmp_path, "td3bc", duq=True, n_clusters=8, steps=30, checkpoint_interval=5, seed=0)
+    make_update = loop.make_update
+    monkeypatch.setattr(loop, "make_update", counting_updates([], die_after=12))
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, fitted_buffer(seed=0))
+    files = RunFiles(cfg.run_dir())
+    before = {p.name: p.read_bytes() for p in files.dir.iterdir() if p.is_file()}
+    monkeypatch.setattr(loop, "make_update", make_update)
+    with pytest.raises(ConfigMismatchError, match=r"holds another \(cluster_centers_, counts_, weights_ differ\).*load the run's fit"):
+        train(cfg, fitted_buffer(seed=None))
+    assert {p.name: p.read_bytes() for p in files.dir.iterdir() if p.is_file()} == before
+    # the fix it names: the run's own fit loaded into the caller's transform
+    rb = fitted_buffer(seed=None)
+    duq = next(t for t in rb.transform if isinstance(t, DUQTransform))
+    duq.load_state_dict(torch.load(files.checkpoint, weights_only=False)["duq"]["state"])
+    assert train(cfg, rb)["steps"] == 30
+
+
 def test_resumed_duq_run_loads_its_fit(tmp_path, hopper_data, monkeypatch):
     from torchrl_duq.transform import DUQTransform
 

@@ -781,6 +781,30 @@ def _restore_sampling(replay_buffer, state: dict | None) -> None:
         replay_buffer._rng.set_state(state["generator"])
 
 
+#: the parts of a DUQ fit that make its weights
+_FIT_PARTS = ("loc_", "scale_", "cluster_centers_", "counts_", "weights_")
+
+
+def _check_same_fit(files: RunFiles, replay_buffer, cfg: TrainConfig, saved: dict | None) -> None:
+    """Refuses to resume a DUQ run on a caller's fitted DUQTransform other than the fit the run
+    trained with (``saved``, its checkpoint's): every weight would change mid-run, and the run
+    files would describe the new fit. A seedless DUQ fitted in a new process clusters anew."""
+    transform = _buffer_duq(cfg, replay_buffer)
+    if transform is None or saved is None:
+        return  # the run loads its own fit into a DUQ of its own (_apply_duq)
+    state = saved["state"]
+    differ = [name for name in _FIT_PARTS if not torch.equal(
+        transform._buffers[name].detach().cpu().double(), state[name].cpu().double())]
+    if differ:
+        raise ConfigMismatchError(
+            f"{files.checkpoint} trained with its own DUQ fit, but the replay buffer's DUQTransform holds "
+            f"another ({', '.join(differ)} differ): resumed on it, the run would change its weights mid-run. "
+            "Pass the buffer without a fitted DUQ (the run loads its own fit), or load the run's fit into "
+            "the transform first (duq.load_state_dict(torch.load(checkpoint, weights_only=False)['duq']"
+            "['state'])), or give another out_dir to train on this fit from step 0; nothing was changed."
+        )
+
+
 def _apply_duq(cfg: TrainConfig, replay_buffer, saved: dict | None = None):
     """Fits DUQ on the dataset and appends it to the buffer's transforms, as a user would.
 
@@ -980,6 +1004,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     if ckpt is not None:
         _check_same_data(files, saved, replay_buffer, dataset_size)
         _check_sampling(replay_buffer, ckpt.get("sampling"))
+        _check_same_fit(files, replay_buffer, cfg, ckpt.get("duq"))
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
