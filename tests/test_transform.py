@@ -823,6 +823,34 @@ class TestReplayBuffers:
         with pytest.warns(UserWarning, match="ObservationNorm comes before this DUQTransform.*clustered the states as stored"):
             rb.sample()
 
+    def test_next_states_a_compact_buffer_leaves_nan_are_refused_at_fit_naming_weight_on_current(self):
+        # TorchRL's NextStateReconstructor rebuilds s' from the next row and leaves NaN at each
+        # trajectory's end: the fit went through and every sample then failed, its error naming
+        # no way out
+        from torchrl.data.replay_buffers.samplers import SliceSampler
+        from torchrl.envs.transforms.rb_transforms import NextStateReconstructor
+
+        td, group, _ = hand_built()
+        td = td.exclude(("next", "observation"))
+        td["collector", "traj_ids"] = torch.arange(100) // 10
+        td["next", "done"] = (torch.arange(100) % 10 == 9).unsqueeze(1)
+
+        def compact_buffer():
+            rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=20, transform=NextStateReconstructor(),
+                                        sampler=SliceSampler(slice_len=5, traj_key=("collector", "traj_ids")))
+            rb.extend(td)
+            return rb
+
+        duq = DUQTransform(n_clusters=3, seed=0)
+        with pytest.raises(ValueError, match=r"10 of 100 next states contain NaN.*NextStateReconstructor.*weight_on='current'"):
+            duq.fit(compact_buffer())
+        assert not duq.is_fitted
+        rb = compact_buffer()
+        rb.append_transform(DUQTransform(n_clusters=3, seed=0, weight_on="current").fit(rb))
+        batch = rb.sample()
+        idx = batch["index"].reshape(-1)  # (the slice sampler's indices come as a column)
+        torch.testing.assert_close(batch["next", "reward"].squeeze(-1), td["next", "reward"][idx].squeeze(-1) * expected_weight(group[idx]))
+
     def test_a_fit_through_the_buffers_transforms_is_not_warned_about_and_loads_as_such(self, tmp_path):
         # fitted as sampling gives the states, it writes no column; a loaded copy of it wrote one of
         # the stored states, which never matched, and warned on every new buffer that the weights were wrong

@@ -481,7 +481,7 @@ class DUQTransform(Transform):
                 next_key = self._feature_key(self.state_key)
                 if data.get(next_key, None) is not None:
                     nxt = self._features(data, next_key)
-                    check_finite(nxt.reshape(-1, nxt.shape[-1]), "next states")
+                    self._check_next_finite(nxt.reshape(-1, nxt.shape[-1]))
             if x.ndim > 2:
                 # per-agent states of a nested TensorDict: one row per agent, and no column (the
                 # storage's rows hold several agents each)
@@ -647,12 +647,29 @@ class DUQTransform(Transform):
         # rows, in chunks (indexing rb[:] would hand TorchRL 0.15's in-place transforms, such as
         # ObservationNorm, the storage itself, and change it)
         before_me = self._preceding(rb)
-        chunks = []
+        chunks, next_key = [], self._feature_key(self.state_key)
         for chunk in _stored_copies(rb.storage):
-            out = self._through(before_me, chunk)
-            features = self._features(_real_rows(out), self.state_key)
+            out = _real_rows(self._through(before_me, chunk))
+            features = self._features(out, self.state_key)
             chunks.append(features.reshape(-1, features.shape[-1]))  # per-agent states: a row each
+            if self.weight_on == "next" and out.get(next_key, None) is not None:
+                # what sampling will weigh: say now, not at every sample, that it cannot
+                nxt = self._features(out, next_key)
+                self._check_next_finite(nxt.reshape(-1, nxt.shape[-1]))
         return torch.cat(chunks)
+
+    def _check_next_finite(self, nxt: torch.Tensor) -> None:
+        try:
+            check_finite(nxt, "next states")
+        except ValueError as err:
+            raise ValueError(f"{err} {self._NEXT_NAN_HINT}") from None
+
+    #: where weight_on="next" meets next states that are NaN on purpose
+    _NEXT_NAN_HINT = (
+        "Next states left NaN on purpose (TorchRL's NextStateReconstructor leaves them so at the end "
+        "of each trajectory or slice of a compact buffer) cannot be weighed: weigh each transition by "
+        "its state s instead (weight_on='current')."
+    )
 
     def _check_cache_target(self, storage_td, extended: bool = False) -> None:
         # the cluster column may replace its own earlier column, nothing of the user's: a DUQ
@@ -871,9 +888,10 @@ class DUQTransform(Transform):
         batch = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
         if x.dtype.is_floating_point and not torch.isfinite(x).all():
+            hint = f" {self._NEXT_NAN_HINT}" if self.weight_on == "next" else ""
             raise ValueError(
                 f"{int((~torch.isfinite(x).all(-1)).sum())} states hold NaN or inf; DUQ "
-                "cannot place them in a cluster. Repair or drop those transitions."
+                f"cannot place them in a cluster. Repair or drop those transitions.{hint}"
             )
         z = standardize(x.to(centers.device), self.loc_, self.scale_)
         return nearest_center(z, self._aug()).reshape(batch)
