@@ -386,10 +386,27 @@ def test_reset_parameters_recursive_resets_the_vae_too():
     loss = make_loss()
     before = {k: v.clone() for k, v in loss.vae_network.state_dict().items()}
     actor_before = parameters_of(loss.actor_network_params)[0].detach().clone()
+    q_before = [p.detach().clone() for p in parameters_of(loss.qvalue_network_params)]
+    torch.manual_seed(0)
     loss.reset_parameters_recursive()
     assert not torch.equal(parameters_of(loss.actor_network_params)[0], actor_before)
     changed = [k for k, v in loss.vae_network.state_dict().items() if not torch.equal(v, before[k])]
     assert changed and all(k.endswith(("weight", "bias")) for k in changed)
+    # each Q network re-initialised as nn.Linear does, on its own fan-in: uniform within
+    # 1/sqrt(fan_in), filling it (the stacked [2, out, in] weights reset as one gave 1/sqrt(out * fan_in))
+    weights = [(k, v.detach()) for k, v in loss.qvalue_network_params.items(True, True) if k[-1] == "weight"]
+    assert len(weights) == 3 and all(w.shape[0] == 2 for _, w in weights)
+    for _, w in weights:
+        bound = w.shape[-1] ** -0.5
+        for copy in w:
+            assert 0.75 * bound < float(copy.abs().max()) <= bound
+        assert not torch.equal(w[0], w[1])
+    assert all(not torch.equal(p, q) for p, q in zip(parameters_of(loss.qvalue_network_params), q_before))
+    assert all(isinstance(p, torch.nn.Parameter) for p in loss.qvalue_network_params.values(True, True))
+    # the targets start as copies of the new networks, as in a new loss
+    for params in ("actor_network_params", "qvalue_network_params"):
+        for p, t in zip(getattr(loss, params).values(True, True), getattr(loss, f"target_{params}").values(True, True)):
+            torch.testing.assert_close(t, p.detach(), rtol=0, atol=0)
 
 
 class _FixedVAE(torch.nn.Module):

@@ -534,8 +534,19 @@ class BCQLoss(LossModule):
         return next_q.max(-1).values
 
     def reset_parameters_recursive(self) -> None:
-        """Resets the actor's and Q networks' parameters (and targets) and the VAE's."""
-        super().reset_parameters_recursive()
+        """Re-initialises the networks as a new loss would have them: the perturbation actor, each
+        Q network of the ensemble on its own (TorchRL's reset of the stacked ``[n, out, in]``
+        weights read ``out * in`` as the fan-in, so they started sqrt(out) times too small: 16x
+        for 256 units), the VAE, and the target networks as copies of the new ones."""
+        with torch.no_grad():
+            for name in ("actor_network", "qvalue_network"):
+                module, params = getattr(self, name), getattr(self, f"{name}_params")
+                for copy in ([params[i] for i in range(params.shape[0])] if params.batch_dims else [params]):
+                    with copy.to_module(module, preserve_module_state=False):
+                        module.reset_parameters_recursive()
+                target = self._modules.get(f"target_{name}_params")
+                if target is not None:
+                    target.data.copy_(params.data)
         for module in self.vae_network.modules():
             if module is not self.vae_network and hasattr(module, "reset_parameters"):
                 module.reset_parameters()
