@@ -1191,6 +1191,33 @@ def test_a_failed_checkpoint_write_keeps_the_old_checkpoint_and_leaves_no_part_f
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
 
 
+def test_bcqs_training_draws_the_same_whatever_the_evaluation_settings(tmp_path, hopper_data):
+    # BCQ's policy samples candidate actions: its evaluations drew on torch's generator, so that
+    # a run evaluated over more episodes trained on other batches and latents from then on
+    losses = {}
+    for episodes in (1, 3):
+        cfg = tiny(tmp_path / str(episodes), "bcq", steps=30, eval_interval=10, eval_episodes=episodes)
+        train(cfg, hopper_data)
+        rows = RunFiles(cfg.run_dir()).read_evals()
+        losses[episodes] = [{k: v for k, v in row.items() if k.startswith("loss_")} for row in rows]
+    assert len(losses[1]) == 3 and losses[1][0]
+    assert losses[1] == losses[3]
+
+
+def test_evaluation_leaves_torchs_generator_as_it_was_and_repeats_its_episodes():
+    from torchrl.envs.utils import RandomPolicy
+
+    env = make_env("hopper")
+    policy = RandomPolicy(env.action_spec)  # draws on torch's generator at every step
+    torch.manual_seed(0)
+    state = torch.get_rng_state()
+    first = loop.evaluate(policy, env, episodes=2, max_steps=10, seed=3)
+    assert torch.equal(torch.get_rng_state(), state)
+    torch.rand(5)  # whatever state training left it in
+    assert loop.evaluate(policy, env, episodes=2, max_steps=10, seed=3) == first
+    assert loop.evaluate(policy, env, episodes=2, max_steps=10, seed=4) != first
+
+
 def test_unknown_algorithm_and_environment():
     with pytest.raises(ValueError, match="Unknown algorithm 'dqn'"):
         TrainConfig(algo="dqn").validate()

@@ -537,20 +537,28 @@ def make_update(
 def evaluate(policy, env, *, episodes: int, max_steps: int, seed: int) -> list[float]:
     """Undiscounted returns of ``episodes`` deterministic episodes, seeded by ``seed``.
 
+    The env and the policy's own draws (BCQ's candidate actions) are seeded by ``seed``, on a
+    fork of torch's generators: the same episodes at every call, and the training around it
+    draws on as if there had been no evaluation (the same batches whatever the evaluation
+    settings).
+
     Examples:
         >>> from torchrl.envs.utils import RandomPolicy
         >>> from torchrl_duq.envs import make_env
         >>> env = make_env("hopper")
         >>> returns = evaluate(RandomPolicy(env.action_spec), env, episodes=2, max_steps=5, seed=0)
-        >>> len(returns), all(isinstance(r, float) for r in returns)
+        >>> len(returns), returns == evaluate(RandomPolicy(env.action_spec), env, episodes=2, max_steps=5, seed=0)
         (2, True)
     """
-    env.set_seed(seed)
-    returns = []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes):
-            td = env.rollout(max_steps, policy, break_when_any_done=True)
-            returns.append(float(td["next", "reward"].sum()))
+    devices = list(range(torch.cuda.device_count())) if torch.cuda.is_initialized() else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(seed)
+        env.set_seed(seed)
+        returns = []
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(episodes):
+                td = env.rollout(max_steps, policy, break_when_any_done=True)
+                returns.append(float(td["next", "reward"].sum()))
     return returns
 
 
