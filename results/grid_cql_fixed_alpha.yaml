@@ -3,8 +3,10 @@
 # and, where the penalty's gap stays under the threshold, only shrinks. On halfcheetah and walker2d it
 # fell to 0.01-0.2 within 50k steps and CQL scored about 0 there with either reward (as offline SAC
 # does). d3rlpy's own D4RL script fixes alpha' at 1 instead (alpha_learning_rate=0): TorchRL's
-# CQLLoss with with_lagrange=False at the grid's conservative weight (d3rlpy's 5). These runs say
-# whether that CQL learns on our halfcheetah and walker2d data and what DUQ does to it there.
+# CQLLoss with with_lagrange=False at the grid's conservative weight (d3rlpy's 5). The script also
+# uses three hidden layers of 256, and weight 10 on the medium-v0 datasets; these runs keep the
+# grid's two layers and weight 5, so that alpha' is all that changes. They say whether that CQL
+# learns on our halfcheetah and walker2d data and what DUQ does to it there.
 # Cluster counts as the grid's CQL DUQ runs (Table 2). Its page is results/cql-fixed-alpha/README.md:
 #   torchrl-duq sweep results/grid_cql_fixed_alpha.yaml
 #   torchrl-duq report results/cql-fixed-alpha/runs --grid results/grid_cql_fixed_alpha.yaml --out results/cql-fixed-alpha

@@ -92,8 +92,8 @@ time_in_episode = index - torch.cummax(torch.where(first, index, 0), 0).values
 # scaled onto the sigmoid's range, the right end matters too: the single
 # largest region sets the scale for all the others. The third panel shows
 # the mean weight per dataset state at the paper's range ``(-10, 25)``
-# (``fit_summary()["state_weight_mean"]``, which every DUQ training run also
-# records in its ``result.json``).
+# (``fit_summary()["state_weight_mean"]``, which every DUQ training run since
+# the fit summary was added records in its ``result.json``).
 
 fits, mean_weight, early_share = {}, [], []
 for k in CLUSTER_GRID:
@@ -211,9 +211,12 @@ fig.savefig(OUT / "sigmoid_ranges.png", dpi=120)
 
 ######################################################################
 # The transform reads ``weights_`` on every sample, so a new range takes
-# effect on a buffer at once. With the transform on the buffer:
+# effect on a buffer at once. With the transform on the buffer (fitted on a
+# TensorDict, it wrote no cluster column into the buffer: ``label(rb)``
+# writes it, so that sampling looks each transition's region up instead of
+# searching it; the weights are the same either way):
 
-rb.append_transform(duq)
+rb.append_transform(duq.label(rb))
 for sigmoid_range in [(-10.0, 25.0), (-25.0, 10.0)]:
     duq.set_sigmoid_range(sigmoid_range)
     torch.manual_seed(SEED)

@@ -36,12 +36,14 @@ resumption. Here we write the loop out, the way TorchRL's
 # -----------------------------------------------------
 #
 # By default the tutorial trains each agent for 2,000 gradient steps on a
-# 50k-transition dataset: minutes on a GPU, longer on a laptop CPU; far too
-# short for a meaningful score, but enough to see the loop work.
+# 50k-transition dataset: several minutes per agent on one CPU thread (CQL
+# trains at 6 to 9 updates/s on one thread of our 2-core machines; no GPU
+# timing has been made yet); far too short for a meaningful score, but
+# enough to see the loop work.
 # ``TORCHRL_DUQ_TUTORIAL_FULL=1`` (or ``FULL_RUN = True`` below) switches to
 # the paper's setting: a 1M-transition dataset, 400 epochs of it (its
 # Table 2: 1,562,500 gradient steps of 256 transitions), 10 evaluation
-# episodes every 10k steps, which takes many hours even on a GPU.
+# episodes every 10k steps: days of CPU time per agent.
 # ``TORCHRL_DUQ_TUTORIAL_FAST=1`` (what the test suite sets) shrinks
 # everything to a smoke test.
 
@@ -326,8 +328,9 @@ print("final normalised scores:", {k: round(v, 1) for k, v in final.items()})
 #   full-size version of this loop with checkpoints, resumption and a results
 #   file: on the 1M-transition ``hopper-medium`` (make it first with
 #   ``torchrl-duq dataset make hopper-medium``), with 1024 clusters, 1M
-#   gradient steps and an evaluation every 10k unless ``--n-clusters``,
-#   ``--steps`` and ``--eval-interval`` say otherwise. ``torchrl-duq report``
+#   gradient steps (256 epochs; the paper's CQL ran 400, ``--steps 1562500``)
+#   and an evaluation every 10k unless ``--n-clusters``, ``--steps`` and
+#   ``--eval-interval`` say otherwise. ``torchrl-duq report``
 #   turns a folder of such runs into the paper's Table 1.
 # * :doc:`choosing_clusters_and_range` explains how to pick ``n_clusters``
 #   (which the paper tunes per task) and the sigmoid range.

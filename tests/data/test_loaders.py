@@ -358,12 +358,13 @@ def test_dataset_info_counts_the_episodes_a_file_keeps(tmp_path):
     with h5py.File(path, "w") as f:
         f["observations"] = obs
         f["actions"] = np.zeros((6, ACT))
-        f["rewards"] = np.arange(6.0)
+        f["rewards"] = np.array([-1.0, 1.0, 3.0, -7.0, 4.0, -5.0])
         f["terminals"] = np.array([0, 0, 1, 0, 0, 0], bool)
         f["timeouts"] = np.array([0, 0, 0, 1, 0, 0], bool)
     info = dataset_info(path, env="hopper")
     # episodes [0, 1, 2] (return 3) and [4] (return 4): not a third, empty one
     assert (info["transitions"], info["episodes"], info["file_return_mean_all_episodes"]) == (4, 2, 3.5)
+    assert info["negative_reward_share"] == 0.25  # row 0's, of the rows kept (rows 3 and 5 are not)
 
 
 def test_d4rl_without_next_observations(tmp_path):

@@ -315,7 +315,8 @@ def dataset_info(name_or_path: str | Path, *, root=None, env: str | None = None)
 
     Returns:
         a dict: the file's metadata plus ``transitions``, ``episodes``,
-        ``terminated``/``truncated`` counts and per-episode return statistics.
+        ``terminated``/``truncated`` counts, per-episode return statistics and the share of
+        transitions with a negative reward (``negative_reward_share``).
 
     Examples:
         >>> import tempfile
@@ -347,5 +348,7 @@ def dataset_info(name_or_path: str | Path, *, root=None, env: str | None = None)
         "observation_dim": int(tr["observations"].shape[1]),
         "action_dim": int(tr["actions"].shape[1]),
         "file_return_mean_all_episodes": float(returns.mean()),
+        # DUQ's weight below 1 shrinks a negative reward too: a rare region's penalty gets milder
+        "negative_reward_share": float((tr["rewards"] < 0).mean()),
         "file_score_all_episodes": float(normalized_score(env_name, float(returns.mean()))),
     }

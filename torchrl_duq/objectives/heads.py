@@ -42,9 +42,10 @@ class ClampedLogStd(nn.Module):
 
 
 class TanhMeanFixedStd(nn.Module):
-    """d3rlpy's non-squashed Gaussian head (IQL's actor, as in the IQL authors' code): the mean is
-    ``tanh`` of the network's output and the log-std a learned parameter of each action
-    dimension, independent of the state, mapped into ``[min_log_std, max_log_std]`` by a sigmoid.
+    """d3rlpy's non-squashed Gaussian head (its IQL actor): the mean is ``tanh`` of the network's
+    output and the log-std a learned parameter of each action dimension, independent of the
+    state, mapped into ``[min_log_std, max_log_std]`` by a sigmoid. (The IQL authors' code clips
+    a raw log-std parameter that starts at 0, a std of 1, instead.)
 
     Used with an unsquashed :class:`~torchrl.modules.IndependentNormal`, the log-probability of
     a dataset action is the Gaussian's, with no ``atanh`` (which a ``TanhNormal`` takes, and which

@@ -180,6 +180,11 @@ def make_cql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     Q net twice as hard. ``min_q_weight=2.5`` with ``lagrange_thresh=5`` is d3rlpy's loss
     exactly: the critic's penalty is ``alpha' * (5 * mean_i(logsumexp_i - Q_i) - 10)``, and
     the multiplier's loss is half of d3rlpy's, which Adam steps the same.
+
+    The penalty's logsumexp takes 30 actions per state (10 uniform, 10 from the policy at s,
+    10 at s'), as TorchRL's loss and later d3rlpy 1.x do; an earlier d3rlpy took 20 (none at s'),
+    about ``5 * log(1.5) ≈ 2`` less penalty against the threshold of 10. The paper does not
+    say which d3rlpy it ran, so where α' falls can depend on it.
     """
     actor = _tanh_normal_actor(cfg, spec, obs_dim, D3RLPY_LOG_STD_RANGE)
     kwargs = dict(
@@ -234,10 +239,11 @@ def make_sac(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
 def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     """IQL (Kostrikov et al., 2021) with the paper's MuJoCo values: expectile 0.7, temperature 3.
 
-    The actor is d3rlpy's and the IQL authors': a Gaussian whose mean is ``tanh`` of the
-    network's output, with a state-independent log-std in [-5, 2]
+    The actor is d3rlpy's: a Gaussian whose mean is ``tanh`` of the network's output, with a
+    state-independent log-std mapped into [-5, 2] by a sigmoid, starting at -1.5
     (:class:`~torchrl_duq.objectives.TanhMeanFixedStd`), unsquashed, so that the dataset
-    actions' log-probability takes no ``atanh``. The paper also scales MuJoCo rewards by
+    actions' log-probability takes no ``atanh``. The IQL authors' actor clips a raw log-std
+    that starts at 0 instead. The paper also scales MuJoCo rewards by
     1000 / (the dataset's episode-return range): the training loop does
     (:attr:`TrainConfig.reward_scale`), on the reward after DUQ's shaping. Its actor's
     learning rate follows a cosine decay over the paper's 1M steps; that is not applied here
@@ -301,7 +307,10 @@ def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     the target and for the evaluation action, and the VAE's hidden sizes from
     :attr:`TrainConfig.vae_hidden` (256x256, d3rlpy's default encoder). Fujimoto's reference
     code samples 10 actions in the target and uses a 750x750 VAE:
-    ``loss_kwargs={"num_samples": 10}, vae_hidden=(750, 750)``.
+    ``loss_kwargs={"num_samples": 10}, vae_hidden=(750, 750)``; its actor and critic (and
+    d3rlpy's BCQ reproduction script's) are 400x300, d3rlpy's class default and ours 256x256
+    (``hidden``). The VAE clamps its log-std to Fujimoto's [-4, 15] where d3rlpy clamps to
+    [-20, 2]; the KL term keeps it near 0 either way.
     """
     act_dim = spec.shape[-1]
     kwargs = {**_no_vmap(cfg), "phi": 0.05, "lmbda": 0.75, "num_samples": BCQ_SAMPLES, **cfg.loss_kwargs}
