@@ -55,7 +55,8 @@ ENVS: dict[str, EnvInfo] = {
     "hopper": EnvInfo("hopper", "Hopper-v5", -20.272305, 3234.3, 11, 3),
     "halfcheetah": EnvInfo("halfcheetah", "HalfCheetah-v5", -280.178953, 12135.0, 17, 6),
     "walker2d": EnvInfo("walker2d", "Walker2d-v5", 1.629008, 4592.3, 17, 6),
-    # The paper's 27-dim Ant state: contact forces are left out, as in D4RL.
+    # The paper's 27-dim Ant state: contact forces are left out. D4RL's Ant files keep them (111
+    # dims, all 0 under MuJoCo 2); the loaders cut those files to the same 27.
     "ant": EnvInfo(
         "ant", "Ant-v5", -325.6, 3879.7, 27, 8, {"include_cfrc_ext_in_observation": False}
     ),

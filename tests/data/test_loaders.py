@@ -365,6 +365,8 @@ def test_dataset_info_counts_the_episodes_a_file_keeps(tmp_path):
     # episodes [0, 1, 2] (return 3) and [4] (return 4): not a third, empty one
     assert (info["transitions"], info["episodes"], info["file_return_mean_all_episodes"]) == (4, 2, 3.5)
     assert info["negative_reward_share"] == 0.25  # row 0's, of the rows kept (rows 3 and 5 are not)
+    # episode [4] ends on the file's end, neither terminated nor at hopper's 1000-step limit
+    assert (info["episodes_cut_short"], info["return_range"], info["return_range_complete_episodes"]) == (1, [3.0, 4.0], [3.0, 3.0])
 
 
 def test_d4rl_without_next_observations(tmp_path):

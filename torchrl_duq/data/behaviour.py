@@ -1,7 +1,8 @@
 """Behaviour policies: SAC trained online and stopped at a "medium" level, as D4RL did.
 
 D4RL's ``*-medium`` datasets were collected by a SAC policy stopped early, at
-about a third of expert performance. :func:`train_behaviour_policy` does the
+about a third of expert performance (its medium-v2 files score 44, 41, 62 and 80
+on hopper, halfcheetah, walker2d and ant, which :data:`MEDIUM_BANDS` bracket). :func:`train_behaviour_policy` does the
 same with TorchRL's :class:`~torchrl.objectives.SACLoss` on the Gymnasium v5
 tasks: every ``eval_every`` steps it rolls the *stochastic* policy (the one a
 dataset is sampled from) for ``eval_episodes`` episodes; when their mean D4RL
@@ -47,7 +48,8 @@ __all__ = [
     "train_behaviour_policy",
 ]
 
-#: D4RL normalised-score band (lower, upper) that counts as "medium" per domain.
+#: D4RL normalised-score band (lower, upper) that counts as "medium" per domain: each brackets
+#: D4RL's own medium-v2 file's score (hopper 44, halfcheetah 41, walker2d 62, ant 80).
 MEDIUM_BANDS: dict[str, tuple[float, float]] = {
     "hopper": (35.0, 55.0),
     "halfcheetah": (35.0, 45.0),

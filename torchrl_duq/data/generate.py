@@ -4,9 +4,12 @@ The committed policy's *stochastic* actions are sampled (D4RL's medium
 datasets roll the stochastic SAC policy) in ``num_envs`` Gymnasium envs
 stepped side by side, with one batched policy call per step. Each env gets
 an equal share of the ``size`` transitions; the episode it is running when
-its share is used up is cut there and marked ``truncated``, as D4RL marks
-the end of its data with a ``timeout``. Time-limit ends are ``truncated``,
-MDP terminations ``terminated``; the two are never merged.
+its share is used up is cut there and marked ``truncated`` (D4RL's rollouts
+cut only the file's last episode, and leave its last row unflagged). So a
+1M file holds about one cut episode per env, which IQL's return range counts
+(``dataset_info``'s ``episodes_cut_short``). Time-limit ends are ``truncated``,
+MDP terminations ``terminated``; the two are never merged (a fall on the
+time limit's last step is both; D4RL's rule flags only the timeout).
 """
 from __future__ import annotations
 

@@ -315,7 +315,9 @@ def dataset_info(name_or_path: str | Path, *, root=None, env: str | None = None)
 
     Returns:
         a dict: the file's metadata plus ``transitions``, ``episodes``,
-        ``terminated``/``truncated`` counts, per-episode return statistics and the share of
+        ``terminated``/``truncated`` counts, per-episode return statistics (``return_range``
+        over all episodes, ``return_range_complete_episodes`` over those that terminated or
+        reached the time limit; ``episodes_cut_short`` counts the others) and the share of
         transitions with a negative reward (``negative_reward_share``).
 
     Examples:
@@ -331,13 +333,17 @@ def dataset_info(name_or_path: str | Path, *, root=None, env: str | None = None)
     """
     import numpy as np
 
-    from torchrl_duq.envs import normalized_score
+    from torchrl_duq.envs import env_info, normalized_score
 
     tr, metadata, env_name = load_transitions(name_or_path, root=root, env=env)
     # an episode whose every row was dropped (a one-step episode ending on a timeout in a file
     # without next_observations) leaves a gap in the ids: count the episodes that are there
     _, ep = np.unique(tr["episode"], return_inverse=True)
     returns = np.bincount(ep, weights=tr["rewards"].astype(np.float64))
+    # cut short: neither terminated nor at the time limit (a rollout's last episode per env, cut
+    # where its share of the steps ran out): IQL's reward scale counts them in its return range
+    ended = np.bincount(ep, weights=tr["terminals"].astype(np.float64)) > 0
+    complete = ended | (np.bincount(ep) >= env_info(env_name).max_episode_steps)
     return {
         **metadata,
         "env": env_name,
@@ -348,6 +354,10 @@ def dataset_info(name_or_path: str | Path, *, root=None, env: str | None = None)
         "observation_dim": int(tr["observations"].shape[1]),
         "action_dim": int(tr["actions"].shape[1]),
         "file_return_mean_all_episodes": float(returns.mean()),
+        "episodes_cut_short": int((~complete).sum()),
+        "return_range": [float(returns.min()), float(returns.max())],
+        "return_range_complete_episodes": [float(returns[complete].min()), float(returns[complete].max())]
+        if complete.any() else None,
         # DUQ's weight below 1 shrinks a negative reward too: a rare region's penalty gets milder
         "negative_reward_share": float((tr["rewards"] < 0).mean()),
         "file_score_all_episodes": float(normalized_score(env_name, float(returns.mean()))),
