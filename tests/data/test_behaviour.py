@@ -24,6 +24,21 @@ def _config(tmp_path, **kw):
     return BehaviourConfig(**{**base, **kw})
 
 
+def test_a_confirmed_policy_is_not_retrained_over_unless_asked(tmp_path, monkeypatch):
+    # the README's retraining command wrote over the committed policy, whose datasets then changed
+    # under the same name (a policy trained on another CPU is another policy)
+    monkeypatch.setitem(behaviour.MEDIUM_BANDS, "hopper", (-100.0, 100.0))
+    out = tmp_path / "out"
+    out.mkdir()
+    record = out / "hopper-medium.json"
+    record.write_text(json.dumps({"provisional": False, "normalized_score": 36.0}))
+    with pytest.raises(FileExistsError, match=r"is a confirmed policy .*training a new one would replace it.*--out-dir, or --overwrite"):
+        train_behaviour_policy(_config(tmp_path))
+    assert not (tmp_path / "runs").exists() and json.loads(record.read_text())["normalized_score"] == 36.0
+    path = train_behaviour_policy(_config(tmp_path), overwrite=True)
+    assert path is not None and not json.loads(path.with_suffix(".json").read_text())["provisional"]
+
+
 def test_stops_in_band_and_saves(tmp_path, monkeypatch):
     monkeypatch.setitem(behaviour.MEDIUM_BANDS, "hopper", (-100.0, 100.0))
     path = train_behaviour_policy(_config(tmp_path), command="test")

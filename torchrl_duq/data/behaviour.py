@@ -226,7 +226,7 @@ def _logger(path: Path) -> logging.Logger:
     return log
 
 
-def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) -> Path | None:
+def train_behaviour_policy(config: BehaviourConfig, command: str | None = None, *, overwrite: bool = False) -> Path | None:
     """Trains SAC online until the stochastic policy's score is confirmed inside the medium band.
 
     An in-band evaluation is confirmed over ``config.confirm_episodes`` fresh episodes whose
@@ -235,6 +235,10 @@ def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) 
     Args:
         config (BehaviourConfig): the run's configuration.
         command (str, optional): the command line, recorded in the policy's JSON.
+        overwrite (bool, optional): replace a confirmed policy already in ``config.out_dir``
+            (the committed one, by default): without it, such a policy is refused before
+            anything trains, since a policy trained again on another CPU is another policy,
+            and the datasets made from the file would change under the same name.
 
     Returns:
         the path of the saved actor, or ``None`` if ``max_steps`` ran out first.
@@ -246,9 +250,10 @@ def train_behaviour_policy(config: BehaviourConfig, command: str | None = None) 
     import gymnasium as gym
     from torchrl.objectives import SACLoss, SoftUpdate
 
-    torch.set_num_threads(config.num_threads)
     info = env_info(config.env)
     name = f"{info.name}-medium"
+    _refuse_confirmed(Path(config.out_dir) / f"{name}.json", overwrite, "training a new one would replace it")
+    torch.set_num_threads(config.num_threads)
     run_dir = Path(config.run_dir) / name
     run_dir.mkdir(parents=True, exist_ok=True)
     log = _logger(run_dir / "train.log")
@@ -432,12 +437,8 @@ def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None
         raise FileNotFoundError(f"No checkpoint at {ckpt_path}; start the run with `torchrl-duq dataset train-policy {name}`.")
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     cfg = BehaviourConfig(**{**ck["config"], "out_dir": config.out_dir})
-    existing = (Path(config.out_dir) / f"{name}.pt").with_suffix(".json")
-    if existing.exists() and not json.loads(existing.read_text()).get("provisional", True):
-        raise FileExistsError(
-            f"{existing} is a confirmed policy (provisional: false); exporting the checkpoint at step "
-            f"{ck['step']} would replace it with a provisional one. Pass another --out-dir."
-        )
+    _refuse_confirmed(Path(config.out_dir) / f"{name}.json", False,
+                      f"exporting the checkpoint at step {ck['step']} would replace it with a provisional one")
     actor = make_actor(info.obs_dim, info.action_dim, cfg.hidden, cfg.depth)
     prefix = "actor_network_params."
     actor_state = {k[len(prefix):]: v for k, v in ck["loss"].items() if k.startswith(prefix)}
@@ -445,6 +446,15 @@ def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None
     last = ck["history"][-1]
     path = _save_policy(actor, cfg, info, name, ck["step"], None, last["score"], ck["history"], command, None, last)
     return path
+
+
+def _refuse_confirmed(record: Path, overwrite: bool, what: str) -> None:
+    # a confirmed policy (its JSON says provisional: false) is replaced only when asked to
+    if not overwrite and record.exists() and not json.loads(record.read_text()).get("provisional", True):
+        raise FileExistsError(
+            f"{record} is a confirmed policy (provisional: false); {what}. Pass another --out-dir"
+            f"{'' if 'export' in what else ', or --overwrite (overwrite=True) to replace it'}."
+        )
 
 
 def _save_policy(actor, config, info, name, step, returns, score, history, command, run_dir, last=None) -> Path:

@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--export-checkpoint", action="store_true",
         help="do not train: save the latest checkpoint's actor as a provisional policy",
     )
+    p.add_argument("--overwrite", action="store_true", help="replace a confirmed policy in the out dir (the committed one by default)")
 
     p = sub.add_parser("make", **formatter, help="roll a behaviour policy out and write a dataset")
     p.add_argument("name", help="dataset name, e.g. hopper-medium")
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         if args.export_checkpoint:
             print(export_checkpoint_policy(config, command=command))
             return 0
-        path = train_behaviour_policy(config, command=command)
+        path = train_behaviour_policy(config, command=command, overwrite=args.overwrite)
         return 0 if path is not None else 1
     if args.action == "make":
         from torchrl_duq.data.generate import make_dataset
