@@ -437,7 +437,7 @@ def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None
         raise FileNotFoundError(f"No checkpoint at {ckpt_path}; start the run with `torchrl-duq dataset train-policy {name}`.")
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     cfg = BehaviourConfig(**{**ck["config"], "out_dir": config.out_dir})
-    _refuse_confirmed(Path(config.out_dir) / f"{name}.json", False,
+    _refuse_confirmed(Path(config.out_dir) / f"{name}.json", None,
                       f"exporting the checkpoint at step {ck['step']} would replace it with a provisional one")
     actor = make_actor(info.obs_dim, info.action_dim, cfg.hidden, cfg.depth)
     prefix = "actor_network_params."
@@ -448,13 +448,12 @@ def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None
     return path
 
 
-def _refuse_confirmed(record: Path, overwrite: bool, what: str) -> None:
+def _refuse_confirmed(record: Path, overwrite: bool | None, what: str) -> None:
     # a confirmed policy (its JSON says provisional: false) is replaced only when asked to
+    # (overwrite None: it cannot be asked)
     if not overwrite and record.exists() and not json.loads(record.read_text()).get("provisional", True):
-        raise FileExistsError(
-            f"{record} is a confirmed policy (provisional: false); {what}. Pass another --out-dir"
-            f"{'' if 'export' in what else ', or --overwrite (overwrite=True) to replace it'}."
-        )
+        fix = "" if overwrite is None else ", or --overwrite (overwrite=True) to replace it"
+        raise FileExistsError(f"{record} is a confirmed policy (provisional: false); {what}. Pass another --out-dir{fix}.")
 
 
 def _save_policy(actor, config, info, name, step, returns, score, history, command, run_dir, last=None) -> Path:
