@@ -875,3 +875,18 @@ def test_a_big_endian_d4rl_file_loads_value_for_value(tmp_path, episodes):
     data = _storage(rb)
     torch.testing.assert_close(data["observation"], torch.from_numpy(tr["observations"].astype(np.float32)), rtol=0, atol=0)
     torch.testing.assert_close(data["next", "reward"][:, 0], torch.from_numpy(tr["rewards"].astype(np.float32)), rtol=0, atol=0)
+
+
+def test_two_workers_never_reset_an_env_with_the_same_seed():
+    # a share smaller than num_envs runs fewer envs: their seeds came from that smaller count, so
+    # that worker 1's first env reset with worker 0's last seed, and the two started alike
+    from torchrl_duq.data import make_actor
+    from torchrl_duq.data.generate import rollout
+
+    actor = make_actor(11, 3)
+    firsts = [
+        tuple(ep["observations"][0])
+        for worker, share in ((0, 16), (1, 15))
+        for ep in rollout(actor, "hopper", size=share, num_envs=16, worker=worker, progress=False)
+    ]
+    assert len(firsts) == 31 and len(set(firsts)) == 31

@@ -121,11 +121,14 @@ def rollout(
     from tqdm import tqdm
 
     info = env_info(env_name)
+    # each worker's env seeds from the requested num_envs, so that two workers never share one
+    # when a share smaller than num_envs runs fewer envs
+    first_seed = seed * 10_000 + worker * num_envs
     num_envs = max(1, min(num_envs, size))
     budgets = [size // num_envs + (i < size % num_envs) for i in range(num_envs)]
     envs = [gym.make(info.gym_id, **info.gym_kwargs) for _ in range(num_envs)]
     gen = torch.Generator().manual_seed(seed * 1_000 + worker)
-    seeds = [seed * 10_000 + worker * num_envs + i for i in range(num_envs)]
+    seeds = [first_seed + i for i in range(num_envs)]
     obs = np.stack([env.reset(seed=s)[0] for s, env in zip(seeds, envs)])
     # copies: the rows of obs are overwritten at every step (views kept the second-to-last
     # state as each env's first reset state: generator version 1)
