@@ -73,6 +73,20 @@ def main() -> None:
     search.load_state_dict(duq.state_dict())
     buffers["duq (search per batch)"].append_transform(search)
 
+    # the same draws from each buffer: the look-up's rewards must be the search's, and the kept
+    # originals the baseline's (a fast path that skipped the work would be timed as faster)
+    batches = {}
+    for name, rb in buffers.items():
+        torch.manual_seed(0)
+        batches[name] = rb.sample()
+    col, found, base_batch = batches["duq (cluster column)"], batches["duq (search per batch)"], batches["baseline"]
+    assert torch.equal(col["index"], base_batch["index"]), "the buffers drew other rows"
+    same = torch.equal(col["next", "reward"], found["next", "reward"])
+    kept = torch.equal(col["next", "reward_original"], base_batch["next", "reward"])
+    shaped = not torch.equal(col["next", "reward"], base_batch["next", "reward"])
+    if not (same and kept and shaped):
+        raise SystemExit(f"DUQ's look-up and search disagree: same rewards {same}, originals kept {kept}, shaped {shaped}")
+
     times = {name: [] for name in buffers}
     for name, rb in buffers.items():
         for _ in range(20):
@@ -87,9 +101,12 @@ def main() -> None:
     print(provenance())
     print(f"{args.n} transitions, batch {args.batch}, k={args.k}, threads={args.threads}, "
           f"{args.rounds} rounds of {args.samples} samples")
+    print("look-up and search give the same shaped rewards on the same rows: True")
     for name, values in times.items():
         med = statistics.median(values)
-        print(f"{name:24s} {med * 1e6:8.1f} us per sample   {med / base:5.2f}x baseline")
+        paired = [v / b for v, b in zip(values, times["baseline"])]  # each round against its baseline
+        print(f"{name:24s} {med * 1e6:8.1f} us per sample   {med / base:5.2f}x baseline "
+              f"(rounds {min(paired):.2f}–{max(paired):.2f}, median {statistics.median(paired):.2f})")
 
 
 if __name__ == "__main__":

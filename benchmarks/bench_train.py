@@ -6,8 +6,9 @@ timed blocks so that a noisy neighbour on the CPU slows both alike.
 
 - ``plain``: the shape of TorchRL's ``sota-implementations`` offline scripts:
   ``rb.sample() -> loss(data) -> sum of losses -> zero_grad/backward/step`` with
-  default ``torch.optim.Adam`` per parameter group, then ``SoftUpdate.step()``.
-  TorchRL's defaults: vmap over the Q networks, out-of-place ReLU.
+  default ``torch.optim.Adam`` per parameter group, then ``SoftUpdate.step()``;
+  TD3+BC's delayed steps run the critic's loss alone, as TorchRL's ``td3_bc.py``
+  does (``qvalue_loss``). TorchRL's defaults: vmap over the Q networks, out-of-place ReLU.
 - ``ours``: :func:`torchrl_duq.train.make_update` on the factories' agent with
   ``fast_kernels`` (fused Adam, a loop over the Q networks, in-place ReLU);
   ``ours+bf16`` adds CPU bfloat16 autocast.
@@ -61,23 +62,34 @@ def synthetic_buffer(n: int, obs_dim: int, act_dim: int, batch_size: int, seed: 
 
 
 def plain_update(agent):
-    """The sota-implementations update on one batch: one summed backward, every optimiser steps."""
+    """The sota-implementations update on one batch: one summed backward, every optimiser steps
+    (TD3+BC's delayed steps: the critic's loss alone, TorchRL's ``qvalue_loss``, as its script)."""
     optimizers = {name: torch.optim.Adam(opt.param_groups[0]["params"], lr=opt.param_groups[0]["lr"])
                   for name, opt in agent.optimizers.items()}
     keys = [k for ks in agent.loss_keys.values() for k in ks]
 
     def update(data, update_actor):
-        loss_td = agent.loss(data)
-        total = sum(loss_td[k] for k in keys if update_actor or k != "loss_actor")
+        critic_only = not update_actor and agent.critic_loss is not None
+        loss_td = agent.critic_loss(data) if critic_only else agent.loss(data)
+        total = sum(loss_td[k] for k in keys if k in loss_td.keys() and (update_actor or k != "loss_actor"))
         for opt in optimizers.values():
             opt.zero_grad()
         total.backward()
         for name, opt in optimizers.items():
             if update_actor or name != "actor":
                 opt.step()
-        return loss_td.select(*keys).detach()
+        return loss_td.select(*(k for k in keys if k in loss_td.keys())).detach()
 
     return update
+
+
+def paired_ratio(values: list[float], base: list[float]) -> str:
+    """``values`` against ``base`` block by block (each round's block against that round's plain
+    block: drift that hits both cancels): the median of the paired ratios, their range, and the
+    ratio of the medians."""
+    paired = [v / p for v, p in zip(values, base)]
+    return (f"{statistics.median(paired):.2f} (paired blocks {min(paired):.2f}–{max(paired):.2f}; "
+            f"ratio of medians {statistics.median(values) / statistics.median(base):.2f})")
 
 
 def plain_step(agent):
@@ -170,7 +182,7 @@ def main() -> None:
     parser.add_argument("--algos", nargs="+", default=["cql", "bcq", "sac", "iql", "td3bc"])
     parser.add_argument("--env", default="hopper")
     parser.add_argument("--steps", type=int, default=50, help="updates per timed block")
-    parser.add_argument("--blocks", type=int, default=3, help="timed blocks per variant (alternating)")
+    parser.add_argument("--blocks", type=int, default=3, help="timed blocks per variant (alternating, after one untimed round)")
     parser.add_argument("--warmup", type=int, default=10, help="untimed updates first (compile happens here)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--plain-threads", type=int, default=None,
@@ -181,6 +193,7 @@ def main() -> None:
     parser.add_argument("--bf16", action="store_true", help="also time ours with CPU bf16 autocast")
     parser.add_argument("--duq", action="store_true", help="also time ours sampling through a DUQ transform")
     parser.add_argument("--n-clusters", type=int, default=1024)
+    parser.add_argument("--n", type=int, default=100_000, help="transitions of the synthetic dataset")
     args = parser.parse_args()
 
     if args.plain_threads is None:
@@ -188,17 +201,17 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     info = env_info(args.env)
     spec = make_env(args.env).action_spec
-    rb = synthetic_buffer(100_000, info.obs_dim, info.action_dim, 256)
+    rb = synthetic_buffer(args.n, info.obs_dim, info.action_dim, 256)
     duq_rb = None
     if args.duq:
         from torchrl_duq.transform import DUQTransform
 
-        duq_rb = synthetic_buffer(100_000, info.obs_dim, info.action_dim, 256)
+        duq_rb = synthetic_buffer(args.n, info.obs_dim, info.action_dim, 256)
         duq_rb.append_transform(DUQTransform(n_clusters=args.n_clusters).fit(duq_rb))
     print(provenance())
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"{args.threads} threads ({args.plain_threads} for plain), {args.env} shapes, batch 256")
-    print("| algorithm | variant | updates/s (median of blocks) | × plain |")
+    print("| algorithm | variant | updates/s (median of blocks) | × plain (median of paired blocks) |")
     print("|---|---|---|---|")
     for algo in args.algos:
         cfg = TrainConfig(algo=algo, env=args.env).validate()
@@ -233,24 +246,23 @@ def main() -> None:
             if "compile" in name:
                 print(f"# {algo} {name}: warm-up incl. compile {time.perf_counter() - tic:.1f} s")
         speeds = {name: [] for name in variants}
-        for _ in range(args.blocks):
-            for name, (step, buffer) in variants.items():
+        names = list(variants)
+        # one untimed round first (a first timed block ran slow), then the order rotates each round,
+        # so that no variant always follows another
+        for round_ in range(args.blocks + 1):
+            for name in names[round_ % len(names):] + names[: round_ % len(names)]:
+                step, buffer = variants[name]
                 torch.set_num_threads(args.plain_threads if name == "plain" else args.threads)
-                speeds[name].append(time_block(step, buffer, args.steps))
+                speed = time_block(step, buffer, args.steps)
+                if round_:
+                    speeds[name].append(speed)
             torch.set_num_threads(args.threads)
-        base = statistics.median(speeds["plain"])
         for name, values in speeds.items():
-            med = statistics.median(values)
-            # each block against the plain block timed just before it: drift that hits both cancels
-            paired = [v / p for v, p in zip(values, speeds["plain"])]
-            print(f"| {algo} | {name} | {med:.1f} ({', '.join(f'{v:.1f}' for v in values)}) | {med / base:.2f} "
-                  f"(paired blocks {min(paired):.2f}–{max(paired):.2f}) |", flush=True)
+            print(f"| {algo} | {name} | {statistics.median(values):.1f} ({', '.join(f'{v:.1f}' for v in values)}) | "
+                  f"{paired_ratio(values, speeds['plain'])} |", flush=True)
         full = speeds.get("ours, full loss on delayed steps")
         if full:
-            paired = [v / f for v, f in zip(speeds["ours"], full)]
-            print(f"# {algo}: ours / ours with the full loss on delayed steps: "
-                  f"{statistics.median(speeds['ours']) / statistics.median(full):.2f} "
-                  f"(paired blocks {min(paired):.2f}–{max(paired):.2f}, median {statistics.median(paired):.2f})", flush=True)
+            print(f"# {algo}: ours / ours with the full loss on delayed steps: {paired_ratio(speeds['ours'], full)}", flush=True)
         if duq_rb is not None:
             extra = duq_cost(rb, duq_rb)
             update_ms = 1e3 / statistics.median(speeds["ours"])

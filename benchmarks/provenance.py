@@ -14,8 +14,9 @@ from torchrl_duq._machine import cpu_model
 def _git_commit() -> str:
     from torchrl_duq.train.loop import CODE_PATHS, code_version
 
-    # the benchmark scripts are part of what a figure was made with
-    version = code_version(Path(__file__).resolve().parents[1], paths=(*CODE_PATHS, "benchmarks"))
+    # the benchmark scripts are part of what a figure was made with (their outputs and README are
+    # not: a run redirected into benchmarks/ would call its own code dirty)
+    version = code_version(Path(__file__).resolve().parents[1], paths=(*CODE_PATHS, "benchmarks/*.py", "benchmarks/*.sh"))
     if version["git_commit"] is None:
         return "unknown"
     return version["git_commit"][:12] + (" (uncommitted changes)" if version["git_dirty"] else "")

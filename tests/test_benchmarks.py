@@ -15,13 +15,18 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_bench_gpu_smoke_runs_every_step():
+def _bench(script: str, *args: str) -> list[str]:
+    # a benchmark at toy size, as it is run (from benchmarks/, whose provenance module it imports)
     out = subprocess.run(
-        [sys.executable, "benchmarks/bench_gpu.py", "--smoke"], cwd=ROOT, capture_output=True, text=True,
+        [sys.executable, script, *args], cwd=ROOT / "benchmarks", capture_output=True, text=True,
         env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}, timeout=300,
     )
     assert out.returncode == 0, out.stderr[-2000:]
-    lines = out.stdout.splitlines()
+    return out.stdout.splitlines()
+
+
+def test_bench_gpu_smoke_runs_every_step():
+    lines = _bench("bench_gpu.py", "--smoke")
     ours = [line for line in lines if line.startswith("| ours, Lloyd (cpu,")]
     (row,) = ours
     relative = float(re.search(r"\| ([+-]\d+\.\d+)% \|$", row).group(1))
@@ -42,3 +47,37 @@ def test_loss_checks_relative_difference_on_hand_set_losses(monkeypatch):
     reference = [{"a": 1.0, "b": 2.0}, {"a": 1e-4, "b": -4.0}]
     other = [{"a": 1.0, "b": 2.2}, {"a": 3e-4, "b": -4.0, "actor": 9.0}]
     torch.testing.assert_close(relative_difference(reference, other), torch.tensor([0.1, 0.2]))
+
+
+def test_bench_train_runs_both_loops_and_checks_they_train_alike():
+    # TD3+BC's delayed steps and BCQ's blocked target, at toy size: plain's and ours' fp32 losses
+    # on the same batches agree, and every variant gets its paired ratio
+    lines = _bench("bench_train.py", "--algos", "td3bc", "bcq", "--steps", "1", "--blocks", "1", "--warmup", "0",
+                   "--check", "2", "--n", "2000", "--duq", "--n-clusters", "8")
+    checks = [line for line in lines if re.match(r"# (td3bc|bcq): 2 identical batches", line)]
+    assert len(checks) == 2
+    for line in checks:
+        assert float(re.search(r"largest: (\S+)$", line).group(1)) < 1e-5
+    rows = [line.split(" | ")[1] for line in lines if line.startswith(("| td3bc |", "| bcq |"))]
+    assert rows == ["plain", "ours", "ours, full loss on delayed steps", "plain", "ours"]
+    assert sum("DUQ adds" in line for line in lines) == 2
+
+
+def test_bench_sample_checks_the_look_up_against_the_search():
+    lines = _bench("bench_sample.py", "--n", "3000", "--k", "16", "--rounds", "1", "--samples", "2")
+    assert "look-up and search give the same shaped rewards on the same rows: True" in lines
+    assert [line.split()[0] for line in lines[-4:]] == ["baseline", "no-op", "duq", "duq"]
+
+
+def test_bench_bcq_target_blocks_give_the_one_pass_td_errors():
+    lines = _bench("bench_bcq_target.py", "--blocks", "1", "--steps", "1", "--rows", "1024")
+    (line,) = [line for line in lines if line.startswith("largest per-row |td_error")]
+    assert line.endswith("{'blocks of 1024 rows': '0.0e+00'}")
+
+
+def test_bench_kmeans_scores_every_method_against_sklearn():
+    lines = _bench("bench_kmeans.py", "--n", "3000", "--k", "16")
+    rows = {line.rsplit(maxsplit=2)[0].strip(): float(line.split()[-1].rstrip("%")) for line in lines
+            if line.startswith(("DUQTransform.fit (torch", "sklearn ")) and line.endswith("%")}
+    assert rows["sklearn KMeans (defaults)"] == 0.0 and len(rows) == 4
+    assert abs(rows["DUQTransform.fit (torch, defaults)"]) < 10  # within 10% of scikit-learn's inertia

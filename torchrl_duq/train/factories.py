@@ -93,8 +93,9 @@ def _params(*groups) -> list[nn.Parameter]:
 
 
 def _adam(params, lr: float, cfg: TrainConfig) -> torch.optim.Adam:
-    # Fused Adam: one kernel for all tensors, ~3x faster than the default per-tensor
-    # loop on CPU for these networks (benchmarks/bench_train.py); the same update rule.
+    # Fused Adam: one kernel for all tensors, faster than the default per-tensor loop on CPU for
+    # these networks (~3x in a probe not kept in a file; bench_train.py times the whole update,
+    # of which it is a part); the same update rule.
     return torch.optim.Adam(params, lr=lr, fused=cfg.fast_kernels or None)
 
 
@@ -117,7 +118,8 @@ def _settings(kwargs: dict, **more) -> dict:
 
 def _no_vmap(cfg: TrainConfig) -> dict:
     # On CPU, looping over the two Q networks (addmm with a fused bias) beats vmap's
-    # bmm + separate bias add: the same arithmetic, measured ~1.2-1.5x on CQL.
+    # bmm + separate bias add: the same arithmetic (~1.2-1.5x on CQL in probes not kept in a
+    # file; bench_train.py's "ours" includes it).
     return {"deactivate_vmap": cfg.fast_kernels}
 
 
