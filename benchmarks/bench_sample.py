@@ -84,8 +84,12 @@ def main() -> None:
     same = torch.equal(col["next", "reward"], found["next", "reward"])
     kept = torch.equal(col["next", "reward_original"], base_batch["next", "reward"])
     shaped = not torch.equal(col["next", "reward"], base_batch["next", "reward"])
-    if not (same and kept and shaped):
-        raise SystemExit(f"DUQ's look-up and search disagree: same rewards {same}, originals kept {kept}, shaped {shaped}")
+    # and the look-up did look up: every sampled row's column code is valid for its state
+    labels, stale = duq._cached_labels(col, duq._features(col, duq._feature_key(duq.state_key)))
+    looked_up = labels is not None and stale is None
+    if not (same and kept and shaped and looked_up):
+        raise SystemExit(f"DUQ's look-up and search disagree: same rewards {same}, originals kept {kept}, "
+                         f"shaped {shaped}, every row looked up {looked_up}")
 
     times = {name: [] for name in buffers}
     for name, rb in buffers.items():
@@ -101,7 +105,7 @@ def main() -> None:
     print(provenance())
     print(f"{args.n} transitions, batch {args.batch}, k={args.k}, threads={args.threads}, "
           f"{args.rounds} rounds of {args.samples} samples")
-    print("look-up and search give the same shaped rewards on the same rows: True")
+    print("look-up and search give the same shaped rewards on the same rows, every row looked up: True")
     for name, values in times.items():
         med = statistics.median(values)
         paired = [v / b for v, b in zip(values, times["baseline"])]  # each round against its baseline

@@ -65,14 +65,15 @@ def test_bench_train_runs_both_loops_and_checks_they_train_alike():
 
 def test_bench_sample_checks_the_look_up_against_the_search():
     lines = _bench("bench_sample.py", "--n", "3000", "--k", "16", "--rounds", "1", "--samples", "2")
-    assert "look-up and search give the same shaped rewards on the same rows: True" in lines
+    assert "look-up and search give the same shaped rewards on the same rows, every row looked up: True" in lines
     assert [line.split()[0] for line in lines[-4:]] == ["baseline", "no-op", "duq", "duq"]
 
 
 def test_bench_bcq_target_blocks_give_the_one_pass_td_errors():
     lines = _bench("bench_bcq_target.py", "--blocks", "1", "--steps", "1", "--rows", "1024")
     (line,) = [line for line in lines if line.startswith("largest per-row |td_error")]
-    assert line.endswith("{'blocks of 1024 rows': '0.0e+00'}")
+    (difference,) = re.findall(r"'blocks of 1024 rows': '(\S+)'", line)
+    assert float(difference) < 1e-5  # the same products in other blocks: equal up to the BLAS's rounding
 
 
 def test_bench_kmeans_scores_every_method_against_sklearn():

@@ -847,9 +847,45 @@ class TestReplayBuffers:
         assert not duq.is_fitted
         rb = compact_buffer()
         rb.append_transform(DUQTransform(n_clusters=3, seed=0, weight_on="current").fit(rb))
+        assert "duq_cluster" in rb.storage._storage.keys()  # s is stored as is: its column is written
         batch = rb.sample()
         idx = batch["index"].reshape(-1)  # (the slice sampler's indices come as a column)
         torch.testing.assert_close(batch["next", "reward"].squeeze(-1), td["next", "reward"][idx].squeeze(-1) * expected_weight(group[idx]))
+
+    def test_transforms_there_at_fit_that_leave_the_states_alone_are_not_warned_about(self):
+        # a cast or an identity norm before DUQ at its fit: the fit saw the states as stored, and
+        # the check of transforms added later warned about these very ones, calling right weights wrong
+        from torchrl.envs import DoubleToFloat
+
+        td, _, next_group = hand_built()
+        keys = ["observation", ("next", "observation")]
+        for before in (DoubleToFloat(in_keys=keys), ObservationNorm(loc=0.0, scale=1.0, in_keys=keys)):
+            rb = full_buffer(td.clone())
+            rb.append_transform(before)
+            duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+            assert duq.state_dict()["_extra_state"]["fit_states"] == "through"
+            rb.append_transform(duq)
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                batch = rb.sample()
+            idx = batch["index"]
+            torch.testing.assert_close(batch["next", "reward"].squeeze(1), td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
+
+    def test_a_fit_saved_by_older_code_or_a_later_version_loads(self):
+        # checkpoints of runs in progress hold fits saved before the extra state recorded what the
+        # fit clustered; a later version may add keys of its own
+        td, _, next_group = hand_built()
+        state = DUQTransform(n_clusters=3, seed=0).fit(full_buffer(td)).state_dict()
+        older = {**state, "_extra_state": {k: v for k, v in state["_extra_state"].items() if k != "fit_states"}}
+        later = {**state, "_extra_state": {**state["_extra_state"], "a_later_key": 1}}
+        for saved in (older, later):
+            rb = full_buffer(td)
+            loaded = DUQTransform(n_clusters=3)
+            loaded.load_state_dict(saved)
+            rb.append_transform(loaded.label(rb))
+            batch = rb.sample()
+            idx = batch["index"]
+            torch.testing.assert_close(batch["next", "reward"].squeeze(1), td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
 
     def test_a_fit_through_the_buffers_transforms_is_not_warned_about_and_loads_as_such(self, tmp_path):
         # fitted as sampling gives the states, it writes no column; a loaded copy of it wrote one of

@@ -345,8 +345,7 @@ class DUQTransform(Transform):
             "features": self.features,
             "normalize": self.normalize,
             "sigmoid_range": self.sigmoid_range,
-            # a fit of a buffer's states: "stored", or "transformed" by its transforms before this
-            # one; None for a fit of a TensorDict or tensor (whose states' units are not known)
+            # what the fit clustered ("stored", "through", "transformed" or None: see fit)
             "fit_states": self.__dict__.get("_fit_states"),
         }
 
@@ -371,8 +370,9 @@ class DUQTransform(Transform):
         extra = state_dict.get(prefix + "_extra_state")
         if extra is not None:
             mine = self.get_extra_state()
+            # (keys this code does not know, from a later version, are not compared)
             wrong = {k: (v, mine[k]) for k, v in extra.items()
-                     if k not in ("sigmoid_range", "fit_states") and mine.get(k) != v}
+                     if k in mine and k not in ("sigmoid_range", "fit_states") and mine[k] != v}
             if wrong:
                 details = ", ".join(f"{k}={v!r} (this transform: {m!r})" for k, (v, m) in wrong.items())
                 raise ValueError(
@@ -526,7 +526,16 @@ class DUQTransform(Transform):
         from torchrl.data.replay_buffers.storages import Storage
 
         x, storage_td, transformed = self._fit_features(data)
-        from_buffer = isinstance(data, (ReplayBuffer, Storage))  # whose states are the stored ones, or transformed
+        # what the fit clustered: "transformed" states (the buffer's transforms before this one
+        # change them); "through" transforms that leave them as stored (a DoubleToFloat cast);
+        # "stored" states with no transform between; None for a TensorDict or tensor, whose units
+        # are not known. Only a "stored" fit is checked against transforms added before it later.
+        if transformed:
+            fit_states = "transformed"
+        elif isinstance(data, ReplayBuffer) and self._preceding(data):
+            fit_states = "through"
+        else:
+            fit_states = "stored" if isinstance(data, (ReplayBuffer, Storage)) else None
         self._check_cache_target(storage_td)
         if x.shape[0] == 0:
             raise ValueError("The dataset is empty: fit needs at least n_clusters states.")
@@ -597,8 +606,9 @@ class DUQTransform(Transform):
         # states the buffer's transforms change: a column of the stored ones would never match
         # what sampling weighs, so extend writes none either (kept by a clone and in the state_dict)
         self.__dict__["_states_transformed"] = transformed
-        self.__dict__["_fit_states"] = ("transformed" if transformed else "stored") if from_buffer else None
-        self.__dict__.pop("_warned_units", None)
+        self.__dict__["_fit_states"] = fit_states
+        for said in ("_warned_units", "_warned_stale"):  # a new fit is warned about afresh
+            self.__dict__.pop(said, None)
         if codes is not None:
             storage_td.set(self._cache_entry(), codes)
         return self
@@ -710,7 +720,7 @@ class DUQTransform(Transform):
         if self.weight_on == "current":
             return x
         features = self._features(_written(storage_td, x.shape[0]), self._feature_key(self.state_key))
-        check_finite(features, "next states")
+        self._check_next_finite(features)
         return features
 
     def label(self, data) -> "DUQTransform":
@@ -999,7 +1009,7 @@ class DUQTransform(Transform):
                 f"{self.reward_key!r} was shaped by DUQ already (a batch sampled from a buffer with "
                 "DUQ, the output of duq(td), or rollouts of an env with DUQ). Stored in this buffer, "
                 "whose DUQ shapes the reward on sampling, they would be weighed twice and every later "
-                f"sample would fail; nothing was written. {self._restore_hint().capitalize()} before "
+                f"sample would fail; nothing was written. {_upper_first(self._restore_hint())} before "
                 "extending."
             )
         # Data written to a buffer after the fit get their cluster column, so
@@ -1101,7 +1111,8 @@ class DUQTransform(Transform):
         # transformed states among centroids of the stored ones. The cluster column's check
         # catches it where there is a column; this catches it without one (memory-mapped and
         # locked storages, a buffer extended with labels off), from the transforms' out_keys.
-        # Said once per fit; a fit through those transforms, or of a TensorDict, is not checked.
+        # Said once per fit; a fit through transforms (which changed the states or not), or of a
+        # TensorDict, is not checked: the transforms it went through may write the states.
         if self.__dict__.get("_fit_states") != "stored" or self.__dict__.get("_warned_units"):
             return
         keys = {unravel_key(self._feature_key(self.state_key))}
@@ -1323,6 +1334,11 @@ def _holds_rows_back(transform) -> bool:
     from torchrl.envs.transforms import MultiStepTransform
 
     return isinstance(transform, MultiStepTransform)
+
+
+def _upper_first(text: str) -> str:
+    # str.capitalize would lower the rest (the key names in it)
+    return text[:1].upper() + text[1:]
 
 
 def _walk_siblings(container, node, *, before: bool):

@@ -368,6 +368,17 @@ def test_dataset_info_counts_the_episodes_a_file_keeps(tmp_path):
     # episode [4] ends on the file's end, neither terminated nor at hopper's 1000-step limit
     assert (info["episodes_cut_short"], info["return_range"], info["return_range_complete_episodes"]) == (1, [3.0, 4.0], [3.0, 3.0])
 
+    # a 1000-step episode of such a file keeps 999 rows (its last has no next state): complete
+    path = tmp_path / "hopper-medium-v0-long.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = np.arange(1003, dtype=np.float32)[:, None].repeat(OBS, 1)
+        f["actions"] = np.zeros((1003, ACT))
+        f["rewards"] = np.ones(1003)
+        f["terminals"] = np.arange(1003) == 1002
+        f["timeouts"] = np.arange(1003) == 999
+    info = dataset_info(path, env="hopper")
+    assert (info["episodes"], info["episodes_cut_short"], info["return_range_complete_episodes"]) == (2, 0, [3.0, 999.0])
+
 
 def test_d4rl_without_next_observations(tmp_path):
     obs = np.arange(12, dtype=np.float32)[:, None].repeat(OBS, 1)

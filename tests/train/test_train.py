@@ -1367,13 +1367,14 @@ def test_a_resumed_duq_run_refuses_a_buffer_fitted_otherwise(tmp_path, hopper_da
     files = RunFiles(cfg.run_dir())
     before = {p.name: p.read_bytes() for p in files.dir.iterdir() if p.is_file()}
     monkeypatch.setattr(loop, "make_update", make_update)
-    with pytest.raises(ConfigMismatchError, match=r"holds another \(cluster_centers_, counts_, weights_ differ\).*load the run's fit"):
+    with pytest.raises(ConfigMismatchError, match=r"holds another \(cluster_centers_, counts_, weights_ differ\).*load the run's fit.*duq.label\(rb\)"):
         train(cfg, fitted_buffer(seed=None))
     assert {p.name: p.read_bytes() for p in files.dir.iterdir() if p.is_file()} == before
     # the fix it names: the run's own fit loaded into the caller's transform
     rb = fitted_buffer(seed=None)
     duq = next(t for t in rb.transform if isinstance(t, DUQTransform))
     duq.load_state_dict(torch.load(files.checkpoint, weights_only=False)["duq"]["state"])
+    duq.label(rb)
     assert train(cfg, rb)["steps"] == 30
 
 

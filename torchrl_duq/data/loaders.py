@@ -343,7 +343,9 @@ def dataset_info(name_or_path: str | Path, *, root=None, env: str | None = None)
     # cut short: neither terminated nor at the time limit (a rollout's last episode per env, cut
     # where its share of the steps ran out): IQL's reward scale counts them in its return range
     ended = np.bincount(ep, weights=tr["terminals"].astype(np.float64)) > 0
-    complete = ended | (np.bincount(ep) >= env_info(env_name).max_episode_steps)
+    # (next states rebuilt from the next row, as in D4RL's v0 files: an episode's last row goes)
+    limit = env_info(env_name).max_episode_steps - ("next_states_rule" in metadata)
+    complete = ended | (np.bincount(ep) >= limit)
     return {
         **metadata,
         "env": env_name,

@@ -552,7 +552,11 @@ def evaluate(policy, env, *, episodes: int, max_steps: int, seed: int) -> list[f
     """
     devices = list(range(torch.cuda.device_count())) if torch.cuda.is_initialized() else []
     with torch.random.fork_rng(devices=devices):
-        torch.manual_seed(seed)
+        # only the generators the fork restores (torch.manual_seed would also queue a seed for
+        # CUDA not yet initialised, which would outlive the fork)
+        torch.random.default_generator.manual_seed(seed)
+        if devices:
+            torch.cuda.manual_seed_all(seed)
         env.set_seed(seed)
         returns = []
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -809,7 +813,8 @@ def _check_same_fit(files: RunFiles, replay_buffer, cfg: TrainConfig, saved: dic
             f"another ({', '.join(differ)} differ): resumed on it, the run would change its weights mid-run. "
             "Pass the buffer without a fitted DUQ (the run loads its own fit), or load the run's fit into "
             "the transform first (duq.load_state_dict(torch.load(checkpoint, weights_only=False)['duq']"
-            "['state'])), or give another out_dir to train on this fit from step 0; nothing was changed."
+            "['state']), then duq.label(rb) to write its cluster column), or give another out_dir to train "
+            "on this fit from step 0; nothing was changed."
         )
 
 
