@@ -57,6 +57,17 @@ def expected_weight(groups):
     return torch.tensor(WEIGHTS)[groups]
 
 
+def sample_shaped_silently(rb, td, next_group):
+    """A batch of ``rb`` sampled with every warning an error, its rewards checked: the hand-built
+    rewards of its rows times the weights of their next states' groups."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batch = rb.sample()
+    idx = batch["index"]
+    torch.testing.assert_close(batch["next", "reward"].squeeze(1), td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
+    return batch
+
+
 def hand_built_rows(batch):
     """The hand-built rows a batch holds, told apart by their original rewards (``linspace(-1, 2, 100)``):
     for buffers that return no ``"index"``, or may store rows in another order."""
@@ -865,11 +876,7 @@ class TestReplayBuffers:
             duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
             assert duq.state_dict()["_extra_state"]["fit_states"] == "through"
             rb.append_transform(duq)
-            with warnings.catch_warnings():
-                warnings.simplefilter("error")
-                batch = rb.sample()
-            idx = batch["index"]
-            torch.testing.assert_close(batch["next", "reward"].squeeze(1), td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
+            sample_shaped_silently(rb, td, next_group)
 
     def test_a_fit_saved_by_older_code_or_a_later_version_loads(self):
         # checkpoints of runs in progress hold fits saved before the extra state recorded what the
@@ -883,9 +890,7 @@ class TestReplayBuffers:
             loaded = DUQTransform(n_clusters=3)
             loaded.load_state_dict(saved)
             rb.append_transform(loaded.label(rb))
-            batch = rb.sample()
-            idx = batch["index"]
-            torch.testing.assert_close(batch["next", "reward"].squeeze(1), td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
+            sample_shaped_silently(rb, td, next_group)
 
     def test_a_fit_through_the_buffers_transforms_is_not_warned_about_and_loads_as_such(self, tmp_path):
         # fitted as sampling gives the states, it writes no column; a loaded copy of it wrote one of
@@ -903,21 +908,13 @@ class TestReplayBuffers:
             again.append_transform(transform)
             again.extend(td)
             assert ("next", "duq_cluster") not in again.storage._storage.keys(True)
-            with warnings.catch_warnings():
-                warnings.simplefilter("error")
-                batch = again.sample()
-            idx = batch["index"]
-            torch.testing.assert_close(batch["next", "reward"].squeeze(1), td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
+            sample_shaped_silently(again, td, next_group)
         # a fit of a TensorDict says nothing of its states' units: not checked
         normalised = norm()(td.clone())
         rb = full_buffer(td)
         rb.append_transform(norm())
         rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(normalised))
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")
-            batch = rb.sample()
-        idx = batch["index"]
-        torch.testing.assert_close(batch["next", "reward"].squeeze(1), td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]))
+        sample_shaped_silently(rb, td, next_group)
 
     def test_keyword_call_as_torchrl_transforms(self):
         # TorchRL's Transform.forward dispatches keyword tensors named after its keys
