@@ -115,6 +115,35 @@ def test_terminated_and_truncated_kept_apart(d4rl_file):
     assert td["next", "observation"][11].abs().sum() > 0
 
 
+def test_a_minari_0_4_dataset_keeps_its_metadata_in_root_attributes(tmp_path, minari_dir):
+    # Minari 0.4 wrote no metadata.json: its data file's root attributes hold the metadata, which
+    # read_minari did not read (the env and the totals it checks went unread)
+    import shutil
+
+    from torchrl_duq.data.formats import read_minari
+
+    import gymnasium as gym
+
+    old = tmp_path / "tiny-legged-v0"  # a name that does not say the env
+    shutil.copytree(minari_dir, old)
+    (old / "data" / "metadata.json").unlink()
+    spec = gym.spec("Hopper-v5").to_json()  # the env, which only the metadata names
+    with h5py.File(old / "data" / "main_data.hdf5", "a") as f:
+        f.attrs["dataset_id"] = "tiny-legged-v0"
+        f.attrs["env_spec"] = spec
+        f.attrs["total_episodes"] = np.int64(3)
+        f.attrs["total_steps"] = np.int64(16)
+        f.attrs["flatten_observation"] = np.bool_(False)
+    _, found = read_minari(old)
+    assert found == {"dataset_id": "tiny-legged-v0", "env_spec": spec, "total_episodes": 3,
+                     "total_steps": 16, "flatten_observation": False}
+    assert (_storage(load_dataset(old)) == _storage(load_dataset(minari_dir))).all()  # its env from env_spec
+    with h5py.File(old / "data" / "main_data.hdf5", "a") as f:
+        f.attrs["total_steps"] = np.int64(15)
+    with pytest.raises(DatasetError, match="does not match its metadata"):
+        read_minari(old)
+
+
 def test_minari_id_found_under_root(tmp_path, minari_dir):
     rb = load_dataset("tiny-hopper-v0", root=tmp_path)
     assert len(rb) == 16

@@ -511,7 +511,8 @@ def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
 
     Returns:
         ``(transitions, metadata)``: see :func:`episodes_to_transitions`;
-        ``metadata`` is ``data/metadata.json``.
+        ``metadata`` is ``data/metadata.json`` (Minari 0.5 on), or the data file's root
+        attributes where there is none (Minari 0.4's layout).
 
     Examples:
         >>> import tempfile
@@ -533,6 +534,9 @@ def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     meta_path = h5_path.parent / "metadata.json"
     metadata = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     with _open(h5_path) as f:
+        if not meta_path.exists():
+            # Minari 0.4 kept the metadata as the data file's root attributes
+            metadata = {k: _attr_value(v) for k, v in f.attrs.items()}
         names = list(f.keys())
         if names and set(TRANSITION_KEYS[:5]) <= set(names):
             raise DatasetError(
@@ -572,6 +576,15 @@ def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
             "Was one of the two files replaced or cut? Write the dataset again (write_minari)."
         )
     return episodes_to_transitions(episodes), metadata
+
+
+def _attr_value(value):
+    # an HDF5 attribute as JSON's types: bytes decoded, numpy scalars and arrays as Python's
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.ndarray):
+        return [_attr_value(v) for v in value.tolist()]
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def _id_ranges(ids: list[int]) -> str:
