@@ -625,8 +625,13 @@ class TestTimeLimit:
         by_run = {(c.algo, c.seed): c for c in configs}
         # rows without a checkpoint (a restart) start again from step 0: 100 steps
         assert expected_seconds(by_run["cql", 0], speeds) == pytest.approx(100 / 7.0 * 1.1)
-        RunFiles(by_run["cql", 0].run_dir()).checkpoint.write_bytes(b"")  # resumes after step 20
+        checkpoint = RunFiles(by_run["cql", 0].run_dir()).checkpoint
+        checkpoint.write_bytes(b"")  # unreadable: from the last row, step 20
         assert expected_seconds(by_run["cql", 0], speeds) == pytest.approx(80 / 7.0 * 1.1)
+        torch.save({"step": 25, "loss": {"w": torch.zeros(3)}}, checkpoint)  # between evaluations: resumes at 25
+        assert expected_seconds(by_run["cql", 0], speeds) == pytest.approx(75 / 7.0 * 1.1)
+        torch.save({"step": 10}, checkpoint)  # older than the rows (a backup's): the run re-does them
+        assert expected_seconds(by_run["cql", 0], speeds) == pytest.approx(90 / 7.0 * 1.1)
         assert expected_seconds(by_run["cql", 0], {}) is None
 
     def test_measured_speeds_prefer_rows_at_the_sweeps_thread_count(self, tmp_path, capsys):

@@ -402,13 +402,22 @@ EXPECTED_OVERHEAD = 0.1
 
 
 def _steps_left(cfg: TrainConfig) -> int:
-    # from the last evaluation on record (a checkpoint between evaluations is not counted); a
-    # restart (rows without checkpoint) starts again from step 0
+    # from the checkpoint's step, where the run resumes (between evaluations, or before rows a
+    # backup's checkpoint lacks); from the last evaluation on record where the checkpoint cannot
+    # be read; a restart (rows without checkpoint) starts again from step 0
+    import torch
+
     from torchrl_duq.train import RunFileError, RunFiles
 
     files = RunFiles(cfg.run_dir())
+    if not files.checkpoint.exists():
+        return cfg.steps
+    try:  # memory-mapped: the step is read without loading the networks' tensors
+        return max(0, cfg.steps - int(torch.load(files.checkpoint, map_location="cpu", weights_only=False, mmap=True)["step"]))
+    except Exception:  # not a zip checkpoint, or damaged: training will say so; the rows estimate it
+        pass
     try:
-        rows = files.read_evals() if files.checkpoint.exists() else []
+        rows = files.read_evals()
     except RunFileError:  # the run fails, naming the file; count it whole
         rows = []
     return max(0, cfg.steps - max((row["step"] for row in rows), default=0))
