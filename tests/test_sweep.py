@@ -750,3 +750,23 @@ class TestTimeLimit:
         out = capsys.readouterr().out.splitlines()
         assert "0 done, 0 already finished, 0 being trained by another process, 0 failed, 2 left for next time (--time-limit)" in out
         assert f"deferred {tmp_path}/runs/hopper/cql-original/seed1: expected to need 1.0 h (36,000 steps at 11.0 updates/s), 0.5 h of the time limit left" in out
+
+
+def test_records_come_back_in_the_grids_order_whatever_order_the_runs_finish_in(tmp_path, monkeypatch):
+    # they came back as the runs finished (skipped ones first), so that record i was not config i
+    from torchrl_duq import sweep
+    from torchrl_duq.train import TrainConfig
+
+    configs = expand_grid({"out_dir": str(tmp_path), "base": {"algo": "td3bc"}, "grid": {"seed": [0, 1, 2, 3]}})
+    monkeypatch.setattr(sweep, "_status", lambda cfg: "finished" if cfg.seed == 2 else "new")
+
+    def finishing_backwards(jobs, parallel, admit):
+        for index in reversed(range(len(jobs))):
+            cfg = TrainConfig(**jobs[index][1][0])
+            yield index, {"run": str(cfg.run_dir()), "status": "done", "final_score": float(cfg.seed)}, 0
+
+    monkeypatch.setattr(sweep, "_run_processes", finishing_backwards)
+    records = run_sweep(configs, parallel=1, threads=1, progress=False)
+    assert [r["run"] for r in records] == [str(c.run_dir()) for c in configs]
+    assert [r["status"] for r in records] == ["done", "done", "skipped", "done"]
+    assert [r.get("final_score") for r in records] == [0.0, 1.0, None, 3.0]

@@ -546,7 +546,8 @@ def run_sweep(
     time_limit: float | None = None,
     speeds: dict[str, float] | None = None,
 ) -> list[dict]:
-    """Runs every config not yet finished; returns one record per run.
+    """Runs every config not yet finished; returns one record per run, in the order of ``configs``
+    (whichever order the runs finished in).
 
     Args:
         configs (list of TrainConfig): from :func:`expand_grid`.
@@ -659,7 +660,8 @@ def run_sweep(
             records.append(_collect(lambda: ray.get(done), pending.pop(done)))
             bar.update(1)
     bar.close()
-    return records
+    order = {str(c.run_dir()): i for i, c in enumerate(configs)}
+    return sorted(records, key=lambda record: order.get(record["run"], len(order)))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
