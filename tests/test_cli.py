@@ -92,3 +92,28 @@ def test_console_reports_a_locked_run_in_one_line(monkeypatch, capsys):
     monkeypatch.setattr(importlib.import_module("torchrl_duq.train.cli"), "run", locked)
     assert cli.console(["train"]) == 2
     assert capsys.readouterr().err.startswith("torchrl-duq train: error: RunLockedError: runs/x is being trained")
+
+
+def test_bad_numbers_and_json_are_refused_by_the_parser_naming_the_flag(capsys, tmp_path, monkeypatch):
+    # they went through to a traceback (torch.set_num_threads(-1)), a run of every grid point that
+    # failed, or a minute of rollout before the refusal
+    monkeypatch.setattr("torchrl_duq.data.small_dataset", lambda *a, **k: pytest.fail("rolled out first"))
+    cases = [
+        (["train", "--loss-kwargs", "{phi: 0.1}"], "argument --loss-kwargs: not JSON (Expecting property name enclosed in double quotes at column 2); write e.g. '{\"phi\": 0.1}'"),
+        (["train", "--loss-kwargs", "[1]"], "argument --loss-kwargs: must be a JSON object ({...}), got list"),
+        (["train", "--num-threads", "-1"], "argument --num-threads: must be 0 or more, got -1"),
+        (["train", "--seed", "-1"], "argument --seed: must be 0 or more, got -1"),
+        (["sweep", "grid.yaml", "--threads", "0"], "argument --threads: must be a positive integer, got 0"),
+        (["sweep", "grid.yaml", "--parallel", "-1"], "argument --parallel: must be a positive integer, got -1"),
+        (["demo", "--n-clusters", "0"], "argument --n-clusters: must be a positive integer, got 0"),
+        (["demo", "--threads", "0"], "argument --threads: must be a positive integer, got 0"),
+    ]
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as exit_:
+            cli.main(argv)
+        assert exit_.value.code == 2
+        assert capsys.readouterr().err.splitlines()[-1] == f"torchrl-duq {argv[0]}: error: {message}"
+    # a setting the parser cannot judge alone: refused before the dataset is rolled out
+    with pytest.raises(ValueError, match="sigmoid_range"):
+        cli.main(["demo", "--sigmoid-range", "25", "-10", "--out-dir", str(tmp_path / "demo")])
+    assert not (tmp_path / "demo").exists()

@@ -46,6 +46,24 @@ def test_table_and_curves_from_run_files(tmp_path):
     assert written == TABLE1_CAPTION + table and "ddof = 0" in written
 
 
+def test_a_grid_file_that_cannot_be_read_fails_the_report_before_any_file_is_replaced(tmp_path):
+    # the table and curves were written, then the page failed on the grid: a published table
+    # beside the old page
+    fake_run(tmp_path / "runs", "hopper", "cql", False, 0, [1, 2, 10.0])
+    out = tmp_path / "out"
+    write_report(tmp_path / "runs", out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    fake_run(tmp_path / "runs", "hopper", "cql", False, 1, [1, 2, 30.0])
+    (tmp_path / "bad.yaml").write_text("grid: [1, 2\n")
+    for grid in (tmp_path / "missing.yaml", tmp_path / "bad.yaml"):
+        with pytest.raises((FileNotFoundError, ValueError)):
+            write_report(tmp_path / "runs", out, grids=[grid])
+        assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    with pytest.raises(FileNotFoundError):
+        write_report(tmp_path / "runs", tmp_path / "fresh", grids=[tmp_path / "missing.yaml"])
+    assert not (tmp_path / "fresh").exists()
+
+
 def test_only_a_runs_last_result_at_the_grids_budget_counts(tmp_path):
     from torchrl_duq.report import collect_grid_runs
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 
 
 def _int_at_least(low: int, words: str):
@@ -19,3 +20,17 @@ def _int_at_least(low: int, words: str):
 positive_int = _int_at_least(1, "a positive integer")
 #: an int >= 0 (seeds)
 non_negative_int = _int_at_least(0, "0 or more")
+
+
+def json_object(text: str) -> dict:
+    """A JSON object, e.g. ``'{"phi": 0.1}'`` (keys quoted, as JSON has them)."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"not JSON ({err.msg} at column {err.colno}); write e.g. '{{\"phi\": 0.1}}'") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object ({{...}}), got {type(value).__name__}")
+    return value
+
+
+json_object.__name__ = "JSON object"

@@ -14,24 +14,25 @@ import tempfile
 
 import torch
 
+from torchrl_duq._argtypes import non_negative_int, positive_int
 from torchrl_duq.train.config import ALGOS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default="hopper-medium", help="the small dataset to make, e.g. walker2d-medium")
-    parser.add_argument("--size", type=int, default=50_000, help="transitions to generate")
+    parser.add_argument("--size", type=positive_int, default=50_000, help="transitions to generate")
     parser.add_argument("--algo", default="td3bc", choices=sorted(ALGOS), help="the offline algorithm")
-    parser.add_argument("--steps", type=int, default=2_000, help="gradient steps")
-    parser.add_argument("--n-clusters", type=int, default=256, help="DUQ: k-means clusters")
+    parser.add_argument("--steps", type=positive_int, default=2_000, help="gradient steps")
+    parser.add_argument("--n-clusters", type=positive_int, default=256, help="DUQ: k-means clusters")
     parser.add_argument(
         "--sigmoid-range", type=float, nargs=2, default=(-10.0, 25.0), metavar=("LOW", "HIGH"),
         help="DUQ: input range of the sigmoid",
     )
-    parser.add_argument("--eval-episodes", type=int, default=5, help="episodes of the final evaluation")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the dataset, the k-means and the training")
+    parser.add_argument("--eval-episodes", type=positive_int, default=5, help="episodes of the final evaluation")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the dataset, the k-means and the training")
     parser.add_argument("--out-dir", default=None, help="run directory root (default: a temporary one)")
     parser.add_argument(
-        "--threads", type=int, default=1,
+        "--threads", type=positive_int, default=1,
         help="torch CPU threads (default 1: with the cores shared, more threads ran many times slower)",
     )
 
@@ -41,20 +42,6 @@ def run(args: argparse.Namespace) -> int:
     from torchrl_duq.data import small_dataset
     from torchrl_duq.train import TrainConfig, train
 
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    rb = small_dataset(args.dataset, size=args.size, seed=args.seed)
-    duq = DUQTransform(n_clusters=args.n_clusters, sigmoid_range=tuple(args.sigmoid_range), seed=args.seed).fit(rb)
-    rb.append_transform(duq)
-    batch = rb.sample(256)
-    counts = duq.counts_.float()
-    print(
-        f"DUQ on {len(rb)} transitions of {args.dataset}: {args.n_clusters} clusters, "
-        f"{int(counts.min())}..{int(counts.max())} states per cluster, "
-        f"weights {float(duq.weights_.min()):.3g}..{float(duq.weights_.max()):.3g}; "
-        f"a sampled batch keeps {float(batch['next', 'reward'].sum() / batch['next', 'reward_original'].sum()):.1%} "
-        "of its reward."
-    )
     out_dir = args.out_dir or tempfile.mkdtemp(prefix="torchrl-duq-demo-")
     config = TrainConfig(
         algo=args.algo,
@@ -68,6 +55,20 @@ def run(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes,
         out_dir=out_dir,
         num_threads=args.threads,
+    ).validate()  # the settings' errors before a dataset is rolled out
+    duq = DUQTransform(n_clusters=args.n_clusters, sigmoid_range=tuple(args.sigmoid_range), seed=args.seed)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rb = small_dataset(args.dataset, size=args.size, seed=args.seed)
+    rb.append_transform(duq.fit(rb))
+    batch = rb.sample(256)
+    counts = duq.counts_.float()
+    print(
+        f"DUQ on {len(rb)} transitions of {args.dataset}: {args.n_clusters} clusters, "
+        f"{int(counts.min())}..{int(counts.max())} states per cluster, "
+        f"weights {float(duq.weights_.min()):.3g}..{float(duq.weights_.max()):.3g}; "
+        f"a sampled batch keeps {float(batch['next', 'reward'].sum() / batch['next', 'reward_original'].sum()):.1%} "
+        "of its reward."
     )
     result = train(config, rb)
     print(

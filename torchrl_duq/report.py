@@ -1448,13 +1448,15 @@ def write_report(
             "pass --grid GRID.yaml to report a grid that has not started."
         )
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    # the page first: a grid file that cannot be read fails it before any file of the report is
+    # replaced (a published table beside the old page)
+    page = readme(runs, sweeps=sweeps, grids=grids, command=command or f"torchrl-duq report {runs_dir}")
     table = table1(_current(runs), file_decimals=_page_decimals(_current(runs), [_current(sweep) for sweep in sweeps]))
+    out_dir.mkdir(parents=True, exist_ok=True)
     table_path = out_dir / "table1.md"
     table_path.write_text(TABLE1_CAPTION + table)
     plots = plot_curves(_current(runs), out_dir, window=window)
     readme_path = out_dir / "README.md"
-    page = readme(runs, sweeps=sweeps, grids=grids, command=command or f"torchrl-duq report {runs_dir}")
     readme_path.write_text(page)
     return {"table": table, "table_path": table_path, "readme_path": readme_path, "plots": plots, "runs": len(runs)}
 

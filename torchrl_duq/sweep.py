@@ -39,6 +39,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
+from torchrl_duq._argtypes import positive_int
 from torchrl_duq.train.config import TrainConfig, _resolved, yaml_number
 
 __all__ = ["expand_grid", "expected_seconds", "load_grid", "measured_speeds", "parse_duration", "parse_only", "run_sweep", "select"]
@@ -670,9 +671,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--backend", choices=("local", "ray"), default="local",
         help="local: processes on this machine (default); ray: tasks on a Ray cluster",
     )
-    parser.add_argument("--parallel", type=int, default=None,
+    parser.add_argument("--parallel", type=positive_int, default=None,
                         help="local runs side by side (default: CPU count, / --threads when given; 1 for GPU runs)")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: CPU count / --parallel locally, 1 on Ray)")
+    parser.add_argument("--threads", type=positive_int, default=None, help="torch threads per run (default: CPU count / --parallel locally, 1 on Ray)")
     parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
     parser.add_argument(

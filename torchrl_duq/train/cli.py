@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import json
 
+from torchrl_duq._argtypes import json_object, non_negative_int, positive_int
 from torchrl_duq.train.config import ALGOS, TrainConfig
 
 __all__ = ["add_arguments", "config_from_args", "run"]
@@ -24,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--duq", action=argparse.BooleanOptionalAction, default=defaults.duq, help="reshape the reward with DUQ"
     )
-    parser.add_argument("--n-clusters", type=int, default=defaults.n_clusters, help="DUQ: k-means clusters")
+    parser.add_argument("--n-clusters", type=positive_int, default=defaults.n_clusters, help="DUQ: k-means clusters")
     parser.add_argument(
         "--sigmoid-range", type=float, nargs=2, default=defaults.sigmoid_range, metavar=("LOW", "HIGH"),
         help="DUQ: input range of the sigmoid",
@@ -33,9 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--weight-on", choices=("next", "current"), default=defaults.weight_on,
         help="DUQ: weigh a transition by its next state s' (Eq. 7) or its state s (Algorithm 2)",
     )
-    parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of the networks, the sampling and DUQ's k-means")
-    parser.add_argument("--steps", type=int, default=defaults.steps, help="gradient steps")
-    parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="transitions per gradient step")
+    parser.add_argument("--seed", type=non_negative_int, default=defaults.seed, help="seed of the networks, the sampling and DUQ's k-means")
+    parser.add_argument("--steps", type=positive_int, default=defaults.steps, help="gradient steps")
+    parser.add_argument("--batch-size", type=positive_int, default=defaults.batch_size, help="transitions per gradient step")
     parser.add_argument("--actor-lr", type=float, default=None, help="default: the paper's value per algorithm")
     parser.add_argument("--critic-lr", type=float, default=None, help="default: the paper's value per algorithm")
     parser.add_argument("--gamma", type=float, default=defaults.gamma, help="discount")
@@ -43,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden), help="hidden sizes")
     parser.add_argument("--vae-hidden", type=int, nargs="+", default=list(defaults.vae_hidden), help="BCQ VAE sizes")
     parser.add_argument(
-        "--loss-kwargs", type=json.loads, default={}, help='JSON object of loss keywords, e.g. \'{"phi": 0.1}\''
+        "--loss-kwargs", type=json_object, default={}, help='JSON object of loss keywords, e.g. \'{"phi": 0.1}\''
     )
     parser.add_argument(
         "--state-norm", action=argparse.BooleanOptionalAction, default=None,
@@ -58,13 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="DUQ runs: fit that scale on the shaped reward (default) or on the original one, "
         "as the original-reward run does",
     )
-    parser.add_argument("--eval-interval", type=int, default=defaults.eval_interval, help="steps between evaluations")
+    parser.add_argument("--eval-interval", type=positive_int, default=defaults.eval_interval, help="steps between evaluations")
     parser.add_argument(
         "--checkpoint-interval", type=int, default=defaults.checkpoint_interval,
         help="steps between checkpoints between evaluations (0: at evaluations only)",
     )
-    parser.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes, help="episodes per evaluation")
-    parser.add_argument("--eval-max-steps", type=int, default=defaults.eval_max_steps, help="steps per evaluation episode, at most")
+    parser.add_argument("--eval-episodes", type=positive_int, default=defaults.eval_episodes, help="episodes per evaluation")
+    parser.add_argument("--eval-max-steps", type=positive_int, default=defaults.eval_max_steps, help="steps per evaluation episode, at most")
     parser.add_argument("--out-dir", default=defaults.out_dir, help="root of run directories")
     parser.add_argument(
         "--resume", action=argparse.BooleanOptionalAction, default=defaults.resume,
@@ -83,7 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--device", default=defaults.device, help="where the networks train: cpu (default) or cuda, cuda:1, ..."
     )
     parser.add_argument(
-        "--num-threads", type=int, default=defaults.num_threads, help=f"torch CPU threads (default: {defaults.num_threads}; 0: torch's own)"
+        "--num-threads", type=non_negative_int, default=defaults.num_threads, help=f"torch CPU threads (default: {defaults.num_threads}; 0: torch's own)"
     )
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=defaults.progress, help="progress bar")
 
