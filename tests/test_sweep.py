@@ -187,7 +187,7 @@ class TestSelect:
         with pytest.raises(ValueError, match="Unknown TrainConfig field\\(s\\) \\['algorithm'\\] in --only"):
             parse_only(["algorithm=sac"])
 
-    def test_cli_dry_run_lists_the_selected_runs(self, tmp_path, capsys):
+    def test_cli_dry_run_lists_the_selected_runs(self, tmp_path, capsys, monkeypatch):
         from torchrl_duq.cli import main
 
         grid = tmp_path / "grid.yaml"
@@ -217,6 +217,12 @@ class TestSelect:
         # a CPU machine may list a grid's GPU runs (it refuses to train them: see test_train)
         assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac", "--device", "cuda"]) == 0
         assert capsys.readouterr().out.splitlines() == lines
+        if not torch.cuda.is_available():  # and refuses a local sweep of them once, before any worker starts
+            import torchrl_duq.sweep as sweep
+
+            monkeypatch.setattr(sweep, "run_sweep", lambda *a, **k: pytest.fail("started the runs"))
+            with pytest.raises(ValueError, match="sees no CUDA device"):
+                main(["sweep", str(grid), "--only", "algo=sac", "--device", "cuda"])
 
 
 @pytest.mark.parametrize("parallel,threads,expected,device", [

@@ -747,6 +747,12 @@ def run(args: argparse.Namespace) -> int:
             print(line + (f"  (being trained by pid {holder['pid']})" if holder else ""))
         print(f"{len(configs)} runs")
         return 0
+    if args.backend == "local":  # (Ray's nodes may have the GPUs this machine lacks)
+        from torchrl_duq.train.config import check_device_available
+
+        # once, not in a worker per run: a CUDA grid on a CPU machine failed every one of its runs
+        for device in sorted({cfg.device for cfg in configs if _status(cfg) != "finished"}):
+            check_device_available(device)
     records = run_sweep(
         configs, backend=args.backend, parallel=args.parallel, threads=args.threads, ray_address=args.ray_address,
         time_limit=time_limit, speeds=speeds,

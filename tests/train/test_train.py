@@ -1223,6 +1223,10 @@ def test_unknown_algorithm_and_environment():
         TrainConfig(algo="dqn").validate()
     with pytest.raises(ValueError, match="Unknown environment"):
         TrainConfig(dataset="pendulum-medium").validate()
+    # a file whose name does not say its domain: the error says how to give it
+    with pytest.raises(ValueError, match=r"The dataset file 'data/tiny.hdf5' is not named after a domain .*--env hopper"):
+        TrainConfig(dataset="data/tiny.hdf5").validate()
+    assert TrainConfig(dataset="data/tiny.hdf5", env="hopper").validate().env == "hopper"
 
 
 def test_dataset_shape_mismatch_errors_before_training(tmp_path, hopper_data, monkeypatch):

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchrl_duq.envs import env_info
+from torchrl_duq.envs import ENVS, env_info
 
 __all__ = ["ALGOS", "ConfigMismatchError", "TrainConfig"]
 
@@ -181,7 +181,15 @@ class TrainConfig:
         """Checks names and values; returns a copy with ``env`` filled in."""
         if self.algo not in ALGOS:
             raise ValueError(f"Unknown algorithm {self.algo!r}. Known algorithms: {sorted(ALGOS)}.")
-        env = env_info(self.env or Path(str(self.dataset)).name.split(".")[0]).name
+        try:
+            env = env_info(self.env or Path(str(self.dataset)).name.split(".")[0]).name
+        except ValueError as err:
+            if self.env is not None or not Path(str(self.dataset)).suffix:
+                raise
+            raise ValueError(  # a file the name of which does not say its domain (its metadata may)
+                f"The dataset file {str(self.dataset)!r} is not named after a domain ({err}); give the "
+                f"evaluation domain: env='hopper' (--env hopper), or one of {sorted(ENVS)}."
+            ) from None
         low, high = self.sigmoid_range
         if self.weight_on not in ("next", "current"):
             raise ValueError(f"weight_on must be 'next' or 'current', got {self.weight_on!r}.")
