@@ -1597,3 +1597,26 @@ def test_code_version_is_dirty_only_for_code_changes(tmp_path):
     (tmp_path / "torchrl_duq" / "a.py").write_text("x = 2\n")
     assert version(tmp_path)["git_dirty"] is True
     assert version(tmp_path / "torchrl_duq")["git_commit"] is None  # not the checkout's root
+
+
+def test_a_run_that_fails_before_writing_leaves_no_empty_folder(tmp_path):
+    # the lock made the run's folder (and the out dir above it): a run that fails before its
+    # first file (here, its dataset file is missing) removes the folders it made, and no others
+    missing = tmp_path / "nowhere" / "hopper-medium.hdf5"
+    cfg = tiny(tmp_path, "td3bc", dataset=str(missing), out_dir=str(tmp_path / "runs" / "a"))
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        train(cfg)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    cfg = tiny(tmp_path, "td3bc", dataset=str(missing), out_dir=str(kept))
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        train(cfg)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept"] and list(kept.iterdir()) == []
+
+
+def test_run_lock_keeps_a_folder_the_run_wrote_into(tmp_path):
+    with loop.run_lock(tmp_path / "new" / "run"):
+        (tmp_path / "new" / "run" / "config.json").write_text("{}")
+    assert (tmp_path / "new" / "run" / "config.json").read_text() == "{}"
+    assert not (tmp_path / "new" / "run" / ".lock").exists()

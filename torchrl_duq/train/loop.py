@@ -115,9 +115,15 @@ def run_lock(run_dir: str | Path):
         locked: True
     """
     path = Path(run_dir) / ".lock"
-    path.parent.mkdir(parents=True, exist_ok=True)
+    # the folders this lock makes, removed again if the run leaves nothing in them (a run that
+    # failed before its first file, a bad dataset or setting, leaves no empty run folder behind)
+    made = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
     for _ in range(3):
-        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+        except FileNotFoundError:  # another run's lock removed the folder we made: make it again
+            continue
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -149,6 +155,11 @@ def run_lock(run_dir: str | Path):
         # unlinked while still held: whoever opened it meanwhile sees another file and retries
         path.unlink(missing_ok=True)
         os.close(fd)
+        for folder in made:  # innermost first; one that holds anything stays, and so do those above it
+            try:
+                folder.rmdir()
+            except OSError:
+                break
 
 
 def lock_holder(run_dir: str | Path) -> dict | None:
