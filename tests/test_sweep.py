@@ -207,7 +207,8 @@ class TestSelect:
             assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac"]) == 0
             assert capsys.readouterr().out.splitlines()[0] == (
                 f"running      {tmp_path}/hopper/sac-original/seed0  (being trained by pid {os.getpid()})")
-        # a lock file a killed process left names no one
+        # a lock file a killed process left names no one (the lock above removed the folder it made)
+        (tmp_path / "hopper/sac-original/seed0").mkdir()
         (tmp_path / "hopper/sac-original/seed0/.lock").write_text(json.dumps({"pid": 2**22 + 1, "host": socket.gethostname()}))
         assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac"]) == 0
         assert capsys.readouterr().out.splitlines() == lines
@@ -776,3 +777,27 @@ def test_records_come_back_in_the_grids_order_whatever_order_the_runs_finish_in(
     assert [r["run"] for r in records] == [str(c.run_dir()) for c in configs]
     assert [r["status"] for r in records] == ["done", "done", "skipped", "done"]
     assert [r.get("final_score") for r in records] == [0.0, 1.0, None, 3.0]
+
+
+def test_the_cli_reads_each_runs_status_once(tmp_path, monkeypatch, capsys):
+    # the listing, the device check and the sweep share one read of the run files
+    import yaml
+
+    import torchrl_duq.sweep as sweep
+    from torchrl_duq.cli import main
+
+    grid = tmp_path / "grid.yaml"
+    grid.write_text(yaml.safe_dump(tiny_grid(tmp_path / "runs", tmp_path / "hopper.hdf5")))
+    read = []
+    monkeypatch.setattr(sweep, "_status", lambda cfg: read.append(cfg.duq) or "finished")
+    for extra in ([], ["--time-limit", "1h"]):
+        read.clear()
+        assert main(["sweep", str(grid), *extra]) == 0
+        assert sorted(read) == [False, True]
+        assert "0 done, 2 already finished, 0 being trained by another process, 0 failed" in capsys.readouterr().out
+    configs = expand_grid(load_grid(grid))
+    with pytest.raises(ValueError, match="statuses has 1 entries for 2 configs: give one per config"):
+        run_sweep(configs, statuses=["finished"], progress=False)
+    read.clear()
+    assert [r["status"] for r in run_sweep(configs, statuses=["finished"] * 2, progress=False)] == ["skipped"] * 2
+    assert read == []

@@ -546,6 +546,7 @@ def run_sweep(
     progress: bool = True,
     time_limit: float | None = None,
     speeds: dict[str, float] | None = None,
+    statuses: list[str] | None = None,
 ) -> list[dict]:
     """Runs every config not yet finished; returns one record per run, in the order of ``configs``
     (whichever order the runs finished in).
@@ -570,6 +571,9 @@ def run_sweep(
             A run already started is not stopped. Default: no limit.
         speeds (dict, optional): ``algo -> updates/s`` for that estimate; default:
             :func:`measured_speeds` of ``configs``.
+        statuses (list of str, optional): each config's status as the caller has just read it
+            (one per config, in their order), so that the run files are not read twice; a run
+            listed unfinished that has finished since returns its result from its worker. Default: read here.
 
     Returns:
         a list of dicts with ``run``, ``status`` (``"skipped"``, ``"done"``,
@@ -597,7 +601,12 @@ def run_sweep(
     if backend == "ray" and parallel is not None:
         warnings.warn("parallel (--parallel) sets the local backend's runs side by side; Ray places its tasks by "
                       "the CPUs (threads) and GPUs each asks for, so it is not used.", UserWarning, stacklevel=2)
-    finished = [_status(c) == "finished" for c in configs]
+    if statuses is None:
+        statuses = [_status(c) for c in configs]
+    elif len(statuses) != len(configs):
+        raise ValueError(f"statuses has {len(statuses)} entries for {len(configs)} configs: give one per config, "
+                         "in their order, or none (they are read here).")
+    finished = [status == "finished" for status in statuses]
     records = [{"run": str(c.run_dir()), "status": "skipped"} for c, done in zip(configs, finished) if done]
     todo = [c for c, done in zip(configs, finished) if not done]
     # the cores this process may use (a container's or taskset's share), not the machine's
@@ -733,10 +742,11 @@ def run(args: argparse.Namespace) -> int:
     threads = args.threads or (max(1, _cores() // args.parallel) if args.parallel else None)
     threads = threads if args.backend == "local" else args.threads
     speeds = _median_speeds(rows, threads)
-    statuses = [_status(cfg) for cfg in configs] if args.dry_run or time_limit is not None else []
-    unfinished = {cfg.algo for cfg, status in zip(configs, statuses) if status != "finished"}
-    for line in _timed_elsewhere(rows, unfinished, threads):
-        print(line)
+    statuses = [_status(cfg) for cfg in configs]  # read once: for the listing, the device check and the sweep
+    if args.dry_run or time_limit is not None:  # the notes are about the time estimates
+        unfinished = {cfg.algo for cfg, status in zip(configs, statuses) if status != "finished"}
+        for line in _timed_elsewhere(rows, unfinished, threads):
+            print(line)
     if args.dry_run:
         from torchrl_duq.train.loop import lock_holder
 
@@ -751,11 +761,11 @@ def run(args: argparse.Namespace) -> int:
         from torchrl_duq.train.config import check_device_available
 
         # once, not in a worker per run: a CUDA grid on a CPU machine failed every one of its runs
-        for device in sorted({cfg.device for cfg in configs if _status(cfg) != "finished"}):
+        for device in sorted({cfg.device for cfg, status in zip(configs, statuses) if status != "finished"}):
             check_device_available(device)
     records = run_sweep(
         configs, backend=args.backend, parallel=args.parallel, threads=args.threads, ray_address=args.ray_address,
-        time_limit=time_limit, speeds=speeds,
+        time_limit=time_limit, speeds=speeds, statuses=statuses,
     )
     failed = [r for r in records if r["status"] == "failed"]
     counts = {s: sum(r["status"] == s for r in records) for s in ("done", "skipped", "busy", "deferred", "failed")}
