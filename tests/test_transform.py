@@ -1692,3 +1692,14 @@ def test_fit_command_prints_the_fit_and_saves_it(hopper_rollout_file, tmp_path, 
     loaded = DUQTransform(n_clusters=8)
     loaded.load_state_dict(torch.load(out))
     assert torch.equal(loaded.counts_, direct.counts_) and torch.equal(loaded.weights_, direct.weights_)
+
+
+def test_fit_command_judges_its_settings_before_loading_the_dataset(tmp_path, monkeypatch):
+    import torchrl_duq.data as data
+    from torchrl_duq.cli import main
+
+    monkeypatch.setattr(data, "load_dataset", lambda *a, **k: pytest.fail("loaded the dataset"))
+    with pytest.raises(ValueError, match="features='state_action' weighs the pair"):
+        main(["fit", "hopper-medium", "--features", "state_action", "--weight-on", "next"])
+    with pytest.raises(ValueError, match="sigmoid_range"):
+        main(["fit", "hopper-medium", "--sigmoid-range", "5", "5"])

@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None and not Path(args.out).resolve().parent.is_dir():
         raise FileNotFoundError(f"--out {args.out}: its folder {Path(args.out).resolve().parent} does not exist; create it first.")
     torch.set_num_threads(args.threads)
-    rb = load_dataset(args.dataset, root=args.root, env=args.env)
+    # the settings are judged before the dataset loads (a 1M file takes seconds)
     duq = DUQTransform(
         n_clusters=args.n_clusters,
         sigmoid_range=tuple(args.sigmoid_range),
@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         normalize=not args.no_normalize,
         seed=args.seed,
     )
+    rb = load_dataset(args.dataset, root=args.root, env=args.env)
     start = time.perf_counter()
     duq.fit(rb)
     seconds = time.perf_counter() - start
