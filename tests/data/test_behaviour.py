@@ -137,3 +137,12 @@ def test_resume_refuses_other_settings_and_export_keeps_a_confirmed_policy(tmp_p
     with pytest.raises(FileExistsError, match="is a confirmed policy .*Pass another --out-dir"):
         export_checkpoint_policy(_config(tmp_path))
     assert (out / "hopper-medium.pt").read_bytes() == b"confirmed"
+
+
+def test_export_refuses_overwrite_rather_than_ignore_it(tmp_path):
+    from torchrl_duq.cli import main
+
+    with pytest.raises(ValueError, match="--overwrite does not apply to --export-checkpoint"):
+        main(["dataset", "train-policy", "hopper", "--export-checkpoint", "--overwrite",
+              "--run-dir", str(tmp_path / "runs"), "--out-dir", str(tmp_path / "out")])
+    assert list(tmp_path.iterdir()) == []

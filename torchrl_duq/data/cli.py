@@ -56,6 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     command = "torchrl-duq dataset " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     if args.action == "train-policy":
+        if args.export_checkpoint and args.overwrite:
+            raise ValueError(
+                "--overwrite does not apply to --export-checkpoint: a checkpoint's provisional policy never "
+                "replaces a confirmed one. Export into another --out-dir, or train on (without "
+                "--export-checkpoint) to replace it with a confirmed policy."
+            )
         from torchrl_duq.data.behaviour import (
             POLICY_DIR,
             BehaviourConfig,
