@@ -117,3 +117,33 @@ def test_bad_numbers_and_json_are_refused_by_the_parser_naming_the_flag(capsys, 
     with pytest.raises(ValueError, match="sigmoid_range"):
         cli.main(["demo", "--sigmoid-range", "25", "-10", "--out-dir", str(tmp_path / "demo")])
     assert not (tmp_path / "demo").exists()
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["fit", "--help"], ["dataset", "make", "--help"]])
+def test_help_starts_without_importing_torch(argv):
+    # the package's names are imported on first use (torchrl_duq/_lazy.py): help takes a
+    # tenth of a second, not the seconds of importing torch and TorchRL
+    import subprocess
+    import sys
+
+    code = ("import sys; from torchrl_duq.cli import console\n"
+            f"try:\n    console({argv!r})\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
+            "print(sorted(m for m in ('torch', 'torchrl', 'tensordict', 'numpy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.splitlines()[-1] == "[]" and "usage: torchrl-duq" in out
+
+
+def test_the_lazy_exports_are_the_modules_names():
+    import torchrl_duq
+    import torchrl_duq.data
+
+    from torchrl_duq.data import loaders
+    from torchrl_duq.transform import DUQTransform
+
+    assert torchrl_duq.DUQTransform is DUQTransform and torchrl_duq.data.load_dataset is loaders.load_dataset
+    assert torchrl_duq.functional is importlib.import_module("torchrl_duq.functional")
+    for package in (torchrl_duq, torchrl_duq.data):
+        assert set(package.__all__) <= set(dir(package))
+        assert all(getattr(package, name) is not None for name in package.__all__)
+    with pytest.raises(AttributeError, match="module 'torchrl_duq' has no attribute 'DUQTransfrom'"):
+        torchrl_duq.DUQTransfrom

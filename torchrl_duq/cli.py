@@ -46,7 +46,9 @@ USER_ERRORS = (ValueError, TypeError, KeyError, FileNotFoundError, FileExistsErr
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchrl-duq", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="torchrl-duq", description="DUQ reward shaping for offline RL in TorchRL; each COMMAND has its own --help."
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)
@@ -72,12 +74,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def console(argv: list[str] | None = None) -> int:
     """The console script: :func:`main`, with a user's bad input reported in one line (exit code 2)."""
-    from torchrl_duq.train import RunLockedError
-
     try:
         return main(argv)
-    except (*USER_ERRORS, RunLockedError) as err:
-        if os.environ.get("TORCHRL_DUQ_TRACEBACK"):
+    except Exception as err:
+        # imported here, not before: the help and the light sub-commands start without torch
+        from torchrl_duq.train import RunLockedError
+
+        if not isinstance(err, (*USER_ERRORS, RunLockedError)) or os.environ.get("TORCHRL_DUQ_TRACEBACK"):
             raise
         argv = sys.argv[1:] if argv is None else list(argv)
         command = " ".join(["torchrl-duq", *argv[:1]])
