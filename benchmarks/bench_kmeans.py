@@ -42,6 +42,24 @@ def synthetic_states(n: int, d: int, seed: int) -> torch.Tensor:
     return ((x - x.mean(0)) / x.std(0)).float()
 
 
+def dataset_provenance(name: str, metadata: dict) -> str:
+    """Which file the states came from and how it was made, as a run records it (the same
+    name makes other files on other machines).
+
+    Examples:
+        >>> dataset_provenance("hopper-medium", {"path": "/d/hopper-medium.hdf5", "policy_sha256": "9bb5fa877d79ab",
+        ...                                      "seed": 0, "generator_version": 2, "cpu": "AMD EPYC"})
+        'hopper-medium (/d/hopper-medium.hdf5, policy 9bb5fa877d79, seed 0, generator v2, made on AMD EPYC)'
+    """
+    parts = [str(metadata.get("path", "path not recorded"))]
+    if "policy_sha256" in metadata:
+        parts.append(f"policy {str(metadata['policy_sha256'])[:12]}")
+    parts += [f"seed {metadata['seed']}"] if "seed" in metadata else []
+    parts += [f"generator v{metadata['generator_version']}"] if "generator_version" in metadata else []
+    parts.append(f"made on {metadata['cpu']}" if metadata.get("cpu") else "CPU not recorded")
+    return f"{name} ({', '.join(parts)})"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=1_000_000)
@@ -59,15 +77,18 @@ def main() -> None:
     from torchrl_duq import DUQTransform
 
     torch.set_num_threads(args.threads)
+    source = "synthetic (seed 0)"
     if args.dataset:
         from torchrl_duq.data import load_dataset
 
-        states = load_dataset(args.dataset).storage[:]["observation"].float()
+        rb = load_dataset(args.dataset)
+        states = rb.storage[:]["observation"].float()
         states = (states - states.mean(0)) / states.std(0).clamp_min(1e-6)
+        source = dataset_provenance(args.dataset, getattr(rb, "metadata", None) or {})
     else:
         states = synthetic_states(args.n, args.d, seed=0)
     print(provenance())
-    print(f"data: {tuple(states.shape)}, k={args.k}, threads={args.threads}")
+    print(f"data: {tuple(states.shape)} {source}, k={args.k}, threads={args.threads}")
     rows = []
 
     weights = {}

@@ -82,3 +82,9 @@ def test_bench_kmeans_scores_every_method_against_sklearn():
             if line.startswith(("DUQTransform.fit (torch", "sklearn ")) and line.endswith("%")}
     assert rows["sklearn KMeans (defaults)"] == 0.0 and len(rows) == 4
     assert abs(rows["DUQTransform.fit (torch, defaults)"]) < 10  # within 10% of scikit-learn's inertia
+
+
+def test_bench_kmeans_names_the_dataset_file_it_clustered(hopper_rollout_file):
+    lines = _bench("bench_kmeans.py", "--dataset", str(hopper_rollout_file), "--k", "8")
+    (data,) = [line for line in lines if line.startswith("data: ")]
+    assert data == (f"data: (300, 11) {hopper_rollout_file} ({hopper_rollout_file}, CPU not recorded), k=8, threads=1")
