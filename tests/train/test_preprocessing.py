@@ -300,3 +300,5 @@ def test_train_command_options():
     cfg = config_from_args(parser.parse_args(["--algo", "td3bc", "--no-state-norm", "--reward-scale"]))
     assert (cfg.state_norm, cfg.reward_scale) == (False, True)
     assert not cfg.uses("state_norm") and cfg.uses("reward_scale")
+    # the thread flag as the other commands spell it, and as the config's field
+    assert [config_from_args(parser.parse_args([flag, "2"])).num_threads for flag in ("--threads", "--num-threads")] == [2, 2]

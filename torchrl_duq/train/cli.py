@@ -84,7 +84,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--device", default=defaults.device, help="where the networks train: cpu (default) or cuda, cuda:1, ..."
     )
     parser.add_argument(
-        "--num-threads", type=non_negative_int, default=defaults.num_threads, help=f"torch CPU threads (default: {defaults.num_threads}; 0: torch's own)"
+        # --threads as fit, demo and sweep spell it; --num-threads as the config's field
+        "--num-threads", "--threads", dest="num_threads", type=non_negative_int, default=defaults.num_threads,
+        help=f"torch CPU threads (default: {defaults.num_threads}; 0: torch's own)",
     )
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=defaults.progress, help="progress bar")
 
