@@ -80,11 +80,56 @@ def test_parameter_errors():
         KMeans(64, coarse_size=10).fit(x)
     with pytest.raises(ValueError, match="max_iter must be a positive int, got 0"):
         KMeans(4, max_iter=0).fit(x)
-    with pytest.raises(ValueError, match="tol must be >= 0"):
+    with pytest.raises(ValueError, match="tol must be a number >= 0, got -1.0"):
         KMeans(4, tol=-1.0).fit(x)
+    with pytest.raises(ValueError, match="tol must be a number >= 0, got '1e-4'"):
+        KMeans(4, tol="1e-4").fit(x)
+    for seed in (1.5, -1, 2**64):
+        with pytest.raises(ValueError, match=rf"seed must be an int in \[0, 2\*\*64\) or None \(a fresh seed\), got {seed}"):
+            KMeans(4, seed=seed).fit(x)
+    with pytest.raises(ValueError, match="init_size must be a positive int or None"):
+        KMeans(4, init_size=30.5).fit(x)
+    with pytest.raises(ValueError, match="max_no_improvement must be a positive int, or None to turn the check off, got 0"):
+        KMeans(4, algorithm="minibatch", max_no_improvement=0).fit(x)
+    # numpy integers, as a config or a grid gives them, are ints; None turns the mini-batch check off
+    import numpy as np
+
+    a = KMeans(4, seed=np.int64(3), init_size=np.int64(50)).fit(x)
+    b = KMeans(4, seed=3, init_size=50).fit(x)
+    assert torch.equal(a.cluster_centers_, b.cluster_centers_)
+    off = KMeans(4, algorithm="minibatch", batch_size=10, max_no_improvement=None, tol=0.0, max_iter=3, seed=0).fit(x)
+    assert off.n_iter_ == 3 * 10  # every step of max_iter epochs: neither stop applies
 
 
 class TestLloyd:
+    @pytest.mark.filterwarnings("ignore::torchrl_duq.kmeans.DegenerateFitWarning")
+    def test_it_stops_when_no_label_changes(self):
+        # 200 distinct points, 256 clusters: the empty clusters' relocation moved centres on every
+        # iteration (the shift never reached tol), so the fit ran all 300; scikit-learn stops at 2
+        from sklearn.cluster import KMeans as SkKMeans
+
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(200, 4, generator=g).repeat(100, 1)
+        x = x[torch.randperm(len(x), generator=g)]
+        km = KMeans(256, seed=0, coarse_size=10**9).fit(x)
+        sk = SkKMeans(256, n_init=1, random_state=0).fit(x.numpy())
+        # (scikit-learn counts the labelling that found nothing changed as an iteration of its own)
+        assert (km.n_iter_, sk.n_iter_) == (1, 2)
+        assert int((km.counts_ > 0).sum()) == 200 and km.inertia_ < 1e-6  # every distinct point is a centre's
+        assert torch.equal(km.predict(x), km.labels_)
+
+    def test_labels_agree_with_predict_on_float32_data_far_from_the_origin(self):
+        # the centres plus the shift, rounded to float32, less the shift again are not the centres
+        # the labels were scored against: 2 points on a boundary changed cluster in predict
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(20000, 3, generator=g) * 0.5 + 3000.0
+        km = KMeans(128, seed=0).fit(x)
+        assert torch.equal(km.predict(x), km.labels_)
+        assert torch.equal(torch.bincount(km.predict(x), minlength=128), km.counts_)
+        # centres set by hand after the fit are the ones predict uses
+        km.cluster_centers_ = x[:128].clone()
+        assert torch.equal(km.predict(x), torch.cdist(x.double(), x[:128].double()).argmin(1))
+
     def test_bounded_lloyd_equals_plain_lloyd(self, monkeypatch):
         # 128 centres: the grouped (Yinyang) path with 4 groups of 32. The first iterations re-score
         # every point (too many suspects); by 30 the bounds leave a few hundred, re-scored locally

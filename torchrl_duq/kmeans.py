@@ -242,8 +242,11 @@ class KMeans:
     per-feature variance), with per-group distance bounds (Yinyang k-means) so
     that points that cannot change cluster are not scored again; ``algorithm="minibatch"`` runs Sculley's mini-batch
     updates, reading only ``batch_size`` points at a time, for data that do not
-    fit in memory. Either way a last full pass assigns every point to the final
-    centres, so ``labels_`` and ``counts_`` agree with :meth:`predict`.
+    fit in memory. Lloyd stops, as scikit-learn's does, when the centres move
+    less than ``tol`` or when an iteration changes no label. Either way
+    ``labels_`` and ``counts_`` are those of the final centres (the bounds'
+    labels are exact; mini-batch ends with a full pass), and agree with
+    :meth:`predict`.
 
     Where it differs from scikit-learn's ``MiniBatchKMeans``: ``tol`` is scaled by
     ``batch_size / N`` (a batch's shift against the dataset's tolerance) and
@@ -268,7 +271,8 @@ class KMeans:
             ``max(20 * n_clusters, 10_000)`` capped at ``N``.
         batch_size (int, optional): mini-batch size. Default: ``4096``.
         max_no_improvement (int, optional): mini-batch early stop after this many
-            steps without a better smoothed inertia. Default: ``10``.
+            steps without a better smoothed inertia; ``None`` turns it off (scikit-learn's
+            convention). Default: ``10``.
         coarse_size (int, optional): Lloyd first converges on a random subsample
             of this many points, then polishes on all; no subsample when it is at
             least half of ``N``. Default: ``64 * n_clusters``.
@@ -325,11 +329,11 @@ class KMeans:
         self.algorithm = algorithm
         self.max_iter = as_int(max_iter)
         self.tol = tol
-        self.init_size = init_size
+        self.init_size = as_int(init_size)
         self.batch_size = as_int(batch_size)
-        self.max_no_improvement = max_no_improvement
-        self.coarse_size = coarse_size
-        self.seed = seed
+        self.max_no_improvement = as_int(max_no_improvement)
+        self.coarse_size = as_int(coarse_size)
+        self.seed = as_int(seed)
         self.device = device
         self.verbose = verbose
 
@@ -362,8 +366,18 @@ class KMeans:
                 f"coarse_size={self.coarse_size} is below n_clusters={self.n_clusters}: the first Lloyd "
                 "pass needs at least one point per cluster; use coarse_size >= n_clusters (or None: 64 per cluster)."
             )
-        if not self.tol >= 0:
-            raise ValueError(f"tol must be >= 0, got {self.tol!r}.")
+        if not isinstance(self.tol, numbers.Real) or isinstance(self.tol, bool) or not self.tol >= 0:
+            raise ValueError(f"tol must be a number >= 0, got {self.tol!r}.")
+        if self.seed is not None and (not isinstance(self.seed, int) or isinstance(self.seed, bool)
+                                      or not 0 <= self.seed < 2**64):
+            raise ValueError(f"seed must be an int in [0, 2**64) or None (a fresh seed), got {self.seed!r}.")
+        for name in ("init_size", "coarse_size"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+                raise ValueError(f"{name} must be a positive int or None (its default), got {value!r}.")
+        value = self.max_no_improvement
+        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+            raise ValueError(f"max_no_improvement must be a positive int, or None to turn the check off, got {value!r}.")
         if self.algorithm not in ("lloyd", "minibatch"):
             raise ValueError(f"algorithm must be 'lloyd' or 'minibatch', got {self.algorithm!r}.")
         if isinstance(self.init, torch.Tensor):
@@ -468,6 +482,9 @@ class KMeans:
         # in the input's precision where it is float64 (scikit-learn's convention)
         out = torch.float64 if x_dtype == torch.float64 else torch.float32
         self.cluster_centers_ = centers.to(out) + self._shift.to(out)
+        # the centres labels_ were scored against: predict scores against them too (the centres
+        # less the shift again differ in their last bits, which moves points on a boundary)
+        self._scored = (self.cluster_centers_, centers)
         self.labels_ = labels
         self.counts_ = counts
         self.inertia_ = float(dist.sum(dtype=torch.float64))
@@ -521,21 +538,28 @@ class KMeans:
             gaps = torch.cdist(centers, centers).fill_diagonal_(torch.inf)
             bound = torch.maximum(lower.amin(1), 0.5 * gaps.amin(1)[labels])
             suspect = (upper > bound).nonzero().squeeze(1)
-            n_rescored = 0
+            n_rescored, changed = 0, False
             if suspect.numel() > _FULL_PASS_FRACTION * x.shape[0]:
                 # Gathering that many points costs more than scoring them all.
+                before = labels
                 labels, upper, lower = _score_groups(x, centers, group)
-                n_rescored = x.shape[0]
+                n_rescored, changed = x.shape[0], not torch.equal(before, labels)
             elif suspect.numel():
                 tight = (x[suspect] - centers[labels[suspect]]).norm(dim=1)
                 upper[suspect] = tight
                 redo = suspect[tight > bound[suspect]]
                 n_rescored = redo.numel()
                 if n_rescored:
+                    before = labels[redo]
                     _rescore_local(x, centers, group, labels, upper, lower, redo)
+                    changed = not torch.equal(before, labels[redo])
             if self.verbose:
-                print(f"iteration {n_iter}: centre shift {shift:.3g}, {n_rescored} points re-scored")
-            if shift <= tol:
+                print(f"iteration {n_iter}: centre shift {shift:.3g}, {n_rescored} points re-scored, "
+                      f"labels {'changed' if changed else 'unchanged'}")
+            # scikit-learn's two stops: the centres moved less than tol, or no label changed (the
+            # next means would be these centres again; with fewer distinct points than clusters,
+            # the empty clusters' relocation would move centres on forever)
+            if shift <= tol or not changed:
                 break
         return centers, labels, n_iter, order
 
@@ -577,7 +601,7 @@ class KMeans:
                 best, stale = ewa, 0
             else:
                 stale += 1
-                if stale >= self.max_no_improvement and step >= steps_per_epoch:
+                if self.max_no_improvement is not None and stale >= self.max_no_improvement and step >= steps_per_epoch:
                     break
         return centers, step
 
@@ -590,7 +614,10 @@ class KMeans:
                 f"Points have {x.shape[1]} features but the model was fitted on {centers.shape[1]}."
             )
         check_finite(x)  # as scikit-learn's predict: a NaN row has no nearest centre
-        return self._assign(x, (centers - self._shift.to(centers.dtype)).float(), centers.device)[0]
+        fitted, scored = self.__dict__.get("_scored", (None, None))
+        if fitted is not centers:  # centres set by hand after the fit
+            scored = (centers - self._shift.to(centers.dtype)).float()
+        return self._assign(x, scored, centers.device)[0]
 
     def fit_predict(self, x) -> torch.Tensor:
         """Fits, then returns ``labels_``."""
