@@ -89,6 +89,9 @@ def standardization_stats(
 def standardize(x: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     """Returns ``(x - loc) / scale`` in float32. Float64 ``x`` is centred in float64 and rounded
     after: rounding first would merge states float32 cannot tell apart far from the origin.
+    ``loc`` from :func:`standardization_stats` is the mean rounded to float32, so for data whose
+    mean is over ~1e5 of their spread the result's mean is off 0 by that rounding over
+    ``scale`` (states stay apart, and k-means centres its points again before it measures).
 
     Examples:
         >>> standardize(torch.tensor([[3.0]]), torch.tensor([1.0]), torch.tensor([2.0]))
