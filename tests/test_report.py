@@ -11,6 +11,7 @@ from torchrl_duq.train import RunFiles, TrainConfig, train
 
 
 def fake_run(root, env, algo, duq, seed, scores, finished=True, speeds=None, kept=None, n_iter=None, solver=None, **fields):
+    fields.setdefault("steps", 10 * len(scores))  # a finished run's budget, as the loop records it
     cfg = TrainConfig(algo=algo, dataset=f"{env}-medium", duq=duq, seed=seed, out_dir=str(root), **fields).validate()
     files = RunFiles(cfg.run_dir())
     files.write_json(files.config, {**cfg.to_dict(), "dataset_size": 1000,
@@ -292,7 +293,10 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     # 3 + 2 DUQ runs of Table 1 and the sweep's 2, all weighed by s' (the default)
     assert "- Which state's weight: all 7 DUQ runs weigh a transition by its next state s' (the paper's Eq. 7). " in reading
     # (the solvers of finished runs: the DUQ run in progress has recorded no fit yet)
-    assert "- Clusters, by the solver each finished DUQ run's fit recorded: not recorded 6. Our torch Lloyd" in reading
+    # no fit recorded its solver: nothing said of ours, the paper's quoted
+    assert ("- Clusters, by the solver each finished DUQ run's fit recorded: not recorded 6. The paper applied \"k-means "
+            "or mini-batch k-means, depending on the dataset size, implemented in scikit-learn\" (its Section 4.4), "
+            "and does not say which its 1M-state datasets got.") in reading
     # Each algorithm's best cell against the dataset's own score: 42 / 40, 50 / 60.
     assert ("- CQL's best cell scores 42.00 (hopper, DUQ, n=2), 105% of that dataset's own score (40.0); "
             "its 2 cells range from 15.00 to 42.00.") in reading
@@ -363,7 +367,7 @@ def test_sweep_given_as_a_grid_shares_table1_runs(tmp_path, monkeypatch):
     fake_run("runs", "hopper", "cql", False, 0, [1.0, 5.0], steps=20)
     fake_run("sweep/k256", "hopper", "cql", True, 0, [1.0, 8.0], steps=20, n_clusters=256, n_iter=33,
              solver={"backend": "sklearn", "algorithm": "lloyd", "kmeans_kwargs": {"n_init": 3}})
-    fake_run("sweep/k64", "hopper", "cql", True, 0, [1.0], steps=20, n_clusters=64)  # not in the grid
+    fake_run("sweep/k64", "hopper", "cql", True, 0, [1.0], steps=10, n_clusters=64)  # not in the grid
     grid = tmp_path / "sweep.yaml"
     grid.write_text(
         "base: {dataset: hopper-medium, algo: cql, duq: true, steps: 20}\n"
@@ -382,7 +386,7 @@ def test_sweep_given_as_a_grid_shares_table1_runs(tmp_path, monkeypatch):
     assert any(line.startswith("| CQL | 3 | 20 |") for line in lines)
     assert "- Which state's weight: all 2 DUQ runs weigh" in page
     assert ("- Clusters, by the solver each finished DUQ run's fit recorded: sklearn lloyd (n_init=3) 1, torch lloyd 1; "
-            "the fits that recorded their iterations ran 33, 40. Our torch Lloyd solver") in page
+            "the fits that recorded their iterations ran 33, 40. The torch Lloyd fits started from k-means++") in page
     # A folder still works, and reads every run under it.
     page = write_report("runs", "out", sweep_dir="sweep")["readme_path"].read_text()
     assert "| 64 | 1.00 (n=1) |" in page.splitlines() and "| 1024 |" not in page
@@ -648,6 +652,25 @@ def test_budget_gives_the_speed_of_each_cpu_apart(tmp_path, monkeypatch):
             "9.5 (CPU not recorded), 5.5 (AMD EPYC) |") in lines
 
 
+def test_a_cell_whose_seeds_differ_in_any_training_setting_is_flagged(tmp_path):
+    # the networks, learning rates, loss arguments and evaluation episodes were pooled silently
+    import dataclasses
+
+    from torchrl_duq.report import _CELL_SETTINGS, _FREE_SETTINGS
+
+    fake_run(tmp_path / "a", "hopper", "cql", False, 0, [1.0, 2.0], steps=20, hidden=(64, 64), eval_episodes=5)
+    fake_run(tmp_path / "b", "hopper", "cql", False, 1, [1.0, 4.0], steps=20, loss_kwargs={"with_lagrange": False},
+             num_threads=2, device="cpu", logger="csv")
+    table = table1(collect_runs(tmp_path))
+    assert table.endswith(
+        "\nWarning: the seeds of CQL original on hopper differ in hidden [256, 256] / [64, 64]; loss_kwargs "
+        '{"with_lagrange": false} / {}; eval_episodes 10 / 5.\n'
+    )
+    # every setting of a run is either compared or named free to differ (a new field must be placed)
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    assert set(_CELL_SETTINGS) | set(_FREE_SETTINGS) == fields and not set(_CELL_SETTINGS) & set(_FREE_SETTINGS)
+
+
 def test_rewards_on_different_files_and_the_current_state_variant_are_named(tmp_path, monkeypatch):
     # IQL on hopper: the original reward's seeds on one file, DUQ's on another machine's (the page
     # compared them silently and called the sweep's original "on the same data"); W(s) beside them
@@ -680,7 +703,9 @@ def test_rewards_on_different_files_and_the_current_state_variant_are_named(tmp_
             run["config"]["dataset_metadata"].pop("return_mean")
     assert _mixed_rewards([r for r in runs if r["result"] is not None]) == ""
     # DUQ - original: 30 beyond 7.07 + 7.07 (ddof = 1); W(s) - original: 1 within
-    assert "| IQL | +30.00 (beyond seed SDs) / – |" in lines and "| IQL W(s) | +1.00 (within seed SDs) / – |" in lines
+    # DUQ on the other file: the cell says so; W(s), on the original's file, does not
+    assert "| IQL | +30.00 (beyond seed SDs; different files) / – |" in lines
+    assert "| IQL W(s) | +1.00 (within seed SDs) / – |" in lines
     reading = page[page.index("## Reading"):]
     assert "- DUQ helps beyond the seeds' spread: IQL on hopper (+30.0)." in reading
     # W(s) trained on the original's file (DUQ on another): nothing said of files in its line

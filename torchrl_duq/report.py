@@ -89,15 +89,17 @@ def _read_run(run_dir: str | Path, steps: int | None = None) -> dict | None:
     """One run's files, or None when it has no evaluation yet.
 
     Its result counts (else ``result`` is None: in progress) only if it is the
-    last word of the run (no evaluation after it: a run extended to more steps
-    leaves its old result behind) and, given ``steps``, reached that budget.
+    last word of the run (no evaluation after it, and its config's budget no
+    larger: a run extended to more steps leaves its old result behind) and,
+    given ``steps``, reached that budget.
     """
     files = RunFiles(run_dir)
     evals, config = files.read_evals(), files.read_config()
     if not evals or config is None:
         return None
     result = files.read_result()
-    if result is not None and (evals[-1]["step"] != result["steps"] or (steps is not None and result["steps"] < steps)):
+    budget = max(config.get("steps") or 0, steps or 0)
+    if result is not None and (evals[-1]["step"] != result["steps"] or result["steps"] < budget):
         result = None
     return {"dir": files.dir, "config": TrainConfig.with_defaults(config), "evals": evals, "result": result,
             "stale": _stale_settings(config) if result is not None else None}
@@ -309,8 +311,8 @@ def table1(runs: list[dict], *, file_decimals: dict[str, int] | None = None) -> 
         "Algorithm 2); DUQ weighs its next state s' (Eq. 7).\n"
         if any(_reward(run) == DUQ_CURRENT for run in finished) else ""
     ) + (
-        f"\n{DUQ_SCALED}: DUQ with the reward scale fitted on the original reward (`reward_scale_on=\"original\"`, "
-        "the original-reward run's scale), where DUQ fits it on the shaped reward.\n"
+        f"\n{DUQ_SCALED}: DUQ with the reward scale fitted on the original reward of its own dataset file "
+        "(`reward_scale_on=\"original\"`), where DUQ fits it on the shaped reward.\n"
         if any(_reward(run) == DUQ_SCALED for run in finished) else ""
     )
     return (_markdown_table1(final_scores(finished), envs, header, _mean_sd) + note
@@ -370,8 +372,18 @@ def _on_other_files(finished: list[dict]) -> set[tuple[str, str, str]]:
     }
 
 
-#: What the seeds of one cell must share to be averaged together.
-_CELL_SETTINGS = ("dataset", "batch_size", "n_clusters", "sigmoid_range", "weight_on")
+#: What the seeds of one cell must share to be averaged together: every setting of the training
+#: but the seed, the budget (compared on its own) and how the run was executed (where its files go,
+#: its device, threads, logger, checkpoints, kernels and progress bar).
+_CELL_SETTINGS = (
+    "dataset", "batch_size", "n_clusters", "sigmoid_range", "weight_on", "actor_lr", "critic_lr", "gamma",
+    "tau", "hidden", "vae_hidden", "loss_kwargs", "state_norm", "reward_scale", "reward_scale_on",
+    "eval_episodes", "eval_max_steps", "bf16",
+)
+#: The settings a cell's seeds may differ in: the cell itself (algo, env, duq), the seed, the budget,
+#: and how the run was executed; every other TrainConfig field is one of _CELL_SETTINGS (a test says so).
+_FREE_SETTINGS = ("algo", "env", "duq", "seed", "steps", "eval_interval", "checkpoint_interval", "out_dir",
+                  "resume", "logger", "fast_kernels", "device", "num_threads", "progress")
 
 
 def _table1_cell(run: dict) -> tuple[str, str, str]:
@@ -924,8 +936,10 @@ def _difference(a, b) -> tuple[float, bool]:
     return delta, abs(delta) > float(np.std(a, ddof=1) + np.std(b, ddof=1))
 
 
-def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
-    """DUQ minus original per (algorithm, env), ours next to the paper's; also the rows for the reading."""
+def _differences(scores: dict, envs: list[str], other_files=frozenset()) -> tuple[str, list[dict]]:
+    """DUQ minus original per (algorithm, env), ours next to the paper's; also the rows for the reading.
+    ``other_files``: the ``(algo, env, reward)`` whose seeds trained on other files of the dataset than
+    the original reward's (:func:`_on_other_files`), marked in their cell."""
     rows = []
     lines = ["| Algorithm | " + " | ".join(f"{env}: ours / paper" for env in envs) + " |", "|---|" + "---|" * len(envs)]
     for algo in [a for a in ALGO_ORDER if any(k[0] == a for k in scores)]:
@@ -945,8 +959,9 @@ def _differences(scores: dict, envs: list[str]) -> tuple[str, list[dict]]:
                 one_seed = min(len(orig), len(duq)) < 2
                 rows.append({"algo": algo, "env": env, "reward": reward, "delta": delta, "clear": clear,
                              "paper": paper, "one_seed": one_seed, "n": (len(duq), len(orig))})
-                note = " (one seed)" if one_seed else " (beyond seed SDs)" if clear else " (within seed SDs)"
-                cells.append(f"{delta:+.2f}{note} / {paper_text}")
+                note = "one seed" if one_seed else "beyond seed SDs" if clear else "within seed SDs"
+                note += "; different files" if (algo, env, reward) in other_files else ""
+                cells.append(f"{delta:+.2f} ({note}) / {paper_text}")
             name = ALGO_NAMES.get(algo, algo) + _VARIANT[reward]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n", rows
@@ -1233,9 +1248,12 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
             "- Clusters, by the solver each finished DUQ run's fit recorded: "
             + ", ".join(f"{name} {n}" for name, n in sorted(solvers.items(), key=lambda kv: (kv[0] == "not recorded", kv[0])))
             + (f"; the fits that recorded their iterations ran {', '.join(map(str, iters))}" if iters else "")
-            + ". Our torch Lloyd solver starts from k-means++ and runs 20 iterations on a subsample, then 20 on "
-            "all states; the paper ran scikit-learn's `KMeans` to convergence. On hopper-medium's states at "
-            "k = 1024 ours came within 1% of its inertia (benchmarks/README.md, section 1)."
+            + "."
+            + (" The torch Lloyd fits started from k-means++ and ran 20 iterations on a subsample, then up to 20 "
+               "on all states; on hopper-medium's states at k = 1024 that solver came within 1% of scikit-learn's "
+               "inertia (benchmarks/README.md, section 1)." if solvers.get("torch lloyd") else "")
+            + " The paper applied \"k-means or mini-batch k-means, depending on the dataset size, implemented "
+            "in scikit-learn\" (its Section 4.4), and does not say which its 1M-state datasets got."
         )
     out.append(
         "- Our datasets are made here by our own SAC behaviour policies (see Datasets), not D4RL's files, in "
@@ -1282,8 +1300,8 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     statuses = [grid_status(grid) for grid in grids]
     envs = _envs(finished)
     scores = final_scores(finished)
-    diff_table, rows = _differences(scores, envs)
     other_files = _on_other_files(finished)
+    diff_table, rows = _differences(scores, envs, other_files)
     for row in rows:
         row["other_files"] = (row["algo"], row["env"], row["reward"]) in other_files
     # a sweep setting may point at Table 1's own runs (grid_clusters.yaml): count each run once
@@ -1353,7 +1371,8 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         "Mean difference of the final score; \"within seed SDs\" when it is no larger than the sum of the two "
         "cells' sample SDs (ddof = 1, a screen for 2-3 seeds, not a significance test), \"beyond seed SDs\" "
         "when it is larger, \"one seed\" when a reward has a single finished seed (nothing can be read from it "
-        "yet).\n",
+        "yet); \"different files\" when the two rewards' seeds trained on different files of the dataset (see "
+        "the warnings under Table 1).\n",
         diff_table if envs else "No cell has finished runs yet.\n",
     ]
     kept = kept_share_table(runs)

@@ -40,7 +40,9 @@ the replay buffer, rewriting ``("next", "reward")`` of every sampled batch.
 # Settings
 # --------
 #
-# The tutorial runs top to bottom in a couple of minutes on a laptop CPU.
+# The tutorial runs top to bottom in under a minute on a CPU (44 s on one
+# of our 2-core machines beside two training jobs, making its 100k-transition
+# dataset included; later runs load that dataset from the cache).
 # ``TORCHRL_DUQ_TUTORIAL_FAST=1`` (what the test suite sets) shrinks it
 # further; figures are written to ``TORCHRL_DUQ_TUTORIAL_OUT``
 # (default: ``tutorial_figures/``).
@@ -142,7 +144,7 @@ except NotFittedError as err:
 # transform. From now on each ``rb.sample()`` goes through it: the reward is
 # multiplied by the weight of the next state's region, and the untouched
 # reward is kept under ``("next", "reward_original")``, so nothing is lost.
-# The stored data are never modified; ``fit`` only added one integer column,
+# The stored transitions' values are never changed; ``fit`` only added one integer column,
 # ``("next", "duq_cluster")``, with a code per transition (its region and a
 # fingerprint of its state, checked on sampling), so that sampling costs a
 # table look-up rather than a nearest-centroid search.

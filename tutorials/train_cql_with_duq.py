@@ -36,14 +36,16 @@ resumption. Here we write the loop out, the way TorchRL's
 # -----------------------------------------------------
 #
 # By default the tutorial trains each agent for 2,000 gradient steps on a
-# 50k-transition dataset: several minutes per agent on one CPU thread (CQL
-# trains at 6 to 9 updates/s on one thread of our 2-core machines; no GPU
+# 50k-transition dataset: several minutes per agent on one CPU thread (this
+# CQL, ``deactivate_vmap=True`` as below, trains at about 5 updates/s on one
+# thread of our busy 2-core machines, the package's trainer at 4 to 9; no GPU
 # timing has been made yet); far too short for a meaningful score, but
 # enough to see the loop work.
 # ``TORCHRL_DUQ_TUTORIAL_FULL=1`` (or ``FULL_RUN = True`` below) switches to
-# the paper's setting: a 1M-transition dataset, 400 epochs of it (its
-# Table 2: 1,562,500 gradient steps of 256 transitions), 10 evaluation
-# episodes every 10k steps: days of CPU time per agent.
+# the paper's budget: a 1M-transition dataset, 400 epochs of it (its
+# Table 2), that is 1,562,500 gradient steps of 256 transitions, with the
+# paper's 10 evaluation episodes every 10k steps (the interval is ours):
+# days of CPU time per agent.
 # ``TORCHRL_DUQ_TUTORIAL_FAST=1`` (what the test suite sets) shrinks
 # everything to a smoke test.
 
@@ -151,7 +153,11 @@ print(eval_env)
 # TorchRL samples it) and :class:`~torchrl_duq.objectives.ClampedLogStd`
 # (d3rlpy's actor head: the log-std clamped to ``[-20, 2]``).
 # :class:`~torchrl.objectives.SoftUpdate` keeps the target
-# Q networks as a Polyak average of the live ones.
+# Q networks as a Polyak average of the live ones. ``deactivate_vmap=True``
+# runs the two Q networks one after the other rather than through
+# ``torch.vmap``: the same arithmetic, faster on a CPU at these sizes
+# (1.1 to 1.6x in a probe on our busy machine; the package's trainer does
+# the same).
 
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -189,6 +195,7 @@ def make_cql():
         num_random=10,
         temperature=1.0,
         deterministic_backup=True,
+        deactivate_vmap=True,
     )
     loss.make_value_estimator(gamma=GAMMA)
     loss.to(device)

@@ -1620,3 +1620,23 @@ def test_run_lock_keeps_a_folder_the_run_wrote_into(tmp_path):
         (tmp_path / "new" / "run" / "config.json").write_text("{}")
     assert (tmp_path / "new" / "run" / "config.json").read_text() == "{}"
     assert not (tmp_path / "new" / "run" / ".lock").exists()
+
+
+def test_a_finished_run_extended_to_more_steps_records_its_new_budget(tmp_path, hopper_data, monkeypatch):
+    # its old result.json stays until the new end; config.json's budget tells the report that it
+    # is the old budget's (before, until the next evaluation the run read as finished at 30)
+    from torchrl_duq.report import _read_run
+
+    cfg = tiny(tmp_path, steps=30, checkpoint_interval=15)
+    train(cfg, hopper_data)
+    files = RunFiles(cfg.run_dir())
+    assert _read_run(files.dir)["result"]["steps"] == 30
+    longer = dataclasses.replace(cfg, steps=60)
+    monkeypatch.setattr(loop, "make_update", counting_updates([], die_after=5))
+    with pytest.raises(KeyboardInterrupt):
+        train(longer, hopper_data)
+    assert files.read_config()["steps"] == 60 and files.read_result()["steps"] == 30
+    assert [row["step"] for row in files.read_evals()] == [15, 30]
+    assert _read_run(files.dir)["result"] is None
+    monkeypatch.undo()
+    assert train(longer, hopper_data)["steps"] == 60 and _read_run(files.dir)["result"]["steps"] == 60

@@ -1090,6 +1090,10 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
                 RuntimeWarning,
                 stacklevel=2,
             )
+    if ckpt is not None and saved and saved.get("steps") != cfg.steps:
+        # resumed to another budget (a finished run extended): config.json says the budget it now
+        # trains to, so that the old budget's result.json no longer reads as the run's end
+        files.write_json(files.config, {**saved, "steps": cfg.steps})
     if ckpt is None or not saved:
         files.write_json(
             files.config,
