@@ -596,6 +596,20 @@ def test_datasets_table_names_the_generator_and_flags_mixed_seeds(tmp_path, monk
         **files.read_config()["dataset_metadata"], "return_mean": 1151.99}})
     page = write_report("runs", "out")["readme_path"].read_text()
     assert "hopper: made more than once from the same policy and seed, on different machines" in page
+    assert "Generator v2 gave each rollout env an equal share" not in page  # no v3 file beside it
+    # a v3 file draws other episodes than a v2 one on the same machine: named, not put down to the CPU
+    fake_run("runs", "hopper", "cql", False, 2, [1.0, 3.0], steps=20)
+    files_v3 = RunFiles("runs/hopper/cql-original/seed2")
+    files_v3.write_json(files_v3.config, {**files_v3.read_config(), "dataset_metadata": {
+        **files_v3.read_config()["dataset_metadata"], "generator_version": 3, "return_mean": 1160.0}})
+    files.write_json(files.config, {**files.read_config(), "dataset_metadata": {
+        **files.read_config()["dataset_metadata"], "return_mean": None}})
+    page = write_report("runs", "out")["readme_path"].read_text()
+    assert ("Generator v2 gave each rollout env an equal share of the steps and cut the episode it was running when "
+            "the share ran out") in page
+    assert "made more than once" not in page
+    assert ("Warning: the seeds of CQL original on hopper differ in dataset generator v1 / v2 / v3; dataset file "
+            "return mean 1160.00 / return mean not recorded.") in page
 
 
 def test_a_dataset_made_again_on_another_machine_is_its_own_row_and_mixed_cells_are_flagged(tmp_path, monkeypatch):

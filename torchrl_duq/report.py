@@ -902,9 +902,17 @@ def _datasets(runs: list[dict]) -> str:
             "every other state are those of v2 made on the same machine. Regenerate with `torchrl-duq dataset make NAME --size "
             "1000000 --seed 0 --overwrite`."
         )
-    instances = defaultdict(set)  # v1 and v2 of one machine have the same returns: any version counts
+    if any(key[4] == 2 for key in seen) and any(key[4] >= 3 for key in seen):
+        lines.append(
+            "\nGenerator v2 gave each rollout env an equal share of the steps and cut the episode it was running "
+            "when the share ran out (about 32 cut episodes per 1M file of 2 workers x 16 envs); v3 keeps the "
+            "first episodes in the order they started and cuts only the last of each worker's share, as D4RL's "
+            "rollouts cut only their last. Files of the two are other samples of the same behaviour."
+        )
+    # v1 and v2 of one machine have the same returns (any of the two counts); v3 draws other rows
+    instances = defaultdict(set)
     for env, sha, size, seed, version, mean in seen:
-        instances[env, sha, size, seed].add(mean)
+        instances[env, sha, size, seed, version >= 3].add(mean)
     twice = sorted({key[0] for key, means in instances.items() if len(means) > 1})
     if twice:
         lines.append(

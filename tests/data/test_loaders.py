@@ -661,6 +661,13 @@ def test_small_dataset_cached(tmp_path):
     torch.testing.assert_close(rb2[:]["observation"], rb[:]["observation"])
     small_dataset(size=300, seed=1, root=tmp_path, num_envs=3, progress=False)
     assert len(list((tmp_path / "small").rglob("*.hdf5"))) == 2
+    # a file of an older generator is not reused: the new one makes its own
+    import torchrl_duq.data.generate as generate
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(generate, "GENERATOR_VERSION", generate.GENERATOR_VERSION + 1)
+        small_dataset(size=300, root=tmp_path, num_envs=3, progress=False)
+    assert len(list((tmp_path / "small").rglob("*.hdf5"))) == 3 and files[0].stat().st_mtime_ns == stamp
 
 
 def test_writers_refuse_what_their_readers_would_and_keep_the_old_file(tmp_path, d4rl_file, episodes):
@@ -757,9 +764,9 @@ def test_rollout_episodes_start_from_their_reset_state():
 
     from torchrl_duq.data import make_actor, rollout
 
-    episodes = rollout(make_actor(OBS, ACT), "hopper", size=90, seed=3, num_envs=3, progress=False)
+    episodes = rollout(make_actor(OBS, ACT), "hopper", size=300, seed=3, num_envs=3, progress=False)
     seeded = [ep for ep in episodes if ep["seed"] is not None]
-    assert len(seeded) == 3
+    assert [ep["seed"] for ep in episodes[:3]] == [30_000, 30_001, 30_002] and len(seeded) == 3
     for ep in seeded:
         reset, _ = gym.make("Hopper-v5").reset(seed=ep["seed"])
         np.testing.assert_array_equal(ep["observations"][0], reset)
@@ -771,8 +778,8 @@ def test_make_dataset_records_its_generator_and_checks_the_policy_first(tmp_path
 
     path = make_dataset("hopper-medium", size=30, root=tmp_path, format="d4rl", num_envs=16, progress=False)
     meta = json.loads(h5py.File(path, "r").attrs["torchrl_duq"])
-    assert meta["generator_version"] == GENERATOR_VERSION == 2
-    assert load_dataset(path).metadata["generator_version"] == 2
+    assert meta["generator_version"] == GENERATOR_VERSION == 3
+    assert load_dataset(path).metadata["generator_version"] == 3
     # what made it: another CPU makes another file from the same policy and seed
     import mujoco
     import torch
@@ -923,10 +930,41 @@ def test_two_workers_never_reset_an_env_with_the_same_seed():
     from torchrl_duq.data import make_actor
     from torchrl_duq.data.generate import rollout
 
+    import gymnasium as gym
+
+    seeds = []
+    reset = gym.Env.reset
+
+    def recording(self, *, seed=None, options=None):
+        if seed is not None:
+            seeds.append(seed)
+        return reset(self, seed=seed, options=options)
+
     actor = make_actor(11, 3)
-    firsts = [
-        tuple(ep["observations"][0])
-        for worker, share in ((0, 16), (1, 15))
-        for ep in rollout(actor, "hopper", size=share, num_envs=16, worker=worker, progress=False)
-    ]
-    assert len(firsts) == 31 and len(set(firsts)) == 31
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(gym.Env, "reset", recording)
+        for worker, share in ((0, 16), (1, 15)):
+            rollout(actor, "hopper", size=share, num_envs=16, worker=worker, progress=False)
+    assert seeds == list(range(31))
+
+
+def test_a_rollout_cuts_only_its_last_episode():
+    # generator v2 gave each env an equal share and cut the episode running when it ran out: one
+    # cut episode per env (4 here; ~32 per 1M file), which biased the complete ones towards short
+    # ones and set IQL's return range. v3 keeps the first episodes in start order, as D4RL's
+    # one-env rollouts, and cuts only the last
+    from torchrl_duq.data import make_actor
+    from torchrl_duq.data.generate import rollout
+
+    episodes = rollout(make_actor(OBS, ACT), "hopper", size=500, seed=0, num_envs=4, progress=False)
+    assert sum(len(ep["actions"]) for ep in episodes) == 500
+    assert [ep["complete"] for ep in episodes] == [True] * (len(episodes) - 1) + [False]
+    last = episodes[-1]
+    assert last["truncations"][-1] and not last["terminations"][-1]
+    for ep in episodes[:-1]:  # each ended on its own: a fall, or the time limit
+        assert ep["terminations"][-1] or (ep["truncations"][-1] and len(ep["actions"]) == 1000)
+        assert not (ep["terminations"][:-1] | ep["truncations"][:-1]).any()
+    # in start order: the four envs' first episodes first, from their reset seeds
+    assert [ep["seed"] for ep in episodes[:4]] == [0, 1, 2, 3] and all(ep["seed"] is None for ep in episodes[4:])
+    for ep in episodes:
+        assert ep["return"] == pytest.approx(float(ep["rewards"].sum())) and len(ep["observations"]) == len(ep["actions"]) + 1

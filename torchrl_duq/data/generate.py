@@ -2,12 +2,13 @@
 
 The committed policy's *stochastic* actions are sampled (D4RL's medium
 datasets roll the stochastic SAC policy) in ``num_envs`` Gymnasium envs
-stepped side by side, with one batched policy call per step. Each env gets
-an equal share of the ``size`` transitions; the episode it is running when
-its share is used up is cut there and marked ``truncated`` (D4RL's rollouts
-cut only the file's last episode, and leave its last row unflagged). So a
-1M file holds about one cut episode per env, which IQL's return range counts
-(``dataset_info``'s ``episodes_cut_short``). Time-limit ends are ``truncated``,
+stepped side by side, with one batched policy call per step. The data are
+the first episodes, in the order they started, that hold the ``size``
+transitions; the last of them is cut there and marked ``truncated`` (D4RL's
+one-env rollouts cut only the file's last episode too, and leave its last row
+unflagged). So a file holds one cut episode per rollout worker
+(``dataset_info``'s ``episodes_cut_short``; generator version 2 cut one per
+env, about 32 per 1M file). Time-limit ends are ``truncated``,
 MDP terminations ``terminated``; the two are never merged (a fall on the
 time limit's last step is both; D4RL's rule flags only the timeout).
 """
@@ -43,8 +44,10 @@ __all__ = [
 ]
 
 #: what made a dataset's rows, recorded in its metadata (files without it are version 1):
-#: 2 fixed each rollout env's first episode, whose first state was stored as the second-to-last
-GENERATOR_VERSION = 2
+#: 2 fixed each rollout env's first episode, whose first state was stored as the second-to-last;
+#: 3 keeps the first episodes in start order that hold the size, only the last one cut (2 cut
+#: every env's last episode where its equal share of the steps ran out)
+GENERATOR_VERSION = 3
 #: Environment variable that overrides the default dataset root.
 DATASETS_ENV_VAR = "TORCHRL_DUQ_DATASETS"
 _LEVELS = ("medium",)
@@ -107,9 +110,10 @@ def rollout(
         progress (bool, optional): a tqdm bar. Default: ``True``.
 
     Returns:
-        a list of episodes in Minari's layout (observations float64, ``T + 1`` of them),
-        each with ``"complete"`` (``False`` for an episode cut by the size budget)
-        and ``"return"``.
+        a list of episodes in Minari's layout (observations float64, ``T + 1`` of them) in
+        the order they started, each with ``"complete"`` (``False`` for the last, unless the
+        size budget ends where it ended), ``"seed"`` (its env's first reset seed, else
+        ``None``) and ``"return"``.
 
     Examples:
         >>> from torchrl_duq.data import make_actor
@@ -125,68 +129,90 @@ def rollout(
     # when a share smaller than num_envs runs fewer envs
     first_seed = seed * 10_000 + worker * num_envs
     num_envs = max(1, min(num_envs, size))
-    budgets = [size // num_envs + (i < size % num_envs) for i in range(num_envs)]
     envs = [gym.make(info.gym_id, **info.gym_kwargs) for _ in range(num_envs)]
     gen = torch.Generator().manual_seed(seed * 1_000 + worker)
-    seeds = [first_seed + i for i in range(num_envs)]
-    obs = np.stack([env.reset(seed=s)[0] for s, env in zip(seeds, envs)])
-    # copies: the rows of obs are overwritten at every step (views kept the second-to-last
+    obs = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(envs)])
+    # Episodes in the order they started (envs in index order within a step): the data are the
+    # first of them that hold `size` steps, the last one cut there, as D4RL's one-env rollouts
+    # cut only their last. Whether an episode is kept depends on the ones before it, never on
+    # its own length, so the complete episodes are not biased towards short ones (cutting every
+    # env at an equal share left about one short episode per env, which IQL's return range counted).
+    # obs rows are copied: they are overwritten at every step (views kept the second-to-last
     # state as each env's first reset state: generator version 1)
-    bufs = [{"obs": [o.copy()], "act": [], "rew": [], "term": [], "trunc": []} for o in obs]
-    used = [0] * num_envs
-    episodes = []
-    active = list(range(num_envs))
+    started = [_new_episode(i, o.copy(), first_seed + i) for i, o in enumerate(obs)]
+    running = list(range(num_envs))  # env i's episode: started[running[i]]; None: idle
+    total = 0  # steps of all started episodes so far
+    done_before, first_open = 0, 0  # steps of the complete episodes before started[first_open]
     torch_state, threads = torch.get_rng_state(), torch.get_num_threads()
     torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
     torch.set_num_threads(1)  # batches of a few rows: more threads only contend with the simulator
     try:
         desc = f"rollout {info.name}" + (f" [worker {worker}]" if worker else "")
         with tqdm(total=size, desc=desc, disable=not progress, mininterval=2, position=worker) as bar:
-            while active:
+            while True:
+                # enough once the complete episodes in start order, and the steps of the first
+                # one still running, reach size: nothing after them can enter the data
+                while first_open < len(started) and started[first_open]["done"] and done_before < size:
+                    done_before += len(started[first_open]["act"])
+                    first_open += 1
+                if done_before >= size or (first_open < len(started)
+                                           and done_before + len(started[first_open]["act"]) >= size):
+                    break
+                active = [i for i in range(num_envs) if running[i] is not None]
                 with torch.no_grad():
                     batch = torch.as_tensor(obs[active], dtype=torch.float32)
                     actions = actor(TensorDict(observation=batch, batch_size=[len(active)]))["action"].numpy()
-                still = []
                 for j, i in enumerate(active):
                     a = actions[j].astype(envs[i].action_space.dtype)
                     o, r, term, trunc, _ = envs[i].step(a)
-                    b = bufs[i]
-                    used[i] += 1
-                    cut = used[i] >= budgets[i] and not (term or trunc)
-                    b["act"].append(a)
-                    b["rew"].append(r)
-                    b["term"].append(term)
-                    b["trunc"].append(trunc or cut)
-                    b["obs"].append(o)
-                    if term or trunc or cut:
-                        rew = np.asarray(b["rew"], dtype=np.float64)
-                        episodes.append(
-                            {
-                                "observations": np.stack(b["obs"]),
-                                "actions": np.stack(b["act"]),
-                                "rewards": rew,
-                                "terminations": np.asarray(b["term"], dtype=bool),
-                                "truncations": np.asarray(b["trunc"], dtype=bool),
-                                "seed": seeds[i],
-                                "complete": not cut,
-                                "return": float(rew.sum()),
-                            }
-                        )
-                        seeds[i] = None
-                        if used[i] < budgets[i]:
+                    ep = started[running[i]]
+                    ep["act"].append(a)
+                    ep["rew"].append(r)
+                    ep["term"].append(term)
+                    ep["trunc"].append(trunc)
+                    ep["obs"].append(o)
+                    total += 1
+                    if term or trunc:
+                        ep["done"] = True
+                        running[i] = None
+                        if total < size:  # the started episodes may still fall short of size
                             o, _ = envs[i].reset()
-                            bufs[i] = {"obs": [o], "act": [], "rew": [], "term": [], "trunc": []}
+                            started.append(_new_episode(i, o, None))
+                            running[i] = len(started) - 1
                     obs[i] = o
-                    if used[i] < budgets[i]:
-                        still.append(i)
-                bar.update(len(active))
-                active = still
+                bar.update(min(len(active), size - bar.n))
     finally:
         torch.set_rng_state(torch_state)
         torch.set_num_threads(threads)
         for env in envs:
             env.close()
+    episodes, left = [], size
+    for ep in started:
+        if left == 0:
+            break
+        steps = min(len(ep["act"]), left)
+        left -= steps
+        complete = ep["done"] and steps == len(ep["act"])
+        rew = np.asarray(ep["rew"][:steps], dtype=np.float64)
+        truncations = np.asarray(ep["trunc"][:steps], dtype=bool)
+        truncations[-1] |= not complete  # cut by the size budget: a truncation
+        episodes.append(
+            {
+                "observations": np.stack(ep["obs"][: steps + 1]),
+                "actions": np.stack(ep["act"][:steps]),
+                "rewards": rew,
+                "terminations": np.asarray(ep["term"][:steps], dtype=bool),
+                "truncations": truncations,
+                "seed": ep["seed"],
+                "complete": complete,
+                "return": float(rew.sum()),
+            }
+        )
     return episodes
+
+
+def _new_episode(env: int, first_obs: np.ndarray, seed: int | None) -> dict:
+    return {"env": env, "seed": seed, "obs": [first_obs], "act": [], "rew": [], "term": [], "trunc": [], "done": False}
 
 
 def _rollout_worker(policy_file: str, name: str, size: int, seed: int, num_envs: int, worker: int, progress: bool):

@@ -273,8 +273,9 @@ def small_dataset(
 
     The first call rolls the committed behaviour policy out for ``size``
     steps (under a minute for 50k hopper steps) and writes a D4RL file under
-    ``<root>/small/``, named by the arguments and the policy file's hash; a
-    later call with the same arguments and policy loads that file.
+    ``<root>/small/``, named by the arguments, the policy file's hash and the
+    generator's version; a later call with the same arguments and policy loads
+    that file.
 
     Args:
         name (str, optional): dataset name. Default: ``"hopper-medium"``.
@@ -299,7 +300,11 @@ def small_dataset(
     policy_file = Path(policy) if policy is not None else policy_path(name)
     if not policy_file.exists():
         raise FileNotFoundError(f"No behaviour policy at {policy_file}; small_dataset needs one to roll out.")
-    key = hashlib.sha256(f"{name}|{size}|{seed}|{num_envs}|{sha256_file(policy_file)}".encode()).hexdigest()[:12]
+    from torchrl_duq.data import generate
+
+    # the generator's version too: a file the older generator made is not what this code makes
+    key = f"{name}|{size}|{seed}|{num_envs}|{sha256_file(policy_file)}|v{generate.GENERATOR_VERSION}"
+    key = hashlib.sha256(key.encode()).hexdigest()[:12]
     small_root = (Path(root) if root is not None else default_root()) / "small" / f"{name}-{size}-seed{seed}-{key}"
     path = dataset_paths(name, small_root)["d4rl"]
     if not path.exists():
@@ -340,8 +345,9 @@ def dataset_info(name_or_path: str | Path, *, root=None, env: str | None = None)
     # without next_observations) leaves a gap in the ids: count the episodes that are there
     _, ep = np.unique(tr["episode"], return_inverse=True)
     returns = np.bincount(ep, weights=tr["rewards"].astype(np.float64))
-    # cut short: neither terminated nor at the time limit (a rollout's last episode per env, cut
-    # where its share of the steps ran out): IQL's reward scale counts them in its return range
+    # cut short: neither terminated nor at the time limit (a rollout's last episode, cut where the
+    # size ran out: one per worker, or one per env in generator v2's files): IQL's reward scale
+    # counts them in its return range
     ended = np.bincount(ep, weights=tr["terminals"].astype(np.float64)) > 0
     # (next states rebuilt from the next row, as in D4RL's v0 files: an episode's last row goes)
     limit = env_info(env_name).max_episode_steps - ("next_states_rule" in metadata)
