@@ -148,3 +148,24 @@ def test_the_lazy_exports_are_the_modules_names():
         assert all(getattr(package, name) is not None for name in package.__all__)
     with pytest.raises(AttributeError, match="module 'torchrl_duq' has no attribute 'DUQTransfrom'"):
         torchrl_duq.DUQTransfrom
+    for package in (torchrl_duq, torchrl_duq.data):
+        assert package.__all__ == sorted(package._EXPORTS)  # a literal list, as type checkers read it
+    # the defining module's name is looked up each time: a monkeypatch of it shows through, and goes with it
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loaders, "load_dataset", "patched")
+        assert torchrl_duq.data.load_dataset == "patched"
+    assert torchrl_duq.data.load_dataset is loaders.load_dataset
+
+
+def test_submodules_are_attributes_of_their_package_as_eager_imports_made_them():
+    # torchrl_duq.data.load_dataset after `import torchrl_duq` (AttributeError: no attribute 'data')
+    import subprocess
+    import sys
+
+    code = ("import torchrl_duq\n"
+            "print(torchrl_duq.data.load_dataset.__module__, torchrl_duq.train.train.__module__,\n"
+            "      torchrl_duq.transform.DUQTransform.__name__, torchrl_duq.data.generate.GENERATOR_VERSION > 2)\n"
+            "try:\n    torchrl_duq.nowhere\nexcept AttributeError as err:\n    print(err)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.splitlines()[-2:] == ["torchrl_duq.data.loaders torchrl_duq.train.loop DUQTransform True",
+                                     "module 'torchrl_duq' has no attribute 'nowhere'"]

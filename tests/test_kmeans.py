@@ -84,13 +84,21 @@ def test_parameter_errors():
         KMeans(4, tol=-1.0).fit(x)
     with pytest.raises(ValueError, match="tol must be a number >= 0, got '1e-4'"):
         KMeans(4, tol="1e-4").fit(x)
-    for seed in (1.5, -1, 2**64):
-        with pytest.raises(ValueError, match=rf"seed must be an int in \[0, 2\*\*64\) or None \(a fresh seed\), got {seed}"):
+    for seed in (1.5, -(2**63) - 1, 2**64):
+        with pytest.raises(ValueError, match=rf"seed must be an int in \[-2\*\*63, 2\*\*64\) or None \(a fresh seed\), got {seed}"):
             KMeans(4, seed=seed).fit(x)
-    with pytest.raises(ValueError, match="init_size must be a positive int or None"):
+    with pytest.raises(ValueError, match="init_size must be an int >= 0 or None"):
         KMeans(4, init_size=30.5).fit(x)
-    with pytest.raises(ValueError, match="max_no_improvement must be a positive int, or None to turn the check off, got 0"):
-        KMeans(4, algorithm="minibatch", max_no_improvement=0).fit(x)
+    with pytest.raises(ValueError, match="max_no_improvement must be an int >= 0, or None to turn the check off, got -1"):
+        KMeans(4, algorithm="minibatch", max_no_improvement=-1).fit(x)
+    # what torch's generators take, and the defaults' spellings, as before
+    assert torch.equal(KMeans(4, seed=-1).fit(x).cluster_centers_, KMeans(4, seed=2**64 - 1).fit(x).cluster_centers_)
+    assert torch.equal(KMeans(4, seed=0, init_size=0).fit(x).cluster_centers_, KMeans(4, seed=0).fit(x).cluster_centers_)
+    # DUQ judges its seed when built, before a dataset is loaded
+    from torchrl_duq import DUQTransform
+
+    with pytest.raises(ValueError, match="seed must be an int"):
+        DUQTransform(4, seed="0")
     # numpy integers, as a config or a grid gives them, are ints; None turns the mini-batch check off
     import numpy as np
 
@@ -126,9 +134,13 @@ class TestLloyd:
         km = KMeans(128, seed=0).fit(x)
         assert torch.equal(km.predict(x), km.labels_)
         assert torch.equal(torch.bincount(km.predict(x), minlength=128), km.counts_)
-        # centres set by hand after the fit are the ones predict uses
+        # centres set by hand after the fit are the ones predict uses, replaced or edited in place
         km.cluster_centers_ = x[:128].clone()
         assert torch.equal(km.predict(x), torch.cdist(x.double(), x[:128].double()).argmin(1))
+        fitted = KMeans(2, seed=0).fit(torch.tensor([[0.0], [1.0], [10.0], [11.0]]))
+        upper = int(fitted.cluster_centers_.argmax())  # the centre near 10.5, moved to -100: 99 goes to the other
+        fitted.cluster_centers_[upper] = -100.0
+        assert fitted.predict(torch.tensor([[99.0], [-99.0]])).tolist() == [1 - upper, upper]
 
     def test_bounded_lloyd_equals_plain_lloyd(self, monkeypatch):
         # 128 centres: the grouped (Yinyang) path with 4 groups of 32. The first iterations re-score

@@ -680,6 +680,15 @@ def test_a_cell_whose_seeds_differ_in_any_training_setting_is_flagged(tmp_path):
         "\nWarning: the seeds of CQL original on hopper differ in hidden [256, 256] / [64, 64]; loss_kwargs "
         '{"with_lagrange": false} / {}; eval_episodes 10 / 5.\n'
     )
+    # settings a run does not read, or reads as the same, are not differences: the DUQ fields of the
+    # original reward, BCQ's VAE on IQL, IQL's reward scale left to its paper (None) or set (True),
+    # loss arguments in another order
+    fake_run(tmp_path / "c", "hopper", "iql", False, 0, [1.0, 2.0], steps=20, vae_hidden=(32,), reward_scale=None,
+             reward_scale_on="original", loss_kwargs={"a": 1, "b": 2})
+    fake_run(tmp_path / "d", "hopper", "iql", False, 1, [1.0, 4.0], steps=20, vae_hidden=(256, 256), reward_scale=True,
+             reward_scale_on="shaped", loss_kwargs={"b": 2, "a": 1})
+    runs = [r for r in collect_runs(tmp_path) if r["config"]["algo"] == "iql"]
+    assert "Warning" not in table1(runs)
     # every setting of a run is either compared or named free to differ (a new field must be placed)
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     assert set(_CELL_SETTINGS) | set(_FREE_SETTINGS) == fields and not set(_CELL_SETTINGS) & set(_FREE_SETTINGS)

@@ -24,7 +24,23 @@ _EXPORTS = {
     "normalized_score": "torchrl_duq.envs",
     "small_dataset": "torchrl_duq.data",
 }
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "BCQLoss",
+    "DUQTransform",
+    "DatasetError",
+    "DegenerateFitWarning",
+    "KMeans",
+    "MEDIUM_BANDS",
+    "NotFittedError",
+    "TrainConfig",
+    "env_info",
+    "functional",
+    "load_dataset",
+    "make_dataset",
+    "make_env",
+    "normalized_score",
+    "small_dataset",
+]
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:  # what type checkers and IDEs read
@@ -38,4 +54,5 @@ if TYPE_CHECKING:  # what type checkers and IDEs read
     from torchrl_duq.transform import DUQTransform
 
 
-__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+if not TYPE_CHECKING:  # type checkers read the imports above, and flag a name that is not there
+    __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

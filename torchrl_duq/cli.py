@@ -74,13 +74,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def console(argv: list[str] | None = None) -> int:
     """The console script: :func:`main`, with a user's bad input reported in one line (exit code 2)."""
+    from torchrl_duq.exceptions import RunLockedError  # (a light module: no torch)
+
     try:
         return main(argv)
-    except Exception as err:
-        # imported here, not before: the help and the light sub-commands start without torch
-        from torchrl_duq.train import RunLockedError
-
-        if not isinstance(err, (*USER_ERRORS, RunLockedError)) or os.environ.get("TORCHRL_DUQ_TRACEBACK"):
+    except (*USER_ERRORS, RunLockedError) as err:
+        if os.environ.get("TORCHRL_DUQ_TRACEBACK"):
             raise
         argv = sys.argv[1:] if argv is None else list(argv)
         command = " ".join(["torchrl-duq", *argv[:1]])

@@ -30,3 +30,21 @@ class DegenerateFitWarning(UserWarning):
         >>> caught[0].category.__name__, sorted(km.counts_.tolist())
         ('DegenerateFitWarning', [0, 1, 2])
     """
+
+
+class RunLockedError(RuntimeError):
+    """Raised when another live process is training the same run directory
+    (:func:`torchrl_duq.train.loop.run_lock`; also importable from ``torchrl_duq.train``).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_duq.train import TrainConfig, train
+        >>> from torchrl_duq.train.loop import run_lock
+        >>> cfg = TrainConfig(out_dir=tempfile.mkdtemp())
+        >>> with run_lock(cfg.run_dir()):  # as if another process were training it
+        ...     try:
+        ...         train(cfg)
+        ...     except RunLockedError as err:
+        ...         print("busy:", "is being trained by pid" in str(err))
+        busy: True
+    """

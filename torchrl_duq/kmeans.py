@@ -267,7 +267,7 @@ class KMeans:
         algorithm (str, optional): ``"lloyd"`` or ``"minibatch"``. Default: ``"lloyd"``.
         max_iter (int, optional): Lloyd iterations, or mini-batch epochs. Default: ``300``.
         tol (float, optional): relative tolerance on the centre shift. Default: ``1e-4``.
-        init_size (int, optional): points used by k-means++; default
+        init_size (int, optional): points used by k-means++; default (``None`` or ``0``)
             ``max(20 * n_clusters, 10_000)`` capped at ``N``.
         batch_size (int, optional): mini-batch size. Default: ``4096``.
         max_no_improvement (int, optional): mini-batch early stop after this many
@@ -368,16 +368,14 @@ class KMeans:
             )
         if not isinstance(self.tol, numbers.Real) or isinstance(self.tol, bool) or not self.tol >= 0:
             raise ValueError(f"tol must be a number >= 0, got {self.tol!r}.")
-        if self.seed is not None and (not isinstance(self.seed, int) or isinstance(self.seed, bool)
-                                      or not 0 <= self.seed < 2**64):
-            raise ValueError(f"seed must be an int in [0, 2**64) or None (a fresh seed), got {self.seed!r}.")
+        check_seed(self.seed)
         for name in ("init_size", "coarse_size"):
             value = getattr(self, name)
-            if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
-                raise ValueError(f"{name} must be a positive int or None (its default), got {value!r}.")
+            if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
+                raise ValueError(f"{name} must be an int >= 0 or None (0 and None: its default), got {value!r}.")
         value = self.max_no_improvement
-        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
-            raise ValueError(f"max_no_improvement must be a positive int, or None to turn the check off, got {value!r}.")
+        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
+            raise ValueError(f"max_no_improvement must be an int >= 0, or None to turn the check off, got {value!r}.")
         if self.algorithm not in ("lloyd", "minibatch"):
             raise ValueError(f"algorithm must be 'lloyd' or 'minibatch', got {self.algorithm!r}.")
         if isinstance(self.init, torch.Tensor):
@@ -484,7 +482,7 @@ class KMeans:
         self.cluster_centers_ = centers.to(out) + self._shift.to(out)
         # the centres labels_ were scored against: predict scores against them too (the centres
         # less the shift again differ in their last bits, which moves points on a boundary)
-        self._scored = (self.cluster_centers_, centers)
+        self._scored = (self.cluster_centers_, self.cluster_centers_._version, centers)
         self.labels_ = labels
         self.counts_ = counts
         self.inertia_ = float(dist.sum(dtype=torch.float64))
@@ -614,14 +612,30 @@ class KMeans:
                 f"Points have {x.shape[1]} features but the model was fitted on {centers.shape[1]}."
             )
         check_finite(x)  # as scikit-learn's predict: a NaN row has no nearest centre
-        fitted, scored = self.__dict__.get("_scored", (None, None))
-        if fitted is not centers:  # centres set by hand after the fit
+        fitted, version, scored = self.__dict__.get("_scored", (None, None, None))
+        if fitted is not centers or version != centers._version:  # centres set or edited by hand after the fit
             scored = (centers - self._shift.to(centers.dtype)).float()
         return self._assign(x, scored, centers.device)[0]
 
     def fit_predict(self, x) -> torch.Tensor:
         """Fits, then returns ``labels_``."""
         return self.fit(x).labels_
+
+
+def check_seed(seed: Any) -> None:
+    """Refuses a seed torch's generators do not take (naming it), before any data are read.
+
+    Examples:
+        >>> check_seed(0), check_seed(-1), check_seed(None)  # None: a fresh seed
+        (None, None, None)
+        >>> check_seed(1.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: seed must be an int in [-2**63, 2**64) or None (a fresh seed), got 1.5.
+    """
+    integral = isinstance(seed, numbers.Integral) and not isinstance(seed, bool)
+    if seed is not None and not (integral and -(2**63) <= int(seed) < 2**64):
+        raise ValueError(f"seed must be an int in [-2**63, 2**64) or None (a fresh seed), got {seed!r}.")
 
 
 def check_backend(backend: Any, algorithm: str, kwargs: dict) -> type | None:

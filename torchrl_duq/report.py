@@ -98,7 +98,9 @@ def _read_run(run_dir: str | Path, steps: int | None = None) -> dict | None:
     if not evals or config is None:
         return None
     result = files.read_result()
-    budget = max(config.get("steps") or 0, steps or 0)
+    # the budget asked for (a grid's), else the run's own: a run extended past a grid's budget
+    # keeps that grid's result until its next evaluation, as the sweep counts it
+    budget = steps if steps is not None else config.get("steps") or 0
     if result is not None and (evals[-1]["step"] != result["steps"] or result["steps"] < budget):
         result = None
     return {"dir": files.dir, "config": TrainConfig.with_defaults(config), "evals": evals, "result": result,
@@ -386,6 +388,23 @@ _FREE_SETTINGS = ("algo", "env", "duq", "seed", "steps", "eval_interval", "check
                   "resume", "logger", "fast_kernels", "device", "num_threads", "progress")
 
 
+_NOT_READ = object()
+
+
+def _cell_value(cfg: dict, key: str):
+    """A run's setting ``key`` as it trains with it: ``_NOT_READ`` for one the run does not read
+    (the DUQ fields of a run of the original reward, another algorithm's ``vae_hidden``), and a
+    preprocessing left to the algorithm's paper (``None``) resolved to whether it is applied."""
+    from torchrl_duq.train.config import _resolved
+
+    if (key in TrainConfig.DUQ_FIELDS and not cfg.get("duq")) or cfg.get("algo") not in TrainConfig.ALGO_FIELDS.get(
+            key, (cfg.get("algo"),)):
+        return _NOT_READ
+    if key in TrainConfig.PAPER_PREPROCESSING:
+        return _resolved({"algo": cfg.get("algo"), key: cfg.get(key)})[key]
+    return cfg.get(key)
+
+
 def _table1_cell(run: dict) -> tuple[str, str, str]:
     return run["config"]["algo"], _reward(run), run["config"]["env"]
 
@@ -407,9 +426,9 @@ def _mixed_settings(finished: list[dict], cell=_table1_cell, name=_table1_cell_n
         values = cells[cell(run)]
         values["steps"].add(run["result"]["steps"])
         for key in _CELL_SETTINGS:
-            if key in ("n_clusters", "sigmoid_range", "weight_on") and not cfg["duq"]:
-                continue
-            values[key].add(json.dumps(cfg.get(key)))
+            value = _cell_value(cfg, key)
+            if value is not _NOT_READ:
+                values[key].add(json.dumps(value, sort_keys=True))
         if cfg.get("loss_settings") is not None:  # recorded by runs started since it exists
             values["loss_settings"].add(json.dumps(cfg["loss_settings"], sort_keys=True))
         values["dataset generator"].add(f"v{_generator_version(run)}")

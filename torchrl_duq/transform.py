@@ -23,7 +23,7 @@ from torchrl_duq.functional import (
     standardization_stats,
     standardize,
 )
-from torchrl_duq.kmeans import check_backend, check_finite, fit_centers
+from torchrl_duq.kmeans import check_backend, check_finite, check_seed, fit_centers
 
 __all__ = ["DUQTransform"]
 
@@ -253,7 +253,8 @@ class DUQTransform(Transform):
                 f"pass them as DUQTransform({', '.join(dict.fromkeys(f'{own[k]}=...' for k in taken))})."
             )
         check_backend(backend, algorithm, self.kmeans_kwargs)
-        self.seed = seed
+        check_seed(seed)  # here, not at fit: before a dataset is loaded and sampled
+        self.seed = int(seed) if isinstance(seed, numbers.Integral) else seed
         self.fit_device = device
         super().__init__(in_keys=self._keys_in(), out_keys=self._keys_out())
         # Empty until fit: buffers (not attributes) so that state_dict, .to and

@@ -968,3 +968,21 @@ def test_a_rollout_cuts_only_its_last_episode():
     assert [ep["seed"] for ep in episodes[:4]] == [0, 1, 2, 3] and all(ep["seed"] is None for ep in episodes[4:])
     for ep in episodes:
         assert ep["return"] == pytest.approx(float(ep["rewards"].sum())) and len(ep["observations"]) == len(ep["actions"]) + 1
+
+
+def test_a_rollout_idles_the_envs_whose_episodes_cannot_enter_the_data():
+    # halfcheetah never ends early: 20 steps of 16 envs are env 0's first 20. An env idles once the
+    # episodes started before its own hold 20 steps: 16 + 16 + 10 + 7 + 5 + 4 + 4 + 3 + 3 + 3 + 10 x 2
+    # = 91 steps, where all 16 envs stepping 20 times took 320
+    from torchrl_duq.data import make_actor
+    from torchrl_duq.data.generate import rollout
+
+    from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+
+    steps = []
+    step = HalfCheetahEnv.step
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(HalfCheetahEnv, "step", lambda self, a: steps.append(1) or step(self, a))
+        episodes = rollout(make_actor(17, 6), "halfcheetah", size=20, num_envs=16, progress=False)
+    assert len(steps) == 91
+    assert [(ep["seed"], len(ep["actions"]), ep["complete"]) for ep in episodes] == [(0, 20, False)]

@@ -21,7 +21,27 @@ _EXPORTS = {
     **dict.fromkeys(["dataset_paths", "default_root", "make_dataset", "rollout"], "torchrl_duq.data.generate"),
     **dict.fromkeys(["dataset_info", "load_dataset", "load_transitions", "small_dataset"], "torchrl_duq.data.loaders"),
 }
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "BehaviourConfig",
+    "DatasetError",
+    "MEDIUM_BANDS",
+    "dataset_info",
+    "dataset_paths",
+    "default_root",
+    "load_dataset",
+    "load_policy",
+    "load_transitions",
+    "make_actor",
+    "make_dataset",
+    "policy_path",
+    "read_d4rl",
+    "read_minari",
+    "rollout",
+    "small_dataset",
+    "train_behaviour_policy",
+    "write_d4rl",
+    "write_minari",
+]
 
 if TYPE_CHECKING:  # what type checkers and IDEs read
     from torchrl_duq.data.behaviour import (
@@ -36,4 +56,5 @@ if TYPE_CHECKING:  # what type checkers and IDEs read
     from torchrl_duq.data.generate import dataset_paths, default_root, make_dataset, rollout
     from torchrl_duq.data.loaders import dataset_info, load_dataset, load_transitions, small_dataset
 
-__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+if not TYPE_CHECKING:  # type checkers read the imports above, and flag a name that is not there
+    __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -158,6 +158,15 @@ def rollout(
                 if done_before >= size or (first_open < len(started)
                                            and done_before + len(started[first_open]["act"]) >= size):
                     break
+                # an episode whose forerunners already hold size steps cannot enter the data: its
+                # env idles (they only grow), rather than step on for nothing
+                held, later = done_before, len(started)
+                for index in range(first_open, len(started)):
+                    if held >= size:
+                        later = index
+                        break
+                    held += len(started[index]["act"])
+                running = [None if q is not None and q >= later else q for q in running]
                 active = [i for i in range(num_envs) if running[i] is not None]
                 with torch.no_grad():
                     batch = torch.as_tensor(obs[active], dtype=torch.float32)

@@ -50,6 +50,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_duq._machine import cpu_model
+from torchrl_duq.exceptions import RunLockedError  # defined there: the console script catches it without torch
 from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
 from torchrl_duq.train.config import RESUMABLE_LOGGERS, ConfigMismatchError, TrainConfig, check_device_available
 from torchrl_duq.train.factories import Agent, make_agent, settings_for
@@ -73,21 +74,6 @@ __all__ = [
     "run_lock",
     "train",
 ]
-
-
-class RunLockedError(RuntimeError):
-    """Raised when another live process is training the same run directory.
-
-    Examples:
-        >>> import tempfile
-        >>> cfg = TrainConfig(out_dir=tempfile.mkdtemp())
-        >>> with run_lock(cfg.run_dir()):  # as if another process were training it
-        ...     try:
-        ...         train(cfg)
-        ...     except RunLockedError as err:
-        ...         print("busy:", "is being trained by pid" in str(err))
-        busy: True
-    """
 
 
 @contextlib.contextmanager
@@ -114,15 +100,15 @@ def run_lock(run_dir: str | Path):
         ...         print("locked:", "is being trained by pid" in str(err))
         locked: True
     """
-    path = Path(run_dir) / ".lock"
+    path = Path(run_dir).absolute() / ".lock"  # (absolute: removed at the end wherever the cwd is then)
     # the folders this lock makes, removed again if the run leaves nothing in them (a run that
     # failed before its first file, a bad dataset or setting, leaves no empty run folder behind)
     made = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
     for _ in range(3):
-        path.parent.mkdir(parents=True, exist_ok=True)
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
-        except FileNotFoundError:  # another run's lock removed the folder we made: make it again
+        except FileNotFoundError:  # another run's lock removed a folder we were making: make it again
             continue
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
