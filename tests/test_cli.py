@@ -120,7 +120,8 @@ def test_bad_numbers_and_json_are_refused_by_the_parser_naming_the_flag(capsys, 
     assert not (tmp_path / "demo").exists()
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["fit", "--help"], ["dataset", "make", "--help"]])
+@pytest.mark.parametrize("argv", [["--help"], ["fit", "--help"], ["dataset", "make", "--help"], ["train", "--help"],
+                                  ["sweep", "--help"], ["demo", "--help"]])
 def test_help_starts_without_importing_torch(argv):
     # the package's names are imported on first use (torchrl_duq/_lazy.py): help takes a
     # tenth of a second, not the seconds of importing torch and TorchRL
@@ -143,12 +144,14 @@ def test_the_lazy_exports_are_the_modules_names():
 
     assert torchrl_duq.DUQTransform is DUQTransform and torchrl_duq.data.load_dataset is loaders.load_dataset
     assert torchrl_duq.functional is importlib.import_module("torchrl_duq.functional")
-    for package in (torchrl_duq, torchrl_duq.data):
+    import torchrl_duq.train
+
+    for package in (torchrl_duq, torchrl_duq.data, torchrl_duq.train):
         assert set(package.__all__) <= set(dir(package))
         assert all(getattr(package, name) is not None for name in package.__all__)
     with pytest.raises(AttributeError, match="module 'torchrl_duq' has no attribute 'DUQTransfrom'"):
         torchrl_duq.DUQTransfrom
-    for package in (torchrl_duq, torchrl_duq.data):
+    for package in (torchrl_duq, torchrl_duq.data, torchrl_duq.train):
         assert package.__all__ == sorted(package._EXPORTS)  # a literal list, as type checkers read it
     # the defining module's name is looked up each time: a monkeypatch of it shows through, and goes with it
     with pytest.MonkeyPatch.context() as mp:

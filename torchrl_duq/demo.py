@@ -12,8 +12,6 @@ from __future__ import annotations
 import argparse
 import tempfile
 
-import torch
-
 from torchrl_duq._argtypes import non_negative_int, positive_int
 from torchrl_duq.train.config import ALGOS
 
@@ -38,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from torchrl_duq import DUQTransform
     from torchrl_duq.data import small_dataset
     from torchrl_duq.train import TrainConfig, train

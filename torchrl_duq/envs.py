@@ -7,9 +7,10 @@ such as ``"hopper-medium"`` resolves to its domain.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
-import torch
+if TYPE_CHECKING:  # imported where used: the table of domains (env_info) needs no torch
+    import torch
 
 __all__ = [
     "ENVS",
@@ -114,6 +115,8 @@ def normalized_score(name: str, returns: float | Sequence[float] | torch.Tensor)
     scale = info.expert_score - info.random_score
     if isinstance(returns, (int, float)):
         return 100.0 * (float(returns) - info.random_score) / scale
+    import torch
+
     returns = torch.as_tensor(returns, dtype=torch.float64)
     return (100.0 * (returns - info.random_score) / scale).float()
 
