@@ -33,7 +33,6 @@ import numpy as np
 
 from torchrl_duq.envs import ENVS
 from torchrl_duq.train.config import TrainConfig
-from torchrl_duq.train.loop import RunFiles
 
 __all__ = [
     "PAPER_TABLE1",
@@ -93,6 +92,8 @@ def _read_run(run_dir: str | Path, steps: int | None = None) -> dict | None:
     larger: a run extended to more steps leaves its old result behind) and,
     given ``steps``, reached that budget.
     """
+    from torchrl_duq.train.loop import RunFiles  # (here: the report's help starts without torch)
+
     files = RunFiles(run_dir)
     evals, config = files.read_evals(), files.read_config()
     if not evals or config is None:
@@ -571,6 +572,7 @@ def grid_status(grid_path: str | Path) -> dict:
         (4, 0, 4, {'cql': 2000, 'iql': 2000})
     """
     from torchrl_duq.sweep import expand_grid, load_grid
+    from torchrl_duq.train.loop import RunFiles
 
     configs = expand_grid(load_grid(grid_path))
     finished, in_progress, restarted, new, stale = 0, [], {}, 0, []
