@@ -791,7 +791,7 @@ def test_an_update_keeps_the_losss_td_errors_on_the_batch_in_float32_only_when_a
         assert batch.get("td_error").dtype == dtype
 
 
-@pytest.mark.parametrize("sampling", ["without_replacement", "generator", "prioritized"])
+@pytest.mark.parametrize("sampling", ["without_replacement", "generator", "prioritized", "prioritized_numpy"])
 def test_a_resumed_run_draws_on_from_its_buffers_sampler_and_generator(tmp_path, hopper_data, monkeypatch, sampling):
     from segment_trees import use_python_trees
     from torchrl.data import PrioritizedSampler, SamplerWithoutReplacement
@@ -800,9 +800,9 @@ def test_a_resumed_run_draws_on_from_its_buffers_sampler_and_generator(tmp_path,
 
     def fresh_buffer():  # what a new process makes: the same data, a sampler and a generator at their start
         kwargs = ({"sampler": SamplerWithoutReplacement()} if sampling == "without_replacement"
-                  else {"generator": torch.Generator().manual_seed(7)})
-        if sampling == "prioritized":  # its trees change every step, drawn with the buffer's generator
-            kwargs["sampler"] = PrioritizedSampler(N, alpha=0.7, beta=0.5)
+                  else {} if sampling == "prioritized_numpy" else {"generator": torch.Generator().manual_seed(7)})
+        if sampling.startswith("prioritized"):  # its trees change every step, drawn with the buffer's generator
+            kwargs["sampler"] = PrioritizedSampler(N, alpha=0.7, beta=0.5)  # or numpy's global RNG, without one
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), **kwargs)
         rb.extend(rows_of(hopper_data))
         return rb
@@ -825,7 +825,8 @@ def test_a_resumed_run_draws_on_from_its_buffers_sampler_and_generator(tmp_path,
     later = tiny(tmp_path / "killed", steps=60, checkpoint_interval=5)
     expected_diff = {"without_replacement": "sampler_type: saved 'SamplerWithoutReplacement' vs now 'RandomSampler'",
                      "generator": "generator: saved True vs now False",
-                     "prioritized": "sampler_type: saved 'PrioritizedSampler' vs now 'RandomSampler', generator: saved True"
+                     "prioritized": "sampler_type: saved 'PrioritizedSampler' vs now 'RandomSampler', generator: saved True",
+                     "prioritized_numpy": "sampler_type: saved 'PrioritizedSampler' vs now 'RandomSampler'",
                      }[sampling]
     with pytest.raises(ConfigMismatchError, match=expected_diff):
         train(later, other)

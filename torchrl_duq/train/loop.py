@@ -45,6 +45,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -754,7 +755,18 @@ def _sampling_state(replay_buffer) -> dict[str, Any]:
     state = sampler.state_dict()
     return {"sampler_type": type(sampler).__name__, "sampler": state,
             "devices": {k: str(v.device) for k, v in state.items() if isinstance(v, torch.Tensor)},
-            "generator": None if rng is None else rng.get_state()}
+            "generator": None if rng is None else rng.get_state(),
+            "numpy_rng": np.random.get_state() if _draws_from_numpy(replay_buffer) else None}
+
+
+def _draws_from_numpy(replay_buffer) -> bool:
+    """Whether the buffer's sampler draws from numpy's global RNG: TorchRL's ``PrioritizedSampler``
+    on CPU trees without a generator (``np.random.uniform``), which the run then seeds and
+    checkpoints as it does torch's."""
+    from torchrl.data import PrioritizedSampler
+
+    sampler = replay_buffer.sampler
+    return isinstance(sampler, PrioritizedSampler) and getattr(sampler, "_rng", None) is None
 
 
 def _check_sampling(replay_buffer, state: dict | None) -> None:
@@ -788,6 +800,8 @@ def _restore_sampling(replay_buffer, state: dict | None) -> None:
     )
     if state["generator"] is not None:
         replay_buffer._rng.set_state(state["generator"])
+    if state.get("numpy_rng") is not None:  # (checkpoints before it have none)
+        np.random.set_state(state["numpy_rng"])
 
 
 #: the parts of a DUQ fit that make its weights
@@ -955,10 +969,9 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
             A buffer with a ``PrioritizedSampler`` gets the loss's TD errors as the
             priorities of each batch after its update (``update_tensordict_priority``, as
             TorchRL's training scripts do; the loss writes them under the buffer's
-            ``priority_key``; one made with ``sync=False`` is refused). Give it a
-            ``generator=`` for a run that draws the same when resumed: without one,
-            TorchRL's sampler draws from numpy's global RNG, which the run neither seeds
-            nor checkpoints.
+            ``priority_key``; one made with ``sync=False`` is refused). Without a
+            ``generator=``, TorchRL's sampler draws from numpy's global RNG: the run seeds
+            it with its seed and checkpoints it, so that a resumed run draws on as it did.
 
     Examples:
         >>> import tempfile
@@ -1018,6 +1031,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
+    if _draws_from_numpy(replay_buffer):  # its draws repeat with the run's seed, as torch's do
+        np.random.seed(cfg.seed)
     env = make_env(cfg.env, device=cfg.device)
     agent = make_agent(cfg, env.action_spec, info.obs_dim)
     settings = json.loads(json.dumps(agent.settings))
