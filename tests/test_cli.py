@@ -2,6 +2,7 @@
 import argparse
 import importlib
 import re
+from pathlib import Path
 
 import pytest
 
@@ -151,8 +152,17 @@ def test_the_lazy_exports_are_the_modules_names():
         assert all(getattr(package, name) is not None for name in package.__all__)
     with pytest.raises(AttributeError, match="module 'torchrl_duq' has no attribute 'DUQTransfrom'"):
         torchrl_duq.DUQTransfrom
+    import ast
+
     for package in (torchrl_duq, torchrl_duq.data, torchrl_duq.train):
         assert package.__all__ == sorted(package._EXPORTS)  # a literal list, as type checkers read it
+        # and the TYPE_CHECKING imports, which type checkers read for the names, import each from its module
+        tree = ast.parse(Path(package.__file__).read_text())
+        (block,) = [node for node in tree.body if isinstance(node, ast.If) and ast.unparse(node.test) == "TYPE_CHECKING"]
+        imported = {alias.asname or alias.name: (node.module if node.module != package.__name__ else
+                                                 f"{package.__name__}.{alias.name}")
+                    for node in block.body for alias in node.names}
+        assert imported == package._EXPORTS
     # the defining module's name is looked up each time: a monkeypatch of it shows through, and goes with it
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(loaders, "load_dataset", "patched")

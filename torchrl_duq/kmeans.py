@@ -350,7 +350,7 @@ class KMeans:
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def _check_params(self, n: int, d: int) -> None:
-        if not isinstance(self.n_clusters, int) or isinstance(self.n_clusters, bool) or self.n_clusters < 1:
+        if not _int_at_least(self.n_clusters, 1):
             raise ValueError(f"n_clusters must be a positive int, got {self.n_clusters!r}.")
         if self.n_clusters > n:
             raise ValueError(
@@ -358,9 +358,12 @@ class KMeans:
                 f"use at most {n} clusters or more data."
             )
         for name in ("max_iter", "batch_size"):
+            if not _int_at_least(getattr(self, name), 1):
+                raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}.")
+        for name in ("init_size", "coarse_size"):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}.")
+            if value is not None and not _int_at_least(value, 0):
+                raise ValueError(f"{name} must be an int >= 0 or None (0 and None: its default), got {value!r}.")
         if self.coarse_size is not None and self.coarse_size < self.n_clusters:
             raise ValueError(
                 f"coarse_size={self.coarse_size} is below n_clusters={self.n_clusters}: the first Lloyd "
@@ -369,13 +372,9 @@ class KMeans:
         if not isinstance(self.tol, numbers.Real) or isinstance(self.tol, bool) or not self.tol >= 0:
             raise ValueError(f"tol must be a number >= 0, got {self.tol!r}.")
         check_seed(self.seed)
-        for name in ("init_size", "coarse_size"):
-            value = getattr(self, name)
-            if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
-                raise ValueError(f"{name} must be an int >= 0 or None (0 and None: its default), got {value!r}.")
-        value = self.max_no_improvement
-        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
-            raise ValueError(f"max_no_improvement must be an int >= 0, or None to turn the check off, got {value!r}.")
+        if self.max_no_improvement is not None and not _int_at_least(self.max_no_improvement, 0):
+            raise ValueError(f"max_no_improvement must be an int >= 0, or None to turn the check off, "
+                             f"got {self.max_no_improvement!r}.")
         if self.algorithm not in ("lloyd", "minibatch"):
             raise ValueError(f"algorithm must be 'lloyd' or 'minibatch', got {self.algorithm!r}.")
         if isinstance(self.init, torch.Tensor):
@@ -620,6 +619,11 @@ class KMeans:
     def fit_predict(self, x) -> torch.Tensor:
         """Fits, then returns ``labels_``."""
         return self.fit(x).labels_
+
+
+def _int_at_least(value: Any, low: int) -> bool:
+    # an int (a bool is not one) of at least ``low``
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
 
 
 def check_seed(seed: Any) -> None:

@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from torchrl_duq.envs import ENVS
-from torchrl_duq.train.config import TrainConfig
+from torchrl_duq.train.config import TrainConfig, _resolved
 
 __all__ = [
     "PAPER_TABLE1",
@@ -389,23 +389,6 @@ _FREE_SETTINGS = ("algo", "env", "duq", "seed", "steps", "eval_interval", "check
                   "resume", "logger", "fast_kernels", "device", "num_threads", "progress")
 
 
-_NOT_READ = object()
-
-
-def _cell_value(cfg: dict, key: str):
-    """A run's setting ``key`` as it trains with it: ``_NOT_READ`` for one the run does not read
-    (the DUQ fields of a run of the original reward, another algorithm's ``vae_hidden``), and a
-    preprocessing left to the algorithm's paper (``None``) resolved to whether it is applied."""
-    from torchrl_duq.train.config import _resolved
-
-    if (key in TrainConfig.DUQ_FIELDS and not cfg.get("duq")) or cfg.get("algo") not in TrainConfig.ALGO_FIELDS.get(
-            key, (cfg.get("algo"),)):
-        return _NOT_READ
-    if key in TrainConfig.PAPER_PREPROCESSING:
-        return _resolved({"algo": cfg.get("algo"), key: cfg.get(key)})[key]
-    return cfg.get(key)
-
-
 def _table1_cell(run: dict) -> tuple[str, str, str]:
     return run["config"]["algo"], _reward(run), run["config"]["env"]
 
@@ -426,10 +409,11 @@ def _mixed_settings(finished: list[dict], cell=_table1_cell, name=_table1_cell_n
         cfg = run["config"]
         values = cells[cell(run)]
         values["steps"].add(run["result"]["steps"])
+        # the settings the run reads, a preprocessing left to the algorithm's paper (None) as it applies it
+        resolved = _resolved(cfg)
         for key in _CELL_SETTINGS:
-            value = _cell_value(cfg, key)
-            if value is not _NOT_READ:
-                values[key].add(json.dumps(value, sort_keys=True))
+            if TrainConfig.reads(cfg["algo"], cfg["duq"], key):
+                values[key].add(json.dumps(resolved.get(key), sort_keys=True))
         if cfg.get("loss_settings") is not None:  # recorded by runs started since it exists
             values["loss_settings"].add(json.dumps(cfg["loss_settings"], sort_keys=True))
         values["dataset generator"].add(f"v{_generator_version(run)}")

@@ -317,14 +317,27 @@ class TrainConfig:
         # None and the value it stands for are the same run
         mine = _resolved(self.to_dict())
         other = _resolved(self.with_defaults(other))
+        duq = self.duq or bool(other.get("duq"))  # a DUQ field differs if either run reads it
         return {
             k: (other.get(k), mine[k])
             for k in mine
             if (resumable or k not in self.RESUMABLE_FIELDS)
-            and self.algo in self.ALGO_FIELDS.get(k, (self.algo,))
-            and (self.duq or other.get("duq") or k not in self.DUQ_FIELDS)
+            and self.reads(self.algo, duq, k)
             and other.get(k) != mine[k]
         }
+
+    @classmethod
+    def reads(cls, algo: str, duq: bool, name: str) -> bool:
+        """Whether a run of ``algo`` (of DUQ's reward or not) reads the field ``name``: not another
+        algorithm's (:attr:`ALGO_FIELDS`), nor a DUQ field (:attr:`DUQ_FIELDS`) of the original reward.
+
+        Examples:
+            >>> TrainConfig.reads("sac", False, "vae_hidden"), TrainConfig.reads("bcq", False, "n_clusters")
+            (False, False)
+            >>> TrainConfig.reads("bcq", True, "vae_hidden"), TrainConfig.reads("bcq", True, "n_clusters")
+            (True, True)
+        """
+        return algo in cls.ALGO_FIELDS.get(name, (algo,)) and (duq or name not in cls.DUQ_FIELDS)
 
     def check_same_run(self, saved: dict[str, Any], where: str | Path) -> None:
         """Raises :class:`ConfigMismatchError` if ``saved`` is another run's configuration.
