@@ -36,10 +36,11 @@ resumption. Here we write the loop out, the way TorchRL's
 # -----------------------------------------------------
 #
 # By default the tutorial trains each agent for 2,000 gradient steps on a
-# 50k-transition dataset: several minutes per agent on one CPU thread (this
-# CQL, ``deactivate_vmap=True`` as below, trains at about 5 updates/s on one
-# thread of our busy 2-core machines, the package's trainer at 4 to 9; no GPU
-# timing has been made yet); far too short for a meaningful score, but
+# 50k-transition dataset: several minutes per agent on one CPU thread (the
+# package's trainer runs this CQL at a median of 6.4 to 7.4 updates/s on one
+# thread of our 2-core machines, by CPU: results/README.md's budget table,
+# from its run files; no GPU timing has been made yet); far too short for a
+# meaningful score, but
 # enough to see the loop work.
 # ``TORCHRL_DUQ_TUTORIAL_FULL=1`` (or ``FULL_RUN = True`` below) switches to
 # the paper's budget: a 1M-transition dataset, 400 epochs of it (its
@@ -155,9 +156,8 @@ print(eval_env)
 # :class:`~torchrl.objectives.SoftUpdate` keeps the target
 # Q networks as a Polyak average of the live ones. ``deactivate_vmap=True``
 # runs the two Q networks one after the other rather than through
-# ``torch.vmap``: the same arithmetic, faster on a CPU at these sizes
-# (1.1 to 1.6x in a probe on our busy machine; the package's trainer does
-# the same).
+# ``torch.vmap``: the same arithmetic, and on a CPU at these sizes faster
+# (the package's trainer does the same).
 
 from tensordict.nn import TensorDictModule
 from torch import nn
