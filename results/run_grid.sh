@@ -12,7 +12,7 @@
 #   nohup setsid bash results/run_grid.sh > runs/grid.out 2>&1 &
 # On a machine held for a fixed time, TIME_LIMIT (e.g. TIME_LIMIT=2h40m) is passed on to each sweep
 # as what is left of it (`sweep --time-limit`): a run starts only if it should finish in time.
-# (needs the four 1M datasets: torchrl-duq dataset make NAME --size 1000000 --seed 0). Commit
+# (needs the grid's four 1M datasets, generator v2: bash results/make_datasets.sh). Commit
 # progress with: bash results/snapshot.sh && git commit -m "..."
 # Bash reads a script as it runs it: replace this file (write a copy, then mv) rather than edit it
 # in place while it runs.

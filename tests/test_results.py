@@ -47,3 +47,40 @@ def test_results_page_is_generated_from_the_run_files(tmp_path, monkeypatch, pag
     assert report["table_path"].read_text() == (ROOT / folder / "table1.md").read_text()
     # Every figure the page shows is committed beside it.
     assert sorted(p.name for p in report["plots"]) == sorted(p.name for p in (ROOT / folder).glob("curves_*.png"))
+
+
+V2_COMMIT = "b8942df"  # the generator of the grid's files (results/make_datasets.sh)
+
+
+def test_make_datasets_makes_the_grids_generator_v2_files(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    import h5py
+
+    has_commit = subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", f"{V2_COMMIT}^{{commit}}"], capture_output=True)
+    if has_commit.returncode != 0:
+        pytest.skip(f"commit {V2_COMMIT} is not in this checkout (a shallow clone)")
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "PYTHON": sys.executable, "SIZE": "300",
+           "DATASETS_ROOT": str(tmp_path / "ds"), "OMP_NUM_THREADS": "1"}
+    script = ["bash", str(ROOT / "results" / "make_datasets.sh"), "hopper"]
+    worktrees = subprocess.run(["git", "-C", str(ROOT), "worktree", "list"], capture_output=True, text=True).stdout
+    out = subprocess.run(script, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    path = tmp_path / "ds" / "hopper-medium.hdf5"
+    with h5py.File(path, "r") as f:
+        meta = json.loads(f.attrs["torchrl_duq"])
+        assert f["rewards"].shape == (300,)
+        # v2's rule: every env cuts its episode where its equal share runs out; 150 rows a worker
+        # are 9-10 steps an env, shorter than any hopper episode, so all 2 x 16 episodes are cut
+        # (v3 would cut one a worker)
+        assert int(f["timeouts"][:].sum()) == 2 * 16 and not f["terminals"][:].any()
+    assert (meta["generator_version"], meta["size"], meta["seed"], meta["workers"]) == (2, 300, 0, 2)
+    assert f"{path}: generator v2, {meta['cpu']}, return mean {meta['return_mean']}" in out.stdout.splitlines()
+    # the grid's hopper runs are listed beside it, none on this 300-row file
+    assert "runs on v2, " in out.stdout and "<- this file" not in out.stdout
+    # a file that is there is kept as it is, and the worktree is gone
+    again = subprocess.run(script, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and f"{path} is there: not made again" in again.stdout
+    assert subprocess.run(["git", "-C", str(ROOT), "worktree", "list"], capture_output=True, text=True).stdout == worktrees
