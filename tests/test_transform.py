@@ -750,11 +750,17 @@ class TestReplayBuffers:
         rb.append_transform(duq)
         shaped = duq(td[:5])
         for data in (shaped, rb.sample()):
-            with pytest.raises(ValueError, match=r"hold \('next', 'reward_original'\).*nothing was written.*td.exclude"):
+            with pytest.raises(ValueError, match=r"hold \('next', 'reward_original'\).*nothing was written.*td.exclude") as error:
                 rb.extend(data)
         assert len(rb) == 100 and ("next", "reward_original") not in rb.storage._storage.keys(True)
-        restored = shaped.set(("next", "reward"), shaped["next", "reward_original"]).exclude(("next", "reward_original"))
-        rb.extend(restored)  # the fix the error names
+        # the fix the error names, run as it is written (its exclude is not in place: it said
+        # td.exclude(...), which left td as it was and the extend refused again)
+        fix = str(error.value).split("Restore the original reward (", 1)[1].split(") before extending", 1)[0]
+        assert fix == "td.set(('next', 'reward'), td.get(('next', 'reward_original'))), then td = td.exclude(('next', 'reward_original'))"
+        scope = {"td": shaped}
+        for statement in fix.split(", then "):
+            exec(statement, scope)
+        rb.extend(scope["td"])
         assert len(rb) == 105
         batch = rb.sample()
         idx = batch["index"]
@@ -916,6 +922,58 @@ class TestReplayBuffers:
         rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(normalised))
         sample_shaped_silently(rb, td, next_group)
 
+    def test_a_fit_through_a_transform_then_put_in_front_of_it_warns_once(self, tmp_path):
+        # fitted through the buffer's ObservationNorm, then inserted before it: DUQ weighed raw states
+        # against centroids of normalised ones, the sampled weights all but one region's, without a word
+        td, _, next_group = hand_built()
+        norm = lambda: ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")])  # noqa: E731
+        rb = full_buffer(td)
+        rb.append_transform(norm())
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        torch.save(duq.state_dict(), tmp_path / "fit.pt")
+        rb.insert_transform(0, duq)
+        with pytest.warns(UserWarning, match=r"The fit clustered the states as ObservationNorm \(writing \('next', 'observation'\)\) "
+                          r"gave them .* in this buffer this DUQTransform weighs them after no transform that writes them") as record:
+            batch = rb.sample()
+        assert len(record) == 1 and record[0].filename == __file__
+        idx = batch["index"]
+        weights = (batch["next", "reward"] / batch["next", "reward_original"]).squeeze(1)
+        assert not torch.allclose(weights, expected_weight(next_group[idx]))  # (the case: wrong weights)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            rb.sample()  # once per fit
+        # the loaded fit knows what it went through (torch.load's weights_only default reads it)
+        loaded = DUQTransform(n_clusters=3)
+        loaded.load_state_dict(torch.load(tmp_path / "fit.pt"))
+        assert loaded.state_dict()["_extra_state"]["fit_through"] == [("ObservationNorm", (("next", "observation"),))]
+        behind = full_buffer(td)
+        behind.append_transform(norm())
+        behind.append_transform(loaded)
+        sample_shaped_silently(behind, td, next_group)  # where its fit read the states: right and silent
+        before = full_buffer(td)
+        before.append_transform(norm())
+        before.insert_transform(0, loaded.clone())
+        with pytest.warns(UserWarning, match="The fit clustered the states as ObservationNorm"):
+            before.sample()
+
+    def test_a_fit_through_a_cast_may_go_before_it(self):
+        # DoubleToFloat left the states as stored: DUQ in front of it weighs the same states
+        from torchrl.envs import DoubleToFloat
+
+        td, _, next_group = hand_built()
+        td = td.double()
+        rb = full_buffer(td)
+        rb.append_transform(DoubleToFloat(in_keys=["observation", ("next", "observation"), ("next", "reward")]))
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        assert duq.state_dict()["_extra_state"]["fit_states"] == "through"
+        rb.insert_transform(0, duq)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            batch = rb.sample()
+        idx = batch["index"]
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1),
+                                   (td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]).double()).float())
+
     def test_keyword_call_as_torchrl_transforms(self):
         # TorchRL's Transform.forward dispatches keyword tensors named after its keys
         td, _, next_group = hand_built()
@@ -1038,8 +1096,70 @@ class TestEnvs:
         duq = DUQTransform(n_clusters=16, features="state_action", seed=0).fit(td)
         norm = ObservationNorm(loc=torch.full((7,), 3.0), scale=torch.full((7,), 0.5), in_keys=["observation"])
         env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(with_reward(duq), norm))
-        with pytest.raises(RuntimeError, match="after ObservationNorm, which follows this DUQTransform and writes \\['observation'\\].*Append the DUQTransform after ObservationNorm"):
+        with pytest.raises(RuntimeError, match="after ObservationNorm, which follows this DUQTransform and writes \\['observation'\\].*Put the DUQTransform after ObservationNorm with a fit of the states as ObservationNorm gives them.*features='state'"):
             env.rollout(2)
+
+    def test_a_fit_of_stored_states_behind_an_envs_state_transform_warns_once(self):
+        # fitted on a buffer's raw states, then put in an env after an ObservationNorm: the buffer's
+        # check warned of that order, the env's said nothing
+        states = torch.randn(4001, 7, generator=torch.Generator().manual_seed(0))
+        data = TensorDict({"observation": states[:-1], "next": {"observation": states[1:], "reward": torch.ones(4000, 1)}}, [4000])
+        duq = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), seed=0).fit(full_buffer(data))
+        norm = lambda: ObservationNorm(loc=torch.full((7,), 3.0), scale=torch.full((7,), 0.5), in_keys=["observation"])  # noqa: E731
+        first = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq.clone(), norm()))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            first.rollout(4)
+        behind = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), norm(), duq))
+        with pytest.warns(UserWarning, match="ObservationNorm comes before this DUQTransform in the env's transforms and writes "
+                          "'observation', but the fit clustered the states as stored") as record:
+            behind.rollout(4)
+        assert len(record) == 1
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            behind.rollout(4)  # once per fit
+
+    def test_a_buffers_duq_is_not_taken_over_by_an_env_or_another_buffer(self):
+        # TransformedEnv(env, duq) took the buffer's DUQ over without a word (TorchRL refuses only a
+        # transform whose env parent is set); the buffer then stored the env's shaped rollouts, and
+        # every later sample failed
+        rollout = TransformedEnv(ContinuousActionVecMockEnv(), RewardScaling(loc=1.0, scale=1.0)).rollout(300, break_when_any_done=False)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(600), batch_size=32)
+        rb.extend(rollout)
+        duq = DUQTransform(n_clusters=8, seed=0).fit(rb)
+        rb.append_transform(duq)
+        for take_over in (lambda: TransformedEnv(ContinuousActionVecMockEnv(), duq),
+                          lambda: TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq)),
+                          lambda: TensorDictReplayBuffer(storage=LazyTensorStorage(10)).append_transform(duq)):
+            with pytest.raises(AttributeError, match=r"held by the transforms of the replay buffer it was fitted on.*duq.clone\(\)"):
+                take_over()
+            assert duq.__dict__["_container"]() is rb.transform  # still the buffer's
+        env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq.clone()))
+        with pytest.raises(ValueError, match="nothing was written"):
+            rb.extend(env.rollout(10))
+        assert len(rb) == 300
+        batch = rb.sample()
+        torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1))
+        # and one an env holds is refused by a buffer (TorchRL's rule)
+        with pytest.raises(AttributeError, match=r"parent of transform .* already set.*clone\(\)"):
+            TensorDictReplayBuffer(storage=LazyTensorStorage(10)).append_transform(env.transform[1])
+        # a Compose of the user's hands it on to the buffer (TorchRL flattens it), and it pickles
+        import pickle
+
+        flat = TensorDictReplayBuffer(storage=LazyTensorStorage(600), batch_size=32)
+        flat.extend(rollout)
+        handed = DUQTransform(n_clusters=8, seed=0).fit(flat)
+        kept = Compose(RewardScaling(loc=0.0, scale=2.0, in_keys=[("next", "reward")]), handed)
+        flat.append_transform(kept)
+        assert flat.transform[1] is handed
+        batch = flat.sample()
+        torch.testing.assert_close(batch["next", "reward_original"], 2 * rollout["next", "reward"][batch["index"]])
+        torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * handed.weight(batch).unsqueeze(-1))
+        assert torch.equal(pickle.loads(pickle.dumps(handed)).weights_, handed.weights_)
+        # taken out of the buffer's transforms, it may go elsewhere
+        rb.transform.pop(0)
+        moved = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq))
+        assert moved.transform[1] is duq and duq.parent is not None
 
     def test_a_bounded_reward_spec_takes_the_shaped_range(self):
         # r * W with W in (0, 1) lies between min(low, 0) and max(high, 0): a spec bounded away from 0
@@ -1544,8 +1664,12 @@ class TestErrors:
         duq = DUQTransform(n_clusters=3)
         with pytest.raises(TypeError, match="Cannot read the states of a ListStorage: fit needs a tensor storage"):
             duq.fit(ListStorage(10))
-        with pytest.raises(TypeError, match="Cannot read the states of a LazyTensorStorage"):
-            duq.fit(LazyTensorStorage(10))  # nothing stored yet
+        for empty in (LazyTensorStorage(10), TensorDictReplayBuffer(storage=LazyTensorStorage(10))):
+            # (it said "Cannot read the states of a LazyTensorStorage: fit needs a tensor storage
+            # (LazyTensorStorage, ...)", naming the storage as both the problem and the fix)
+            with pytest.raises(ValueError, match=r"The buffer is empty \(its LazyTensorStorage holds nothing yet\): "
+                               r"extend it with the dataset \(rb.extend\(td\)\) before fit"):
+                duq.fit(empty)
         plain = LazyTensorStorage(10)
         plain.set(range(4), torch.zeros(4, 2))
         with pytest.raises(TypeError, match="fit needs a storage of TensorDicts, not of plain tensors"):

@@ -71,9 +71,11 @@ class DUQTransform(Transform):
     ``MultiStepTransform`` and no DUQ.
 
     Called on a TensorDict (``duq(td)``), the transform returns a new one that
-    shares ``td``'s tensors except the shaped reward (and the kept original);
-    ``td`` itself is left as it was, as the stored rows are when TorchRL hands
-    a transform the storage's own TensorDict. Use the returned TensorDict.
+    shares ``td``'s tensors except the shaped reward, which is new; the kept
+    original is ``td``'s reward tensor itself (so an in-place edit of it edits
+    ``td``'s, as editing any tensor of a batch would). ``td`` itself is left as it
+    was, as the stored rows are when TorchRL hands a transform the storage's own
+    TensorDict. Use the returned TensorDict.
     In an env, ``weight_on="current"`` with state features records :math:`W(s)` of each
     state under :attr:`state_weight_key` (``"duq_state_weight"``, an observation entry) at
     reset and in each step's output, where DUQ sees the state, and weighs the next step by
@@ -346,8 +348,10 @@ class DUQTransform(Transform):
             "features": self.features,
             "normalize": self.normalize,
             "sigmoid_range": self.sigmoid_range,
-            # what the fit clustered ("stored", "through", "transformed" or None: see fit)
+            # what the fit clustered ("stored", "through", "transformed" or None: see fit), and
+            # the transforms before it that wrote the states it clustered (see _units_writers)
             "fit_states": self.__dict__.get("_fit_states"),
+            "fit_through": self.__dict__.get("_fit_through"),
         }
 
     def set_extra_state(self, state: dict) -> None:
@@ -366,6 +370,9 @@ class DUQTransform(Transform):
         fitted_on = state.get("fit_states")  # (absent from the fits of older code: not known)
         self.__dict__["_fit_states"] = fitted_on
         self.__dict__["_states_transformed"] = fitted_on == "transformed"
+        through = state.get("fit_through", [] if fitted_on == "stored" else None)
+        self.__dict__["_fit_through"] = None if through is None else [(name, tuple(keys)) for name, keys in through]
+        self.__dict__.pop("_warned_units", None)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         extra = state_dict.get(prefix + "_extra_state")
@@ -373,7 +380,7 @@ class DUQTransform(Transform):
             mine = self.get_extra_state()
             # (keys this code does not know, from a later version, are not compared)
             wrong = {k: (v, mine[k]) for k, v in extra.items()
-                     if k in mine and k not in ("sigmoid_range", "fit_states") and mine[k] != v}
+                     if k in mine and k not in ("sigmoid_range", "fit_states", "fit_through") and mine[k] != v}
             if wrong:
                 details = ", ".join(f"{k}={v!r} (this transform: {m!r})" for k, (v, m) in wrong.items())
                 raise ValueError(
@@ -414,9 +421,36 @@ class DUQTransform(Transform):
                 self._buffers[name] = torch.empty_like(value, device=mine.device, dtype=dtype)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
+    def set_container(self, container) -> None:
+        # TorchRL refuses a transform whose parent (an env) is set, but lets an env or another buffer
+        # take over one that a replay buffer's transforms hold: TransformedEnv(env, duq) moved the
+        # buffer's DUQ into the env without a word, and the buffer's guard against shaped rollouts,
+        # which reads "no parent" as "in a buffer", went off with it. A Compose of the user's may
+        # hand it on (TorchRL flattens a Compose appended to another), so the rule is the buffer's:
+        # the DUQ of the buffer it was fitted on stays among that buffer's transforms.
+        rb = self.__dict__.get("_fit_buffer")
+        rb = rb() if rb is not None else None
+        held = getattr(rb, "_transform", None)
+        if held is not None and container is not None:
+            inside = list(_walk(held))
+            if any(t is self for t in inside) and not any(t is container for t in inside):
+                raise AttributeError(
+                    "This DUQTransform is held by the transforms of the replay buffer it was fitted on, and a "
+                    "transform has one container (its checks would read the other's): give the env or the "
+                    "other buffer duq.clone(), a copy with the same fit, or take it out of the buffer first "
+                    "(rb.transform.pop(i))."
+                )
+        super().set_container(container)
+
+    def __getstate__(self) -> dict:
+        state = super().__getstate__()
+        state.pop("_fit_buffer", None)  # a weak reference: for set_container's check only
+        return state
+
     def clone(self) -> "DUQTransform":
         """A copy without parent whose fit is its own (TorchRL's clone shares tensors)."""
         other = super().clone()
+        other.__dict__.pop("_fit_buffer", None)
         for name in _FITTED:
             other._buffers[name] = self._buffers[name].clone()
         return other
@@ -458,10 +492,15 @@ class DUQTransform(Transform):
                 return self._transformed_features(data), None, True
             data = data.storage
         if isinstance(data, Storage):
-            if not isinstance(data, TensorStorage) or not getattr(data, "initialized", False):
+            if not isinstance(data, TensorStorage):
                 raise TypeError(
                     f"Cannot read the states of a {type(data).__name__}: fit needs a tensor "
                     "storage (LazyTensorStorage, LazyMemmapStorage, ...) that holds data."
+                )
+            if not getattr(data, "initialized", False):
+                raise ValueError(
+                    f"The buffer is empty (its {type(data).__name__} holds nothing yet): extend it with the "
+                    "dataset (rb.extend(td)) before fit."
                 )
             stored = data._storage
             if not isinstance(stored, TensorDictBase):
@@ -537,6 +576,13 @@ class DUQTransform(Transform):
             fit_states = "through"
         else:
             fit_states = "stored" if isinstance(data, (ReplayBuffer, Storage)) else None
+        # the transforms the fit's states went through that write them: sampling checks that the
+        # same ones come before this transform (None: units not known, for a TensorDict or tensor)
+        fit_through = None
+        if fit_states is not None:
+            fit_through = self._units_writers(
+                [t for top in self._preceding(data) for t in _walk(top)] if isinstance(data, ReplayBuffer) else []
+            )
         self._check_cache_target(storage_td)
         if x.shape[0] == 0:
             raise ValueError("The dataset is empty: fit needs at least n_clusters states.")
@@ -608,6 +654,11 @@ class DUQTransform(Transform):
         # what sampling weighs, so extend writes none either (kept by a clone and in the state_dict)
         self.__dict__["_states_transformed"] = transformed
         self.__dict__["_fit_states"] = fit_states
+        self.__dict__["_fit_through"] = fit_through
+        if isinstance(data, ReplayBuffer):
+            self.__dict__["_fit_buffer"] = weakref.ref(data)
+        else:
+            self.__dict__.pop("_fit_buffer", None)
         for said in ("_warned_units", "_warned_stale"):  # a new fit is warned about afresh
             self.__dict__.pop(said, None)
         if codes is not None:
@@ -999,7 +1050,7 @@ class DUQTransform(Transform):
     def _restore_hint(self) -> str:
         key = self.original_reward_key
         return (f"restore the original reward (td.set({self.reward_key!r}, td.get({key!r})), then "
-                f"td.exclude({key!r}))")
+                f"td = td.exclude({key!r}))")
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.parent is None and self._shaped_before(tensordict):
@@ -1103,37 +1154,83 @@ class DUQTransform(Transform):
                         f"weight_on='current' reads each step's state s from the env's input, after "
                         f"{type(t).__name__}, which follows this DUQTransform and writes "
                         f"{sorted(map(str, written & keys))}: s would be weighed in other units than the "
-                        f"s' it was fitted on. Append the DUQTransform after {type(t).__name__}."
+                        f"s' it was fitted on. Put the DUQTransform after {type(t).__name__} with a fit of the "
+                        f"states as {type(t).__name__} gives them (fit a buffer whose transforms hold it), or "
+                        "weigh states alone (features='state'), whose W(s) is recorded where DUQ sees s."
                     )
 
-    def _check_units_before_me(self) -> None:
-        # A fit of a buffer's stored states, now behind a transform that writes the states it
-        # weighs (an ObservationNorm appended before it after the fit): the weights would place
-        # transformed states among centroids of the stored ones. The cluster column's check
-        # catches it where there is a column; this catches it without one (memory-mapped and
-        # locked storages, a buffer extended with labels off), from the transforms' out_keys.
-        # Said once per fit; a fit through transforms (which changed the states or not), or of a
-        # TensorDict, is not checked: the transforms it went through may write the states.
-        if self.__dict__.get("_fit_states") != "stored" or self.__dict__.get("_warned_units"):
-            return
-        keys = {unravel_key(self._feature_key(self.state_key))}
+    def _units_keys(self, in_env: bool) -> set:
+        # the entries whose units the weights depend on: the weighed state (and the action, for
+        # state-action features), as the buffer's transforms or the env's name them
+        keys = {self._feature_key(self.state_key)}
         if self.features == "state_action":
-            keys.add(unravel_key(self.action_key))
-        for container, node in self._holding_composes():
-            for t in _walk_siblings(container, node, before=True):
-                written = {unravel_key(k) for k in getattr(t, "out_keys", None) or ()} & keys
-                if written and not isinstance(t, DUQTransform):
-                    self.__dict__["_warned_units"] = self.__dict__["_warned_stale"] = True
-                    warnings.warn(
-                        f"{type(t).__name__} comes before this DUQTransform in the buffer's transforms "
-                        f"and writes {', '.join(sorted(map(repr, written)))}, but the fit clustered the states as "
-                        "stored: the weights place transformed states among centroids of untransformed "
-                        "ones. Fit again after adding it (fit(rb) clusters the states as the buffer's "
-                        "transforms give them), or put it after DUQ.",
-                        UserWarning,
-                        stacklevel=_user_stacklevel(),
-                    )
-                    return
+            keys.add(self.action_key)
+        return {unravel_key(self._env_key(k) if in_env else k) for k in keys}
+
+    def _units_writers(self, transforms, in_env: bool = False) -> list[tuple[str, tuple]]:
+        # (type name, entries written) of each transform that writes what the weights read, in
+        # the order given (Composes through their contents, DUQTransforms left out)
+        from torchrl.envs.transforms import Compose
+
+        keys, out = self._units_keys(in_env), []
+        for t in transforms:
+            if isinstance(t, (DUQTransform, Compose)):
+                continue
+            written = {unravel_key(k) for k in getattr(t, "out_keys", None) or ()} & keys
+            if written:
+                out.append((type(t).__name__, tuple(sorted(written, key=str))))
+        return out
+
+    def _check_units_before_me(self) -> None:
+        # Are the states this transform weighs in the units of its fit? The fit recorded the
+        # transforms its states went through that write them (none for a fit of the stored
+        # states); those that now come before it in the buffer's or env's transforms should be the
+        # same: an ObservationNorm appended before it after a fit of the stored states, a DUQ
+        # fitted through one and then inserted in front of it, or a fit of a buffer's states used
+        # in an env behind an ObservationNorm would place states of other units among the
+        # centroids. A fit through transforms that did not change the states ("through": a cast)
+        # is only warned of a writer it did not go through. The cluster column's check catches a
+        # fit of the stored states where there is a column; this catches the rest, from the
+        # transforms' out_keys. Said once per fit; the fit of a TensorDict or tensor, whose units
+        # are not known, and a transform called on a TensorDict of its own are not checked.
+        then = self.__dict__.get("_fit_through")
+        if then is None or self.__dict__.get("_warned_units"):
+            return
+        composes = list(self._holding_composes())
+        if not composes:
+            return
+        in_env = self.parent is not None
+        before = [t for container, node in reversed(composes) for t in _walk_siblings(container, node, before=True)]
+        now = self._units_writers(before, in_env)
+        if in_env:  # recorded in the buffer's names
+            then = [(name, tuple(sorted({unravel_key(self._env_key(k)) for k in keys}, key=str))) for name, keys in then]
+        if self.__dict__.get("_fit_states") == "transformed":
+            if now == then:
+                return
+        elif all(w in then for w in now):
+            return
+        self.__dict__["_warned_units"] = self.__dict__["_warned_stale"] = True
+        where = "env" if in_env else "buffer"
+        if not then:
+            name, written = now[0]
+            message = (
+                f"{name} comes before this DUQTransform in the {where}'s transforms and writes "
+                f"{', '.join(map(repr, written))}, but the fit clustered the states as stored: the weights place "
+                "transformed states among centroids of untransformed ones. Fit again after adding it (fit(rb) "
+                "clusters the states as the buffer's transforms give them), or put it after DUQ."
+            )
+        else:
+            def names(writers):
+                return ", ".join(f"{name} (writing {', '.join(map(repr, keys))})" for name, keys in writers)
+
+            message = (
+                f"The fit clustered the states as {names(then)} gave them (fit(rb) runs the buffer's "
+                f"transforms before DUQ), but in this {where} this DUQTransform weighs them after "
+                f"{names(now) if now else 'no transform that writes them'}: the weights place states of other "
+                "units among the centroids. Put DUQ back after the transforms its fit went through, or fit it "
+                "again on states as the transforms before it here give them."
+            )
+        warnings.warn(message, UserWarning, stacklevel=_user_stacklevel())
 
     def _holding_composes(self) -> Iterator[tuple[Any, Any]]:
         # (compose, node) for each Compose holding this transform, innermost first: node is this
@@ -1197,6 +1294,7 @@ class DUQTransform(Transform):
     def _weigh_step(self, next_tensordict: TensorDictBase, weights: torch.Tensor) -> TensorDictBase:
         # the step's reward times ``weights`` (W of the state it is weighed by)
         self._check_once_in_env()
+        self._check_units_before_me()
         reward_key = self._env_key(self.reward_key)
         reward = _get(next_tensordict, reward_key)
         return self._reshape_reward(
