@@ -973,6 +973,17 @@ class TestReplayBuffers:
         idx = batch["index"]
         torch.testing.assert_close(batch["next", "reward"].squeeze(1),
                                    (td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]).double()).float())
+        # nor is a cast added before a fit of the stored states (it warned, calling right weights wrong)
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        rb.append_transform(DoubleToFloat(in_keys=["observation", ("next", "observation"), ("next", "reward")]))
+        rb.append_transform(duq)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            batch = rb.sample()
+        idx = batch["index"]
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1),
+                                   (td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]).double()).float())
 
     def test_keyword_call_as_torchrl_transforms(self):
         # TorchRL's Transform.forward dispatches keyword tensors named after its keys

@@ -1169,12 +1169,13 @@ class DUQTransform(Transform):
 
     def _units_writers(self, transforms, in_env: bool = False) -> list[tuple[str, tuple]]:
         # (type name, entries written) of each transform that writes what the weights read, in
-        # the order given (Composes through their contents, DUQTransforms left out)
-        from torchrl.envs.transforms import Compose
+        # the order given (Composes through their contents, DUQTransforms left out, and casts:
+        # DoubleToFloat, which a Gymnasium MuJoCo env usually gets, leaves the values as they are)
+        from torchrl.envs.transforms import Compose, DTypeCastTransform
 
         keys, out = self._units_keys(in_env), []
         for t in transforms:
-            if isinstance(t, (DUQTransform, Compose)):
+            if isinstance(t, (DUQTransform, Compose, DTypeCastTransform)):
                 continue
             written = {unravel_key(k) for k in getattr(t, "out_keys", None) or ()} & keys
             if written:
