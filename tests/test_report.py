@@ -900,3 +900,28 @@ def test_reading_sentences_hold_for_equal_shares_a_zero_score_and_no_gain():
             "with one seed of a reward); the difference exceeds the sum of the two cells' sample SDs (ddof = 1, "
             "cells of 2 or more seeds each) in 0 of those and, the other way, DUQ is clearly lower in 1.") in text
     assert "- DUQ hurts beyond the seeds' spread: CQL on ant (-6.0)." in text
+
+
+def test_cql_with_alpha_fixed_is_read_beside_table1s_cql(tmp_path, monkeypatch):
+    # the diagnostic grid's runs have a page of their own; the main page's reading gives their scores
+    # beside Table 1's CQL, since they bear on that row
+    monkeypatch.chdir(tmp_path)
+    fake_run("runs", "walker2d", "cql", False, 0, [0.5, 1.0], steps=20)
+    fake_run("runs", "walker2d", "cql", False, 1, [0.5, 3.0], steps=20)
+    fake_run("runs", "walker2d", "cql", True, 0, [0.5, 2.0], steps=20)
+    fixed = {"loss_kwargs": {"with_lagrange": False}, "steps": 20}
+    fake_run("fixed", "walker2d", "cql", False, 0, [5.0, 20.0], **fixed)
+    fake_run("fixed", "walker2d", "cql", True, 0, [5.0, 7.5], **fixed)
+    fake_run("fixed", "walker2d", "cql", True, 1, [5.0], finished=False, **fixed)
+    grid = tmp_path / "fixed.yaml"
+    grid.write_text("out_dir: fixed\nbase: {algo: cql, dataset: walker2d-medium, steps: 20, loss_kwargs: {with_lagrange: false}}\n"
+                    "grid: {duq: [false, true], seed: [0, 1]}\n")
+    line = ("- CQL with α' fixed at 1 (`with_lagrange: false`, as d3rlpy's D4RL script has it; the runs of "
+            f"`{grid}`, not in Table 1), final score: walker2d original 20 (n=1), DUQ 7.5 (n=1); Table 1's CQL "
+            "(α' tuned) on the same environments: walker2d original 2 (n=2), DUQ 2 (n=1). With fewer than 3 seeds "
+            "a cell, a diagnostic, not a result.")
+    page = write_report("runs", "out", grids=[str(grid)])["readme_path"].read_text()
+    assert line in page.splitlines()
+    # on the diagnostic's own page its runs are Table 1's: no such line
+    page = write_report("fixed", "out2", grids=[str(grid)])["readme_path"].read_text()
+    assert "fixed at 1" not in page and "| CQL | original | **20.00 (n=1)** |" in page.splitlines()

@@ -1059,6 +1059,32 @@ def _multiplier_reading(runs: list[dict]) -> list[str]:
             f"these runs do not."]
 
 
+def _fixed_alpha_reading(finished: list[dict], scores: dict, grids=()) -> list[str]:
+    """The final scores of CQL with α' fixed (``with_lagrange: false``) in ``grids`` whose runs are
+    not on this page (its diagnostic grid has a page of its own), beside this page's CQL."""
+    here = {Path(run["dir"]).resolve() for run in finished}
+    ends, where = defaultdict(list), []
+    for grid in grids:
+        for run in _current(collect_grid_runs(grid)):
+            cfg = run["config"]
+            if (run["result"] is None or Path(run["dir"]).resolve() in here or cfg["algo"] != "cql"
+                    or (cfg.get("loss_kwargs") or {}).get("with_lagrange", True)):
+                continue
+            ends[cfg["env"], _reward(run)].append(run["result"]["final_score"])
+            if str(grid) not in where:
+                where.append(str(grid))
+    if not ends:
+        return []
+    tuned = {(env, reward): scores["cql", reward, env] for env in {env for env, _ in ends} for reward in REWARDS
+             if ("cql", reward, env) in scores}
+    line = (f"- CQL with α' fixed at 1 (`with_lagrange: false`, as d3rlpy's D4RL script has it; the runs of "
+            f"{', '.join(f'`{g}`' for g in where)}, not in Table 1), final score: {_env_reward_means(ends)}")
+    if tuned:
+        line += f"; Table 1's CQL (α' tuned) on the same environments: {_env_reward_means(tuned)}"
+    few = max(len(v) for v in ends.values()) < 3
+    return [line + (". With fewer than 3 seeds a cell, a diagnostic, not a result." if few else ".")]
+
+
 def _reward_scale(run: dict) -> float | None:
     """The reward scale ``run``'s algorithm fitted (IQL), ``None`` where it fits none or has not finished."""
     return ((run["result"] or {}).get("preprocess") or {}).get("reward_scale")
@@ -1425,7 +1451,8 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     if curve_envs:
         parts.append("## Learning curves\n")
         parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
-    extra = _level_reading(finished, scores) + _multiplier_reading(finished) + _reward_scale_reading(finished)
+    extra = _level_reading(finished, scores) + _multiplier_reading(finished) + _fixed_alpha_reading(finished, scores, grids)
+    extra += _reward_scale_reading(finished)
     extra += [line for sweep in sweeps for line in _sweep_reading(list(sweep), scores, finished)]
     extra += _restart_reading(all_runs)
     parts += ["## Reading\n", _reading(rows, statuses, all_runs, extra)]
