@@ -16,9 +16,10 @@ from torchrl_duq.data.coverage import plot_coverage, project_2d
 def hopper_file(tmp_path):
     n = 300
     rng = np.random.default_rng(0)
+    states = rng.normal(size=(n + 1, 11))  # one episode: each row starts where the last one led
     tr = dict(
-        observations=rng.normal(size=(n, 11)), actions=rng.uniform(-1, 1, (n, 3)), rewards=rng.normal(size=n),
-        terminals=np.eye(n, dtype=bool)[-1], timeouts=np.zeros(n, bool), next_observations=rng.normal(size=(n, 11)),
+        observations=states[:-1], actions=rng.uniform(-1, 1, (n, 3)), rewards=rng.normal(size=n),
+        terminals=np.eye(n, dtype=bool)[-1], timeouts=np.zeros(n, bool), next_observations=states[1:],
     )
     return write_d4rl(tmp_path / "hopper-medium.hdf5", tr, {"env": "hopper", "name": "hopper-medium"})
 

@@ -266,6 +266,16 @@ def test_an_arrow_minari_dataset_is_named_as_such(tmp_path):
         load_dataset(folder)
 
 
+def test_an_arrow_minari_dataset_asked_for_by_id_is_named_as_such(tmp_path, monkeypatch):
+    # by its id under Minari's root it was "Unknown dataset ...: no Minari dataset of that id"
+    folder = tmp_path / "mujoco" / "hopper" / "medium-v0"
+    (folder / "data").mkdir(parents=True)
+    (folder / "data" / "metadata.json").write_text(json.dumps({"dataset_id": "mujoco/hopper/medium-v0", "data_format": "arrow"}))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    with pytest.raises(DatasetError, match=rf"{folder} is a Minari dataset stored as 'arrow'"):
+        load_dataset("mujoco/hopper/medium-v0", root=tmp_path / "ours")
+
+
 def test_validate_transitions_leaves_the_callers_arrays(tmp_path):
     from torchrl_duq.data.formats import validate_transitions
 
@@ -366,9 +376,10 @@ def test_minari_dict_observations_are_refused(tmp_path):
 @pytest.mark.parametrize("width", [111, 105])  # D4RL's Ant-v3 layout; Gymnasium's Ant-v5 (Minari's)
 def test_ant_contact_forces_cut_to_27(tmp_path, width):
     n, info = 6, env_info("ant")
+    states = np.random.randn(n + 1, width)  # one episode
     tr = dict(
-        observations=np.random.randn(n, width), actions=np.zeros((n, 8)), rewards=np.ones(n),
-        terminals=np.zeros(n, bool), timeouts=np.eye(n, dtype=bool)[-1], next_observations=np.random.randn(n, width),
+        observations=states[:-1], actions=np.zeros((n, 8)), rewards=np.ones(n),
+        terminals=np.zeros(n, bool), timeouts=np.eye(n, dtype=bool)[-1], next_observations=states[1:],
     )
     path = write_d4rl(tmp_path / "ant-medium-v2.hdf5", tr)  # no metadata: the env comes from the name
     td = _storage(load_dataset(path))
@@ -407,6 +418,38 @@ def test_dataset_info_counts_the_episodes_a_file_keeps(tmp_path):
         f["timeouts"] = np.arange(1003) == 999
     info = dataset_info(path, env="hopper")
     assert (info["episodes"], info["episodes_cut_short"], info["return_range_complete_episodes"]) == (2, 0, [3.0, 999.0])
+
+
+def test_d4rl_episode_ends_no_flag_marks_are_found_from_the_next_states(tmp_path):
+    # D4RL's medium-replay files flag timeouts where 1000 steps were sampled, not at every episode's
+    # end: a file with next_observations numbered two episodes as one where no flag marked the break
+    from torchrl_duq.data import dataset_info
+    from torchrl_duq.data.formats import read_d4rl
+
+    obs = np.array([0, 1, 2, 10, 11, 12], dtype=np.float32)[:, None].repeat(OBS, 1)
+    nxt = np.array([1, 2, 3, 11, 12, 13], dtype=np.float32)[:, None].repeat(OBS, 1)  # row 2 leads to 3, not to 10
+    path = tmp_path / "hopper-medium-replay-v2.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"], f["next_observations"] = obs, nxt
+        f["actions"] = np.zeros((6, ACT), np.float32)
+        f["rewards"] = np.arange(6.0, dtype=np.float32)
+        f["terminals"] = np.zeros(6, bool)
+        f["timeouts"] = np.zeros(6, bool)
+    with pytest.warns(RuntimeWarning, match="1 rows end an episode that no terminal or timeout marks.*marked truncated"):
+        arrays, _ = read_d4rl(path)
+    assert arrays["episode"].tolist() == [0, 0, 0, 1, 1, 1]
+    assert arrays["timeouts"].tolist() == [False, False, True, False, False, False]
+    assert arrays["next_observations"][:, 0].tolist() == nxt[:, 0].tolist()  # the rows as stored
+    with pytest.warns(RuntimeWarning):
+        info = dataset_info(path, env="hopper")
+    assert (info["episodes"], info["return_range"]) == (2, [3.0, 12.0])
+    # a file whose rows continue where no flag is set is read as before, silently
+    with h5py.File(path, "a") as f:
+        f["observations"][3] = nxt[2]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        arrays, _ = read_d4rl(path)
+    assert arrays["episode"].tolist() == [0] * 6 and not arrays["timeouts"].any()
 
 
 def test_d4rl_without_next_observations(tmp_path):
@@ -568,9 +611,10 @@ def test_d4rl_own_file_names_name_the_environment(tmp_path):
     n = 6
     for name, obs_dim, act_dim, env in (("hopper_medium-v2.hdf5", OBS, ACT, "hopper"),
                                         ("walker2d_medium_replay-v2.hdf5", 17, 6, "walker2d")):
+        states = np.random.randn(n + 1, obs_dim)  # one episode
         tr = dict(
-            observations=np.random.randn(n, obs_dim), actions=np.zeros((n, act_dim)), rewards=np.ones(n),
-            terminals=np.zeros(n, bool), timeouts=np.eye(n, dtype=bool)[-1], next_observations=np.random.randn(n, obs_dim),
+            observations=states[:-1], actions=np.zeros((n, act_dim)), rewards=np.ones(n),
+            terminals=np.zeros(n, bool), timeouts=np.eye(n, dtype=bool)[-1], next_observations=states[1:],
         )
         rb = load_dataset(write_d4rl(tmp_path / name, tr))
         assert rb.metadata["env"] == env and len(rb) == n

@@ -135,6 +135,12 @@ def _read(path: Path, dset):
 def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: dict | None = None) -> Path:
     """Writes transitions to a D4RL-style HDF5 file (observations and rewards as float32, as D4RL's).
 
+    The observations are written as given: an ant dataset made here holds Gymnasium's
+    ``Ant-v5`` states, 27 values without the contact forces, where D4RL's ``ant-*-v2``
+    files hold gym's ``Ant-v2`` 111 (the last 84 zero), so D4RL's own ``get_dataset``,
+    which checks the shape against its env, refuses such a file; :func:`read_d4rl`
+    reads both (it cuts D4RL's to 27).
+
     Args:
         path (str or Path): the ``.hdf5`` file; its parent is created.
         transitions (dict): the arrays of :data:`TRANSITION_KEYS` (``episode`` is optional).
@@ -228,7 +234,10 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     Files with them (v2, ours) keep every row: a timeout's transition keeps its
     true next state and comes out truncated, not terminated (TorchRL's losses
     bootstrap through it), where ``qlearning_dataset`` drops it and d3rlpy
-    therefore trains on a few hundred fewer transitions per million.
+    therefore trains on a few hundred fewer transitions per million. A row whose
+    next row does not start from its next state ends its episode even where no
+    flag says so (D4RL's medium-replay files, D4RL issue #162): it comes out
+    truncated, with a warning, as IQL's ``split_into_trajectories`` splits there.
 
     Files without ``timeouts`` (some of D4RL's v0 files) need ``max_episode_steps``:
     an episode that has not terminated is cut at its ``max_episode_steps``-th step,
@@ -307,6 +316,24 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
                 stacklevel=2,
             )
             out["timeouts"] = out["timeouts"] | missed
+    if "episode" not in out and "next_observations" in out and len(out["observations"]) > 1:
+        # an episode end no flag marks: the next row does not start from this row's next state
+        # (D4RL's medium-replay files flag a timeout where 1000 steps were sampled, not where an
+        # episode hit the limit, D4RL issue #162). It ends its episode there, truncated, as IQL's
+        # split_into_trajectories splits it; else two episodes would be numbered as one
+        obs, nxt = out["observations"], out["next_observations"]
+        gap = np.append((obs[1:] != nxt[:-1]).reshape(len(obs) - 1, -1).any(1), False)
+        unmarked = gap & ~(out["terminals"] | out["timeouts"])
+        if unmarked.any():
+            import warnings
+
+            warnings.warn(
+                f"{path}: {int(unmarked.sum())} rows end an episode that no terminal or timeout marks (the next "
+                "row does not start from their next state): each ends its episode there, marked truncated.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            out["timeouts"] = out["timeouts"] | unmarked
     if "episode" not in out:
         ends = out["terminals"] | out["timeouts"]
         out["episode"] = _episodes_of(ends)

@@ -53,13 +53,7 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
         if minari_data_file(path).exists():
             return "minari", path
         not_minari = f"{path} is a directory but not a Minari dataset (no data/main_data.hdf5 in it)"
-        fmt = _minari_format(path)
-        if fmt is not None and fmt != "hdf5":
-            raise DatasetError(
-                f"{path} is a Minari dataset stored as {fmt!r}; torchrl_duq reads Minari's HDF5 format only. "
-                "Make it with data_format='hdf5' (minari.DataCollector or minari.create_dataset_from_buffers), "
-                "or write its transitions to a D4RL .hdf5 file (torchrl_duq.data.write_d4rl)."
-            )
+        _check_minari_format(path)
     name = str(name_or_path)
     try:
         paths = dataset_paths(name, root)
@@ -73,6 +67,7 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
     for minari_root in _minari_roots(root):
         if minari_data_file(minari_root / name).exists():
             return "minari", minari_root / name
+        _check_minari_format(minari_root / name)  # a dataset of that id, in a format not read here
     if not_minari is not None:  # a folder named like the dataset, and no dataset of that name
         raise FileNotFoundError(f"{not_minari}, and no dataset of that name was found either.")
     if paths is None:
@@ -84,6 +79,16 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
         f"Dataset {name!r} has not been made yet (looked for {paths['d4rl']} and {paths['minari']}). "
         f"Make it with `torchrl-duq dataset make {name}` or torchrl_duq.data.make_dataset({name!r}, size=...)."
     )
+
+
+def _check_minari_format(folder: Path) -> None:
+    fmt = _minari_format(folder)
+    if fmt is not None and fmt != "hdf5":
+        raise DatasetError(
+            f"{folder} is a Minari dataset stored as {fmt!r}; torchrl_duq reads Minari's HDF5 format only. "
+            "Make it with data_format='hdf5' (minari.DataCollector or minari.create_dataset_from_buffers), "
+            "or write its transitions to a D4RL .hdf5 file (torchrl_duq.data.write_d4rl)."
+        )
 
 
 def _minari_format(folder: Path) -> str | None:
