@@ -956,28 +956,26 @@ class TestReplayBuffers:
         with pytest.warns(UserWarning, match="The fit clustered the states as ObservationNorm"):
             before.sample()
 
-    def test_a_fit_through_a_cast_may_go_before_it(self):
-        # DoubleToFloat left the states as stored: DUQ in front of it weighs the same states
+    @pytest.mark.parametrize("fitted", ["through the cast", "before the cast came"])
+    def test_a_cast_is_no_change_of_units(self, fitted):
+        # DoubleToFloat leaves the states as stored: a DUQ fitted through it may go in front of it,
+        # and one added before a DUQ fitted on the stored states is not warned about (it was, calling
+        # right weights wrong)
         from torchrl.envs import DoubleToFloat
 
         td, _, next_group = hand_built()
         td = td.double()
         rb = full_buffer(td)
-        rb.append_transform(DoubleToFloat(in_keys=["observation", ("next", "observation"), ("next", "reward")]))
+        cast = lambda: DoubleToFloat(in_keys=["observation", ("next", "observation"), ("next", "reward")])  # noqa: E731
+        if fitted == "through the cast":
+            rb.append_transform(cast())
         duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
-        assert duq.state_dict()["_extra_state"]["fit_states"] == "through"
-        rb.insert_transform(0, duq)
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")
-            batch = rb.sample()
-        idx = batch["index"]
-        torch.testing.assert_close(batch["next", "reward"].squeeze(1),
-                                   (td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]).double()).float())
-        # nor is a cast added before a fit of the stored states (it warned, calling right weights wrong)
-        rb = full_buffer(td)
-        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
-        rb.append_transform(DoubleToFloat(in_keys=["observation", ("next", "observation"), ("next", "reward")]))
-        rb.append_transform(duq)
+        assert duq.state_dict()["_extra_state"]["fit_states"] == ("through" if fitted == "through the cast" else "stored")
+        if fitted == "through the cast":
+            rb.insert_transform(0, duq)
+        else:
+            rb.append_transform(cast())
+            rb.append_transform(duq)
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             batch = rb.sample()
