@@ -1,6 +1,7 @@
 """DUQTransform: exact values on hand-built data, and TorchRL's transform test matrix."""
 import copy
 import math
+import re
 import warnings
 
 import pytest
@@ -983,6 +984,51 @@ class TestReplayBuffers:
         torch.testing.assert_close(batch["next", "reward"].squeeze(1),
                                    (td["next", "reward"][idx].squeeze(1) * expected_weight(next_group[idx]).double()).float())
 
+    def test_a_transform_of_the_states_alone_or_the_next_states_alone_is_refused_at_fit(self):
+        # the fit clusters s as the transforms give it, sampling weighs s': an ObservationNorm of
+        # "observation" alone (copied from an env, where it covers s') gave weights of raw s' among
+        # normalised centroids, without a word
+        td, _, _ = hand_built()
+        for keys, which, other in ((["observation"], "'observation'", "('next', 'observation')"),
+                                   ([("next", "observation")], "('next', 'observation')", "'observation'")):
+            rb = full_buffer(td)
+            rb.append_transform(ObservationNorm(loc=5.0, scale=0.1, in_keys=keys))
+            duq = DUQTransform(n_clusters=3, seed=0)
+            with pytest.raises(ValueError, match=rf"change {re.escape(which)} but not {re.escape(other)}: the fit clusters the "
+                               r"states 'observation' and each sample weighs its next states \('next', 'observation'\).*"
+                               r"Give the transform both keys"):
+                duq.fit(rb)
+            assert not duq.is_fitted and ("next", "duq_cluster") not in rb.storage._storage.keys(True)
+        # weighing the current state, the fit's and the weights' states are the same: fitted as the transform gives them
+        rb = full_buffer(td)
+        rb.append_transform(ObservationNorm(loc=5.0, scale=0.1, in_keys=["observation"]))
+        duq = DUQTransform(n_clusters=3, seed=0, weight_on="current").fit(rb)
+        assert duq.state_dict()["_extra_state"]["fit_states"] == "transformed"
+
+    def test_a_fit_refitted_on_another_buffer_stays_in_the_first(self):
+        td, _, _ = hand_built()
+        first, second = full_buffer(td), full_buffer(td.clone())
+        duq = DUQTransform(n_clusters=3, seed=0).fit(first)
+        first.append_transform(duq)
+        duq.fit(second)  # refitted, still held by the first
+        with pytest.raises(AttributeError, match="held by the transforms of a replay buffer it was fitted on"):
+            second.append_transform(duq)
+        with pytest.raises(AttributeError, match="held by the transforms of a replay buffer it was fitted on"):
+            TransformedEnv(ContinuousActionVecMockEnv(), duq)
+
+    def test_a_stored_fit_saved_before_fit_through_was_recorded_is_checked_as_one(self):
+        # state_dicts of the code before this change hold fit_states and no fit_through
+        td, _, _ = hand_built()
+        state = DUQTransform(n_clusters=3, seed=0).fit(full_buffer(td)).state_dict()
+        state["_extra_state"] = {k: v for k, v in state["_extra_state"].items() if k != "fit_through"}
+        loaded = DUQTransform(n_clusters=3)
+        loaded.load_state_dict(state)
+        rb = full_buffer(td)
+        rb.append_transform(ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")]))
+        rb.append_transform(loaded)
+        with pytest.warns(UserWarning, match="ObservationNorm comes before this DUQTransform.*clustered the states as stored"):
+            rb.sample()
+
     def test_keyword_call_as_torchrl_transforms(self):
         # TorchRL's Transform.forward dispatches keyword tensors named after its keys
         td, _, next_group = hand_built()
@@ -1121,7 +1167,8 @@ class TestEnvs:
             first.rollout(4)
         behind = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), norm(), duq))
         with pytest.warns(UserWarning, match="ObservationNorm comes before this DUQTransform in the env's transforms and writes "
-                          "'observation', but the fit clustered the states as stored") as record:
+                          "'observation', and the fit clustered a buffer's states as they were stored: unless they were "
+                          "stored in the units ObservationNorm gives") as record:
             behind.rollout(4)
         assert len(record) == 1
         with warnings.catch_warnings():
@@ -1140,7 +1187,7 @@ class TestEnvs:
         for take_over in (lambda: TransformedEnv(ContinuousActionVecMockEnv(), duq),
                           lambda: TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq)),
                           lambda: TensorDictReplayBuffer(storage=LazyTensorStorage(10)).append_transform(duq)):
-            with pytest.raises(AttributeError, match=r"held by the transforms of the replay buffer it was fitted on.*duq.clone\(\)"):
+            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer it was fitted on.*duq.clone\(\)"):
                 take_over()
             assert duq.__dict__["_container"]() is rb.transform  # still the buffer's
         env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq.clone()))
@@ -1169,6 +1216,37 @@ class TestEnvs:
         rb.transform.pop(0)
         moved = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq))
         assert moved.transform[1] is duq and duq.parent is not None
+
+    def test_an_env_checks_the_units_a_buffers_fit_went_through(self):
+        # a fit through the buffer's ObservationNorm (of s and s', the buffer's names) in an env:
+        # silent behind the same norm of "observation" (the env's name), warned of without it; a
+        # rename the buffer needed is no change of units; a clone is warned of afresh
+        from torchrl.envs import RenameTransform
+
+        states = torch.randn(4001, 7, generator=torch.Generator().manual_seed(0))
+        data = TensorDict({"obs": states[:-1], "next": {"obs": states[1:], "reward": torch.ones(4000, 1)}}, [4000])
+        loc, scale = torch.full((7,), 3.0), torch.full((7,), 0.5)
+        rb = full_buffer(data)
+        rb.append_transform(RenameTransform(["obs", ("next", "obs")], ["observation", ("next", "observation")]))
+        rb.append_transform(ObservationNorm(loc=loc, scale=scale, in_keys=["observation", ("next", "observation")]))
+        duq = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), seed=0).fit(rb)
+        assert duq.state_dict()["_extra_state"]["fit_through"] == [("ObservationNorm", (("next", "observation"),))]
+        env = lambda *ts: TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), *ts))  # noqa: E731
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            env(ObservationNorm(loc=loc, scale=scale, in_keys=["observation"]), duq.clone()).rollout(4)
+        with pytest.warns(UserWarning, match=r"The fit clustered the states as ObservationNorm \(writing 'observation'\) gave "
+                          r"them .* in this env this DUQTransform weighs them after no transform that writes them"):
+            env(duq.clone()).rollout(4)
+        # a fit of the stored states, warned of in the buffer, is warned of again in the env by its clone
+        stored = full_buffer(data.rename_key_(("next", "obs"), ("next", "observation")).rename_key_("obs", "observation"))
+        plain = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), seed=0).fit(stored)
+        stored.append_transform(ObservationNorm(loc=loc, scale=scale, in_keys=["observation", ("next", "observation")]))
+        stored.append_transform(plain)
+        with pytest.warns(UserWarning, match="clustered the states as stored"):
+            stored.sample()
+        with pytest.warns(UserWarning, match="clustered a buffer's states as they were stored"):
+            env(ObservationNorm(loc=loc, scale=scale, in_keys=["observation"]), plain.clone()).rollout(4)
 
     def test_a_bounded_reward_spec_takes_the_shaped_range(self):
         # r * W with W in (0, 1) lies between min(low, 0) and max(high, 0): a spec bounded away from 0

@@ -12,7 +12,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Bounded, Composite
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import CatTensors, Compose, DTypeCastTransform, RenameTransform, Transform
 
 from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
 from torchrl_duq.functional import (
@@ -26,6 +26,9 @@ from torchrl_duq.functional import (
 from torchrl_duq.kmeans import check_backend, check_finite, check_seed, fit_centers
 
 __all__ = ["DUQTransform"]
+
+#: transforms that write the states without changing their values (the units check skips them)
+_UNITS_KEPT = (Compose, DTypeCastTransform, RenameTransform, CatTensors)
 
 _FITTED = ("loc_", "scale_", "cluster_centers_", "counts_", "weights_", "inertia_", "n_iter_", "fit_token_")
 
@@ -427,30 +430,34 @@ class DUQTransform(Transform):
         # buffer's DUQ into the env without a word, and the buffer's guard against shaped rollouts,
         # which reads "no parent" as "in a buffer", went off with it. A Compose of the user's may
         # hand it on (TorchRL flattens a Compose appended to another), so the rule is the buffer's:
-        # the DUQ of the buffer it was fitted on stays among that buffer's transforms.
-        rb = self.__dict__.get("_fit_buffer")
-        rb = rb() if rb is not None else None
-        held = getattr(rb, "_transform", None)
-        if held is not None and container is not None:
-            inside = list(_walk(held))
-            if any(t is self for t in inside) and not any(t is container for t in inside):
-                raise AttributeError(
-                    "This DUQTransform is held by the transforms of the replay buffer it was fitted on, and a "
-                    "transform has one container (its checks would read the other's): give the env or the "
-                    "other buffer duq.clone(), a copy with the same fit, or take it out of the buffer first "
-                    "(rb.transform.pop(i))."
-                )
+        # the DUQ of a buffer it was fitted on stays among that buffer's transforms.
+        if container is not None:
+            for ref in self.__dict__.get("_fit_buffers", ()):
+                held = getattr(ref(), "_transform", None)
+                if held is None:
+                    continue
+                inside = list(_walk(held))
+                if any(t is self for t in inside) and not any(t is container for t in inside):
+                    raise AttributeError(
+                        "This DUQTransform is held by the transforms of a replay buffer it was fitted on, and a "
+                        "transform has one container (its checks would read the other's): give the env or the "
+                        "other buffer duq.clone(), a copy with the same fit, or take it out of the buffer first "
+                        "(rb.transform.pop(i))."
+                    )
         super().set_container(container)
 
     def __getstate__(self) -> dict:
         state = super().__getstate__()
-        state.pop("_fit_buffer", None)  # a weak reference: for set_container's check only
+        state.pop("_fit_buffers", None)  # weak references: for set_container's check only
         return state
 
     def clone(self) -> "DUQTransform":
         """A copy without parent whose fit is its own (TorchRL's clone shares tensors)."""
         other = super().clone()
-        other.__dict__.pop("_fit_buffer", None)
+        # its own container, which its checks are about: warned of afresh (TorchRL's clone copies
+        # __dict__), and no buffer of the original's holds it
+        for name in ("_fit_buffers", "_warned_units", "_warned_stale", "_warned_inverse"):
+            other.__dict__.pop(name, None)
         for name in _FITTED:
             other._buffers[name] = self._buffers[name].clone()
         return other
@@ -655,10 +662,9 @@ class DUQTransform(Transform):
         self.__dict__["_states_transformed"] = transformed
         self.__dict__["_fit_states"] = fit_states
         self.__dict__["_fit_through"] = fit_through
-        if isinstance(data, ReplayBuffer):
-            self.__dict__["_fit_buffer"] = weakref.ref(data)
-        else:
-            self.__dict__.pop("_fit_buffer", None)
+        if isinstance(data, ReplayBuffer):  # every buffer it was fitted on, for set_container
+            buffers = [ref for ref in self.__dict__.get("_fit_buffers", ()) if ref() is not None and ref() is not data]
+            self.__dict__["_fit_buffers"] = [*buffers, weakref.ref(data)]
         for said in ("_warned_units", "_warned_stale"):  # a new fit is warned about afresh
             self.__dict__.pop(said, None)
         if codes is not None:
@@ -689,20 +695,34 @@ class DUQTransform(Transform):
             return False
         stored = rb.storage._storage[: min(_written_rows(rb.storage), 64)]
         seen = self._through(before_me, stored.clone())
-        keys = [self._feature_key(self.state_key), self.state_key]
+        state_key, next_key = unravel_key(self.state_key), unravel_key(self._feature_key(self.state_key))
+        keys = [next_key, state_key]
         if self.features == "state_action":
-            keys.append(self.action_key)
+            keys.append(unravel_key(self.action_key))
+        changed = set()
         for key in dict.fromkeys(keys):
             before, after = stored.get(key, None), seen.get(key, None)
             if before is None:
                 if after is not None:
-                    return True  # made by the transforms (RenameTransform, CatTensors, ...)
+                    changed.add(key)  # made by the transforms (RenameTransform, CatTensors, ...)
             elif (
                 after is None or after.shape != before.shape
                 or not torch.equal(after.to(torch.float32), before.to(torch.float32))
             ):
-                return True
-        return False
+                changed.add(key)
+        if (next_key != state_key and stored.get(next_key, None) is not None and stored.get(state_key, None) is not None
+                and (next_key in changed) != (state_key in changed)):
+            # the fit clusters s as the transforms give it and sampling weighs s' as they give it:
+            # a transform of one alone (an env's ObservationNorm copied with in_keys=["observation"])
+            # would weigh states of other units than the centroids', with no sign of it
+            which, other = (state_key, next_key) if state_key in changed else (next_key, state_key)
+            raise ValueError(
+                f"The buffer's transforms before this DUQTransform change {which!r} but not {other!r}: the fit "
+                f"clusters the states {state_key!r} and each sample weighs its next states {next_key!r}, which would "
+                f"then be in other units. Give the transform both keys (e.g. ObservationNorm(in_keys=["
+                f"{state_key!r}, {next_key!r}], ...)), or fit DUQ before adding it and put it after DUQ."
+            )
+        return bool(changed)
 
     def _transformed_features(self, rb) -> torch.Tensor:
         # the states as sampling gives them: the buffer's transforms run on copies of the stored
@@ -1169,13 +1189,12 @@ class DUQTransform(Transform):
 
     def _units_writers(self, transforms, in_env: bool = False) -> list[tuple[str, tuple]]:
         # (type name, entries written) of each transform that writes what the weights read, in
-        # the order given (Composes through their contents, DUQTransforms left out, and casts:
-        # DoubleToFloat, which a Gymnasium MuJoCo env usually gets, leaves the values as they are)
-        from torchrl.envs.transforms import Compose, DTypeCastTransform
-
+        # the order given (Composes through their contents, DUQTransforms left out, and those that
+        # move values without changing them: casts, such as the DoubleToFloat a Gymnasium MuJoCo
+        # env usually gets, renames and concatenations, which a buffer may need and an env not)
         keys, out = self._units_keys(in_env), []
         for t in transforms:
-            if isinstance(t, (DUQTransform, Compose, DTypeCastTransform)):
+            if isinstance(t, (DUQTransform, *_UNITS_KEPT)):
                 continue
             written = {unravel_key(k) for k in getattr(t, "out_keys", None) or ()} & keys
             if written:
@@ -1212,7 +1231,18 @@ class DUQTransform(Transform):
             return
         self.__dict__["_warned_units"] = self.__dict__["_warned_stale"] = True
         where = "env" if in_env else "buffer"
-        if not then:
+        if not then and in_env:
+            # the buffer's stored states may have been collected through this very transform
+            name, written = now[0]
+            message = (
+                f"{name} comes before this DUQTransform in the env's transforms and writes "
+                f"{', '.join(map(repr, written))}, and the fit clustered a buffer's states as they were stored: "
+                f"unless they were stored in the units {name} gives (collected through it), the weights place "
+                f"states of other units among the centroids. Put DUQ before {name}, or fit it on states as the "
+                "env's transforms give them; if the stored states are in those units, filter this warning "
+                "(warnings.filterwarnings)."
+            )
+        elif not then:
             name, written = now[0]
             message = (
                 f"{name} comes before this DUQTransform in the {where}'s transforms and writes "

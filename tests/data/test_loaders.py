@@ -266,7 +266,7 @@ def test_an_arrow_minari_dataset_is_named_as_such(tmp_path):
         load_dataset(folder)
 
 
-def test_an_arrow_minari_dataset_asked_for_by_id_is_named_as_such(tmp_path, monkeypatch):
+def test_an_arrow_minari_dataset_asked_for_by_id_is_named_as_such(tmp_path, monkeypatch, episodes):
     # by its id under Minari's root it was "Unknown dataset ...: no Minari dataset of that id"
     folder = tmp_path / "mujoco" / "hopper" / "medium-v0"
     (folder / "data").mkdir(parents=True)
@@ -274,6 +274,15 @@ def test_an_arrow_minari_dataset_asked_for_by_id_is_named_as_such(tmp_path, monk
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     with pytest.raises(DatasetError, match=rf"{folder} is a Minari dataset stored as 'arrow'"):
         load_dataset("mujoco/hopper/medium-v0", root=tmp_path / "ours")
+    # an HDF5 copy under a later root is still found
+    write_minari(tmp_path / "later" / "mujoco" / "hopper" / "medium-v0", episodes, dataset_id="mujoco/hopper/medium-v0",
+                 observation_space=_box(OBS), action_space=_box(ACT, -1.0, 1.0, np.float32), metadata={"env": "hopper"})
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "later"))
+    first = tmp_path / "ours" / "minari" / "mujoco" / "hopper" / "medium-v0"
+    (first / "data").mkdir(parents=True)
+    (first / "data" / "metadata.json").write_text(json.dumps({"dataset_id": "mujoco/hopper/medium-v0", "data_format": "arrow"}))
+    rb = load_dataset("mujoco/hopper/medium-v0", root=tmp_path / "ours")
+    assert len(rb) == sum(len(ep["rewards"]) for ep in episodes)
 
 
 def test_validate_transitions_leaves_the_callers_arrays(tmp_path):
@@ -450,6 +459,27 @@ def test_d4rl_episode_ends_no_flag_marks_are_found_from_the_next_states(tmp_path
         warnings.simplefilter("error")
         arrays, _ = read_d4rl(path)
     assert arrays["episode"].tolist() == [0] * 6 and not arrays["timeouts"].any()
+    # nor are next states stored in another precision (float64 states, float32 next states), or a NaN
+    chained = np.random.default_rng(0).normal(size=(41, OBS)) * 1000.0
+    for name, observations, next_observations in (("precision", chained[:-1], chained[1:].astype(np.float32)),
+                                                  ("nan", chained[:-1], np.where(np.arange(40)[:, None] == 7, np.nan, chained[1:]))):
+        with h5py.File(tmp_path / f"{name}.hdf5", "w") as f:
+            f["observations"], f["next_observations"] = observations, next_observations
+            f["actions"], f["rewards"] = np.zeros((40, ACT)), np.zeros(40)
+            f["terminals"], f["timeouts"] = np.zeros(40, bool), np.eye(40, dtype=bool)[-1]
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            arrays, _ = read_d4rl(tmp_path / f"{name}.hdf5")
+        assert arrays["episode"].tolist() == [0] * 40, name
+    # next states that do not chain at all (every row) mark no episode ends: the flags are kept
+    with h5py.File(tmp_path / "random.hdf5", "w") as f:
+        f["observations"], f["next_observations"] = chained[:-1], chained[::-1][:-1]
+        f["actions"], f["rewards"] = np.zeros((40, ACT)), np.zeros(40)
+        f["terminals"], f["timeouts"] = np.zeros(40, bool), np.arange(40) % 20 == 19
+    with pytest.warns(RuntimeWarning, match="in 38 of 40 rows that no terminal or timeout marks: the file's next_observations "
+                                            "do not chain with its observations, so its episodes are taken from the flags alone"):
+        arrays, _ = read_d4rl(tmp_path / "random.hdf5")
+    assert arrays["episode"].tolist() == [0] * 20 + [1] * 20 and arrays["timeouts"].sum() == 2
 
 
 def test_d4rl_without_next_observations(tmp_path):

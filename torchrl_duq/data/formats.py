@@ -321,19 +321,27 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
         # (D4RL's medium-replay files flag a timeout where 1000 steps were sampled, not where an
         # episode hit the limit, D4RL issue #162). It ends its episode there, truncated, as IQL's
         # split_into_trajectories splits it; else two episodes would be numbered as one
-        obs, nxt = out["observations"], out["next_observations"]
-        gap = np.append((obs[1:] != nxt[:-1]).reshape(len(obs) - 1, -1).any(1), False)
-        unmarked = gap & ~(out["terminals"] | out["timeouts"])
+        unmarked = _unchained_rows(out["observations"], out["next_observations"]) & ~(out["terminals"] | out["timeouts"])
         if unmarked.any():
             import warnings
 
-            warnings.warn(
-                f"{path}: {int(unmarked.sum())} rows end an episode that no terminal or timeout marks (the next "
-                "row does not start from their next state): each ends its episode there, marked truncated.",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            out["timeouts"] = out["timeouts"] | unmarked
+            n, rows = int(unmarked.sum()), len(unmarked)
+            if n > _MAX_UNCHAINED_SHARE * rows:  # not episode ends: next states that do not chain at all
+                warnings.warn(
+                    f"{path}: the next row does not start from the next state in {n} of {rows} rows that no "
+                    "terminal or timeout marks: the file's next_observations do not chain with its observations, "
+                    "so its episodes are taken from the flags alone.",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+            else:
+                warnings.warn(
+                    f"{path}: {n} rows end an episode that no terminal or timeout marks (the next row does not "
+                    "start from their next state): each ends its episode there, marked truncated.",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                out["timeouts"] = out["timeouts"] | unmarked
     if "episode" not in out:
         ends = out["terminals"] | out["timeouts"]
         out["episode"] = _episodes_of(ends)
@@ -356,6 +364,29 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
         ends_here = np.append(out["episode"][1:] != out["episode"][:-1], True)
         out["timeouts"] = out["timeouts"] | (ends_here & ~out["terminals"])
     return out, metadata
+
+
+#: above this share of unflagged rows whose next row does not chain, the next states are taken not to
+#: chain at all rather than to mark episode ends (medium-replay files: about 0.5%; episodes of under
+#: two steps on average are no dataset's)
+_MAX_UNCHAINED_SHARE = 0.5
+
+
+def _unchained_rows(obs: np.ndarray, nxt: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+    """Rows whose next row does not start from their next state (``[N]``; the last row: ``False``).
+
+    Compared in float32, to a tolerance (files that store the two in other precisions round them
+    apart); a NaN is no break, as in IQL's ``split_into_trajectories``. In chunks: an ant file's
+    differences would be gigabytes at once.
+    """
+    out = np.zeros(len(obs), bool)
+    for start in range(0, len(obs) - 1, chunk):
+        stop = min(start + chunk, len(obs) - 1)
+        a = nxt[start:stop].astype(np.float32).reshape(stop - start, -1)
+        b = obs[start + 1 : stop + 1].astype(np.float32).reshape(stop - start, -1)
+        with np.errstate(invalid="ignore"):
+            out[start:stop] = (np.abs(a - b) > 1e-6 + 1e-5 * np.abs(b)).any(1)
+    return out
 
 
 def _flat_flags(values: np.ndarray, name: str, path: Path) -> np.ndarray:

@@ -67,7 +67,8 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
     for minari_root in _minari_roots(root):
         if minari_data_file(minari_root / name).exists():
             return "minari", minari_root / name
-        _check_minari_format(minari_root / name)  # a dataset of that id, in a format not read here
+    for minari_root in _minari_roots(root):  # none in HDF5: one of that id in a format not read here?
+        _check_minari_format(minari_root / name)
     if not_minari is not None:  # a folder named like the dataset, and no dataset of that name
         raise FileNotFoundError(f"{not_minari}, and no dataset of that name was found either.")
     if paths is None:
