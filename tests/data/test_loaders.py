@@ -648,6 +648,13 @@ def test_d4rl_own_file_names_name_the_environment(tmp_path):
         )
         rb = load_dataset(write_d4rl(tmp_path / name, tr))
         assert rb.metadata["env"] == env and len(rb) == n
+    # D4RL's own files keep their scalar metadata/* entries (collect_data.py writes the algorithm and
+    # iteration beside the policy's weights); they were dropped
+    with h5py.File(tmp_path / "hopper_medium-v2.hdf5", "a") as f:
+        f["metadata/algorithm"] = np.bytes_("SAC")
+        f["metadata/iteration"] = np.int64(100)
+        f["metadata/policy/fc0/weight"] = np.zeros((4, 3), np.float32)
+    assert load_dataset(tmp_path / "hopper_medium-v2.hdf5").metadata["d4rl_metadata"] == {"algorithm": "SAC", "iteration": 100}
 
 
 def test_no_overwrite_without_flag(tmp_path, d4rl_file):

@@ -257,7 +257,9 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
 
     Returns:
         ``(transitions, metadata)``; ``metadata`` is the ``"torchrl_duq"``
-        attribute of our files, else ``{}``, with ``next_states_rule``
+        attribute of our files; for D4RL's own, ``{"d4rl_metadata": {...}}``, the
+        scalar entries of their ``metadata`` group (``algorithm``, ``iteration``;
+        the policy's weights are left out); else ``{}``; with ``next_states_rule``
         (:data:`NEXT_STATES_RULE`) where the next states were derived.
 
     Examples:
@@ -289,6 +291,8 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
         if "episode" in f:
             out["episode"] = _read(path, f["episode"])
         metadata = json.loads(f.attrs["torchrl_duq"]) if "torchrl_duq" in f.attrs else {}
+        if not metadata and "metadata" in f and hasattr(f["metadata"], "visititems"):
+            metadata = {"d4rl_metadata": _scalar_entries(f["metadata"])}
     lengths = {k: len(v) for k, v in out.items()}
     if len(set(lengths.values())) != 1:
         raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths)
@@ -364,6 +368,20 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
         ends_here = np.append(out["episode"][1:] != out["episode"][:-1], True)
         out["timeouts"] = out["timeouts"] | (ends_here & ~out["terminals"])
     return out, metadata
+
+
+def _scalar_entries(group) -> dict:
+    """``{path: value}`` of the scalar datasets under an HDF5 group (bytes as text)."""
+    out = {}
+
+    def visit(name, node):
+        if getattr(node, "shape", None) == ():
+            value = node[()]
+            value = value.decode() if isinstance(value, bytes) else value.item() if hasattr(value, "item") else value
+            out[name] = value
+
+    group.visititems(visit)
+    return out
 
 
 #: above this share of unflagged rows whose next row does not chain, the next states are taken not to

@@ -238,10 +238,11 @@ def load_dataset(
         >>> import tempfile, numpy as np
         >>> from torchrl_duq.data.formats import write_d4rl
         >>> n = 5
+        >>> states = np.random.randn(n + 1, 11)  # one episode of 5 steps
         >>> path = write_d4rl(tempfile.mkdtemp() + "/tiny.hdf5", dict(
-        ...     observations=np.random.randn(n, 11), actions=np.zeros((n, 3)), rewards=np.ones(n),
+        ...     observations=states[:-1], actions=np.zeros((n, 3)), rewards=np.ones(n),
         ...     terminals=np.eye(n, dtype=bool)[-1], timeouts=np.zeros(n, bool),
-        ...     next_observations=np.random.randn(n, 11)), {"env": "hopper"})
+        ...     next_observations=states[1:]), {"env": "hopper"})
         >>> rb = load_dataset(path, batch_size=2)
         >>> len(rb), rb.sample()["next", "reward"].shape
         (5, torch.Size([2, 1]))
