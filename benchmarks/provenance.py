@@ -23,7 +23,8 @@ def _git_commit() -> str:
 
 
 def provenance() -> str:
-    """``# python <argv>`` then the date, code version, CPU, core count, load average and torch.
+    """``# python <argv>`` then the date, code version, CPU, core count, load average, torch and the
+    vector instructions torch's kernels use (a CPU model name such as "AMD EPYC" covers several).
 
     Examples:
         >>> provenance().splitlines()[0].startswith("# ")
@@ -34,5 +35,6 @@ def provenance() -> str:
     return (
         f"# python {' '.join(sys.argv)}\n"
         f"# {time.strftime('%Y-%m-%d %H:%M:%S %Z')}, code {_git_commit()}, {cpu_model()} ({cores} cores), "
-        f"load average {load}, torch {torch.__version__}, {torch.get_num_threads()} torch threads"
+        f"load average {load}, torch {torch.__version__}, {torch.get_num_threads()} torch threads, "
+        f"CPU capability {torch.backends.cpu.get_cpu_capability()}"
     )
