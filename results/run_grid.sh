@@ -2,9 +2,9 @@
 # Issue 5's grid on this 2-core machine, in the background, resumable: first the CQL rows of
 # results/grid.yaml seed by seed (every cell gets a seed before any gets three), then CQL with
 # alpha' fixed at 1 on halfcheetah and walker2d (results/grid_cql_fixed_alpha.yaml, a diagnostic of
-# the CQL row: ~2 h 20 min a pair here, like the CQL runs), then the BCQ rows seed by seed (~4 h a
-# pair here), then the DUQ settings sweep of IQL on hopper (results/grid_clusters_iql.yaml, the
-# issue's sweep on an algorithm that learns on our data; ~13 minutes a run), the extra IQL and
+# the CQL row: ~2 h 20 min a pair here, like the CQL runs), then the DUQ settings sweep of IQL on
+# hopper (results/grid_clusters_iql.yaml, the issue's sweep on an algorithm that learns on our data;
+# ~13 minutes a run), then the BCQ rows seed by seed (~4 h a pair here), then the extra IQL and
 # TD3+BC rows (results/grid_extra.yaml) and TD3+BC weighing the current state
 # (results/grid_weight_on.yaml), then IQL's DUQ row at the original reward's scale
 # (results/grid_iql_scale.yaml); two trainers at a time, one torch thread each.
@@ -42,10 +42,11 @@ for algo in cql bcq; do
   if [ "$algo" = cql ]; then
     echo "=== $(date -u +%FT%T) CQL with alpha' fixed at 1 (halfcheetah, walker2d)"
     sweep results/grid_cql_fixed_alpha.yaml
+    # the last 3 runs of the IQL settings sweep (~0.6 CPU-h) complete it before BCQ's ~50 CPU-h
+    echo "=== $(date -u +%FT%T) DUQ settings, IQL on hopper"
+    sweep results/grid_clusters_iql.yaml
   fi
 done
-echo "=== $(date -u +%FT%T) DUQ settings, IQL on hopper"
-sweep results/grid_clusters_iql.yaml
 echo "=== $(date -u +%FT%T) extra rows (IQL, TD3+BC)"
 sweep results/grid_extra.yaml
 echo "=== $(date -u +%FT%T) TD3+BC weighing the current state"
