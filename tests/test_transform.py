@@ -1184,12 +1184,17 @@ class TestEnvs:
         rb.extend(rollout)
         duq = DUQTransform(n_clusters=8, seed=0).fit(rb)
         rb.append_transform(duq)
+        other_env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0)))
+        other_rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
         for take_over in (lambda: TransformedEnv(ContinuousActionVecMockEnv(), duq),
                           lambda: TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq)),
-                          lambda: TensorDictReplayBuffer(storage=LazyTensorStorage(10)).append_transform(duq)):
-            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer it was fitted on.*duq.clone\(\)"):
+                          lambda: other_env.append_transform(duq), lambda: other_env.insert_transform(0, duq),
+                          lambda: other_rb.append_transform(duq), lambda: other_rb.insert_transform(0, duq)):
+            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer it was fitted on.*duq.clone\(\).*Nothing was added"):
                 take_over()
             assert duq.__dict__["_container"]() is rb.transform  # still the buffer's
+            # and the refused env or buffer is as it was (TorchRL lists a transform before setting its container)
+            assert [type(t) for t in other_env.transform] == [RewardScaling] and len(other_rb.transform) == 0
         env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq.clone()))
         with pytest.raises(ValueError, match="nothing was written"):
             rb.extend(env.rollout(10))

@@ -13,6 +13,7 @@ TUTORIALS = ROOT / "tutorials"
 FIGURES = {
     "duq_in_five_minutes.py": ["duq_counts.png", "duq_weights.png"],
     "train_cql_with_duq.py": ["cql_learning_curves.png"],
+    "duq_in_an_env.py": ["env_weights.png"],
     "choosing_clusters_and_range.py": [
         "clusters_inertia.png",
         "sigmoid_ranges.png",
@@ -107,6 +108,31 @@ def test_choosing_clusters_and_range(run_tutorial):
     torch.testing.assert_close(ns["duq_current"].cluster_centers_, ns["duq"].cluster_centers_)
     first = ns["first"]
     assert int(first.sum()) == int(ns["data"]["episode"].unique().numel())
+
+
+def test_duq_in_an_env(run_tutorial):
+    ns = run_tutorial("duq_in_an_env.py")
+    duq, rb, env = ns["duq"], ns["rb"], ns["env"]
+    # the buffer's DUQ was refused by the env, which holds its cast and a clone of the same fit
+    assert "held by the transforms of a replay buffer it was fitted on" in ns["refused"]
+    assert [type(t).__name__ for t in env.transform] == ["DoubleToFloat", "DUQTransform"]
+    clone = env.transform[1]
+    assert clone is not duq and torch.equal(clone.weights_, duq.weights_) and duq in list(rb.transform)
+    # each step's reward is the env's times W of the state it led to (an independent search)
+    for td in (ns["behaviour"], ns["random"]):
+        nearest = torch.cdist(((td["next", "observation"] - duq.loc_) / duq.scale_).double(), duq.cluster_centers_.double()).argmin(1)
+        torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * duq.weights_[nearest].unsqueeze(-1))
+    # what its text reads off the printout: the falls weigh less than the other steps
+    w, ends = ns["w_random"], ns["ends"]
+    assert 0 < int(ends.sum()) < len(ends) and float(w[ends].mean()) < float(w[~ends].mean())
+    # the fine-tuning buffer stores the original reward and shapes it on sampling
+    batch = ns["batch"]
+    torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1))
+    # behind the same normalisation the env weighs as the fit did; in front of it, it says so, once
+    assert ns["quiet_after"] == 0 and len(ns["said"]) == 1 and "The fit clustered the states as ObservationNorm" in str(ns["said"][0].message)
+    assert ns["agree"] < 1e-6
+    # the fit refused on a normalisation of s alone is not fitted
+    assert not ns["half_fit"].is_fitted and ("next", "duq_cluster") not in ns["half"].storage._storage.keys(True)
 
 
 def test_tutorials_are_sphinx_gallery_files():

@@ -438,11 +438,18 @@ class DUQTransform(Transform):
                     continue
                 inside = list(_walk(held))
                 if any(t is self for t in inside) and not any(t is container for t in inside):
+                    # TorchRL's Compose.append and insert put it in their list first: take it out
+                    # again, so that the refused env or buffer is left as it was
+                    listed = getattr(container, "transforms", None)
+                    if listed is not None:
+                        for i in reversed(range(len(listed))):
+                            if listed[i] is self:
+                                del listed[i]
                     raise AttributeError(
                         "This DUQTransform is held by the transforms of a replay buffer it was fitted on, and a "
                         "transform has one container (its checks would read the other's): give the env or the "
                         "other buffer duq.clone(), a copy with the same fit, or take it out of the buffer first "
-                        "(rb.transform.pop(i))."
+                        "(rb.transform.pop(i)). Nothing was added."
                     )
         super().set_container(container)
 
