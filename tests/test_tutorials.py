@@ -119,15 +119,24 @@ def test_duq_in_an_env(run_tutorial):
     clone = env.transform[1]
     assert clone is not duq and torch.equal(clone.weights_, duq.weights_) and duq in list(rb.transform)
     # each step's reward is the env's times W of the state it led to (an independent search)
-    for td in (ns["behaviour"], ns["random"]):
+    for td in (ns["behaviour"], ns["random_td"]):
         nearest = torch.cdist(((td["next", "observation"] - duq.loc_) / duq.scale_).double(), duq.cluster_centers_.double()).argmin(1)
         torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * duq.weights_[nearest].unsqueeze(-1))
-    # what its text reads off the printout: the falls weigh less than the other steps
-    w, ends = ns["w_random"], ns["ends"]
-    assert 0 < int(ends.sum()) < len(ends) and float(w[ends].mean()) < float(w[~ends].mean())
+    # what its text reads off the printout: the weight drops in the last steps before a fall, and
+    # is near 1 on an episode's first step
+    assert int(ns["ends"].sum()) >= 3
+    assert max(ns["w_falls"], ns["w_before"]) < ns["w_far"] and ns["w_starts"] > 0.85
+    # the shaped rollouts were refused and nothing was written
+    assert "nothing was written" in ns["refused_extend"] and len(rb) == ns["DATASET_SIZE"]
+    assert ("next", "reward_original") not in rb.storage._storage.keys(True)
     # the fine-tuning buffer stores the original reward and shapes it on sampling
     batch = ns["batch"]
+    torch.testing.assert_close(batch["next", "reward_original"], ns["behaviour"]["next", "reward_original"][batch["index"]])
     torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1))
+    # the buffer's norm gives z-scores, fitted through
+    sample = ns["normed"].sample()["observation"]
+    assert float(sample.mean(0).abs().max()) < 0.25 and float((sample.std(0) - 1).abs().max()) < 0.25
+    assert ns["duq_normed"].state_dict()["_extra_state"]["fit_through"] == [("ObservationNorm", (("next", "observation"),))]
     # behind the same normalisation the env weighs as the fit did; in front of it, it says so, once
     assert ns["quiet_after"] == 0 and len(ns["said"]) == 1 and "The fit clustered the states as ObservationNorm" in str(ns["said"][0].message)
     assert ns["agree"] < 1e-6

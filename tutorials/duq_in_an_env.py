@@ -75,15 +75,14 @@ rb.append_transform(duq)
 # An env gets a clone
 # -------------------
 #
-# A TorchRL transform has one container: its checks (another DUQ before it, the
-# transforms before it) read the transforms around it. The buffer's DUQ stays
-# the buffer's, and TorchRL would have handed it to the env without a word, so
-# DUQ refuses; :meth:`~torchrl_duq.DUQTransform.clone` is a copy with the same
-# fit.
+# A TorchRL transform belongs to one container, and DUQ's checks read the
+# transforms around it. TorchRL would move the buffer's DUQ into the env
+# without a word, so DUQ refuses. Give the env
+# :meth:`~torchrl_duq.DUQTransform.clone`: a copy with the same fit.
 
 from torchrl.envs import ObservationNorm
 
-env = make_env("hopper", seed=0)  # a TransformedEnv (its DoubleToFloat: below)
+env = make_env("hopper", seed=0)  # a TransformedEnv that casts the observations to float32
 try:
     env.append_transform(duq)
 except AttributeError as error:
@@ -94,44 +93,53 @@ env.append_transform(duq.clone())
 print(env.transform)
 
 ######################################################################
-# :func:`~torchrl_duq.envs.make_env` casts Gymnasium's float64 observations with
-# :class:`~torchrl.envs.DoubleToFloat`, which comes before DUQ: a cast changes
-# no units, so DUQ weighs the states its fit saw.
+# The cast, :class:`~torchrl.envs.DoubleToFloat`, comes before DUQ. A cast
+# changes no units, so DUQ weighs the states its fit saw.
 #
 # Each step's reward is now the env's reward times :math:`W(s')`, the weight
-# of the state the step led to; the original is kept under
+# of the state the step led to. The original is kept under
 # ``("next", "reward_original")``. We roll out the behaviour policy that made
-# the dataset and a random one.
+# the dataset, and random actions.
 
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 actor, _ = load_policy("hopper-medium")
 with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
     behaviour = env.rollout(STEPS, actor, break_when_any_done=False)
-random = env.rollout(STEPS, break_when_any_done=False)
+random_td = env.rollout(STEPS, break_when_any_done=False)
 
-for name, td in (("behaviour policy", behaviour), ("random actions", random)):
+for name, td in (("behaviour policy", behaviour), ("random actions", random_td)):
     weights = td["next", "reward"] / td["next", "reward_original"]
     print(f"{name}: mean W(s') {weights.mean():.3f} over {td.numel()} steps")
 
 ######################################################################
-# The random actions fall within a few steps and reset, over and over. Where
-# they fall, the states are among the dataset's thinnest (its episodes seldom
-# end so soon); the states near the start, where every episode of the dataset
-# begins, are among its densest. The plot shows each step's weight.
+# Random actions make hopper fall within a few dozen steps, and the env resets.
+# The weight drops in the last steps before a fall, where the dataset's
+# episodes seldom go. Just after a reset it is near 1: every episode of the
+# dataset starts there.
 
-w_random = (random["next", "reward"] / random["next", "reward_original"]).squeeze(-1)
-ends = random["next", "done"].squeeze(-1)
-print(f"random actions: mean W(s') {w_random[ends].mean():.3f} on the {int(ends.sum())} steps that end an "
-      f"episode, {w_random[~ends].mean():.3f} on the others")
+w_random = (random_td["next", "reward"] / random_td["next", "reward_original"]).squeeze(-1)
+ends = random_td["next", "done"].squeeze(-1)
+to_end = torch.full_like(ends, -1, dtype=torch.long)  # steps to the end of each step's episode
+next_end = None
+for i in reversed(range(len(ends))):
+    next_end = i if ends[i] else next_end
+    to_end[i] = -1 if next_end is None else next_end - i
+starts = torch.cat([torch.tensor([True]), ends[:-1]])  # the first step of each episode
+w_falls, w_before, w_far, w_starts = (float(w_random[m].mean()) for m in
+                                       (to_end == 0, (to_end >= 1) & (to_end <= 5), to_end >= 10, starts))
+print(f"random actions, {int(ends.sum())} falls: mean W(s') {w_falls:.3f} at the falls, {w_before:.3f} 1-5 steps "
+      f"before them, {w_far:.3f} 10 or more steps before; {w_starts:.3f} on each episode's first step")
 
 fig, ax = plt.subplots(figsize=(7, 3))
-for name, td in (("behaviour policy", behaviour), ("random actions", random)):
+for name, td in (("behaviour policy", behaviour), ("random actions", random_td)):
     ax.plot((td["next", "reward"] / td["next", "reward_original"]).squeeze(-1)[:300], label=name, lw=1)
-ax.set_xlabel("env step")
+for i in torch.nonzero(ends[:300]).flatten().tolist():
+    ax.axvline(i, color="tab:orange", alpha=0.3, lw=0.8)  # the random actions' falls
+ax.set_xlabel("env step (shaded: the random actions' falls)")
 ax.set_ylabel(r"$W(s')$")
 ax.set_ylim(-0.02, 1.02)
-ax.legend(loc="lower right")
+ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
 fig.tight_layout()
 fig.savefig(OUT / "env_weights.png", dpi=120)
 
@@ -141,68 +149,72 @@ fig.savefig(OUT / "env_weights.png", dpi=120)
 #
 # A buffer whose DUQ shapes rewards on sampling must not store rewards an env
 # already shaped: they would be weighed twice. ``extend`` refuses them before
-# anything is written, naming the way back to the original reward.
+# anything is written, and says how to get the original reward back.
 
 try:
     rb.extend(behaviour)
 except ValueError as error:
-    print(str(error)[:160], "...")
+    refused_extend = str(error)
+print(refused_extend)
 
 ######################################################################
-# The data the buffer holds are a :class:`~torchrl.data.TensorStorage` of the
-# dataset, which does not grow: to fine-tune on new rollouts, give them a buffer
-# of their own (with ``duq.clone()`` if they should be weighed on sampling),
-# storing the *original* reward as the error says.
+# This buffer's storage is the dataset, and it is full: ``extend`` would
+# overwrite its oldest transitions. Give new rollouts a buffer of their own,
+# with ``duq.clone()`` if they should be weighed on sampling, and store the
+# *original* reward, as the error says.
 
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 online = TensorDictReplayBuffer(storage=LazyTensorStorage(10 * STEPS), batch_size=64)
 online.append_transform(duq.clone())
-td = behaviour.exclude(("next", "reward_original")).set(("next", "reward"), behaviour["next", "reward_original"])
+td = behaviour.exclude("reward_original", ("next", "reward_original"))
+td["next", "reward"] = behaviour["next", "reward_original"]
 online.extend(td)
 batch = online.sample()
-print("online batch: shaped", batch["next", "reward"].mean().item(), "original", batch["next", "reward_original"].mean().item())
+print(f"online batch: shaped reward {batch['next', 'reward'].mean():.3f}, original {batch['next', 'reward_original'].mean():.3f}")
 
 ######################################################################
 # Beside ObservationNorm
 # ----------------------
 #
-# DUQ weighs states in the units its fit saw. Fitted on a buffer whose
-# transforms normalise the states, it clustered normalised states: ``fit(rb)``
-# runs the buffer's transforms before DUQ, on copies of the stored rows. The
-# transform must normalise both the state and the next state: the fit clusters
-# the states :math:`s` and the weights read :math:`s'`, so a transform of one
-# alone is refused at ``fit``.
+# DUQ weighs states in the units its fit saw. ``fit(rb)`` runs the buffer's
+# transforms before DUQ, on copies of the stored rows, so behind an
+# :class:`~torchrl.envs.ObservationNorm` it clusters normalised states.
+# Normalise both ``"observation"`` and ``("next", "observation")``: the fit
+# clusters :math:`s` and the weights read :math:`s'`. A norm of one alone is
+# refused at ``fit``.
 
-loc = rb[:]["observation"].mean(0)
-scale = rb[:]["observation"].std(0).clamp_min(1e-6)
-norm = dict(loc=-loc / scale, scale=1 / scale)  # ObservationNorm writes x * scale + loc: z-scores
+stored = rb.storage[:]["observation"]  # the stored rows, without the buffer's transforms
+norm = dict(loc=stored.mean(0), scale=stored.std(0).clamp_min(1e-6), standard_normal=True)  # z-scores
 
 
-def normalised_buffer():
+def dataset_with(*keys):
     out = small_dataset("hopper-medium", size=DATASET_SIZE, batch_size=256, progress=False)
-    out.append_transform(ObservationNorm(**norm, in_keys=["observation", ("next", "observation")]))
+    out.append_transform(ObservationNorm(**norm, in_keys=list(keys)))
     return out
 
 
-half = small_dataset("hopper-medium", size=DATASET_SIZE, batch_size=256, progress=False)
-half.append_transform(ObservationNorm(**norm, in_keys=["observation"]))
+half = dataset_with("observation")
 half_fit = DUQTransform(n_clusters=N_CLUSTERS, seed=0)
 try:
     half_fit.fit(half)
 except ValueError as error:
-    print(str(error)[:150], "...")
+    print(error)
 
-normed = normalised_buffer()
+normed = dataset_with("observation", ("next", "observation"))
 duq_normed = DUQTransform(n_clusters=N_CLUSTERS, seed=0).fit(normed)
 normed.append_transform(duq_normed)
 
 ######################################################################
-# In an env, that DUQ goes after the same normalisation (of ``"observation"``,
-# the env's name for both :math:`s` and :math:`s'`): it then weighs the states
-# as its fit saw them. In front of it, it would weigh raw states among
-# normalised centroids; DUQ knows which transforms its fit went through and
-# says so, once.
+# In an env, that DUQ goes after the same normalisation, of ``"observation"``
+# (the env's name for both :math:`s` and :math:`s'`). It then weighs the
+# states as its fit saw them. Put in front of it, it would weigh raw states
+# among normalised centroids. DUQ records which transforms its fit went
+# through, and warns once. It checks which transforms come first, not their
+# statistics: give the env the loc and scale of the buffer's norm.
+#
+# These rollouts take random actions: the behaviour policy was trained on raw
+# observations, and the normalised ones would mislead it.
 
 after, before = make_env("hopper", seed=0), make_env("hopper", seed=0)
 after.append_transform(ObservationNorm(**norm, in_keys=["observation"]))
@@ -211,20 +223,19 @@ before.append_transform(duq_normed.clone())
 before.append_transform(ObservationNorm(**norm, in_keys=["observation"]))
 with warnings.catch_warnings(record=True) as said:
     warnings.simplefilter("always")
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        shaped_after = after.rollout(STEPS, actor, break_when_any_done=False)
+    shaped_after = after.rollout(STEPS, break_when_any_done=False)
     quiet_after = len(said)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        shaped_before = before.rollout(STEPS, actor, break_when_any_done=False)
-print("warnings behind the norm:", quiet_after, "| in front of it:", [str(w.message)[:90] for w in said[quiet_after:]])
+    shaped_before = before.rollout(STEPS, break_when_any_done=False)
+print("warnings behind the norm:", quiet_after)
+for w in said[quiet_after:]:
+    print("in front of it:", w.message)
 
 ######################################################################
 # Behind the norm, each step is weighed by :math:`W` of its normalised
 # :math:`s'`, in the units the fit clustered:
 
 w_after = (shaped_after["next", "reward"] / shaped_after["next", "reward_original"]).squeeze(-1)
-w_expected = duq_normed.weight((shaped_after["next", "observation"]))
-agree = float((w_after - w_expected).abs().max())
+agree = float((w_after - duq_normed.weight(shaped_after["next", "observation"])).abs().max())
 print(f"behind the norm, largest difference from W of the normalised s': {agree:.2e}")
 
 ######################################################################
