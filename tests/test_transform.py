@@ -1919,3 +1919,11 @@ def test_fit_command_judges_its_settings_before_loading_the_dataset(tmp_path, mo
         main(["fit", "hopper-medium", "--features", "state_action", "--weight-on", "next"])
     with pytest.raises(ValueError, match="sigmoid_range"):
         main(["fit", "hopper-medium", "--sigmoid-range", "5", "5"])
+    # an --out that exists is kept (it was replaced by the fit), and a folder is refused before the fit
+    mine = tmp_path / "notes.txt"
+    mine.write_text("my notes")
+    with pytest.raises(FileExistsError, match=rf"--out {mine} exists: give another file, or --overwrite to replace it"):
+        main(["fit", "hopper-medium", "--out", str(mine)])
+    assert mine.read_text() == "my notes"
+    with pytest.raises(IsADirectoryError, match=rf"--out {tmp_path} is a folder: name the file"):
+        main(["fit", "hopper-medium", "--out", str(tmp_path)])

@@ -758,11 +758,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(configs)} runs")
         return 0
     if args.backend == "local":  # (Ray's nodes may have the GPUs this machine lacks)
-        from torchrl_duq.train.config import check_device_available
+        from torchrl_duq.train.config import check_device_available, check_logger_available
 
         # once, not in a worker per run: a CUDA grid on a CPU machine failed every one of its runs
-        for device in sorted({cfg.device for cfg, status in zip(configs, statuses) if status != "finished"}):
+        left = [cfg for cfg, status in zip(configs, statuses) if status != "finished"]
+        for device in sorted({cfg.device for cfg in left}):
             check_device_available(device)
+        for logger in sorted({cfg.logger for cfg in left}):
+            check_logger_available(logger)
     records = run_sweep(
         configs, backend=args.backend, parallel=args.parallel, threads=args.threads, ray_address=args.ray_address,
         time_limit=time_limit, speeds=speeds, statuses=statuses,

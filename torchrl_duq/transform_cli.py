@@ -39,7 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algorithm", choices=("lloyd", "minibatch"), default="lloyd", help="full-batch or mini-batch k-means")
     parser.add_argument("--no-normalize", action="store_true", help="cluster raw states")
     parser.add_argument("--seed", type=int, default=0, help="k-means seed")
-    parser.add_argument("--out", default=None, help="save the fitted state_dict here")
+    parser.add_argument("--out", default=None, help="save the fitted state_dict here (a new file, unless --overwrite)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     parser.add_argument(
         "--threads", type=positive_int, default=1,
         help="torch CPU threads (default 1: with the cores shared, more threads ran many times slower)",
@@ -54,6 +55,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out is not None and not Path(args.out).resolve().parent.is_dir():
         raise FileNotFoundError(f"--out {args.out}: its folder {Path(args.out).resolve().parent} does not exist; create it first.")
+    if args.out is not None and Path(args.out).is_dir():
+        raise IsADirectoryError(f"--out {args.out} is a folder: name the file to save the fit to, e.g. {Path(args.out) / 'duq.pt'}.")
+    if args.out is not None and Path(args.out).exists() and not args.overwrite:
+        raise FileExistsError(f"--out {args.out} exists: give another file, or --overwrite to replace it.")
     torch.set_num_threads(args.threads)
     # the settings are judged before the dataset loads (a 1M file takes seconds)
     duq = DUQTransform(

@@ -1641,3 +1641,27 @@ def test_a_finished_run_extended_to_more_steps_records_its_new_budget(tmp_path, 
     assert _read_run(files.dir)["result"] is None
     monkeypatch.undo()
     assert train(longer, hopper_data)["steps"] == 60 and _read_run(files.dir)["result"]["steps"] == 60
+
+
+def test_a_finished_run_is_not_returned_for_other_data(tmp_path, hopper_data):
+    # its result.json was returned for any buffer (or a file made anew), and nothing said so
+    cfg = tiny(tmp_path, steps=15)
+    first = train(cfg, hopper_data)
+    assert train(cfg, hopper_data) == first  # the same data: its result, nothing trained
+    other = rollout_buffer(n=N - 50, seed=1)
+    with pytest.raises(ConfigMismatchError, match=rf"finished on other data than this buffer holds \(transitions: then {N}, "
+                       rf"now {N - 50}\): its result is not this data's"):
+        train(cfg, other)
+    assert RunFiles(cfg.run_dir()).read_result() == first
+
+
+def test_a_logger_whose_package_is_missing_is_refused_before_anything_is_written(tmp_path, hopper_data, monkeypatch):
+    # TorchRL's logger imported its package after the run's folder was made: a traceback, and a config.json left
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    cfg = tiny(tmp_path, logger="wandb")
+    with pytest.raises(ValueError, match=r"logger='wandb' needs the 'wandb' package, which is not installed: `pip install wandb`"):
+        train(cfg, hopper_data)
+    assert not Path(cfg.run_dir()).exists()

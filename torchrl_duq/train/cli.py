@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 
 from torchrl_duq._argtypes import json_object, non_negative_int, positive_int
 from torchrl_duq.train.config import ALGOS, TrainConfig
@@ -98,9 +99,13 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from torchrl_duq.train.loop import train
+    from torchrl_duq.train.loop import RunFiles, train
 
     cfg = config_from_args(args)
+    finished = RunFiles(cfg.validate().run_dir()).finished_result(cfg.steps)
     result = train(cfg)
+    if finished is not None:  # nothing trained: say so, beside the result it reprints
+        print(f"{cfg.run_dir()} had finished at {result['steps']:,} steps: nothing was trained, and its result "
+              "follows (a larger --steps trains it on from its checkpoint).", file=sys.stderr)
     print(json.dumps(result, indent=2))
     return 0

@@ -374,6 +374,23 @@ def _check_device(device: str) -> None:
         raise ValueError(f"TrainConfig.device must be 'cpu' or a CUDA device such as 'cuda:0', got {device!r}.")
 
 
+#: the package each TorchRL logger imports (torchrl.record.loggers), named by its error
+_LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow", "trackio": "trackio"}
+
+
+def check_logger_available(logger: str) -> None:
+    """Raises if ``logger`` needs a package that is not installed (checked before a run writes
+    anything: TorchRL's logger imported it after the run's folder was made, and failed there)."""
+    import importlib.util
+
+    package = _LOGGER_PACKAGES.get(logger)
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise ValueError(
+            f"TrainConfig.logger={logger!r} needs the {package!r} package, which is not installed: "
+            f"`pip install {package}`, or log with logger='csv' (or '' for none)."
+        )
+
+
 def check_device_available(device: str) -> None:
     """Raises if ``device`` is a CUDA device this torch build cannot use (checked when a run
     trains, not when a grid is read: a CPU machine may plan, list and report GPU runs)."""

@@ -53,7 +53,13 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_duq._machine import cpu_model
 from torchrl_duq.exceptions import RunLockedError  # defined there: the console script catches it without torch
 from torchrl_duq.envs import EnvInfo, env_info, make_env, normalized_score
-from torchrl_duq.train.config import RESUMABLE_LOGGERS, ConfigMismatchError, TrainConfig, check_device_available
+from torchrl_duq.train.config import (
+    RESUMABLE_LOGGERS,
+    ConfigMismatchError,
+    TrainConfig,
+    check_device_available,
+    check_logger_available,
+)
 from torchrl_duq.train.factories import Agent, make_agent, settings_for
 from torchrl_duq.train.preprocessing import (
     batch_transform,
@@ -990,6 +996,7 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
     cfg = config.validate()
     env_info(cfg.env)  # an unknown environment errors here, before anything is written
     check_device_available(cfg.device)  # and a GPU run on a machine without one
+    check_logger_available(cfg.logger)  # and a logger whose package is not installed
     _buffer_duq(cfg, replay_buffer)  # and a caller's DUQ that the config does not describe
     _is_prioritized(replay_buffer)  # and a prioritized buffer whose priorities cannot be updated
     files = RunFiles(cfg.run_dir())
@@ -998,8 +1005,19 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         cfg.check_same_run(saved, files.dir)
     result = files.finished_result(cfg.steps)
     if result is not None:
-        # a run finished under other algorithm settings is not this code's result
+        # a run finished under other algorithm settings is not this code's result, nor one
+        # finished on other data than those given (a buffer of the caller's, or a file made anew)
         check_same_settings(saved or {}, settings_for(cfg), files.dir)
+        if saved is not None and (saved.get("dataset_metadata") is not None or saved.get("dataset_size") is not None):
+            replay_buffer = _resolve_dataset(cfg, replay_buffer)
+            diff = _data_differences(saved, replay_buffer, check_dataset(replay_buffer, env_info(cfg.env)))
+            if diff:
+                raise ConfigMismatchError(
+                    f"{files.dir} finished on other data than this buffer holds ("
+                    + ", ".join(f"{k}: then {a!r}, now {b!r}" for k, (a, b) in diff.items())
+                    + "): its result is not this data's. Give it another out_dir, or delete its result.json and "
+                    "checkpoint.pt to train it again on these data (its evaluations are kept and compared)."
+                )
         return result
     with run_lock(files.dir):
         return _train(cfg, files, replay_buffer)
