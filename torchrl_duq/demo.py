@@ -58,8 +58,10 @@ def run(args: argparse.Namespace) -> int:
     ).validate()  # the settings' errors before a dataset is rolled out
     duq = DUQTransform(n_clusters=args.n_clusters, sigmoid_range=tuple(args.sigmoid_range), seed=args.seed)
     torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
     rb = small_dataset(args.dataset, size=args.size, seed=args.seed)
+    # seeded after the dataset, whose rollout draws from torch's RNG only when it is not cached:
+    # the sampled batch below is then the same on a first run and a later one
+    torch.manual_seed(args.seed)
     rb.append_transform(duq.fit(rb))
     batch = rb.sample(256)
     counts = duq.counts_.float()

@@ -1665,3 +1665,18 @@ def test_a_logger_whose_package_is_missing_is_refused_before_anything_is_written
     with pytest.raises(ValueError, match=r"logger='wandb' needs the 'wandb' package, which is not installed: `pip install wandb`"):
         train(cfg, hopper_data)
     assert not Path(cfg.run_dir()).exists()
+
+
+def test_demo_prints_the_same_on_a_first_run_and_a_cached_one(tmp_path, monkeypatch, capsys):
+    # the README's main job: its sampled batch drew after the dataset's rollout had used torch's RNG
+    # on a first run only (65.4% of the reward kept, then 75.9% at the same seed)
+    from torchrl_duq.cli import main
+
+    monkeypatch.setenv("TORCHRL_DUQ_DATASETS", str(tmp_path / "datasets"))
+    lines = []
+    for run in ("made", "cached"):
+        args = ["demo", "--size", "600", "--steps", "2", "--n-clusters", "8", "--eval-episodes", "1",
+                "--out-dir", str(tmp_path / run)]
+        assert main(args) == 0
+        lines.append(next(line for line in capsys.readouterr().out.splitlines() if line.startswith("DUQ on 600")))
+    assert lines[0] == lines[1] and "of its reward" in lines[0]
