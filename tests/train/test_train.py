@@ -1156,6 +1156,7 @@ def test_a_resumed_run_passes_its_logger_state_only_to_the_same_resumable_logger
         return real(logger_type, *args, state_dict=state_dict, **kwargs)
 
     monkeypatch.setattr(loggers, "get_logger", get_logger)
+    monkeypatch.setattr(loop, "check_logger_available", lambda logger: None)  # the stand-in above is mlflow here
     for steps, logger in ((15, "csv"), (30, "mlflow"), (45, "csv"), (60, "csv")):
         assert train(tiny(tmp_path, steps=steps, logger=logger), hopper_data)["steps"] == steps
     # the csv state goes to the csv logger only, never to mlflow nor across a logger change
