@@ -615,18 +615,24 @@ def _data_differences(saved: dict, replay_buffer, dataset_size: int) -> dict[str
     return diff
 
 
-def _check_same_data(files: RunFiles, saved: dict, replay_buffer, dataset_size: int) -> None:
-    """A resumed run goes on with the data it started on (a regenerated dataset is other data).
+def _check_same_data(files: RunFiles, saved: dict, replay_buffer, dataset_size: int, *, finished: bool = False) -> None:
+    """A resumed run goes on with the data it started on (a regenerated dataset is other data),
+    and a ``finished`` run's result is only that data's.
 
     ``saved`` is the run's config.json (``{}`` when it has none).
     """
     diff = _data_differences(saved, replay_buffer, dataset_size)
     if diff:
         raise ConfigMismatchError(
-            f"{files.dir} started on other data than this buffer holds ("
+            f"{files.dir} {'finished' if finished else 'started'} on other data than this buffer holds ("
             + ", ".join(f"{k}: then {a!r}, now {b!r}" for k, (a, b) in diff.items())
-            + "): resume it on the dataset it started on, or delete its checkpoint.pt to train it "
-            "again from step 0 on this one (its evaluations are kept and compared)."
+            + (
+                "): its result is not this data's. Give it another out_dir, or delete its result.json and "
+                "checkpoint.pt to train it again on these data" if finished else
+                "): resume it on the dataset it started on, or delete its checkpoint.pt to train it "
+                "again from step 0 on this one"
+            )
+            + " (its evaluations are kept and compared)."
         )
 
 
@@ -1010,14 +1016,7 @@ def train(config: TrainConfig, replay_buffer=None) -> dict[str, Any]:
         check_same_settings(saved or {}, settings_for(cfg), files.dir)
         if saved is not None and (saved.get("dataset_metadata") is not None or saved.get("dataset_size") is not None):
             replay_buffer = _resolve_dataset(cfg, replay_buffer)
-            diff = _data_differences(saved, replay_buffer, check_dataset(replay_buffer, env_info(cfg.env)))
-            if diff:
-                raise ConfigMismatchError(
-                    f"{files.dir} finished on other data than this buffer holds ("
-                    + ", ".join(f"{k}: then {a!r}, now {b!r}" for k, (a, b) in diff.items())
-                    + "): its result is not this data's. Give it another out_dir, or delete its result.json and "
-                    "checkpoint.pt to train it again on these data (its evaluations are kept and compared)."
-                )
+            _check_same_data(files, saved, replay_buffer, check_dataset(replay_buffer, env_info(cfg.env)), finished=True)
         return result
     with run_lock(files.dir):
         return _train(cfg, files, replay_buffer)
