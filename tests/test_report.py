@@ -925,3 +925,17 @@ def test_cql_with_alpha_fixed_is_read_beside_table1s_cql(tmp_path, monkeypatch):
     # on the diagnostic's own page its runs are Table 1's: no such line
     page = write_report("fixed", "out2", grids=[str(grid)])["readme_path"].read_text()
     assert "fixed at 1" not in page and "| CQL | original | **20.00 (n=1)** |" in page.splitlines()
+
+
+def test_a_run_of_another_configuration_in_a_grids_folder_is_not_counted_as_finished(tmp_path, monkeypatch):
+    # report --grid counted it as finished ("Left to run: nothing") where sweep --dry-run said mismatch
+    monkeypatch.chdir(tmp_path)
+    fake_run("runs", "hopper", "cql", False, 0, [1.0, 2.0], steps=20, eval_episodes=1)
+    grid = tmp_path / "grid.yaml"
+    grid.write_text("out_dir: runs\nbase: {algo: cql, dataset: hopper-medium, steps: 20, eval_episodes: 2}\ngrid: {seed: [0]}\n")
+    status = grid_status(grid)
+    assert (status["finished"], status["not_started"], status["mismatch"]) == (0, 1, [str(Path("runs/hopper/cql-original/seed0"))])
+    assert status["steps_left"] == {"cql": 20}
+    page = write_report("runs", "out", grids=[str(grid)])["readme_path"].read_text()
+    assert f"| `{grid}` | 1 | 0 | 0 | 1 |" in page.splitlines()
+    assert "- `runs/hopper/cql-original/seed0`" in page.splitlines() and "calls them `mismatch`" in page

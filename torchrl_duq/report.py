@@ -544,7 +544,9 @@ def grid_status(grid_path: str | Path) -> dict:
         ``steps_left`` maps each algorithm to the gradient steps its unfinished runs still need
         (counted from their last evaluation, as a resumed run may redo the steps after it);
         ``stale`` lists ``(run_dir, how)`` for the runs finished under other algorithm settings than
-        this code's (counted as not started: they train again from step 0 once moved away).
+        this code's (counted as not started: they train again from step 0 once moved away);
+        ``mismatch`` the run folders that hold another configuration's run (``sweep --dry-run``'s
+        ``mismatch``; counted as not started, whatever they finished).
 
     Examples:
         >>> import tempfile
@@ -556,13 +558,25 @@ def grid_status(grid_path: str | Path) -> dict:
         (4, 0, 4, {'cql': 2000, 'iql': 2000})
     """
     from torchrl_duq.sweep import expand_grid, load_grid
+    from torchrl_duq.train import ConfigMismatchError
     from torchrl_duq.train.loop import RunFiles
 
     configs = expand_grid(load_grid(grid_path))
-    finished, in_progress, restarted, new, stale = 0, [], {}, 0, []
+    finished, in_progress, restarted, new, stale, mismatch = 0, [], {}, 0, [], []
     steps_left = defaultdict(int)
     for cfg in configs:
         files = RunFiles(cfg.run_dir())
+        saved = files.read_config()
+        if saved is not None:
+            try:
+                cfg.check_same_run(saved, files.dir)
+            except ConfigMismatchError:
+                # another configuration's run in this one's folder (sweep --dry-run: "mismatch"):
+                # never this grid's result, whatever it finished
+                mismatch.append(str(cfg.run_dir()))
+                new += 1
+                steps_left[cfg.algo] += cfg.steps
+                continue
         if files.finished_result(cfg.steps) is not None:
             why = _stale_settings(files.read_config() or {})
             if why is None:
@@ -589,7 +603,7 @@ def grid_status(grid_path: str | Path) -> dict:
     )
     return {"grid": str(grid_path), "runs": len(configs), "finished": finished, "in_progress": in_progress,
             "restarted": restarted, "not_started": new, "plan": plan_text, "steps_left": dict(steps_left),
-            "stale": stale}
+            "stale": stale, "mismatch": mismatch}
 
 
 def update_speeds(runs: list[dict]) -> dict[str, float]:
@@ -1371,6 +1385,11 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
                     line += (f" (training again from step 0 without its checkpoint: the earlier training's "
                              f"{n_earlier} evaluations, to step {last}, wait in `evals.previous.jsonl`)")
                 parts.append(line)
+        mismatched = list(dict.fromkeys(run_dir for st in statuses for run_dir in st.get("mismatch", ())))
+        if mismatched:
+            parts.append("\nNot counted as their grid's runs: these folders hold another configuration's run (`sweep "
+                         "--dry-run` calls them `mismatch`, and training them fails, naming the difference):\n")
+            parts += [f"- `{run_dir}`" for run_dir in mismatched]
         parts.append("")
     if stale:
         parts.append(
