@@ -578,7 +578,7 @@ def grid_status(grid_path: str | Path) -> dict:
                 steps_left[cfg.algo] += cfg.steps
                 continue
         if files.finished_result(cfg.steps) is not None:
-            why = _stale_settings(files.read_config() or {})
+            why = _stale_settings(saved or {})
             if why is None:
                 finished += 1
                 continue

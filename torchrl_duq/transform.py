@@ -584,19 +584,16 @@ class DUQTransform(Transform):
         # change them); "through" transforms that leave them as stored (a DoubleToFloat cast);
         # "stored" states with no transform between; None for a TensorDict or tensor, whose units
         # are not known. Only a "stored" fit is checked against transforms added before it later.
+        preceding = self._preceding(data) if isinstance(data, ReplayBuffer) else []
         if transformed:
             fit_states = "transformed"
-        elif isinstance(data, ReplayBuffer) and self._preceding(data):
+        elif preceding:
             fit_states = "through"
         else:
             fit_states = "stored" if isinstance(data, (ReplayBuffer, Storage)) else None
         # the transforms the fit's states went through that write them: sampling checks that the
         # same ones come before this transform (None: units not known, for a TensorDict or tensor)
-        fit_through = None
-        if fit_states is not None:
-            fit_through = self._units_writers(
-                [t for top in self._preceding(data) for t in _walk(top)] if isinstance(data, ReplayBuffer) else []
-            )
+        fit_through = None if fit_states is None else self._units_writers([t for top in preceding for t in _walk(top)])
         self._check_cache_target(storage_td)
         if x.shape[0] == 0:
             raise ValueError("The dataset is empty: fit needs at least n_clusters states.")
@@ -1175,7 +1172,7 @@ class DUQTransform(Transform):
         keys = {unravel_key(self.state_key)}
         for container, node in self._holding_composes():
             for t in _walk_siblings(container, node, before=False):
-                written = {unravel_key(k) for k in getattr(t, "out_keys", None) or ()}
+                written = _written_keys(t)
                 if written & keys:
                     raise RuntimeError(
                         f"weight_on='current' reads each step's state s from the env's input, after "
@@ -1203,7 +1200,7 @@ class DUQTransform(Transform):
         for t in transforms:
             if isinstance(t, (DUQTransform, *_UNITS_KEPT)):
                 continue
-            written = {unravel_key(k) for k in getattr(t, "out_keys", None) or ()} & keys
+            written = _written_keys(t) & keys
             if written:
                 out.append((type(t).__name__, tuple(sorted(written, key=str))))
         return out
@@ -1485,6 +1482,11 @@ def _walk_siblings(container, node, *, before: bool):
     at = next(i for i, t in enumerate(siblings) if t is node)
     for sibling in siblings[:at] if before else siblings[at + 1:]:
         yield from _walk(sibling)
+
+
+def _written_keys(transform) -> set:
+    # the entries a transform writes (its out_keys), as unravelled keys
+    return {unravel_key(k) for k in getattr(transform, "out_keys", None) or ()}
 
 
 def _walk(transform):
