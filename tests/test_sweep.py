@@ -75,6 +75,20 @@ class TestExpand:
         with pytest.raises(ValueError, match=r"overrides\[0\].set must be a mapping of TrainConfig fields, got \['steps'\]"):
             expand_grid({"grid": {"seed": [0]}, "overrides": [{"match": {"seed": 0}, "set": ["steps"]}]})
 
+    def test_a_list_field_written_as_one_list_is_named_with_the_fix(self):
+        # sigmoid_range: [-10, 25] tried the "ranges" -10 and 25 ("cannot unpack non-iterable int object")
+        with pytest.raises(ValueError, match=r"grid.sigmoid_range is a list of the values the grid tries.*"
+                                             r"write \[\[-10, 25\]\] to try \[-10, 25\] alone"):
+            expand_grid({"grid": {"sigmoid_range": [-10, 25]}})
+        with pytest.raises(ValueError, match=r"write \[\[256, 256\]\] to try \[256, 256\] alone"):
+            expand_grid({"grid": {"hidden": [256, 256]}})
+        runs = expand_grid({"base": {"steps": "5e4", "duq": True}, "grid": {"sigmoid_range": [[-25, 10]]}})
+        assert [(c.steps, c.sigmoid_range) for c in runs] == [(50_000, (-25.0, 10.0))]
+
+    def test_an_invalid_value_names_its_grid_point(self):
+        with pytest.raises(ValueError, match=r"seed must be an integer, got 1.5 .*\(in the grid point \{'seed': 1.5\}\)"):
+            expand_grid({"grid": {"seed": [0, 1.5]}})
+
     def test_an_override_that_matches_no_run_is_refused(self):
         grid = {"dataset": ["hopper-medium", "walker2d-medium"], "algo": ["cql"], "duq": [True]}
         typo = {"match": {"dataset": "walker2d-meduim"}, "set": {"n_clusters": 512}}

@@ -45,6 +45,8 @@ from torchrl_duq.train.config import TrainConfig, _resolved, yaml_number
 __all__ = ["expand_grid", "expected_seconds", "load_grid", "measured_speeds", "parse_duration", "parse_only", "run_sweep", "select"]
 
 _FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
+#: fields whose one value is a list (a grid lists lists of them)
+_SEQUENCE_FIELDS = frozenset({"sigmoid_range", "hidden", "vae_hidden"})
 
 
 def load_grid(path: str | Path) -> dict:
@@ -137,17 +139,26 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
     for name, values in grid.items():
         if not isinstance(values, list) or not values:
             raise ValueError(f"grid.{name} must be a non-empty list, got {values!r}.")
+        if name in _SEQUENCE_FIELDS and not all(isinstance(v, (list, tuple)) for v in values):
+            raise ValueError(
+                f"grid.{name} is a list of the values the grid tries, and one value of {name} is itself a "
+                f"list: write [{values!r}] to try {values!r} alone, or [[-10, 25], [-25, 10]] for two; got {values!r}."
+                if name == "sigmoid_range" else
+                f"grid.{name} is a list of the values the grid tries, and one value of {name} is itself a "
+                f"list: write [{values!r}] to try {values!r} alone; got {values!r}."
+            )
     configs, seen, matched = [], {}, set()
     for combo in itertools.product(*grid.values()):
         fields = {**base, **dict(zip(grid, combo))}
         # each rule matches the grid point as written (not what an earlier rule set), validated, so
         # derived fields (env from the dataset) match too
-        written = TrainConfig.from_dict(fields).validate()
+        point = dict(zip(grid, combo))
+        written = _validated(fields, point)
         for i, rule in enumerate(overrides):
             if _matches(written.to_dict(), rule["match"]):
                 fields.update(rule["set"])
                 matched.add(i)
-        cfg = TrainConfig.from_dict(fields).validate()
+        cfg = _validated(fields, point)
         run_dir = str(cfg.run_dir())
         if run_dir in seen:
             first, first_written = seen[run_dir]
@@ -177,6 +188,15 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
             "(a typo in a dataset's name?), or drop the rule."
         )
     return configs
+
+
+def _validated(fields: dict, point: dict) -> TrainConfig:
+    # a grid point's config; an invalid value's error names the point it came with
+    try:
+        return TrainConfig.from_dict(fields).validate()
+    except ValueError as err:
+        where = f" (in the grid point {point})" if point else ""
+        raise ValueError(f"{err}{where}") from None
 
 
 def _matches(fields: dict, match: dict) -> bool:

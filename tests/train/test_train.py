@@ -1084,6 +1084,51 @@ def test_bad_values_are_named_before_anything_runs(field, value, match):
         TrainConfig(algo="cql", **{field: value}).validate()
 
 
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        # a non-empty string is true: this trained with DUQ
+        ("duq", "false", r"duq must be True or False, got 'false' \(type str\): pass the boolean itself"),
+        ("progress", 0, r"progress must be True or False, got 0"),
+        # both failed after the run's folder and config were written
+        ("seed", 1.5, r"seed must be an integer, got 1.5 \(type float\)"),
+        ("eval_episodes", 1.5, r"eval_episodes must be an integer, got 1.5"),
+        ("steps", 5e4, r"steps must be an integer, got 50000.0 \(type float\): write 50000"),
+        # "'<=' not supported between instances of 'str' and 'int'"
+        ("steps", "5e4", r"steps must be an integer, got '5e4' \(type str\): pass the number itself"),
+        ("gamma", "0.9", r"gamma must be a number, got '0.9'"),
+        ("n_clusters", True, r"n_clusters must be an integer, got True \(type bool\): a boolean is not a number"),
+        # "cannot unpack non-iterable int object" and "too many values to unpack"
+        ("sigmoid_range", -10, r"sigmoid_range must be a pair of numbers \(low, high\)"),
+        ("sigmoid_range", (1, 2, 3), r"sigmoid_range must be a pair of numbers"),
+        ("dataset", None, r"dataset must be a string or a path, got None"),
+        ("state_norm", "yes", r"state_norm must be True, False or None, got 'yes'"),
+    ],
+)
+def test_values_of_the_wrong_type_are_named(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(algo="cql", **{field: value}).validate()
+
+
+def test_a_wrong_type_is_refused_before_the_run_writes_anything(tmp_path, hopper_data):
+    with pytest.raises(ValueError, match="seed must be an integer"):
+        train(tiny(tmp_path, seed=1.5), hopper_data)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_files_numbers_become_the_fields_types_and_paths_become_strings(tmp_path):
+    # YAML 1.1 reads 5e4 as a string and JSON may hold 50000.0: an int field reads both as 50000
+    cfg = TrainConfig.from_dict({"steps": "5e4", "eval_interval": 5000.0, "seed": "2", "hidden": [64.0, 64]}).validate()
+    assert (cfg.steps, cfg.eval_interval, cfg.seed, cfg.hidden) == (50_000, 5_000, 2, (64, 64))
+    assert all(type(v) is int for v in (cfg.steps, cfg.eval_interval, cfg.seed, *cfg.hidden))
+    with pytest.raises(ValueError, match="seed must be an integer, got 1.5"):
+        TrainConfig.from_dict({"seed": 1.5}).validate()
+    # a pathlib.Path dataset and out_dir, as Python users pass them, are saved as strings
+    cfg = TrainConfig(dataset=tmp_path / "hopper-medium.hdf5", out_dir=tmp_path / "runs").validate()
+    assert cfg.to_dict()["dataset"] == str(tmp_path / "hopper-medium.hdf5")
+    assert cfg.run_dir() == tmp_path / "runs" / "hopper" / "cql-original" / "seed0"
+
+
 def test_device_is_checked_and_is_not_part_of_the_run():
     with pytest.raises(ValueError, match="device must be 'cpu' or a CUDA device such as 'cuda:0', got 'tpu'"):
         TrainConfig(device="tpu").validate()

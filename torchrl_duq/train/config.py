@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -74,7 +75,7 @@ class TrainConfig:
     algo: str = "cql"
     # Dataset name for torchrl_duq.data.load_dataset ("hopper-medium") or a file path;
     # ignored when train() is given a replay buffer (then it only names the run).
-    dataset: str = "hopper-medium"
+    dataset: str | os.PathLike = "hopper-medium"
     # Evaluation domain ("hopper", "halfcheetah", "walker2d", "ant"); None: from the dataset name.
     env: str | None = None
     # Reshape the reward with a DUQTransform fitted on the dataset (False: the original reward).
@@ -130,7 +131,7 @@ class TrainConfig:
     # Step limit of an evaluation episode (1000 as in D4RL's MuJoCo tasks).
     eval_max_steps: int = 1000
     # Root folder of run directories: <out_dir>/<env>/<algo>-<duq|duq-current|original>/seed<seed>.
-    out_dir: str = "runs"
+    out_dir: str | os.PathLike = "runs"
     # Continue from the run directory's checkpoint when there is one (False: error if one exists).
     resume: bool = True
     # TorchRL logger: "csv", "tensorboard", "wandb", "mlflow", "trackio" or "" for none (a
@@ -178,7 +179,15 @@ class TrainConfig:
         return _resolved({"algo": self.algo, preprocessing: getattr(self, preprocessing)})[preprocessing]
 
     def validate(self) -> TrainConfig:
-        """Checks names and values; returns a copy with ``env`` filled in."""
+        """Checks types, names and values; returns a copy with ``env`` filled in.
+
+        Examples:
+            >>> TrainConfig(duq="false").validate()
+            Traceback (most recent call last):
+            ...
+            ValueError: TrainConfig.duq must be True or False, got 'false' (type str): ...
+        """
+        _check_types(self)
         if self.algo not in ALGOS:
             raise ValueError(f"Unknown algorithm {self.algo!r}. Known algorithms: {sorted(ALGOS)}.")
         try:
@@ -241,6 +250,8 @@ class TrainConfig:
         return dataclasses.replace(
             self,
             env=env,
+            dataset=os.fspath(self.dataset),
+            out_dir=os.fspath(self.out_dir),
             sigmoid_range=(float(low), float(high)),
             hidden=tuple(self.hidden),
             vae_hidden=tuple(self.vae_hidden),
@@ -283,11 +294,13 @@ class TrainConfig:
                 data[f.name] = yaml_number(value)
                 if isinstance(data[f.name], str):
                     raise ValueError(f"TrainConfig.{f.name} must be a number, got {value!r}.")
+            elif f.type in ("int", "int | None") and f.name in data:
+                data[f.name] = _whole_number(value)
         if isinstance(data.get("loss_kwargs"), dict):  # a grid's {"alpha": 1e-4} too
             data["loss_kwargs"] = {k: yaml_number(v) for k, v in data["loss_kwargs"].items()}
         for key in ("sigmoid_range", "hidden", "vae_hidden"):
-            if key in data:
-                data[key] = tuple(data[key])
+            if isinstance(data.get(key), (list, tuple)):  # JSON's lists; anything else validate() names
+                data[key] = tuple(_whole_number(v) if key != "sigmoid_range" else v for v in data[key])
         return cls(**data)
 
     @classmethod
@@ -352,6 +365,59 @@ class TrainConfig:
                 f"{where} holds a run of a different configuration ({lines}). "
                 f"Use another out_dir or delete that run directory."
             )
+
+
+def _whole_number(value: Any) -> Any:
+    # a file's 5e4 (a string to YAML 1.1) or 50000.0 (JSON) for an int field: 50000; anything
+    # else unchanged, for validate() to name
+    number = yaml_number(value)
+    if isinstance(number, float) and number.is_integer():
+        return int(number)
+    return value
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+#: annotation -> (test, what the error says a value must be)
+_TYPES: dict[str, tuple[Any, str]] = {
+    "str": (lambda v: isinstance(v, str), "a string"),
+    "str | os.PathLike": (lambda v: isinstance(v, (str, os.PathLike)), "a string or a path"),
+    "str | None": (lambda v: v is None or isinstance(v, str), "a string or None"),
+    "bool": (lambda v: isinstance(v, bool), "True or False"),
+    "bool | None": (lambda v: v is None or isinstance(v, bool), "True, False or None"),
+    "int": (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+    "int | None": (lambda v: v is None or (isinstance(v, int) and not isinstance(v, bool)), "an integer or None"),
+    "float": (_is_number, "a number"),
+    "float | None": (lambda v: v is None or _is_number(v), "a number or None"),
+    "tuple[float, float]": (
+        lambda v: isinstance(v, (tuple, list)) and len(v) == 2 and all(map(_is_number, v)),
+        "a pair of numbers (low, high), e.g. (-10.0, 25.0)",
+    ),
+}
+
+
+def _check_types(config: TrainConfig) -> None:
+    # each field against its annotation, so that duq="false" (a true string) or seed=1.5 is
+    # refused before a run writes anything, and "5e4" is named rather than failing a comparison
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        test, kind = _TYPES.get(f.type, (None, None))
+        if test is None or test(value):
+            continue
+        hint = ""
+        if isinstance(value, str) and kind.startswith("True"):
+            hint = " pass the boolean itself (true or false unquoted in YAML; --duq or --no-duq on the command line)."
+        elif isinstance(value, float) and value.is_integer() and kind.startswith("an integer"):
+            hint = f" write {int(value)} (from a grid or JSON file, {value!r} is read as {int(value)})."
+        elif isinstance(value, str) and yaml_number(value) is not value:
+            hint = f" pass the number itself, unquoted (from a grid or JSON file, {value!r} is read as a number)."
+        elif isinstance(value, bool):
+            hint = " a boolean is not a number here."
+        raise ValueError(
+            f"TrainConfig.{f.name} must be {kind}, got {value!r} (type {type(value).__name__}):{hint or ' fix the value.'}"
+        )
 
 
 def _resolved(config: dict[str, Any]) -> dict[str, Any]:
