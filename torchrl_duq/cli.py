@@ -45,6 +45,17 @@ class HelpFormatter(argparse.HelpFormatter):
 USER_ERRORS = (ValueError, TypeError, KeyError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError)
 
 
+# What a Ctrl-C leaves, by command: a run's checkpoints and evaluations are written whole
+# (a temporary file, then a rename), so an interrupted run resumes from its last one.
+INTERRUPTED = {
+    "train": "The run keeps its last checkpoint (every --checkpoint-interval steps and at each evaluation) "
+    "and its evaluations: the same command resumes it from there.",
+    "sweep": "Finished runs keep their results and interrupted ones their last checkpoints: the same "
+    "command skips the finished runs and resumes the others.",
+    "demo": "The same command resumes its run from the last checkpoint.",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="torchrl-duq", description="DUQ reward shaping for offline RL in TorchRL; each COMMAND has its own --help."
@@ -78,6 +89,13 @@ def console(argv: list[str] | None = None) -> int:
 
     try:
         return main(argv)
+    except KeyboardInterrupt:
+        if os.environ.get("TORCHRL_DUQ_TRACEBACK"):
+            raise
+        argv = sys.argv[1:] if argv is None else list(argv)
+        command = argv[0] if argv else ""
+        print(f"\ntorchrl-duq {command}: interrupted. {INTERRUPTED.get(command, '')}".rstrip(), file=sys.stderr)
+        return 130  # 128 + SIGINT, as a shell reports a process Ctrl-C stopped
     except (*USER_ERRORS, RunLockedError) as err:
         if os.environ.get("TORCHRL_DUQ_TRACEBACK"):
             raise

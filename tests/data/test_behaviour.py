@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -114,9 +115,18 @@ def test_resume_and_export(tmp_path, monkeypatch):
     assert all(torch.equal(actor.state_dict()[k], v) for k, v in trained.items())
 
 
-def test_missing_policy_message(tmp_path):
-    with pytest.raises(FileNotFoundError, match="train-policy"):
+def test_missing_policy_and_checkpoint_messages_keep_the_folders_asked_for(tmp_path, monkeypatch):
+    with pytest.raises(FileNotFoundError, match=re.escape(
+        f"Train one with `torchrl-duq dataset train-policy walker2d-medium --out-dir {tmp_path}`."
+    )):
         load_policy(tmp_path / "walker2d-medium.pt")
+    with pytest.raises(FileNotFoundError, match=re.escape(
+        f"start the run with `torchrl-duq dataset train-policy hopper-medium --run-dir {tmp_path / 'runs'}`."
+    )):
+        export_checkpoint_policy(_config(tmp_path))
+    monkeypatch.chdir(tmp_path)  # (no runs/behaviour/ there)
+    with pytest.raises(FileNotFoundError, match=r"start the run with `torchrl-duq dataset train-policy hopper-medium`\."):
+        export_checkpoint_policy(BehaviourConfig(env="hopper", out_dir=str(tmp_path / "out"), run_dir="runs/behaviour"))
 
 
 def test_resume_refuses_other_settings_and_export_keeps_a_confirmed_policy(tmp_path, monkeypatch):

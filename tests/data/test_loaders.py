@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import warnings
 
 import h5py
@@ -240,9 +241,19 @@ def test_unknown_name():
         make_dataset("hopper-expert", size=10)
 
 
-def test_known_name_not_made(tmp_path):
-    with pytest.raises(FileNotFoundError, match="dataset make hopper-medium"):
+def test_known_name_not_made(tmp_path, monkeypatch):
+    # the fix makes it where it was looked for: under the root asked for (it said plain
+    # `dataset make hopper-medium`, which wrote to the default root and the load failed again)
+    with pytest.raises(FileNotFoundError, match=re.escape(
+        f"Make it with `torchrl-duq dataset make hopper-medium --root {tmp_path}` or "
+        f"torchrl_duq.data.make_dataset('hopper-medium', size=..., root={str(tmp_path)!r})."
+    )):
         load_dataset("hopper-medium", root=tmp_path)
+    monkeypatch.setenv("TORCHRL_DUQ_DATASETS", str(tmp_path))  # a root the environment names: no flag
+    with pytest.raises(FileNotFoundError, match=re.escape(
+        "Make it with `torchrl-duq dataset make hopper-medium` or torchrl_duq.data.make_dataset('hopper-medium', size=...)."
+    )):
+        load_dataset("hopper-medium")
 
 
 def test_a_folder_named_like_a_dataset_does_not_hide_it(tmp_path, monkeypatch, episodes):

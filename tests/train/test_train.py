@@ -1548,6 +1548,40 @@ def test_cli_trains_from_a_dataset_file(tmp_path, hopper_file, algo):
     assert [row["cpu"] for row in RunFiles(run_dir).read_evals()] == [cpu_model()] * 2
 
 
+def test_ctrl_c_says_how_to_resume_and_the_same_command_does(tmp_path, hopper_file, monkeypatch, capsys):
+    from torchrl_duq.cli import console
+
+    monkeypatch.delenv("TORCHRL_DUQ_TRACEBACK", raising=False)
+    argv = ["train", "--algo", "td3bc", "--dataset", str(hopper_file), "--steps", "20", "--batch-size", "32",
+            "--hidden", "16", "--eval-interval", "10", "--eval-episodes", "1", "--eval-max-steps", "10",
+            "--checkpoint-interval", "5", "--no-progress"]
+    assert console([*argv, "--out-dir", str(tmp_path / "whole")]) == 0
+    save = RunFiles.save_checkpoint
+    saved = []
+
+    def interrupted_after_the_second(self, state):  # Ctrl-C just after the step-10 checkpoint
+        save(self, state)
+        saved.append(state["step"])
+        if len(saved) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(RunFiles, "save_checkpoint", interrupted_after_the_second)
+    capsys.readouterr()
+    assert console([*argv, "--out-dir", str(tmp_path / "split")]) == 130
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1] == (
+        "torchrl-duq train: interrupted. The run keeps its last checkpoint (every --checkpoint-interval steps "
+        "and at each evaluation) and its evaluations: the same command resumes it from there."
+    )
+    run_dir = tmp_path / "split" / "hopper" / "td3bc-original" / "seed0"
+    assert saved == [5, 10] and RunFiles(run_dir).status() == "interrupted"
+    monkeypatch.setattr(RunFiles, "save_checkpoint", save)
+    assert console([*argv, "--out-dir", str(tmp_path / "split")]) == 0
+    whole = RunFiles(tmp_path / "whole" / "hopper" / "td3bc-original" / "seed0").read_evals()
+    assert [r["returns"] for r in RunFiles(run_dir).read_evals()] == [r["returns"] for r in whole]
+
+
 def test_a_runs_data_record_keeps_the_rollouts_layout():
     # the same policy and seed make other data with other rollout workers (each rolls out its own
     # seeded share): the run records them beside the CPU, not as part of the data's identity

@@ -23,6 +23,7 @@ import hashlib
 import json
 import logging
 import random
+import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -141,9 +142,11 @@ def load_policy(path_or_name: str | Path):
     if not path.suffix == ".pt":
         path = policy_path(str(path_or_name))
     if not path.exists():
+        # a policy file elsewhere than the committed ones is trained into its own folder
+        flag = "" if path.parent == POLICY_DIR else f" --out-dir {shlex.quote(str(path.parent))}"
         raise FileNotFoundError(
             f"No behaviour policy at {path}. Train one with "
-            f"`torchrl-duq dataset train-policy {path.stem}`."
+            f"`torchrl-duq dataset train-policy {path.stem}{flag}`."
         )
     blob = torch.load(path, map_location="cpu", weights_only=True)
     meta = blob["meta"]
@@ -434,7 +437,10 @@ def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None
     name = f"{info.name}-medium"
     ckpt_path = Path(config.run_dir) / name / "checkpoint.pt"
     if not ckpt_path.exists():
-        raise FileNotFoundError(f"No checkpoint at {ckpt_path}; start the run with `torchrl-duq dataset train-policy {name}`.")
+        flag = "" if config.run_dir == BehaviourConfig.run_dir else f" --run-dir {shlex.quote(str(config.run_dir))}"
+        raise FileNotFoundError(
+            f"No checkpoint at {ckpt_path}; start the run with `torchrl-duq dataset train-policy {name}{flag}`."
+        )
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     cfg = BehaviourConfig(**{**ck["config"], "out_dir": config.out_dir})
     _refuse_confirmed(Path(config.out_dir) / f"{name}.json", None,

@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shlex
 from pathlib import Path
 
 from torchrl_duq.data.formats import (
@@ -76,9 +77,12 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
             f"Unknown dataset {name!r}: not a dataset name such as 'hopper-medium', not an .hdf5 file, "
             f"and no Minari dataset of that id under {[str(r) for r in _minari_roots(root)]}."
         )
+    # the fix makes it where it was looked for: under the root asked for, if one was
+    flag, kwarg = ("", "") if root is None else (f" --root {shlex.quote(str(root))}", f", root={str(root)!r}")
     raise FileNotFoundError(
         f"Dataset {name!r} has not been made yet (looked for {paths['d4rl']} and {paths['minari']}). "
-        f"Make it with `torchrl-duq dataset make {name}` or torchrl_duq.data.make_dataset({name!r}, size=...)."
+        f"Make it with `torchrl-duq dataset make {name}{flag}` or "
+        f"torchrl_duq.data.make_dataset({name!r}, size=...{kwarg})."
     )
 
 
