@@ -108,7 +108,7 @@ def test_bad_numbers_and_json_are_refused_by_the_parser_naming_the_flag(capsys, 
         (["sweep", "grid.yaml", "--threads", "0"], "argument --threads: must be a positive integer, got 0"),
         (["sweep", "grid.yaml", "--parallel", "-1"], "argument --parallel: must be a positive integer, got -1"),
         (["demo", "--n-clusters", "0"], "argument --n-clusters: must be a positive integer, got 0"),
-        (["demo", "--threads", "0"], "argument --threads: must be a positive integer, got 0"),
+        (["demo", "--threads", "-1"], "argument --threads: must be 0 or more, got -1"),
     ]
     for argv, message in cases:
         with pytest.raises(SystemExit) as exit_:

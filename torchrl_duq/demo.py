@@ -30,8 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the dataset, the k-means and the training")
     parser.add_argument("--out-dir", default=None, help="run directory root (default: a temporary one)")
     parser.add_argument(
-        "--threads", type=positive_int, default=1,
-        help="torch CPU threads (default 1: with the cores shared, more threads ran many times slower)",
+        "--threads", type=non_negative_int, default=1,
+        help="torch CPU threads (default 1: with the cores shared, more threads ran many times slower; "
+        "0: torch's own, one per core, as train's --threads 0)",
     )
 
 
@@ -57,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
         num_threads=args.threads,
     ).validate()  # the settings' errors before a dataset is rolled out
     duq = DUQTransform(n_clusters=args.n_clusters, sigmoid_range=tuple(args.sigmoid_range), seed=args.seed)
-    torch.set_num_threads(args.threads)
+    if args.threads:  # (0: torch's own)
+        torch.set_num_threads(args.threads)
     rb = small_dataset(args.dataset, size=args.size, seed=args.seed)
     # seeded after the dataset, whose rollout draws from torch's RNG only when it is not cached:
     # the sampled batch below is then the same on a first run and a later one

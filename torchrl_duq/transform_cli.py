@@ -14,7 +14,7 @@ import json
 import time
 from pathlib import Path
 
-from torchrl_duq._argtypes import positive_int
+from torchrl_duq._argtypes import non_negative_int, positive_int
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,8 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="save the fitted state_dict here (a new file, unless --overwrite)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     parser.add_argument(
-        "--threads", type=positive_int, default=1,
-        help="torch CPU threads (default 1: with the cores shared, more threads ran many times slower)",
+        "--threads", type=non_negative_int, default=1,
+        help="torch CPU threads (default 1: with the cores shared, more threads ran many times slower; "
+        "0: torch's own, one per core, as train's --threads 0)",
     )
 
 
@@ -59,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
         raise IsADirectoryError(f"--out {args.out} is a folder: name the file to save the fit to, e.g. {Path(args.out) / 'duq.pt'}.")
     if args.out is not None and Path(args.out).exists() and not args.overwrite:
         raise FileExistsError(f"--out {args.out} exists: give another file, or --overwrite to replace it.")
-    torch.set_num_threads(args.threads)
+    if args.threads:  # (0: torch's own)
+        torch.set_num_threads(args.threads)
     # the settings are judged before the dataset loads (a 1M file takes seconds)
     duq = DUQTransform(
         n_clusters=args.n_clusters,

@@ -109,7 +109,7 @@ def test_cli_info_and_coverage(tmp_path, hopper_file, capsys):
     assert out.exists()
 
 
-def test_cli_reads_a_file_that_does_not_say_its_env_with_env(tmp_path, hopper_file, capsys):
+def test_cli_reads_a_file_that_does_not_say_its_env_with_env(tmp_path, hopper_file, capsys, monkeypatch):
     # a renamed D4RL file: its name and metadata name no domain
     from torchrl_duq import DUQTransform
     from torchrl_duq.data import DatasetError, load_dataset
@@ -131,6 +131,12 @@ def test_cli_reads_a_file_that_does_not_say_its_env_with_env(tmp_path, hopper_fi
     root = tmp_path / "root"
     write_d4rl(root / "hopper-medium.hdf5", tr, {"env": "hopper"})
     assert main(["fit", "hopper-medium", "--root", str(root), "--n-clusters", "4", "--seed", "0", "--out", str(tmp_path / "b.pt")]) == 0
+    # --threads 0 leaves torch's own thread count, as train's does (it was refused)
+    asked = []
+    monkeypatch.setattr(torch, "set_num_threads", asked.append)
+    assert main(["fit", str(bare), "--env", "hopper", "--n-clusters", "4", "--threads", "0", "--out", str(tmp_path / "c.pt")]) == 0
+    assert main(["fit", str(bare), "--env", "hopper", "--n-clusters", "4", "--threads", "2", "--out", str(tmp_path / "d.pt")]) == 0
+    assert asked == [2]
     direct = DUQTransform(n_clusters=4, seed=0).fit(load_dataset(hopper_file))
     for saved in ("a.pt", "b.pt"):
         loaded = DUQTransform(n_clusters=4)
@@ -148,7 +154,7 @@ def test_cli_numbers_are_checked_by_flag(capsys):
 
     for argv, flag in ((["dataset", "make", "hopper-medium", "--seed", "-1"], "--seed"),
                        (["dataset", "coverage", "hopper-medium", "--samples", "0"], "--samples"),
-                       (["fit", "hopper-medium", "--threads", "0"], "--threads")):
+                       (["fit", "hopper-medium", "--threads", "-1"], "--threads")):
         with pytest.raises(SystemExit):
             main(argv)
         assert f"argument {flag}: must be" in capsys.readouterr().err
