@@ -1271,9 +1271,37 @@ def test_unknown_algorithm_and_environment():
     with pytest.raises(ValueError, match="Unknown environment"):
         TrainConfig(dataset="pendulum-medium").validate()
     # a file whose name does not say its domain: the error says how to give it
-    with pytest.raises(ValueError, match=r"The dataset file 'data/tiny.hdf5' is not named after a domain .*--env hopper"):
+    with pytest.raises(ValueError, match=r"The dataset file 'data/tiny.hdf5' is not named after a domain and records "
+                                         r"none .*--env hopper"):
         TrainConfig(dataset="data/tiny.hdf5").validate()
     assert TrainConfig(dataset="data/tiny.hdf5", env="hopper").validate().env == "hopper"
+
+
+def test_a_files_recorded_environment_names_its_domain(tmp_path, hopper_data):
+    import h5py
+
+    from rollout_files import write_rollout_d4rl
+
+    def recording(name, env):
+        path = write_rollout_d4rl(tmp_path / name, hopper_data[:60])
+        with h5py.File(path, "a") as f:
+            f.attrs["torchrl_duq"] = json.dumps({"env": env})
+        return path
+
+    # the name says nothing and the file records Hopper-v5: a hopper run (it asked for --env)
+    data = recording("data.hdf5", "Hopper-v5")
+    cfg = tiny(tmp_path / "runs", dataset=str(data), steps=10, eval_interval=10, eval_episodes=1).validate()
+    assert cfg.env == "hopper" and cfg.run_dir() == tmp_path / "runs" / "hopper" / "td3bc-original" / "seed0"
+    assert train(cfg)["steps"] == 10
+    # the name says one domain and the file records another: which one is the user's to say
+    other = recording("hopper-mine.hdf5", "Walker2d-v5")
+    with pytest.raises(ValueError, match=r"'.*hopper-mine.hdf5' is named after hopper but records its environment "
+                                         r"as walker2d: give env='walker2d' \(--env walker2d\)"):
+        TrainConfig(dataset=str(other)).validate()
+    assert TrainConfig(dataset=str(other), env="walker2d").validate().env == "walker2d"
+    # a file that records none (D4RL's own): its name, as before
+    bare = write_rollout_d4rl(tmp_path / "hopper-bare.hdf5", hopper_data[:60])
+    assert TrainConfig(dataset=str(bare)).validate().env == "hopper"
 
 
 def test_dataset_shape_mismatch_errors_before_training(tmp_path, hopper_data, monkeypatch):

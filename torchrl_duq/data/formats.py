@@ -31,6 +31,7 @@ __all__ = [
     "episodes_to_transitions",
     "minari_data_file",
     "read_d4rl",
+    "read_metadata",
     "read_minari",
     "transitions_to_tensordict",
     "validate_transitions",
@@ -290,9 +291,7 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
         out = {k: _read(path, f[k]) for k in TRANSITION_KEYS if k in f}
         if "episode" in f:
             out["episode"] = _read(path, f["episode"])
-        metadata = json.loads(f.attrs["torchrl_duq"]) if "torchrl_duq" in f.attrs else {}
-        if not metadata and "metadata" in f and hasattr(f["metadata"], "visititems"):
-            metadata = {"d4rl_metadata": _scalar_entries(f["metadata"])}
+        metadata = _d4rl_metadata(f)
     lengths = {k: len(v) for k, v in out.items()}
     if len(set(lengths.values())) != 1:
         raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths)
@@ -368,6 +367,47 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
         ends_here = np.append(out["episode"][1:] != out["episode"][:-1], True)
         out["timeouts"] = out["timeouts"] | (ends_here & ~out["terminals"])
     return out, metadata
+
+
+def _d4rl_metadata(f) -> dict:
+    # an open D4RL file's metadata: our "torchrl_duq" attribute, or D4RL's own metadata group
+    metadata = json.loads(f.attrs["torchrl_duq"]) if "torchrl_duq" in f.attrs else {}
+    if not metadata and "metadata" in f and hasattr(f["metadata"], "visititems"):
+        metadata = {"d4rl_metadata": _scalar_entries(f["metadata"])}
+    return metadata
+
+
+def read_metadata(path: str | Path) -> dict:
+    """The metadata of a D4RL file or a Minari dataset folder, as :func:`read_d4rl` and
+    :func:`read_minari` return it, without reading the data (the records of a file's name
+    and environment, before a run is set up on it).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_duq.data import make_actor, rollout, write_d4rl
+        >>> episodes = rollout(make_actor(11, 3), "hopper", size=20, num_envs=2, progress=False)
+        >>> path = write_d4rl(Path(tempfile.mkdtemp()) / "tiny.hdf5", episodes_to_transitions(episodes), {"env": "hopper"})
+        >>> read_metadata(path)
+        {'env': 'hopper'}
+    """
+    path = Path(path)
+    if path.is_dir():
+        h5_path = minari_data_file(path)
+        meta_path = h5_path.parent / "metadata.json"
+        if meta_path.exists():
+            return json.loads(meta_path.read_text())
+        if not h5_path.exists():
+            raise FileNotFoundError(f"No Minari data at {h5_path} (expected <dataset_dir>/data/main_data.hdf5).")
+        with _open(h5_path) as f:
+            return _minari_attrs(f)
+    with _open(path) as f:
+        return _d4rl_metadata(f)
+
+
+def _minari_attrs(f) -> dict:
+    # Minari 0.4 kept the metadata as the data file's root attributes
+    return {k: _attr_value(v) for k, v in f.attrs.items()}
 
 
 def _scalar_entries(group) -> dict:
@@ -611,8 +651,7 @@ def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     metadata = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     with _open(h5_path) as f:
         if not meta_path.exists():
-            # Minari 0.4 kept the metadata as the data file's root attributes
-            metadata = {k: _attr_value(v) for k, v in f.attrs.items()}
+            metadata = _minari_attrs(f)
         names = list(f.keys())
         if names and set(TRANSITION_KEYS[:5]) <= set(names):
             raise DatasetError(

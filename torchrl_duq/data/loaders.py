@@ -27,13 +27,14 @@ from torchrl_duq.data.formats import (
     DatasetError,
     minari_data_file,
     read_d4rl,
+    read_metadata,
     read_minari,
     transitions_to_tensordict,
     validate_transitions,
 )
 from torchrl_duq.data.generate import dataset_paths, default_root, make_dataset
 
-__all__ = ["dataset_info", "load_dataset", "load_transitions", "small_dataset"]
+__all__ = ["dataset_info", "load_dataset", "load_transitions", "recorded_env", "small_dataset"]
 
 
 def _minari_roots(root) -> list[Path]:
@@ -116,6 +117,30 @@ def _recorded_env(metadata: dict) -> str | None:
     if metadata.get("env_spec"):  # (a null one says nothing: the name may)
         return json.loads(metadata["env_spec"])["id"]
     return None
+
+
+def recorded_env(name_or_path: str | Path, *, root=None) -> str | None:
+    """The domain a dataset's metadata records (``"hopper"``), read without its data; ``None``
+    where it records none (D4RL's own files) or one that is not a known domain.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_duq.data import make_actor, rollout, write_d4rl
+        >>> from torchrl_duq.data.formats import episodes_to_transitions
+        >>> episodes = rollout(make_actor(17, 6), "walker2d", size=20, num_envs=2, progress=False)
+        >>> transitions = episodes_to_transitions(episodes)
+        >>> recorded_env(write_d4rl(Path(tempfile.mkdtemp()) / "data.hdf5", transitions, {"env": "Walker2d-v5"}))
+        'walker2d'
+    """
+    from torchrl_duq.envs import env_info
+
+    _, path = _resolve(name_or_path, root)
+    recorded = _recorded_env(read_metadata(path))
+    try:
+        return env_info(recorded).name if recorded is not None else None
+    except ValueError:
+        return None
 
 
 def _env_of(metadata: dict, name_or_path, env: str | None) -> str:

@@ -190,15 +190,7 @@ class TrainConfig:
         _check_types(self)
         if self.algo not in ALGOS:
             raise ValueError(f"Unknown algorithm {self.algo!r}. Known algorithms: {sorted(ALGOS)}.")
-        try:
-            env = env_info(self.env or Path(str(self.dataset)).name.split(".")[0]).name
-        except ValueError as err:
-            if self.env is not None or not Path(str(self.dataset)).suffix:
-                raise
-            raise ValueError(  # a file the name of which does not say its domain (its metadata may)
-                f"The dataset file {str(self.dataset)!r} is not named after a domain ({err}); give the "
-                f"evaluation domain: env='hopper' (--env hopper), or one of {sorted(ENVS)}."
-            ) from None
+        env = env_info(self.env).name if self.env is not None else self._dataset_env()
         low, high = self.sigmoid_range
         if self.weight_on not in ("next", "current"):
             raise ValueError(f"weight_on must be 'next' or 'current', got {self.weight_on!r}.")
@@ -255,6 +247,37 @@ class TrainConfig:
             sigmoid_range=(float(low), float(high)),
             hidden=tuple(self.hidden),
             vae_hidden=tuple(self.vae_hidden),
+        )
+
+    def _dataset_env(self) -> str:
+        # the domain of the dataset: the one its file records (ours and Minari's files do), else
+        # the one its name says (D4RL's own files record none)
+        path = Path(str(self.dataset))
+        try:
+            named, named_error = env_info(path.name.split(".")[0]).name, None
+        except ValueError as err:
+            named, named_error = None, err
+        recorded = None
+        if path.is_file() or (path / "data" / "main_data.hdf5").is_file():  # a D4RL file, a Minari folder
+            from torchrl_duq.data.loaders import recorded_env
+
+            try:
+                recorded = recorded_env(path)
+            except (OSError, ValueError):  # a file it cannot read: the load names what is wrong with it
+                recorded = None
+        if recorded is not None and named is not None and recorded != named:
+            raise ValueError(
+                f"The dataset file {str(self.dataset)!r} is named after {named} but records its environment as "
+                f"{recorded}: give env={recorded!r} (--env {recorded}) to train on it as the data of the "
+                "environment it records, or check that it is the file meant."
+            )
+        if recorded is not None or named is not None:
+            return recorded or named
+        if not path.suffix:
+            raise named_error
+        raise ValueError(  # a file that neither its name nor its metadata says the domain of
+            f"The dataset file {str(self.dataset)!r} is not named after a domain and records none "
+            f"({named_error}); give the evaluation domain: env='hopper' (--env hopper), or one of {sorted(ENVS)}."
         )
 
     def lr(self) -> tuple[float, float]:
