@@ -172,3 +172,20 @@ def test_coverage_out_without_suffix_returns_the_file_written(tmp_path, hopper_f
     assert path == tmp_path / "fig.png" and path.exists()  # printed tmp_path/fig, wrote fig.png
     with pytest.raises(ValueError, match="t-SNE's perplexity \\(30\\) needs more than 30 points; --samples 10"):
         plot_coverage(hopper_file, out=tmp_path / "t.png", samples=10, method="tsne")
+
+
+def test_coverage_out_of_a_format_matplotlib_cannot_write_is_refused_before_loading(tmp_path, monkeypatch):
+    # savefig refused out.txt after the data were read and projected (a minute for t-SNE)
+    import torchrl_duq.data.loaders as loaders
+
+    monkeypatch.setattr(loaders, "load_transitions", lambda *a, **k: pytest.fail("read the data first"))
+    with pytest.raises(ValueError, match=r"cannot write a figure as '.txt' .*; give a .png path \(or one of .*\.pdf"):
+        plot_coverage("hopper-medium", out=tmp_path / "out.txt")
+    (tmp_path / "figs.png").mkdir()
+    with pytest.raises(IsADirectoryError, match=r"--out .*figs.png is a folder; give a file path"):
+        plot_coverage("hopper-medium", out=tmp_path / "figs.png")
+
+
+def test_coverage_writes_the_format_its_suffix_names(tmp_path, hopper_file):
+    out = plot_coverage(hopper_file, out=tmp_path / "cov.pdf", samples=50)
+    assert out == tmp_path / "cov.pdf" and out.read_bytes()[:5] == b"%PDF-"

@@ -72,6 +72,24 @@ def project_2d(dataset_states: np.ndarray, other_states: np.ndarray, *, method: 
     raise ValueError(f"project_2d: method must be 'pca' or 'tsne', got {method!r}.")
 
 
+def _checked_out(out: Path) -> Path:
+    # the figure's path, checked before the data are read and projected (a minute for t-SNE):
+    # savefig refused an unknown suffix (out.txt) only at the end
+    from matplotlib.figure import Figure
+
+    if not out.suffix:
+        out = out.with_suffix(".png")  # savefig would add it, and the path returned would not exist
+    formats = Figure().canvas.get_supported_filetypes()
+    if out.suffix[1:].lower() not in formats:
+        raise ValueError(
+            f"plot_coverage: cannot write a figure as {out.suffix!r} ({out}); give a .png path (or one of "
+            f"{', '.join('.' + f for f in sorted(formats))})."
+        )
+    if out.is_dir():
+        raise IsADirectoryError(f"plot_coverage: --out {out} is a folder; give a file path, e.g. {out / 'coverage.png'}.")
+    return out
+
+
 def plot_coverage(
     name_or_path,
     *,
@@ -114,6 +132,8 @@ def plot_coverage(
             f"plot_coverage: t-SNE's perplexity (30) needs more than 30 points; --samples {samples} gives "
             f"{2 * samples} (dataset and random states): use --samples 16 or more, or --method pca."
         )
+    label = Path(str(name_or_path)).stem if out is None else Path(out).stem
+    out = _checked_out(Path(out) if out is not None else Path(f"{label}-coverage.png"))
     tr, metadata, env_name = load_transitions(name_or_path, root=root, env=env)
     obs = tr["observations"].astype(np.float64)
     if not 0 <= dim < obs.shape[1]:
@@ -123,10 +143,6 @@ def plot_coverage(
     rand = random_states(env_name, samples, seed=seed)
     xy_d, xy_r = project_2d(data, rand, method=method, seed=seed)
 
-    label = Path(str(name_or_path)).stem if out is None else Path(out).stem
-    out = Path(out) if out is not None else Path(f"{label}-coverage.png")
-    if not out.suffix:
-        out = out.with_suffix(".png")  # savefig would add it, and the path returned would not exist
     out.parent.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6), sharex=True, sharey=True)
     axes[0].scatter(*xy_r.T, s=3, alpha=0.4, c="tab:orange", label=f"random exploration ({len(rand)})")
