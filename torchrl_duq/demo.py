@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         out_dir=out_dir,
         num_threads=args.threads,
     ).validate()  # the settings' errors before a dataset is rolled out
+    _check_earlier_run(config, args.size)  # and a run of other settings in --out-dir, before the rollout too
     duq = DUQTransform(n_clusters=args.n_clusters, sigmoid_range=tuple(args.sigmoid_range), seed=args.seed)
     if args.threads:  # (0: torch's own)
         torch.set_num_threads(args.threads)
@@ -81,3 +82,21 @@ def run(args: argparse.Namespace) -> int:
         f"(run files in {config.run_dir()})"
     )
     return 0
+
+
+def _check_earlier_run(config, size: int) -> None:
+    # a demo run already in the run folder (an --out-dir given twice) resumes only under its own
+    # settings; train() refuses others, but only after the dataset was rolled out and fitted
+    from torchrl_duq.train import ConfigMismatchError, RunFiles
+
+    files = RunFiles(config.run_dir())
+    saved = files.read_config()
+    if saved is None:
+        return
+    config.check_same_run(saved, files.dir)
+    if saved.get("dataset_size") not in (None, size):
+        raise ConfigMismatchError(
+            f"{files.dir} holds a demo run on {saved['dataset_size']:,} transitions, not --size {size:,}: give "
+            f"--size {saved['dataset_size']} to resume it, or another --out-dir."
+        )
+

@@ -1788,3 +1788,12 @@ def test_demo_prints_the_same_on_a_first_run_and_a_cached_one(tmp_path, monkeypa
         assert main(args) == 0
         lines.append(next(line for line in capsys.readouterr().out.splitlines() if line.startswith("DUQ on 600")))
     assert lines[0] == lines[1] and "of its reward" in lines[0]
+    # the same --out-dir again under other settings: refused before the dataset is rolled out
+    import torchrl_duq.data as data
+
+    monkeypatch.setattr(data, "small_dataset", lambda *a, **k: pytest.fail("rolled out first"))
+    base = ["demo", "--steps", "2", "--n-clusters", "8", "--eval-episodes", "1", "--out-dir", str(tmp_path / "made")]
+    with pytest.raises(ConfigMismatchError, match=r"holds a demo run on 600 transitions, not --size 700: give --size 600"):
+        main([*base, "--size", "700"])
+    with pytest.raises(ConfigMismatchError, match=r"n_clusters: saved 8 vs now 16"):
+        main([*base[:4], "16", *base[5:], "--size", "600"])
