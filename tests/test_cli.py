@@ -42,6 +42,7 @@ def test_help_shows_defaults(capsys):
         cli.main(["dataset", "make", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "--seed SEED seed of the rollouts (default: 0)" in text
+    assert "name roll a behaviour policy out and write a dataset positional arguments" in text  # its description
     assert "--overwrite replace an existing dataset --" in text or text.endswith("--overwrite replace an existing dataset")
 
 
