@@ -85,9 +85,16 @@ class TestExpand:
         runs = expand_grid({"base": {"steps": "5e4", "duq": True}, "grid": {"sigmoid_range": [[-25, 10]]}})
         assert [(c.steps, c.sigmoid_range) for c in runs] == [(50_000, (-25.0, 10.0))]
 
-    def test_an_invalid_value_names_its_grid_point(self):
+    def test_an_invalid_value_names_its_grid_point_and_override(self):
         with pytest.raises(ValueError, match=r"seed must be an integer, got 1.5 .*\(in the grid point \{'seed': 1.5\}\)"):
             expand_grid({"grid": {"seed": [0, 1.5]}})
+        rules = [{"match": {"seed": 1}, "set": {"steps": 1.5}}]
+        with pytest.raises(ValueError, match=r"steps must be an integer, got 1.5 .*\(in the grid point \{'seed': 1\}, "
+                                             r"with overrides\[0\]\)"):
+            expand_grid({"grid": {"seed": [0, 1]}, "overrides": rules})
+        with pytest.raises(ValueError, match=r"write each as a list, e.g. \[\[256, 256\], \[512, 512\]\] for two; "
+                                             r"got \[\[256, 256\], 512\]"):
+            expand_grid({"grid": {"hidden": [[256, 256], 512]}})
 
     def test_an_override_that_matches_no_run_is_refused(self):
         grid = {"dataset": ["hopper-medium", "walker2d-medium"], "algo": ["cql"], "duq": [True]}

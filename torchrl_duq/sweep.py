@@ -40,13 +40,11 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 from torchrl_duq._argtypes import positive_int
-from torchrl_duq.train.config import TrainConfig, _resolved, yaml_number
+from torchrl_duq.train.config import SEQUENCE_FIELDS, TrainConfig, _resolved, yaml_number
 
 __all__ = ["expand_grid", "expected_seconds", "load_grid", "measured_speeds", "parse_duration", "parse_only", "run_sweep", "select"]
 
 _FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
-#: fields whose one value is a list (a grid lists lists of them)
-_SEQUENCE_FIELDS = frozenset({"sigmoid_range", "hidden", "vae_hidden"})
 
 
 def load_grid(path: str | Path) -> dict:
@@ -139,13 +137,13 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
     for name, values in grid.items():
         if not isinstance(values, list) or not values:
             raise ValueError(f"grid.{name} must be a non-empty list, got {values!r}.")
-        if name in _SEQUENCE_FIELDS and not all(isinstance(v, (list, tuple)) for v in values):
+        if name in SEQUENCE_FIELDS and not all(isinstance(v, (list, tuple)) for v in values):
+            example = "[[-10, 25], [-25, 10]]" if name == "sigmoid_range" else "[[256, 256], [512, 512]]"
+            alone = (f"write [{values!r}] to try {values!r} alone, or " if not any(isinstance(v, (list, tuple)) for v in values)
+                     else "write each as a list, e.g. ")
             raise ValueError(
                 f"grid.{name} is a list of the values the grid tries, and one value of {name} is itself a "
-                f"list: write [{values!r}] to try {values!r} alone, or [[-10, 25], [-25, 10]] for two; got {values!r}."
-                if name == "sigmoid_range" else
-                f"grid.{name} is a list of the values the grid tries, and one value of {name} is itself a "
-                f"list: write [{values!r}] to try {values!r} alone; got {values!r}."
+                f"list: {alone}{example} for two; got {values!r}."
             )
     configs, seen, matched = [], {}, set()
     for combo in itertools.product(*grid.values()):
@@ -154,11 +152,11 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
         # derived fields (env from the dataset) match too
         point = dict(zip(grid, combo))
         written = _validated(fields, point)
-        for i, rule in enumerate(overrides):
-            if _matches(written.to_dict(), rule["match"]):
-                fields.update(rule["set"])
-                matched.add(i)
-        cfg = _validated(fields, point)
+        applied = [i for i, rule in enumerate(overrides) if _matches(written.to_dict(), rule["match"])]
+        for i in applied:
+            fields.update(overrides[i]["set"])
+        matched.update(applied)
+        cfg = _validated(fields, point, applied)
         run_dir = str(cfg.run_dir())
         if run_dir in seen:
             first, first_written = seen[run_dir]
@@ -190,13 +188,15 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
     return configs
 
 
-def _validated(fields: dict, point: dict) -> TrainConfig:
-    # a grid point's config; an invalid value's error names the point it came with
+def _validated(fields: dict, point: dict, rules: list[int] = ()) -> TrainConfig:
+    # a grid point's config; an invalid value's error names the point it came with, and the
+    # overrides that set values of it
     try:
         return TrainConfig.from_dict(fields).validate()
     except ValueError as err:
-        where = f" (in the grid point {point})" if point else ""
-        raise ValueError(f"{err}{where}") from None
+        where = [f"the grid point {point}"] if point else []
+        where += [f"overrides[{i}]" for i in rules]
+        raise ValueError(f"{err}" + (f" (in {', with '.join(where)})" if where else "")) from None
 
 
 def _matches(fields: dict, match: dict) -> bool:

@@ -121,12 +121,13 @@ def test_missing_policy_and_checkpoint_messages_keep_the_folders_asked_for(tmp_p
     )):
         load_policy(tmp_path / "walker2d-medium.pt")
     with pytest.raises(FileNotFoundError, match=re.escape(
-        f"start the run with `torchrl-duq dataset train-policy hopper-medium --run-dir {tmp_path / 'runs'}`."
+        f"start the run with `torchrl-duq dataset train-policy hopper-medium --run-dir {tmp_path / 'runs'} "
+        f"--out-dir {tmp_path / 'out'}`."
     )):
         export_checkpoint_policy(_config(tmp_path))
     monkeypatch.chdir(tmp_path)  # (no runs/behaviour/ there)
     with pytest.raises(FileNotFoundError, match=r"start the run with `torchrl-duq dataset train-policy hopper-medium`\."):
-        export_checkpoint_policy(BehaviourConfig(env="hopper", out_dir=str(tmp_path / "out"), run_dir="runs/behaviour"))
+        export_checkpoint_policy(BehaviourConfig(env="hopper"))  # the default folders: no flags
 
 
 def test_resume_refuses_other_settings_and_export_keeps_a_confirmed_policy(tmp_path, monkeypatch):

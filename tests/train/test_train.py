@@ -1110,6 +1110,19 @@ def test_values_of_the_wrong_type_are_named(field, value, match):
         TrainConfig(algo="cql", **{field: value}).validate()
 
 
+def test_numpy_scalars_and_arrays_are_read_as_pythons(tmp_path):
+    # a seed from np.arange and numpy's floats failed in config.json's json.dumps
+    cfg = TrainConfig(seed=np.int64(2), gamma=np.float32(0.5), duq=np.bool_(True), n_clusters=np.int32(64),
+                      sigmoid_range=np.array([-10, 25]), hidden=np.array([64, 64]), out_dir=tmp_path).validate()
+    assert (cfg.seed, cfg.gamma, cfg.duq, cfg.n_clusters, cfg.sigmoid_range, cfg.hidden) == (2, 0.5, True, 64, (-10.0, 25.0), (64, 64))
+    assert [type(v) for v in (cfg.seed, cfg.gamma, cfg.duq, *cfg.hidden)] == [int, float, bool, int, int]
+    assert json.loads(json.dumps(cfg.to_dict()))["seed"] == 2 and cfg.run_dir().name == "seed2"
+    with pytest.raises(ValueError, match=r"seed must be an integer, got np.True_ .*a boolean is not a number here"):
+        TrainConfig(seed=np.bool_(True)).validate()
+    with pytest.raises(ValueError, match=r"seed must be an integer, got '1.5' \(type str\): fix the value"):
+        TrainConfig(seed="1.5").validate()  # (no "pass the number itself": 1.5 is refused too)
+
+
 def test_a_wrong_type_is_refused_before_the_run_writes_anything(tmp_path, hopper_data):
     with pytest.raises(ValueError, match="seed must be an integer"):
         train(tiny(tmp_path, seed=1.5), hopper_data)
@@ -1271,8 +1284,8 @@ def test_unknown_algorithm_and_environment():
     with pytest.raises(ValueError, match="Unknown environment"):
         TrainConfig(dataset="pendulum-medium").validate()
     # a file whose name does not say its domain: the error says how to give it
-    with pytest.raises(ValueError, match=r"The dataset file 'data/tiny.hdf5' is not named after a domain and records "
-                                         r"none .*--env hopper"):
+    with pytest.raises(FileNotFoundError, match=r"No dataset file at 'data/tiny.hdf5' \(from .*\), and its name does "
+                                                r"not say its domain either .*check the path"):
         TrainConfig(dataset="data/tiny.hdf5").validate()
     assert TrainConfig(dataset="data/tiny.hdf5", env="hopper").validate().env == "hopper"
 
@@ -1299,9 +1312,21 @@ def test_a_files_recorded_environment_names_its_domain(tmp_path, hopper_data):
                                          r"as walker2d: give env='walker2d' \(--env walker2d\)"):
         TrainConfig(dataset=str(other)).validate()
     assert TrainConfig(dataset=str(other), env="walker2d").validate().env == "walker2d"
-    # a file that records none (D4RL's own): its name, as before
+    # a file that records none (D4RL's own): its name, as before; one that records none and is
+    # not named after a domain: the error says how to give it
     bare = write_rollout_d4rl(tmp_path / "hopper-bare.hdf5", hopper_data[:60])
     assert TrainConfig(dataset=str(bare)).validate().env == "hopper"
+    unnamed = write_rollout_d4rl(tmp_path / "tiny.hdf5", hopper_data[:60])
+    with pytest.raises(ValueError, match=r"'.*tiny.hdf5' is not named after a domain and records none .*--env hopper"):
+        TrainConfig(dataset=str(unnamed)).validate()
+    # the command line's rerun of the finished run names its folder from the record too (it
+    # took the domain from the file's name, "data", and failed)
+    from torchrl_duq.cli import main
+
+    argv = ["train", "--algo", "td3bc", "--dataset", str(data), "--steps", "10", "--batch-size", "32", "--hidden",
+            "32", "32", "--eval-interval", "10", "--eval-episodes", "1", "--eval-max-steps", "20",
+            "--out-dir", str(tmp_path / "runs"), "--no-progress"]
+    assert main(argv) == 0
 
 
 def test_dataset_shape_mismatch_errors_before_training(tmp_path, hopper_data, monkeypatch):

@@ -438,6 +438,8 @@ def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None
     ckpt_path = Path(config.run_dir) / name / "checkpoint.pt"
     if not ckpt_path.exists():
         flag = "" if config.run_dir == BehaviourConfig.run_dir else f" --run-dir {shlex.quote(str(config.run_dir))}"
+        if Path(config.out_dir) != POLICY_DIR:  # (else it would export into the committed policies' folder)
+            flag += f" --out-dir {shlex.quote(str(config.out_dir))}"
         raise FileNotFoundError(
             f"No checkpoint at {ckpt_path}; start the run with `torchrl-duq dataset train-policy {name}{flag}`."
         )

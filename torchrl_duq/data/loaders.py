@@ -115,7 +115,11 @@ def _recorded_env(metadata: dict) -> str | None:
     if (metadata.get("torchrl_duq") or {}).get("env") is not None:  # (a caller's metadata may lack it)
         return metadata["torchrl_duq"]["env"]
     if metadata.get("env_spec"):  # (a null one says nothing: the name may)
-        return json.loads(metadata["env_spec"])["id"]
+        try:
+            spec = json.loads(metadata["env_spec"])
+        except (TypeError, ValueError):  # not a JSON string: it says nothing either
+            return None
+        return spec.get("id") if isinstance(spec, dict) else None
     return None
 
 

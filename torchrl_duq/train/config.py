@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +53,10 @@ class ConfigMismatchError(ValueError):
         ConfigMismatchError True
     """
 
+
+#: the fields whose one value is a sequence (JSON's and YAML's lists are read as tuples; a grid
+#: lists lists of them)
+SEQUENCE_FIELDS = ("sigmoid_range", "hidden", "vae_hidden")
 
 #: TorchRL's logger types (torchrl.record.loggers.get_logger), "" for none
 LOGGERS = frozenset({"", "csv", "tensorboard", "wandb", "mlflow", "trackio"})
@@ -187,7 +192,9 @@ class TrainConfig:
             ...
             ValueError: TrainConfig.duq must be True or False, got 'false' (type str): ...
         """
-        _check_types(self)
+        if self.logger is None:  # TorchRL's get_logger reads None as no logger, as ""
+            self = dataclasses.replace(self, logger="")
+        self = dataclasses.replace(self, **_typed(self))
         if self.algo not in ALGOS:
             raise ValueError(f"Unknown algorithm {self.algo!r}. Known algorithms: {sorted(ALGOS)}.")
         env = env_info(self.env).name if self.env is not None else self._dataset_env()
@@ -230,8 +237,6 @@ class TrainConfig:
                     f"TrainConfig.{name} must be True, False or None (the algorithm's paper decides), "
                     f"got {getattr(self, name)!r}."
                 )
-        if self.logger is None:  # TorchRL's get_logger reads None as no logger, as ""
-            self = dataclasses.replace(self, logger="")
         if self.logger not in LOGGERS:
             raise ValueError(f"TrainConfig.logger must be one of {sorted(LOGGERS)} ('' for none), got {self.logger!r}.")
         _check_device(self.device)
@@ -263,7 +268,7 @@ class TrainConfig:
 
             try:
                 recorded = recorded_env(path)
-            except (OSError, ValueError):  # a file it cannot read: the load names what is wrong with it
+            except (OSError, ValueError, KeyError, TypeError):  # one it cannot read: the load names why
                 recorded = None
         if recorded is not None and named is not None and recorded != named:
             raise ValueError(
@@ -275,6 +280,11 @@ class TrainConfig:
             return recorded or named
         if not path.suffix:
             raise named_error
+        if not path.exists():
+            raise FileNotFoundError(
+                f"No dataset file at {str(self.dataset)!r} (from {os.getcwd()}), and its name does not say its "
+                f"domain either ({named_error}): check the path."
+            )
         raise ValueError(  # a file that neither its name nor its metadata says the domain of
             f"The dataset file {str(self.dataset)!r} is not named after a domain and records none "
             f"({named_error}); give the evaluation domain: env='hopper' (--env hopper), or one of {sorted(ENVS)}."
@@ -295,7 +305,7 @@ class TrainConfig:
         ``-scale-original`` suffix: its reward scale fitted on the original reward
         (``reward_scale_on="original"``).
         """
-        env = self.env or env_info(Path(str(self.dataset)).name.split(".")[0]).name
+        env = env_info(self.env).name if self.env is not None else self._dataset_env()
         reward = ("duq" if self.weight_on == "next" else "duq-current") if self.duq else "original"
         if self.duq and self.reward_scale_on == "original":
             reward += "-scale-original"
@@ -321,7 +331,7 @@ class TrainConfig:
                 data[f.name] = _whole_number(value)
         if isinstance(data.get("loss_kwargs"), dict):  # a grid's {"alpha": 1e-4} too
             data["loss_kwargs"] = {k: yaml_number(v) for k, v in data["loss_kwargs"].items()}
-        for key in ("sigmoid_range", "hidden", "vae_hidden"):
+        for key in SEQUENCE_FIELDS:
             if isinstance(data.get(key), (list, tuple)):  # JSON's lists; anything else validate() names
                 data[key] = tuple(_whole_number(v) if key != "sigmoid_range" else v for v in data[key])
         return cls(**data)
@@ -399,48 +409,108 @@ def _whole_number(value: Any) -> Any:
     return value
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+class _WrongType(Exception):
+    pass
 
 
-#: annotation -> (test, what the error says a value must be)
-_TYPES: dict[str, tuple[Any, str]] = {
-    "str": (lambda v: isinstance(v, str), "a string"),
-    "str | os.PathLike": (lambda v: isinstance(v, (str, os.PathLike)), "a string or a path"),
-    "str | None": (lambda v: v is None or isinstance(v, str), "a string or None"),
-    "bool": (lambda v: isinstance(v, bool), "True or False"),
-    "bool | None": (lambda v: v is None or isinstance(v, bool), "True, False or None"),
-    "int": (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
-    "int | None": (lambda v: v is None or (isinstance(v, int) and not isinstance(v, bool)), "an integer or None"),
-    "float": (_is_number, "a number"),
-    "float | None": (lambda v: v is None or _is_number(v), "a number or None"),
-    "tuple[float, float]": (
-        lambda v: isinstance(v, (tuple, list)) and len(v) == 2 and all(map(_is_number, v)),
-        "a pair of numbers (low, high), e.g. (-10.0, 25.0)",
-    ),
+def _is_bool(value: Any) -> bool:
+    return isinstance(value, bool) or getattr(getattr(value, "dtype", None), "kind", None) == "b"  # numpy's too
+
+
+def _as_bool(value: Any) -> bool:
+    if _is_bool(value):
+        return bool(value)
+    raise _WrongType
+
+
+def _as_int(value: Any) -> int:
+    # numpy's integers too (a seed from np.arange): saved as Python ints in config.json
+    if isinstance(value, numbers.Integral) and not _is_bool(value):
+        return int(value)
+    raise _WrongType
+
+
+def _as_number(value: Any) -> int | float:
+    if isinstance(value, numbers.Integral) and not _is_bool(value):
+        return int(value)
+    if isinstance(value, numbers.Real) and not _is_bool(value):
+        return float(value)
+    raise _WrongType
+
+
+def _as_pair(value: Any) -> tuple[float, float]:
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise _WrongType
+    return tuple(float(_as_number(v)) for v in value)
+
+
+def _as_widths(value: Any) -> Any:
+    # layer widths as a tuple of ints where they are integers (a numpy array's too); anything
+    # else as it is, for validate()'s own check to name
+    try:
+        return tuple(_as_int(v) for v in value) if not isinstance(value, (str, bytes)) else value
+    except (_WrongType, TypeError):
+        return value
+
+
+def _or_none(convert):
+    return lambda value: None if value is None else convert(value)
+
+
+def _as_instance(*types):
+    def convert(value):
+        if isinstance(value, types):
+            return value
+        raise _WrongType
+
+    return convert
+
+
+#: annotation -> (conversion, which raises _WrongType for a wrong value; what the error says a value must be)
+_TYPES: dict[str, tuple[Any, str | None]] = {
+    "str": (_as_instance(str), "a string"),
+    "str | os.PathLike": (_as_instance(str, os.PathLike), "a string or a path"),
+    "str | None": (_or_none(_as_instance(str)), "a string or None"),
+    "bool": (_as_bool, "True or False"),
+    "bool | None": (_or_none(_as_bool), "True, False or None"),
+    "int": (_as_int, "an integer"),
+    "int | None": (_or_none(_as_int), "an integer or None"),
+    "float": (_as_number, "a number"),
+    "float | None": (_or_none(_as_number), "a number or None"),
+    "tuple[float, float]": (_as_pair, "a pair of numbers (low, high), e.g. (-10.0, 25.0)"),
+    "tuple[int, ...]": (_as_widths, None),  # validate() names bad widths itself
+    "dict[str, Any]": (lambda value: value, None),  # and a loss_kwargs that is not a mapping
 }
 
 
-def _check_types(config: TrainConfig) -> None:
-    # each field against its annotation, so that duq="false" (a true string) or seed=1.5 is
-    # refused before a run writes anything, and "5e4" is named rather than failing a comparison
+def _typed(config: TrainConfig) -> dict[str, Any]:
+    """Each field's value as its annotation's type (numpy's scalars as Python's), checked, so that
+    duq="false" (a true string) or seed=1.5 is refused before a run writes anything, and "5e4" is
+    named rather than failing a comparison."""
+    out = {}
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
-        test, kind = _TYPES.get(f.type, (None, None))
-        if test is None or test(value):
+        convert, kind = _TYPES[f.type]  # (a KeyError here: a new field's annotation wants an entry)
+        try:
+            out[f.name] = convert(value)
             continue
+        except _WrongType:
+            pass
         hint = ""
         if isinstance(value, str) and kind.startswith("True"):
             hint = " pass the boolean itself (true or false unquoted in YAML; --duq or --no-duq on the command line)."
         elif isinstance(value, float) and value.is_integer() and kind.startswith("an integer"):
             hint = f" write {int(value)} (from a grid or JSON file, {value!r} is read as {int(value)})."
-        elif isinstance(value, str) and yaml_number(value) is not value:
+        elif isinstance(value, str) and not isinstance(
+            _whole_number(value) if kind.startswith("an integer") else yaml_number(value), str
+        ):
             hint = f" pass the number itself, unquoted (from a grid or JSON file, {value!r} is read as a number)."
-        elif isinstance(value, bool):
+        elif _is_bool(value):
             hint = " a boolean is not a number here."
         raise ValueError(
             f"TrainConfig.{f.name} must be {kind}, got {value!r} (type {type(value).__name__}):{hint or ' fix the value.'}"
         )
+    return out
 
 
 def _resolved(config: dict[str, Any]) -> dict[str, Any]:
