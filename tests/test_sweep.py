@@ -559,6 +559,28 @@ def test_a_worker_whose_sweep_died_while_it_started_runs_nothing(tmp_path):
         assert worker.exitcode == (0 if expected else 1)
 
 
+def _interrupted():
+    raise KeyboardInterrupt
+
+
+def test_a_worker_stopped_by_ctrl_c_exits_without_a_traceback(capfd):
+    # Ctrl-C reaches every run's process: each printed a KeyboardInterrupt traceback under the
+    # sweep's own one-line message
+    import multiprocessing as mp
+
+    from torchrl_duq.sweep import _child
+
+    receive, send = mp.get_context("spawn").Pipe(duplex=False)
+    worker = mp.get_context("spawn").Process(target=_child, args=(send, _interrupted, ()))
+    worker.start()
+    send.close()
+    worker.join(120)
+    assert worker.exitcode == 130
+    assert "Traceback" not in capfd.readouterr().err
+    with pytest.raises(EOFError):  # it sent nothing: the sweep reads the run as stopped, not failed
+        receive.recv()
+
+
 @pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_local_workers_die_with_the_sweep(tmp_path):
     import os

@@ -366,7 +366,11 @@ def _child(conn, target, args, parent: int | None = None) -> None:
         # the sweep died while this process was starting (it imports torch before it gets
         # here, seconds in which no death signal was set): no one will read its result
         os._exit(1)
-    conn.send((target(*args),))  # a 1-tuple: a job may return None
+    try:
+        result = target(*args)
+    except KeyboardInterrupt:  # Ctrl-C reaches every process of the terminal's group: the sweep
+        os._exit(130)  # says what it means once, without a traceback from each run's process
+    conn.send((result,))  # a 1-tuple: a job may return None
     conn.close()
 
 
