@@ -134,10 +134,10 @@ def test_duq_at_the_original_rewards_scale_gets_its_own_rows(tmp_path):
     assert "| IQL | DUQ | **32.00 ± 2.00 (n=2)** |" in lines
     assert "| IQL | DUQ, original's scale | 14.00 ± 2.00 (n=2) |" in lines
     assert any(line.startswith("DUQ, original's scale: DUQ with the reward scale fitted on the original reward") for line in lines)
-    assert "| IQL (original's scale) | +2.00 (within seed SDs) / – |" in lines
+    assert "| IQL (original's scale) | +2.00 (within seed SDs, 5.66) / – |" in lines
     # a variant of DUQ is read against DUQ too: 14 against 32
     assert ("- DUQ, original's scale − original: IQL on hopper +2.00 (n=2 / 2, within the seeds' spread); -18.00 "
-            "from DUQ's own row (DUQ − original +20.00).") in lines
+            "from DUQ's own row (DUQ − original +20.00, n=2 / 2, beyond the seeds' spread).") in lines
     assert kept_share_table(collect_runs(tmp_path)).splitlines()[2:] == ["| IQL | 0.500 (n=2) |", "| IQL (original's scale) | 0.500 (n=2) |"]
 
 
@@ -265,10 +265,10 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
         "Left to run: CQL 30 steps ≈ 0.0 CPU-hours of updates at 2.5 updates/s.") for line in lines)
     assert "| CQL | DUQ | **42.00 ± 2.00 (n=2)** | – |" in lines
     assert "| BCQ | original | – | 50.00 ± 0.00 (n=2) |" in lines
-    # DUQ - original next to the paper's: 42 - 15 = +27 beyond 2 + 5; 0 within 1 + 0.
+    # DUQ - original next to the paper's: 42 - 15 = +27 beyond 2.83 + 7.07 (ddof = 1); 0 within 1.41 + 0.
     paper_hopper = PAPER_TABLE1["cql", "DUQ"]["hopper"][0] - PAPER_TABLE1["cql", "original"]["hopper"][0]
-    assert f"| CQL | +27.00 (beyond seed SDs) / {paper_hopper:+.2f} | – / +5.62 |" in lines
-    assert "| BCQ | – / -44.23 | +0.00 (within seed SDs) / +2.62 |" in lines
+    assert f"| CQL | +27.00 (beyond seed SDs, 9.90) / {paper_hopper:+.2f} | – / +5.62 |" in lines
+    assert "| BCQ | – / -44.23 | +0.00 (within seed SDs, 1.41) / +2.62 |" in lines
     # The settings sweep: one row per cluster count.
     assert "| 256 | 30.00 (n=1) |" in lines and "| 1024 | 35.00 (n=1) |" in lines
     # The reward DUQ keeps: CQL on hopper, seeds at 0.5 and 0.6 (BCQ's runs recorded no fit);
@@ -727,13 +727,13 @@ def test_rewards_on_different_files_and_the_current_state_variant_are_named(tmp_
     assert _mixed_rewards([r for r in runs if r["result"] is not None]) == ""
     # DUQ - original: 30 beyond 7.07 + 7.07 (ddof = 1); W(s) - original: 1 within
     # DUQ on the other file: the cell says so; W(s), on the original's file, does not
-    assert "| IQL | +30.00 (beyond seed SDs; different files) / – |" in lines
-    assert "| IQL W(s) | +1.00 (within seed SDs) / – |" in lines
+    assert "| IQL | +30.00 (beyond seed SDs, 14.14; different files) / – |" in lines
+    assert "| IQL W(s) | +1.00 (within seed SDs, 14.14) / – |" in lines
     reading = page[page.index("## Reading"):]
     assert "- DUQ helps beyond the seeds' spread: IQL on hopper (+30.0)." in reading
     # W(s) trained on the original's file (DUQ on another): nothing said of files in its line
     assert ("- DUQ W(s) − original: IQL on hopper +1.00 (n=2 / 2, within the seeds' spread); -29.00 from DUQ's own "
-            "row (DUQ − original +30.00).") in reading
+            "row (DUQ − original +30.00, n=2 / 2, beyond the seeds' spread).") in reading
     assert "DUQ scores higher than the original reward in 1 of 1 cells with both rewards finished;" in reading
     # none beyond the spread where the paper has the cell: said so, not "0 of 0"
     from torchrl_duq.report import _reading
@@ -758,7 +758,8 @@ def test_cql_multiplier_at_the_end_is_read_from_the_results():
             run("hopper", True, 0.867), {"config": {"algo": "cql", "env": "walker2d", "duq": False}, "result": {}}]
     assert _multiplier_reading(runs) == [
         "- CQL's Lagrange multiplier α' at the end of training (1 at the start; it weighs the conservative penalty "
-        "and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as offline SAC does): "
+        "and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as offline SAC does; "
+        "n counts the runs that recorded it): "
         "hopper original 0.5 (n=2), DUQ 0.867 (n=1); halfcheetah original 0.0126 (n=1). It is tuned as in "
         "d3rlpy's default CQL, whose learning rates are the paper's; d3rlpy's own D4RL script fixes α' at 1 instead "
         "(alpha_learning_rate=0), which these runs do not."

@@ -986,7 +986,8 @@ def _differences(scores: dict, envs: list[str], other_files=frozenset()) -> tupl
                 one_seed = min(len(orig), len(duq)) < 2
                 rows.append({"algo": algo, "env": env, "reward": reward, "delta": delta, "clear": clear,
                              "paper": paper, "one_seed": one_seed, "n": (len(duq), len(orig))})
-                note = "one seed" if one_seed else "beyond seed SDs" if clear else "within seed SDs"
+                sds = None if one_seed else float(np.std(duq, ddof=1) + np.std(orig, ddof=1))
+                note = "one seed" if one_seed else f"{'beyond' if clear else 'within'} seed SDs, {sds:.2f}"
                 note += "; different files" if (algo, env, reward) in other_files else ""
                 cells.append(f"{delta:+.2f} ({note}) / {paper_text}")
             name = ALGO_NAMES.get(algo, algo) + _VARIANT[reward]
@@ -1068,7 +1069,7 @@ def _multiplier_reading(runs: list[dict]) -> list[str]:
         return []
     return [f"- CQL's Lagrange multiplier α' at the end of training (1 at the start; it weighs the conservative "
             f"penalty and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as "
-            f"offline SAC does): {_env_reward_means(ends)}. It is tuned as in d3rlpy's default CQL, whose learning "
+            f"offline SAC does; n counts the runs that recorded it): {_env_reward_means(ends)}. It is tuned as in d3rlpy's default CQL, whose learning "
             f"rates are the paper's; d3rlpy's own D4RL script fixes α' at 1 instead (alpha_learning_rate=0), which "
             f"these runs do not."]
 
@@ -1255,7 +1256,10 @@ def _reading(rows: list[dict], statuses: list[dict], budget_runs: list[dict], mo
             line += "; the two trained on different files of the dataset, see the warnings under Table 1"
         duq = next((d for d in rows if (d["algo"], d["env"]) == (r["algo"], r["env"])), None)
         if duq is not None:  # a variant of DUQ is read against DUQ too
-            line += f"); {r['delta'] - duq['delta']:+.2f} from DUQ's own row (DUQ − original {duq['delta']:+.2f})"
+            own = "one seed" if duq.get("one_seed") else "beyond" if duq["clear"] else "within"
+            own = own if duq.get("one_seed") else f"{own} the seeds' spread"
+            line += (f"); {r['delta'] - duq['delta']:+.2f} from DUQ's own row (DUQ − original {duq['delta']:+.2f}, "
+                     f"n={duq['n'][0]} / {duq['n'][1]}, {own})")
         out.append(line + (")." if duq is None else "."))
     shared = [r for r in rows if r["paper"] is not None]
     out.append(
@@ -1342,7 +1346,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         >>> page.splitlines()[0]
         '# Results: DUQ on our medium datasets'
         >>> print(next(line for line in page.splitlines() if line.startswith("| CQL | +")))  # DUQ - original / the paper's
-        | CQL | +6.00 (within seed SDs) / -49.83 |
+        | CQL | +6.00 (within seed SDs, 9.90) / -49.83 |
         >>> print(next(line for line in page.splitlines() if line.startswith("- Budget")))
         - Budget: our runs train for 1/31 of the paper's epochs (see Budget). Scores still rising at the last evaluation (see the curves) are not the paper's end points.
     """
@@ -1413,7 +1417,16 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
             "median over all of them."
         )
     parts.append("")
-    parts += [_budget(all_runs) if all_runs else "No runs yet.\n", "## Datasets\n"]
+    if all_runs:
+        parts += [
+            _budget(all_runs),
+            f"paper's epochs: its Table 2 (CQL and BCQ {PAPER_EPOCHS['cql']}, SAC {PAPER_EPOCHS['sac']}); on ant "
+            f"{PAPER_EPOCHS_ANT} for every algorithm: Table 2 gives {PAPER_EPOCHS_ANT} for ant's DUQ rows and no "
+            "epochs for its original rows, which are taken to have run as long (an assumption).\n",
+        ]
+    else:
+        parts.append("No runs yet.\n")
+    parts.append("## Datasets\n")
     parts.append(_datasets(all_runs) if all_runs else "No runs yet.\n")
     parts += [
         "## Table 1: final normalised score (ours)\n",
@@ -1426,8 +1439,9 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         "ant's original rows); bold: the better reward, as in our table.\n",
         paper_table1(),
         "## DUQ − original\n",
-        "Mean difference of the final score; \"within seed SDs\" when it is no larger than the sum of the two "
-        "cells' sample SDs (ddof = 1, a screen for 2-3 seeds, not a significance test), \"beyond seed SDs\" "
+        "Mean difference of the final score; \"within seed SDs, X\" when it is no larger than X, the sum of the "
+        "two cells' sample SDs (ddof = 1, so larger than the sum of Table 1's ddof = 0 SDs; a screen for 2-3 "
+        "seeds, not a significance test), \"beyond seed SDs, X\" "
         "when it is larger, \"one seed\" when a reward has a single finished seed (nothing can be read from it "
         "yet); \"different files\" when the two rewards' seeds trained on different files of the dataset (see "
         "the warnings under Table 1).\n",
