@@ -15,6 +15,7 @@ from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 
 from torchrl_duq import DUQTransform, NotFittedError
 from torchrl_duq.functional import counts_to_weights
+from torchrl_duq.transform import _stats_digest
 
 
 def sigmoid(v):
@@ -946,7 +947,7 @@ class TestReplayBuffers:
         # the loaded fit knows what it went through (torch.load's weights_only default reads it)
         loaded = DUQTransform(n_clusters=3)
         loaded.load_state_dict(torch.load(tmp_path / "fit.pt"))
-        assert loaded.state_dict()["_extra_state"]["fit_through"] == [("ObservationNorm", (("next", "observation"),))]
+        assert loaded.state_dict()["_extra_state"]["fit_through"] == [("ObservationNorm", (("next", "observation"),), _stats_digest(norm()))]
         behind = full_buffer(td)
         behind.append_transform(norm())
         behind.append_transform(loaded)
@@ -1235,7 +1236,9 @@ class TestEnvs:
         rb.append_transform(RenameTransform(["obs", ("next", "obs")], ["observation", ("next", "observation")]))
         rb.append_transform(ObservationNorm(loc=loc, scale=scale, in_keys=["observation", ("next", "observation")]))
         duq = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), seed=0).fit(rb)
-        assert duq.state_dict()["_extra_state"]["fit_through"] == [("ObservationNorm", (("next", "observation"),))]
+        assert duq.state_dict()["_extra_state"]["fit_through"] == [
+            ("ObservationNorm", (("next", "observation"),), _stats_digest(ObservationNorm(loc=loc, scale=scale, in_keys=["observation"])))
+        ]
         env = lambda *ts: TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), *ts))  # noqa: E731
         with warnings.catch_warnings():
             warnings.simplefilter("error")
@@ -1243,6 +1246,16 @@ class TestEnvs:
         with pytest.warns(UserWarning, match=r"The fit clustered the states as ObservationNorm \(writing 'observation'\) gave "
                           r"them .* in this env this DUQTransform weighs them after no transform that writes them"):
             env(duq.clone()).rollout(4)
+        # behind an ObservationNorm of other statistics (one whose init_stats ran on the env's own
+        # rollouts, say): the same transform and keys, other units; it was silent
+        with pytest.warns(UserWarning, match=r"The fit clustered the states as ObservationNorm gave them, but the "
+                          r"ObservationNorm before this DUQTransform in this env has other statistics \(loc and scale\)"):
+            env(ObservationNorm(loc=loc, scale=2 * scale, in_keys=["observation"]), duq.clone()).rollout(4)
+        with warnings.catch_warnings():  # a fit saved before the statistics were recorded: by type and keys
+            warnings.simplefilter("error")
+            older = duq.clone()
+            older.__dict__["_fit_through"] = [w[:2] for w in older.__dict__["_fit_through"]]
+            env(ObservationNorm(loc=loc, scale=2 * scale, in_keys=["observation"]), older).rollout(4)
         # a fit of the stored states, warned of in the buffer, is warned of again in the env by its clone
         stored = full_buffer(data.rename_key_(("next", "obs"), ("next", "observation")).rename_key_("obs", "observation"))
         plain = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), seed=0).fit(stored)

@@ -374,7 +374,9 @@ class DUQTransform(Transform):
         self.__dict__["_fit_states"] = fitted_on
         self.__dict__["_states_transformed"] = fitted_on == "transformed"
         through = state.get("fit_through", [] if fitted_on == "stored" else None)
-        self.__dict__["_fit_through"] = None if through is None else [(name, tuple(keys)) for name, keys in through]
+        self.__dict__["_fit_through"] = None if through is None else [
+            (w[0], tuple(tuple(k) if isinstance(k, list) else k for k in w[1]), *w[2:]) for w in through
+        ]
         self.__dict__.pop("_warned_units", None)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
@@ -1202,7 +1204,9 @@ class DUQTransform(Transform):
                 continue
             written = _written_keys(t) & keys
             if written:
-                out.append((type(t).__name__, tuple(sorted(written, key=str))))
+                record = (type(t).__name__, tuple(sorted(written, key=str)))
+                stats = _stats_digest(t)
+                out.append(record if stats is None else (*record, stats))
         return out
 
     def _check_units_before_me(self) -> None:
@@ -1227,17 +1231,17 @@ class DUQTransform(Transform):
         before = [t for container, node in reversed(composes) for t in _walk_siblings(container, node, before=True)]
         now = self._units_writers(before, in_env)
         if in_env:  # recorded in the buffer's names
-            then = [(name, tuple(sorted({unravel_key(self._env_key(k)) for k in keys}, key=str))) for name, keys in then]
+            then = [(w[0], tuple(sorted({unravel_key(self._env_key(k)) for k in w[1]}, key=str)), *w[2:]) for w in then]
         if self.__dict__.get("_fit_states") == "transformed":
-            if now == then:
+            if len(now) == len(then) and all(map(_same_writer, now, then)):
                 return
-        elif all(w in then for w in now):
+        elif all(any(_same_writer(w, t) for t in then) for w in now):
             return
         self.__dict__["_warned_units"] = self.__dict__["_warned_stale"] = True
         where = "env" if in_env else "buffer"
         if not then and in_env:
             # the buffer's stored states may have been collected through this very transform
-            name, written = now[0]
+            name, written = now[0][:2]
             message = (
                 f"{name} comes before this DUQTransform in the env's transforms and writes "
                 f"{', '.join(map(repr, written))}, and the fit clustered a buffer's states as they were stored: "
@@ -1247,16 +1251,24 @@ class DUQTransform(Transform):
                 "(warnings.filterwarnings)."
             )
         elif not then:
-            name, written = now[0]
+            name, written = now[0][:2]
             message = (
                 f"{name} comes before this DUQTransform in the {where}'s transforms and writes "
                 f"{', '.join(map(repr, written))}, but the fit clustered the states as stored: the weights place "
                 "transformed states among centroids of untransformed ones. Fit again after adding it (fit(rb) "
                 "clusters the states as the buffer's transforms give them), or put it after DUQ."
             )
+        elif [w[:2] for w in now] == [w[:2] for w in then]:  # the same transforms, other statistics
+            names = ", ".join(dict.fromkeys(w[0] for w, t in zip(now, then) if not _same_writer(w, t)))
+            message = (
+                f"The fit clustered the states as {names} gave them, but the {names} before this DUQTransform in "
+                f"this {where} has other statistics (loc and scale): the weights place states of other units among "
+                f"the centroids. Give it the loc and scale of the one the fit went through, or fit DUQ again "
+                "through this one."
+            )
         else:
             def names(writers):
-                return ", ".join(f"{name} (writing {', '.join(map(repr, keys))})" for name, keys in writers)
+                return ", ".join(f"{w[0]} (writing {', '.join(map(repr, w[1]))})" for w in writers)
 
             message = (
                 f"The fit clustered the states as {names(then)} gave them (fit(rb) runs the buffer's "
@@ -1487,6 +1499,33 @@ def _walk_siblings(container, node, *, before: bool):
 def _written_keys(transform) -> set:
     # the entries a transform writes (its out_keys), as unravelled keys
     return {unravel_key(k) for k in getattr(transform, "out_keys", None) or ()}
+
+
+def _stats_digest(transform) -> str | None:
+    """A digest of an ObservationNorm's ``loc`` and ``scale`` (the statistics that set the units it
+    writes), for the units check to tell two of them apart; ``None`` for other transforms (a VecNorm's
+    running statistics change as it runs) and for one whose statistics are not initialised yet."""
+    import hashlib
+
+    from torchrl.envs.transforms import ObservationNorm
+
+    if not isinstance(transform, ObservationNorm):
+        return None
+    parts = []
+    for name in ("loc", "scale"):
+        value = getattr(transform, name, None)
+        if not isinstance(value, torch.Tensor) or isinstance(value, torch.nn.parameter.UninitializedTensorMixin):
+            return None
+        value = value.detach().to("cpu", torch.float64).contiguous()
+        parts.append(f"{name}{tuple(value.shape)}".encode() + value.numpy().tobytes())
+    parts.append(b"standard_normal" if transform.standard_normal else b"affine")
+    return hashlib.sha256(b"|".join(parts)).hexdigest()[:16]
+
+
+def _same_writer(now: tuple, then: tuple) -> bool:
+    # the same transform writing the same entries, and with the same statistics where both
+    # records have them (fits saved before they were recorded have none)
+    return now[:2] == then[:2] and (len(now) < 3 or len(then) < 3 or now[2] == then[2])
 
 
 def _walk(transform):
