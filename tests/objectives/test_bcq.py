@@ -489,3 +489,32 @@ def test_losses_and_policy_against_a_hand_computation():
     best = torch.stack([torch.stack([q(w, b, obs[i], c)[0] for c in candidates]).argmax() for i in range(n)])
     assert torch.equal(chosen, candidates[best])
     assert torch.equal(best, torch.full((n,), 2))
+
+
+def test_the_vae_squashes_clips_its_latent_and_clamps_its_log_std_by_hand():
+    # BCQVAE's own numbers (the loss tests use a stand-in VAE): the decoder's output goes through
+    # tanh into the bounds (d3rlpy 1.x and Fujimoto; d3rlpy 2.x's decoder returns it linear), a
+    # drawn latent is clipped to [-0.5, 0.5], and the encoder's log-std is clamped to [-4, 15]
+    import math
+
+    vae = BCQVAE(3, 1, latent_dim=2, num_cells=(), bounds=(-2.0, 4.0))  # one Linear each way
+    with torch.no_grad():
+        vae.decoder[0].weight.zero_()
+        vae.decoder[0].bias.fill_(math.atanh(0.5))
+    # centre 1, half-width 3: 1 + 3 tanh(atanh(0.5)) = 2.5
+    torch.testing.assert_close(vae.decode(torch.zeros(4, 3), torch.zeros(4, 2)), torch.full((4, 1), 2.5))
+    with torch.no_grad():  # the decoder's output is the latent's first entry
+        vae.decoder[0].weight.zero_()
+        vae.decoder[0].weight[0, 3] = 1.0
+        vae.decoder[0].bias.zero_()
+    torch.manual_seed(0)
+    with torch.no_grad():
+        z = torch.atanh((vae.decode(torch.zeros(4000, 3)) - 1.0) / 3.0)
+    assert float(z.abs().max()) == pytest.approx(0.5, abs=1e-5)  # clipped: P(|z| > 0.5) = 0.62 unclipped
+    assert float((z.abs() > 0.4999).float().mean()) == pytest.approx(0.617, abs=0.03)
+    with torch.no_grad():  # mean 0; log-std 20 for the first latent entry, -10 for the second
+        vae.encoder[0].weight.zero_()
+        vae.encoder[0].bias.copy_(torch.tensor([0.0, 0.0, 20.0, -10.0]))
+    _, mean, std = vae(torch.zeros(2, 3), torch.zeros(2, 1))
+    torch.testing.assert_close(mean, torch.zeros(2, 2))
+    torch.testing.assert_close(std, torch.tensor([[math.exp(15.0), math.exp(-4.0)]] * 2))

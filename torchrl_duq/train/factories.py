@@ -311,8 +311,11 @@ def make_bcq(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     code samples 10 actions in the target and uses a 750x750 VAE:
     ``loss_kwargs={"num_samples": 10}, vae_hidden=(750, 750)``; its actor and critic (and
     d3rlpy's BCQ reproduction script's) are 400x300, d3rlpy's class default and ours 256x256
-    (``hidden``). The VAE clamps its log-std to Fujimoto's [-4, 15] where d3rlpy clamps to
-    [-20, 2]; the KL term keeps it near 0 either way.
+    (``hidden``). The VAE clamps its log-std to [-4, 15] (Fujimoto's bounds, which d3rlpy's BCQ
+    passes too) and squashes its decoder's output with tanh, as d3rlpy 1.x and Fujimoto's code
+    do; d3rlpy 2.x's ``VAEDecoder`` returns it linear (its ``with_squash=True`` default skips the
+    tanh), bounded by the perturbation's clip only. The batch is the paper's 256, where d3rlpy's
+    and Fujimoto's default is 100.
     """
     act_dim = spec.shape[-1]
     kwargs = {**_no_vmap(cfg), "phi": 0.05, "lmbda": 0.75, "num_samples": BCQ_SAMPLES, **cfg.loss_kwargs}
