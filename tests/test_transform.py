@@ -958,6 +958,20 @@ class TestReplayBuffers:
         with pytest.warns(UserWarning, match="The fit clustered the states as ObservationNorm"):
             before.sample()
 
+    def test_statistics_changed_in_place_after_the_fit_are_warned_of(self):
+        # the digest of an ObservationNorm's loc and scale is cached between samples, and hashed
+        # again once a tensor changes in place (as init_stats and load_state_dict change them)
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        norm = ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")])
+        rb.append_transform(norm)
+        rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(rb))
+        sample_shaped_silently(rb, td, next_group)
+        norm.scale.mul_(3.0)
+        with pytest.warns(UserWarning, match=r"the ObservationNorm before this DUQTransform in this buffer has other "
+                          r"statistics \(loc and scale\)"):
+            rb.sample()
+
     @pytest.mark.parametrize("fitted", ["through the cast", "before the cast came"])
     def test_a_cast_is_no_change_of_units(self, fitted):
         # DoubleToFloat leaves the states as stored: a DUQ fitted through it may go in front of it,

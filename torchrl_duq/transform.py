@@ -1501,25 +1501,40 @@ def _written_keys(transform) -> set:
     return {unravel_key(k) for k in getattr(transform, "out_keys", None) or ()}
 
 
+#: transform -> (what its statistics' tensors are now, their digest): the units check runs on every
+#: sample, and hashing the statistics there cost ~30 µs (a host sync on a GPU)
+_DIGESTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _stats_digest(transform) -> str | None:
     """A digest of an ObservationNorm's ``loc`` and ``scale`` (the statistics that set the units it
     writes), for the units check to tell two of them apart; ``None`` for other transforms (a VecNorm's
-    running statistics change as it runs) and for one whose statistics are not initialised yet."""
+    running statistics change as it runs) and for one whose statistics are not initialised yet.
+
+    Hashed again only when a tensor is replaced or changed in place (``init_stats`` and
+    ``load_state_dict`` copy into it, which bumps its version counter)."""
     import hashlib
 
     from torchrl.envs.transforms import ObservationNorm
 
     if not isinstance(transform, ObservationNorm):
         return None
+    tensors = [getattr(transform, name, None) for name in ("loc", "scale")]
+    if not all(isinstance(t, torch.Tensor) and not isinstance(t, torch.nn.parameter.UninitializedTensorMixin)
+               for t in tensors):
+        return None
+    now = tuple((id(t), t._version, t.data_ptr()) for t in tensors) + (bool(transform.standard_normal),)
+    cached = _DIGESTS.get(transform)
+    if cached is not None and cached[0] == now:
+        return cached[1]
     parts = []
-    for name in ("loc", "scale"):
-        value = getattr(transform, name, None)
-        if not isinstance(value, torch.Tensor) or isinstance(value, torch.nn.parameter.UninitializedTensorMixin):
-            return None
+    for name, value in zip(("loc", "scale"), tensors):
         value = value.detach().to("cpu", torch.float64).contiguous()
         parts.append(f"{name}{tuple(value.shape)}".encode() + value.numpy().tobytes())
     parts.append(b"standard_normal" if transform.standard_normal else b"affine")
-    return hashlib.sha256(b"|".join(parts)).hexdigest()[:16]
+    digest = hashlib.sha256(b"|".join(parts)).hexdigest()[:16]
+    _DIGESTS[transform] = (now, digest)
+    return digest
 
 
 def _same_writer(now: tuple, then: tuple) -> bool:
