@@ -191,8 +191,11 @@ def test_moving_average_window_one_is_identity():
 
 
 def test_empty_runs_dir(tmp_path):
-    with pytest.raises(FileNotFoundError, match="No run directories"):
+    with pytest.raises(FileNotFoundError, match=rf"No run directories \(config.json \+ evals.jsonl\) under {tmp_path};"):
         write_report(tmp_path, tmp_path / "out")
+    with pytest.raises(FileNotFoundError, match=r"No run directories .* at .*typo: there is no such folder \(check the path\)"):
+        write_report(tmp_path / "typo", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")

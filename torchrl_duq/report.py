@@ -1535,8 +1535,9 @@ def write_report(
         for run in [*runs, *(run for sweep in sweeps for run in sweep)]:
             run["stale"] = None
     if not runs and not any(sweeps) and not grids:
+        where = f"under {runs_dir}" if Path(runs_dir).is_dir() else f"at {runs_dir}: there is no such folder (check the path)"
         raise FileNotFoundError(
-            f"No run directories (config.json + evals.jsonl) under {runs_dir}; "
+            f"No run directories (config.json + evals.jsonl) {where}; "
             "pass --grid GRID.yaml to report a grid that has not started."
         )
     out_dir = Path(out_dir)
