@@ -235,8 +235,13 @@ def test_torchrl_d4rl_reader_pitfalls(tmp_path, d4rl_file, monkeypatch):
 
 
 def test_unknown_name():
-    with pytest.raises(ValueError, match="Unknown dataset 'pong-expert'"):
+    with pytest.raises(ValueError, match=r"Unknown dataset name 'pong-expert': expected '<domain>-<level>' .* 'pong-expert' "
+                                         r"is not an .hdf5 file or the id of a Minari dataset under .* either"):
         load_dataset("pong-expert")
+    # a known domain at a level not made here: the levels there are (it said only "not a dataset name
+    # such as 'hopper-medium'")
+    with pytest.raises(ValueError, match=r"Unknown dataset name 'walker2d-expert': .* and a level in \['medium'\]"):
+        load_dataset("walker2d-expert")
     with pytest.raises(ValueError, match="Unknown dataset name"):
         make_dataset("hopper-expert", size=10)
 

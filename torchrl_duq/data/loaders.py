@@ -58,9 +58,9 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
         _check_minari_format(path)
     name = str(name_or_path)
     try:
-        paths = dataset_paths(name, root)
-    except ValueError:
-        paths = None
+        paths, name_error = dataset_paths(name, root), None
+    except ValueError as err:
+        paths, name_error = None, err
     if paths is not None:
         if paths["d4rl"].exists():
             return "d4rl", paths["d4rl"]
@@ -74,9 +74,9 @@ def _resolve(name_or_path: str | Path, root) -> tuple[str, Path]:
     if not_minari is not None:  # a folder named like the dataset, and no dataset of that name
         raise FileNotFoundError(f"{not_minari}, and no dataset of that name was found either.")
     if paths is None:
-        raise ValueError(
-            f"Unknown dataset {name!r}: not a dataset name such as 'hopper-medium', not an .hdf5 file, "
-            f"and no Minari dataset of that id under {[str(r) for r in _minari_roots(root)]}."
+        raise ValueError(  # what the name lacks, then what else it is not
+            f"{name_error} {name!r} is not an .hdf5 file or the id of a Minari dataset under "
+            f"{[str(r) for r in _minari_roots(root)]} either."
         )
     # the fix makes it where it was looked for: under the root asked for, if one was
     flag, kwarg = ("", "") if root is None else (f" --root {shlex.quote(str(root))}", f", root={str(root)!r}")
