@@ -1826,6 +1826,18 @@ class TestErrors:
 
         duq = DUQTransform(n_clusters=np.int64(3))  # a value from a numpy grid or a config
         assert duq.n_clusters == 3 and type(duq.n_clusters) is int
+        # normalize="yes" was kept as a truthy string (and saved so in the state_dict); numpy's bool is read
+        with pytest.raises(ValueError, match=r"normalize must be True or False, got 'yes' \(a str\)"):
+            DUQTransform(normalize="yes")
+        assert DUQTransform(normalize=np.bool_(False)).normalize is False
+
+    @pytest.mark.parametrize("argument", ["state_key", "action_key", "reward_key", "original_reward_key", "cache_key"])
+    def test_a_key_that_is_not_a_tensordict_key_is_named(self, argument):
+        # TorchRL's own error named neither the argument nor what a key is ("key should be a Sequence<NestedKey>")
+        for bad in (5, ["observation"]):
+            with pytest.raises(ValueError, match=rf"{argument} must be a TensorDict key: a string or a tuple of strings, "
+                                                 rf"e.g. \('next', 'reward'\); got {re.escape(repr(bad))}"):
+                DUQTransform(**{argument: bad})
 
     def test_kmeans_kwargs_cannot_take_the_transforms_own_arguments(self):
         with pytest.raises(ValueError, match=r"may not set \['device', 'seed'\].*DUQTransform\(device=..., seed=...\)"):

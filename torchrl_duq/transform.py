@@ -211,6 +211,15 @@ class DUQTransform(Transform):
         if not isinstance(n_clusters, numbers.Integral) or isinstance(n_clusters, bool) or n_clusters < 1:
             raise ValueError(f"n_clusters must be a positive int, got {n_clusters!r}.")
         n_clusters = int(n_clusters)  # numpy integers from a config or a grid
+        state_key, action_key, reward_key = (_key(n, k) for n, k in (
+            ("state_key", state_key), ("action_key", action_key), ("reward_key", reward_key)))
+        if original_reward_key is not None:
+            original_reward_key = _key("original_reward_key", original_reward_key)
+        if cache_key is not None:
+            cache_key = _key("cache_key", cache_key)
+        if not isinstance(normalize, bool) and getattr(getattr(normalize, "dtype", None), "kind", None) != "b":
+            raise ValueError(f"normalize must be True or False, got {normalize!r} (a {type(normalize).__name__}).")
+        normalize = bool(normalize)
         key = unravel_key(state_key)
         if key == "next" or (isinstance(key, tuple) and key[0] == "next"):
             own = key[1:] if isinstance(key, tuple) else ()
@@ -1504,6 +1513,18 @@ def _written_keys(transform) -> set:
 #: transform -> (what its statistics' tensors are now, their digest): the units check runs on every
 #: sample, and hashing the statistics there cost ~30 µs (a host sync on a GPU)
 _DIGESTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _key(name: str, key: Any) -> NestedKey:
+    # a constructor's key argument, unravelled; TorchRL's own error for a bad one names neither the
+    # argument nor what a key is ("key should be a Sequence<NestedKey>")
+    try:
+        return unravel_key(key)
+    except (TypeError, RuntimeError, ValueError):
+        raise ValueError(
+            f"{name} must be a TensorDict key: a string or a tuple of strings, e.g. ('next', 'reward'); "
+            f"got {key!r}."
+        ) from None
 
 
 def _stats_digest(transform) -> str | None:
