@@ -15,7 +15,6 @@ from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 
 from torchrl_duq import DUQTransform, NotFittedError
 from torchrl_duq.functional import counts_to_weights
-from torchrl_duq.transform import _stats_digest
 
 
 def sigmoid(v):
@@ -27,6 +26,17 @@ def sigmoid(v):
 SIZES = (10, 30, 60)
 WEIGHTS = (sigmoid(-10.0), sigmoid(4.0), sigmoid(25.0))
 CENTERS = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+
+
+def assert_records(records, loc, scale, standard_normal=False):
+    """A fit's record of the transforms its states went through: one ObservationNorm of s', with
+    its statistics as float64 copies."""
+    ((name, keys, stats),) = records
+    assert (name, keys) == ("ObservationNorm", (("next", "observation"),))
+    assert stats["standard_normal"] is standard_normal
+    for key, value in (("loc", loc), ("scale", scale)):
+        assert stats[key].dtype == torch.float64
+        torch.testing.assert_close(stats[key], torch.as_tensor(value, dtype=torch.float64))
 
 
 def hand_built(seed=0):
@@ -947,7 +957,7 @@ class TestReplayBuffers:
         # the loaded fit knows what it went through (torch.load's weights_only default reads it)
         loaded = DUQTransform(n_clusters=3)
         loaded.load_state_dict(torch.load(tmp_path / "fit.pt"))
-        assert loaded.state_dict()["_extra_state"]["fit_through"] == [("ObservationNorm", (("next", "observation"),), _stats_digest(norm()))]
+        assert_records(loaded.state_dict()["_extra_state"]["fit_through"], loc=5.0, scale=2.0)
         behind = full_buffer(td)
         behind.append_transform(norm())
         behind.append_transform(loaded)
@@ -971,6 +981,44 @@ class TestReplayBuffers:
         with pytest.warns(UserWarning, match=r"the ObservationNorm before this DUQTransform in this buffer has other "
                           r"statistics \(loc and scale\)"):
             rb.sample()
+
+    @pytest.mark.parametrize("same", [True, False])
+    def test_statistics_are_compared_by_value_up_to_float32_rounding(self, same, tmp_path):
+        # the same statistics as float64, or a scalar against its full vector, are the same units
+        # (a byte digest called them other statistics); 1% off, or replaced by load_state_dict, are not
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        rb.append_transform(ObservationNorm(loc=5.0, scale=2.0, in_keys=["observation", ("next", "observation")]))
+        duq = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        torch.save(duq.state_dict(), tmp_path / "fit.pt")
+        loaded = DUQTransform(n_clusters=3)
+        loaded.load_state_dict(torch.load(tmp_path / "fit.pt", weights_only=True))  # the records load as saved
+        assert_records(loaded.state_dict()["_extra_state"]["fit_through"], loc=5.0, scale=2.0)
+        for transform in (duq.clone(), loaded):
+            again = full_buffer(td)
+            scale = torch.full((2,), 2.0, dtype=torch.float64) * (1.0 if same else 1.01)
+            norm = ObservationNorm(loc=torch.full((2,), 5.0, dtype=torch.float64), scale=scale,
+                                   in_keys=["observation", ("next", "observation")])
+            again.append_transform(norm)
+            again.append_transform(transform)
+            if same:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("error")
+                    again.sample()
+                norm.load_state_dict({**norm.state_dict(), "loc": torch.zeros(2, dtype=torch.float64)})
+            with pytest.warns(UserWarning, match="has other statistics"):
+                again.sample()
+
+    def test_statistics_computed_in_inference_mode_are_checked(self):
+        # inference tensors keep no version counter: reading it raised, and every sample failed
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        with torch.inference_mode():
+            norm = ObservationNorm(loc=torch.full((2,), 5.0), scale=torch.full((2,), 2.0),
+                                   in_keys=["observation", ("next", "observation")])
+        rb.append_transform(norm)
+        rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(rb))
+        sample_shaped_silently(rb, td, next_group)
 
     @pytest.mark.parametrize("fitted", ["through the cast", "before the cast came"])
     def test_a_cast_is_no_change_of_units(self, fitted):
@@ -1250,9 +1298,7 @@ class TestEnvs:
         rb.append_transform(RenameTransform(["obs", ("next", "obs")], ["observation", ("next", "observation")]))
         rb.append_transform(ObservationNorm(loc=loc, scale=scale, in_keys=["observation", ("next", "observation")]))
         duq = DUQTransform(n_clusters=64, sigmoid_range=(-2.0, 2.0), seed=0).fit(rb)
-        assert duq.state_dict()["_extra_state"]["fit_through"] == [
-            ("ObservationNorm", (("next", "observation"),), _stats_digest(ObservationNorm(loc=loc, scale=scale, in_keys=["observation"])))
-        ]
+        assert_records(duq.state_dict()["_extra_state"]["fit_through"], loc=loc, scale=scale)
         env = lambda *ts: TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), *ts))  # noqa: E731
         with warnings.catch_warnings():
             warnings.simplefilter("error")

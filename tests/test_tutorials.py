@@ -136,12 +136,10 @@ def test_duq_in_an_env(run_tutorial):
     # the buffer's norm gives z-scores, fitted through
     sample = ns["normed"].sample()["observation"]
     assert float(sample.mean(0).abs().max()) < 0.25 and float((sample.std(0) - 1).abs().max()) < 0.25
-    from torchrl.envs import ObservationNorm
-
-    from torchrl_duq.transform import _stats_digest
-
-    digest = _stats_digest(ObservationNorm(**ns["norm"], in_keys=["observation"]))  # its loc and scale
-    assert ns["duq_normed"].state_dict()["_extra_state"]["fit_through"] == [("ObservationNorm", (("next", "observation"),), digest)]
+    ((name, keys, stats),) = ns["duq_normed"].state_dict()["_extra_state"]["fit_through"]
+    assert (name, keys, stats["standard_normal"]) == ("ObservationNorm", (("next", "observation"),), True)
+    torch.testing.assert_close(stats["loc"], ns["norm"]["loc"].double())  # its statistics, recorded
+    torch.testing.assert_close(stats["scale"], ns["norm"]["scale"].double())
     # behind the same normalisation the env weighs as the fit did; in front of it, it says so, once
     assert ns["quiet_after"] == 0 and len(ns["said"]) == 1 and "The fit clustered the states as ObservationNorm" in str(ns["said"][0].message)
     assert ns["agree"] < 1e-6

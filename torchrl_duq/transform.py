@@ -217,9 +217,7 @@ class DUQTransform(Transform):
             original_reward_key = _key("original_reward_key", original_reward_key)
         if cache_key is not None:
             cache_key = _key("cache_key", cache_key)
-        if not isinstance(normalize, bool) and getattr(getattr(normalize, "dtype", None), "kind", None) != "b":
-            raise ValueError(f"normalize must be True or False, got {normalize!r} (a {type(normalize).__name__}).")
-        normalize = bool(normalize)
+        normalize = _flag("normalize", normalize)
         key = unravel_key(state_key)
         if key == "next" or (isinstance(key, tuple) and key[0] == "next"):
             own = key[1:] if isinstance(key, tuple) else ()
@@ -387,6 +385,7 @@ class DUQTransform(Transform):
             (w[0], tuple(tuple(k) if isinstance(k, list) else k for k in w[1]), *w[2:]) for w in through
         ]
         self.__dict__.pop("_warned_units", None)
+        self.__dict__.pop("_units_passed", None)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         extra = state_dict.get(prefix + "_extra_state")
@@ -467,6 +466,7 @@ class DUQTransform(Transform):
     def __getstate__(self) -> dict:
         state = super().__getstate__()
         state.pop("_fit_buffers", None)  # weak references: for set_container's check only
+        state.pop("_units_passed", None)  # a check's memo of this process's statistics objects
         return state
 
     def clone(self) -> "DUQTransform":
@@ -474,7 +474,7 @@ class DUQTransform(Transform):
         other = super().clone()
         # its own container, which its checks are about: warned of afresh (TorchRL's clone copies
         # __dict__), and no buffer of the original's holds it
-        for name in ("_fit_buffers", "_warned_units", "_warned_stale", "_warned_inverse"):
+        for name in ("_fit_buffers", "_warned_units", "_warned_stale", "_warned_inverse", "_units_passed"):
             other.__dict__.pop(name, None)
         for name in _FITTED:
             other._buffers[name] = self._buffers[name].clone()
@@ -680,7 +680,7 @@ class DUQTransform(Transform):
         if isinstance(data, ReplayBuffer):  # every buffer it was fitted on, for set_container
             buffers = [ref for ref in self.__dict__.get("_fit_buffers", ()) if ref() is not None and ref() is not data]
             self.__dict__["_fit_buffers"] = [*buffers, weakref.ref(data)]
-        for said in ("_warned_units", "_warned_stale"):  # a new fit is warned about afresh
+        for said in ("_warned_units", "_warned_stale", "_units_passed"):  # a new fit is checked afresh
             self.__dict__.pop(said, None)
         if codes is not None:
             storage_td.set(self._cache_entry(), codes)
@@ -1214,7 +1214,7 @@ class DUQTransform(Transform):
             written = _written_keys(t) & keys
             if written:
                 record = (type(t).__name__, tuple(sorted(written, key=str)))
-                stats = _stats_digest(t)
+                stats = _norm_stats(t)
                 out.append(record if stats is None else (*record, stats))
         return out
 
@@ -1239,12 +1239,20 @@ class DUQTransform(Transform):
         in_env = self.parent is not None
         before = [t for container, node in reversed(composes) for t in _walk_siblings(container, node, before=True)]
         now = self._units_writers(before, in_env)
+        passed = self.__dict__.get("_units_passed")
+        if passed is not None and len(passed) == len(now) and all(
+            a[:2] == b[:2] and len(a) == len(b) and all(x is y for x, y in zip(a[2:], b[2:])) for a, b in zip(now, passed)
+        ):
+            return  # the writers and the very statistics objects that passed last time (see _norm_stats)
         if in_env:  # recorded in the buffer's names
             then = [(w[0], tuple(sorted({unravel_key(self._env_key(k)) for k in w[1]}, key=str)), *w[2:]) for w in then]
         if self.__dict__.get("_fit_states") == "transformed":
-            if len(now) == len(then) and all(map(_same_writer, now, then)):
-                return
-        elif all(any(_same_writer(w, t) for t in then) for w in now):
+            same = len(now) == len(then) and all(map(_same_writer, now, then))
+        else:
+            same = all(any(_same_writer(w, t) for t in then) for w in now)
+        if same:
+            # held, so that the statistics' copies stay these very objects while they are current
+            self.__dict__["_units_passed"] = now
             return
         self.__dict__["_warned_units"] = self.__dict__["_warned_stale"] = True
         where = "env" if in_env else "buffer"
@@ -1510,58 +1518,93 @@ def _written_keys(transform) -> set:
     return {unravel_key(k) for k in getattr(transform, "out_keys", None) or ()}
 
 
-#: transform -> (what its statistics' tensors are now, their digest): the units check runs on every
-#: sample, and hashing the statistics there cost ~30 µs (a host sync on a GPU)
-_DIGESTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+def _flag(name: str, value: Any) -> bool:
+    # a boolean argument: Python's, numpy's or a one-element torch tensor's, or 0 / 1; not a
+    # string ("no" is true) or an array
+    if isinstance(value, torch.Tensor):
+        if value.numel() == 1 and value.dtype == torch.bool:
+            return bool(value)
+    elif isinstance(value, bool) or (getattr(getattr(value, "dtype", None), "kind", None) == "b"
+                                     and getattr(value, "shape", None) == ()):
+        return bool(value)
+    elif isinstance(value, numbers.Integral) and value in (0, 1):
+        return bool(value)
+    raise ValueError(f"{name} must be True or False, got {value!r} (a {type(value).__name__}).")
 
 
 def _key(name: str, key: Any) -> NestedKey:
     # a constructor's key argument, unravelled; TorchRL's own error for a bad one names neither the
     # argument nor what a key is ("key should be a Sequence<NestedKey>")
     try:
+        if key == ():
+            raise ValueError
         return unravel_key(key)
-    except (TypeError, RuntimeError, ValueError):
+    except (TypeError, RuntimeError, ValueError, IndexError):
         raise ValueError(
             f"{name} must be a TensorDict key: a string or a tuple of strings, e.g. ('next', 'reward'); "
             f"got {key!r}."
         ) from None
 
 
-def _stats_digest(transform) -> str | None:
-    """A digest of an ObservationNorm's ``loc`` and ``scale`` (the statistics that set the units it
-    writes), for the units check to tell two of them apart; ``None`` for other transforms (a VecNorm's
-    running statistics change as it runs) and for one whose statistics are not initialised yet.
+#: transform -> (what its statistics' tensors are now, a CPU copy of them): the units check runs
+#: on every sample, and copying the statistics there would be a host sync on a GPU
+_STATS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
-    Hashed again only when a tensor is replaced or changed in place (``init_stats`` and
-    ``load_state_dict`` copy into it, which bumps its version counter)."""
-    import hashlib
 
+def _norm_stats(transform) -> dict | None:
+    """An ObservationNorm's ``loc``, ``scale`` (float64 CPU copies) and ``standard_normal``: the
+    statistics that set the units it writes, for the units check to tell two of them apart.
+    ``None`` for other transforms (a VecNorm's running statistics change as it runs) and for one
+    whose statistics are not initialised yet.
+
+    Copied again when a tensor is replaced or changed in place (``init_stats`` and
+    ``load_state_dict`` copy into it, which bumps its version counter), and on every call for
+    inference tensors, which keep no version counter. A write that bypasses the counter
+    (``loc.data.add_(1)``, ``loc.numpy()[:] = ...``) goes unseen until then."""
     from torchrl.envs.transforms import ObservationNorm
 
     if not isinstance(transform, ObservationNorm):
         return None
-    tensors = [getattr(transform, name, None) for name in ("loc", "scale")]
+    loc, scale, normal = (getattr(transform, name, None) for name in ("loc", "scale", "standard_normal"))
     if not all(isinstance(t, torch.Tensor) and not isinstance(t, torch.nn.parameter.UninitializedTensorMixin)
-               for t in tensors):
+               for t in (loc, scale)):
         return None
-    now = tuple((id(t), t._version, t.data_ptr()) for t in tensors) + (bool(transform.standard_normal),)
-    cached = _DIGESTS.get(transform)
-    if cached is not None and cached[0] == now:
+    tensors = [t for t in (loc, scale, normal) if isinstance(t, torch.Tensor)]
+    try:
+        now = tuple((id(t), t._version, t.data_ptr()) for t in tensors) + (normal if len(tensors) == 2 else None,)
+    except RuntimeError:  # an inference tensor: no version counter to key a copy by
+        now = None
+    cached = _STATS.get(transform)
+    if now is not None and cached is not None and cached[0] == now:
         return cached[1]
-    parts = []
-    for name, value in zip(("loc", "scale"), tensors):
-        value = value.detach().to("cpu", torch.float64).contiguous()
-        parts.append(f"{name}{tuple(value.shape)}".encode() + value.numpy().tobytes())
-    parts.append(b"standard_normal" if transform.standard_normal else b"affine")
-    digest = hashlib.sha256(b"|".join(parts)).hexdigest()[:16]
-    _DIGESTS[transform] = (now, digest)
-    return digest
+    stats = {
+        "loc": loc.detach().to("cpu", torch.float64, copy=True),
+        "scale": scale.detach().to("cpu", torch.float64, copy=True),
+        "standard_normal": bool(normal),
+    }
+    if now is not None:
+        _STATS[transform] = (now, stats)
+    return stats
+
+
+def _same_stats(a: dict, b: dict) -> bool:
+    # the same statistics up to float32 rounding (the same loc held as float32 and float64, a
+    # scalar and a full vector of it); shapes that do not broadcast are other statistics
+    if a["standard_normal"] != b["standard_normal"]:
+        return False
+    try:
+        return all(torch.allclose(*torch.broadcast_tensors(a[k], b[k]), rtol=1e-5, atol=1e-7) for k in ("loc", "scale"))
+    except RuntimeError:
+        return False
 
 
 def _same_writer(now: tuple, then: tuple) -> bool:
     # the same transform writing the same entries, and with the same statistics where both
     # records have them (fits saved before they were recorded have none)
-    return now[:2] == then[:2] and (len(now) < 3 or len(then) < 3 or now[2] == then[2])
+    if now[:2] != then[:2]:
+        return False
+    stats = [w[2] for w in (now, then) if len(w) > 2 and isinstance(w[2], dict)]
+    return len(stats) < 2 or _same_stats(*stats)
 
 
 def _walk(transform):
