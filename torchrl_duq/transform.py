@@ -1221,8 +1221,9 @@ class DUQTransform(Transform):
     def _check_units_before_me(self) -> None:
         # Are the states this transform weighs in the units of its fit? The fit recorded the
         # transforms its states went through that write them (none for a fit of the stored
-        # states); those that now come before it in the buffer's or env's transforms should be the
-        # same: an ObservationNorm appended before it after a fit of the stored states, a DUQ
+        # states), an ObservationNorm's loc and scale with it; those that now come before it in the
+        # buffer's or env's transforms should be the same: an ObservationNorm appended before it
+        # after a fit of the stored states, one of other statistics in their place, a DUQ
         # fitted through one and then inserted in front of it, or a fit of a buffer's states used
         # in an env behind an ObservationNorm would place states of other units among the
         # centroids. A fit through transforms that did not change the states ("through": a cast)
