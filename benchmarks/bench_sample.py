@@ -6,8 +6,15 @@ Four buffers share one dataset: no transform (the baseline); a transform
 that does nothing (what TorchRL's transform dispatch costs by itself); DUQ
 fitted on the buffer, which adds the cluster column (sampling is a table
 look-up); and DUQ with ``cache_key=None``, which searches the nearest of the
-1024 centroids for every sampled ``s'``. The rounds interleave the four so that drift on a
+1024 centroids for every sampled ``s'``. The rounds interleave the buffers so that drift on a
 shared machine hits each alike; the figures are medians over rounds.
+
+    python benchmarks/bench_sample.py --norm      # each buffer normalises its states first
+
+With ``--norm`` every buffer (the baseline too) holds an ``ObservationNorm`` of s and s' before
+the transform, and DUQ is fitted through it (so it searches: normalised states have no column);
+beside it the same fit with its units check off: what the check costs when it compares that
+norm's statistics with those its fit recorded.
 """
 from __future__ import annotations
 
@@ -18,7 +25,7 @@ import time
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import ObservationNorm, Transform
 
 from provenance import provenance
 
@@ -54,24 +61,37 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--samples", type=int, default=200, help="samples per round and buffer")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--norm", action="store_true", help="an ObservationNorm before the transform in every buffer")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
     from torchrl_duq import DUQTransform
 
     td = dataset(args.n, 17, 6)
+    loc, scale = td["observation"].mean(0), td["observation"].std(0)
+    # (a fit through the norm clusters normalised states, which have no column: DUQ searches)
+    names = ["baseline", "no-op transform", "duq (cluster column)", "duq (search per batch)"]
+    if args.norm:
+        names = ["baseline", "no-op transform", "duq (through the norm, search per batch)", "duq (the same, units check off)"]
     buffers = {}
-    for name in ("baseline", "no-op transform", "duq (cluster column)", "duq (search per batch)"):
+    for name in names:
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(args.n), batch_size=args.batch)
         rb.extend(td)
+        if args.norm:
+            rb.append_transform(ObservationNorm(loc=loc, scale=scale, in_keys=["observation", ("next", "observation")]))
         buffers[name] = rb
-    # One fit (a few iterations suffice for timing), cloned onto the two DUQ buffers.
-    duq = DUQTransform(n_clusters=args.k, seed=0, kmeans_kwargs={"max_iter": 3}).fit(buffers["duq (cluster column)"])
-    buffers["duq (cluster column)"].append_transform(duq)
+    # One fit (a few iterations suffice for timing), cloned onto the other DUQ buffer.
+    duq = DUQTransform(n_clusters=args.k, seed=0, kmeans_kwargs={"max_iter": 3}).fit(buffers[names[2]])
+    buffers[names[2]].append_transform(duq)
     buffers["no-op transform"].append_transform(_NoOp())
-    search = DUQTransform(n_clusters=args.k, cache_key=None)
-    search.load_state_dict(duq.state_dict())
-    buffers["duq (search per batch)"].append_transform(search)
+    if args.norm:  # the same fit, with no record of the transforms it went through: nothing to check
+        unchecked = duq.clone()
+        unchecked.__dict__["_fit_through"] = None
+        buffers["duq (the same, units check off)"].append_transform(unchecked)
+    else:
+        search = DUQTransform(n_clusters=args.k, cache_key=None)
+        search.load_state_dict(duq.state_dict())
+        buffers["duq (search per batch)"].append_transform(search)
 
     # the same draws from each buffer: the look-up's rewards must be the search's, and the kept
     # originals the baseline's (a fast path that skipped the work would be timed as faster)
@@ -79,14 +99,20 @@ def main() -> None:
     for name, rb in buffers.items():
         torch.manual_seed(0)
         batches[name] = rb.sample()
-    col, found, base_batch = batches["duq (cluster column)"], batches["duq (search per batch)"], batches["baseline"]
+    col, base_batch = batches[names[2]], batches["baseline"]
     assert torch.equal(col["index"], base_batch["index"]), "the buffers drew other rows"
-    same = torch.equal(col["next", "reward"], found["next", "reward"])
     kept = torch.equal(col["next", "reward_original"], base_batch["next", "reward"])
     shaped = not torch.equal(col["next", "reward"], base_batch["next", "reward"])
-    # and the look-up did look up: every sampled row's column code is valid for its state
-    labels, stale = duq._cached_labels(col, duq._features(col, duq._feature_key(duq.state_key)))
-    looked_up = labels is not None and stale is None
+    if args.norm:  # the weights of the normalised states the baseline's norm gives, searched
+        weights = duq.weight(base_batch["next", "observation"]).unsqueeze(-1)
+        same = torch.allclose(col["next", "reward"], base_batch["next", "reward"] * weights) and torch.equal(
+            col["next", "reward"], batches["duq (the same, units check off)"]["next", "reward"])
+        looked_up = True  # (nothing to look up)
+    else:
+        same = torch.equal(col["next", "reward"], batches["duq (search per batch)"]["next", "reward"])
+        # and the look-up did look up: every sampled row's column code is valid for its state
+        labels, stale = duq._cached_labels(col, duq._features(col, duq._feature_key(duq.state_key)))
+        looked_up = labels is not None and stale is None
     if not (same and kept and shaped and looked_up):
         raise SystemExit(f"DUQ's look-up and search disagree: same rewards {same}, originals kept {kept}, "
                          f"shaped {shaped}, every row looked up {looked_up}")
@@ -104,12 +130,13 @@ def main() -> None:
     base = statistics.median(times["baseline"])
     print(provenance())
     print(f"{args.n} transitions, batch {args.batch}, k={args.k}, threads={args.threads}, "
-          f"{args.rounds} rounds of {args.samples} samples")
-    print("look-up and search give the same shaped rewards on the same rows, every row looked up: True")
+          f"{args.rounds} rounds of {args.samples} samples" + (", an ObservationNorm in every buffer" if args.norm else ""))
+    print("the searched weights of the normalised states shape the rewards: True" if args.norm else
+          "look-up and search give the same shaped rewards on the same rows, every row looked up: True")
     for name, values in times.items():
         med = statistics.median(values)
         paired = [v / b for v, b in zip(values, times["baseline"])]  # each round against its baseline
-        print(f"{name:24s} {med * 1e6:8.1f} us per sample   {med / base:5.2f}x baseline "
+        print(f"{name:42s} {med * 1e6:8.1f} us per sample   {med / base:5.2f}x baseline "
               f"(rounds {min(paired):.2f}–{max(paired):.2f}, median {statistics.median(paired):.2f})")
 
 

@@ -69,6 +69,13 @@ def test_bench_sample_checks_the_look_up_against_the_search():
     assert [line.split()[0] for line in lines[-4:]] == ["baseline", "no-op", "duq", "duq"]
 
 
+def test_bench_sample_with_a_norm_checks_the_shaped_rewards_and_times_the_units_check():
+    lines = _bench("bench_sample.py", "--n", "3000", "--k", "16", "--rounds", "1", "--samples", "2", "--norm")
+    assert "the searched weights of the normalised states shape the rewards: True" in lines
+    assert [line.split(" us per")[0].rsplit(maxsplit=1)[0].strip() for line in lines[-4:]] == [
+        "baseline", "no-op transform", "duq (through the norm, search per batch)", "duq (the same, units check off)"]
+
+
 def test_bench_bcq_target_blocks_give_the_one_pass_td_errors():
     lines = _bench("bench_bcq_target.py", "--blocks", "1", "--steps", "1", "--rows", "1024")
     (line,) = [line for line in lines if line.startswith("largest per-row |td_error")]

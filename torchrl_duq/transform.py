@@ -12,7 +12,15 @@ from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Bounded, Composite
-from torchrl.envs.transforms import CatTensors, Compose, DTypeCastTransform, RenameTransform, Transform
+from torchrl.envs.transforms import (
+    CatTensors,
+    Compose,
+    DTypeCastTransform,
+    MultiStepTransform,
+    ObservationNorm,
+    RenameTransform,
+    Transform,
+)
 
 from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
 from torchrl_duq.functional import (
@@ -1300,8 +1308,6 @@ class DUQTransform(Transform):
     def _holding_composes(self) -> Iterator[tuple[Any, Any]]:
         # (compose, node) for each Compose holding this transform, innermost first: node is this
         # transform or the Compose inside ``compose`` that holds it
-        from torchrl.envs.transforms import Compose
-
         node = self
         while True:
             container = node.__dict__.get("_container")  # the holder itself (.container is the env)
@@ -1495,8 +1501,6 @@ def _holds_rows_back(transform) -> bool:
     # next extend's (MultiStepTransform's last n steps): those rows, written before the fit, lack
     # the column that DUQ's inverse pass gives the new ones, and the join fails. Other inverse
     # passes change values or shapes, which the codes' fingerprints catch.
-    from torchrl.envs.transforms import MultiStepTransform
-
     return isinstance(transform, MultiStepTransform)
 
 
@@ -1562,17 +1566,19 @@ def _norm_stats(transform) -> dict | None:
     ``load_state_dict`` copy into it, which bumps its version counter), and on every call for
     inference tensors, which keep no version counter. A write that bypasses the counter
     (``loc.data.add_(1)``, ``loc.numpy()[:] = ...``) goes unseen until then."""
-    from torchrl.envs.transforms import ObservationNorm
-
     if not isinstance(transform, ObservationNorm):
         return None
-    loc, scale, normal = (getattr(transform, name, None) for name in ("loc", "scale", "standard_normal"))
-    if not all(isinstance(t, torch.Tensor) and not isinstance(t, torch.nn.parameter.UninitializedTensorMixin)
-               for t in (loc, scale)):
+    # (its buffers read directly: nn.Module's attribute lookup was a third of the check's time)
+    buffers = transform._buffers
+    loc, scale, normal = (buffers[name] if name in buffers else getattr(transform, name, None)
+                          for name in ("loc", "scale", "standard_normal"))
+    if not (isinstance(loc, torch.Tensor) and isinstance(scale, torch.Tensor)) or isinstance(
+        loc, torch.nn.parameter.UninitializedTensorMixin
+    ) or isinstance(scale, torch.nn.parameter.UninitializedTensorMixin):
         return None
-    tensors = [t for t in (loc, scale, normal) if isinstance(t, torch.Tensor)]
     try:
-        now = tuple((id(t), t._version, t.data_ptr()) for t in tensors) + (normal if len(tensors) == 2 else None,)
+        now = (id(loc), loc._version, loc.data_ptr(), id(scale), scale._version, scale.data_ptr(),
+               (id(normal), normal._version) if isinstance(normal, torch.Tensor) else normal)
     except RuntimeError:  # an inference tensor: no version counter to key a copy by
         now = None
     cached = _STATS.get(transform)
@@ -1610,8 +1616,6 @@ def _same_writer(now: tuple, then: tuple) -> bool:
 
 def _walk(transform):
     # a transform and, through Composes, everything inside it
-    from torchrl.envs.transforms import Compose
-
     if transform is None:
         return
     yield transform
