@@ -13,7 +13,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
     formatter = {"formatter_class": parser.formatter_class}
 
-    p = sub.add_parser("train-policy", **formatter, help="train a medium-level SAC behaviour policy (resumes from its checkpoint)", description="train a medium-level SAC behaviour policy (resumes from its checkpoint)")
+    def add(name: str, help_: str) -> argparse.ArgumentParser:  # (its help is its --help's description too)
+        return sub.add_parser(name, **formatter, help=help_, description=help_)
+
+    p = add("train-policy", "train a medium-level SAC behaviour policy (resumes from its checkpoint)")
     p.add_argument("env", help="domain or dataset name, e.g. hopper or hopper-medium")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the SAC training")
     p.add_argument("--max-steps", type=positive_int, default=1_000_000, help="env steps at most")
@@ -26,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--overwrite", action="store_true", help="replace a confirmed policy in the out dir (the committed one by default)")
 
-    p = sub.add_parser("make", **formatter, help="roll a behaviour policy out and write a dataset", description="roll a behaviour policy out and write a dataset")
+    p = add("make", "roll a behaviour policy out and write a dataset")
     p.add_argument("name", help="dataset name, e.g. hopper-medium")
     p.add_argument("--size", type=positive_int, default=1_000_000, help="number of transitions (default: 1M)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the rollouts")
@@ -37,12 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default=None, help="a .pt policy file (default: the committed one)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
 
-    p = sub.add_parser("info", **formatter, help="print a dataset's metadata and statistics", description="print a dataset's metadata and statistics")
+    p = add("info", "print a dataset's metadata and statistics")
     p.add_argument("name", help="dataset name, .hdf5 file or Minari dataset dir/id")
     p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
     p.add_argument("--env", default=None, help="the domain (hopper, halfcheetah, walker2d, ant), for a file whose name and metadata do not say it")
 
-    p = sub.add_parser("coverage", **formatter, help="PNG of dataset states vs random-exploration states, in 2D (paper Fig. 1)", description="PNG of dataset states vs random-exploration states, in 2D (paper Fig. 1)")
+    p = add("coverage", "PNG of dataset states vs random-exploration states, in 2D (paper Fig. 1)")
     p.add_argument("name", help="dataset name, .hdf5 file or Minari dataset dir/id")
     p.add_argument("--root", default=None, help="dataset root (default: $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets)")
     p.add_argument("--env", default=None, help="the domain (hopper, halfcheetah, walker2d, ant), for a file whose name and metadata do not say it")
