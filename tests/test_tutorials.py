@@ -141,7 +141,9 @@ def test_duq_in_an_env(run_tutorial):
     torch.testing.assert_close(stats["loc"], ns["norm"]["loc"].double())  # its statistics, recorded
     torch.testing.assert_close(stats["scale"], ns["norm"]["scale"].double())
     # behind the same normalisation the env weighs as the fit did; in front of it, it says so, once
-    assert ns["quiet_after"] == 0 and len(ns["said"]) == 1 and "The fit clustered the states as ObservationNorm" in str(ns["said"][0].message)
+    assert ns["quiet_after"] == 0 and ns["said_before"] == 1 and len(ns["said"]) == 2
+    assert "The fit clustered the states as ObservationNorm (writing" in str(ns["said"][0].message)
+    assert "has other statistics (loc and scale)" in str(ns["said"][1].message)  # the norm of twice the scale
     assert ns["agree"] < 1e-6
     # the fit refused on a normalisation of s alone is not fitted
     assert not ns["half_fit"].is_fitted and ("next", "duq_cluster") not in ns["half"].storage._storage.keys(True)

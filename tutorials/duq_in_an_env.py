@@ -210,25 +210,33 @@ normed.append_transform(duq_normed)
 # (the env's name for both :math:`s` and :math:`s'`). It then weighs the
 # states as its fit saw them. Put in front of it, it would weigh raw states
 # among normalised centroids. DUQ records which transforms its fit went
-# through, and warns once. It checks which transforms come first, not their
-# statistics: give the env the loc and scale of the buffer's norm.
+# through, with an ObservationNorm's loc and scale, and warns once: of a
+# norm missing in front of it, and of a norm of other statistics (an env's own
+# ``init_stats`` on its rollouts, say). Give the env the loc and scale of the
+# buffer's norm.
 #
 # These rollouts take random actions: the behaviour policy was trained on raw
 # observations, and the normalised ones would mislead it.
 
-after, before = make_env("hopper", seed=0), make_env("hopper", seed=0)
+after, before, other = (make_env("hopper", seed=0) for _ in range(3))
 after.append_transform(ObservationNorm(**norm, in_keys=["observation"]))
 after.append_transform(duq_normed.clone())
 before.append_transform(duq_normed.clone())
 before.append_transform(ObservationNorm(**norm, in_keys=["observation"]))
+other.append_transform(ObservationNorm(**{**norm, "scale": 2 * norm["scale"]}, in_keys=["observation"]))
+other.append_transform(duq_normed.clone())
 with warnings.catch_warnings(record=True) as said:
     warnings.simplefilter("always")
     shaped_after = after.rollout(STEPS, break_when_any_done=False)
     quiet_after = len(said)
     shaped_before = before.rollout(STEPS, break_when_any_done=False)
+    said_before = len(said) - quiet_after
+    other.rollout(STEPS, break_when_any_done=False)
 print("warnings behind the norm:", quiet_after)
-for w in said[quiet_after:]:
+for w in said[quiet_after:quiet_after + said_before]:
     print("in front of it:", w.message)
+for w in said[quiet_after + said_before:]:
+    print("behind a norm of twice the scale:", w.message)
 
 ######################################################################
 # Behind the norm, each step is weighed by :math:`W` of its normalised
