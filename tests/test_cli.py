@@ -85,6 +85,20 @@ def test_console_lets_internal_errors_through(monkeypatch, capsys):
     assert lines[1].startswith("(raised in ") and "test_cli.py" in lines[1] and ", buggy;" in lines[1]
 
 
+def test_ctrl_c_in_the_demo_says_that_only_an_out_dir_run_resumes(monkeypatch, capsys):
+    # the demo trains in a new temporary folder unless given --out-dir: it said "the same command resumes"
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.delenv("TORCHRL_DUQ_TRACEBACK", raising=False)
+    monkeypatch.setattr(importlib.import_module("torchrl_duq.demo"), "run", interrupted)
+    assert cli.console(["demo"]) == 130
+    assert capsys.readouterr().err.strip() == (
+        "torchrl-duq demo: interrupted. Given --out-dir, the same command resumes its run from the last checkpoint "
+        "(without it, each demo trains in a new temporary folder)."
+    )
+
+
 def test_console_reports_a_locked_run_in_one_line(monkeypatch, capsys):
     from torchrl_duq.train import RunLockedError
 

@@ -52,7 +52,8 @@ INTERRUPTED = {
     "and its evaluations: the same command resumes it from there.",
     "sweep": "Finished runs keep their results and interrupted ones their last checkpoints: the same "
     "command skips the finished runs and resumes the others.",
-    "demo": "The same command resumes its run from the last checkpoint.",
+    "demo": "Given --out-dir, the same command resumes its run from the last checkpoint (without it, each "
+    "demo trains in a new temporary folder).",
 }
 
 
