@@ -1876,6 +1876,10 @@ class TestErrors:
         with pytest.raises(ValueError, match=r"normalize must be True or False, got 'yes' \(a str\)"):
             DUQTransform(normalize="yes")
         assert DUQTransform(normalize=np.bool_(False)).normalize is False
+        assert DUQTransform(normalize=torch.tensor([False])).normalize is False and DUQTransform(normalize=1).normalize is True
+        for several in (np.array([True, False]), torch.tensor([True, True]), torch.tensor([1])):
+            with pytest.raises(ValueError, match="normalize must be True or False"):
+                DUQTransform(normalize=several)
 
     @pytest.mark.parametrize("argument", ["state_key", "action_key", "reward_key", "original_reward_key", "cache_key"])
     def test_a_key_that_is_not_a_tensordict_key_is_named(self, argument):

@@ -1,8 +1,33 @@
-"""argparse types that refuse a bad number with the flag's own name (argparse adds it)."""
+"""argparse types that refuse a bad number with the flag's own name (argparse adds it), and the
+boolean reader that the transform's and the config's arguments share."""
 from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
+
+
+def scalar_bool(value: Any) -> bool | None:
+    """``value`` as a Python bool if it is one boolean, else None.
+
+    One boolean: Python's, a numpy bool scalar or 0-d array, a one-element torch bool tensor.
+    Not a string (``"no"`` is truthy), a number or an array of several.
+
+    Examples:
+        >>> import numpy as np, torch
+        >>> scalar_bool(np.bool_(False)), scalar_bool(torch.tensor([True])), scalar_bool(np.array([True, False]))
+        (False, True, None)
+        >>> scalar_bool("false"), scalar_bool(1)
+        (None, None)
+    """
+    if isinstance(value, bool):
+        return value
+    dtype = getattr(value, "dtype", None)
+    if getattr(dtype, "kind", None) == "b" and getattr(value, "shape", None) == ():  # numpy's
+        return bool(value)
+    if str(dtype) == "torch.bool" and callable(getattr(value, "numel", None)) and value.numel() == 1:
+        return bool(value)
+    return None
 
 
 def _int_at_least(low: int, words: str):

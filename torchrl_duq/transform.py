@@ -22,6 +22,7 @@ from torchrl.envs.transforms import (
     Transform,
 )
 
+from torchrl_duq._argtypes import scalar_bool
 from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
 from torchrl_duq.functional import (
     _check_range,
@@ -1524,15 +1525,11 @@ def _written_keys(transform) -> set:
 
 
 def _flag(name: str, value: Any) -> bool:
-    # a boolean argument: Python's, numpy's or a one-element torch tensor's, or 0 / 1; not a
-    # string ("no" is true) or an array
-    if isinstance(value, torch.Tensor):
-        if value.numel() == 1 and value.dtype == torch.bool:
-            return bool(value)
-    elif isinstance(value, bool) or (getattr(getattr(value, "dtype", None), "kind", None) == "b"
-                                     and getattr(value, "shape", None) == ()):
-        return bool(value)
-    elif isinstance(value, numbers.Integral) and value in (0, 1):
+    # a boolean argument (scalar_bool's), or 0 / 1
+    flag = scalar_bool(value)
+    if flag is not None:
+        return flag
+    if isinstance(value, numbers.Integral) and value in (0, 1):
         return bool(value)
     raise ValueError(f"{name} must be True or False, got {value!r} (a {type(value).__name__}).")
 

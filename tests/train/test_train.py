@@ -1121,6 +1121,11 @@ def test_numpy_scalars_and_arrays_are_read_as_pythons(tmp_path):
         TrainConfig(seed=np.bool_(True)).validate()
     with pytest.raises(ValueError, match=r"seed must be an integer, got '1.5' \(type str\): fix the value"):
         TrainConfig(seed="1.5").validate()  # (no "pass the number itself": 1.5 is refused too)
+    # numpy raised its own "truth value of an array ... is ambiguous" for an array of booleans
+    with pytest.raises(ValueError, match=r"duq must be True or False, got array\(\[ True, False\]\) \(type ndarray\): "
+                                         r"pass one boolean, not an array of them"):
+        TrainConfig(duq=np.array([True, False])).validate()
+    assert TrainConfig(duq=torch.tensor([False]), out_dir=tmp_path).validate().duq is False
 
 
 def test_a_wrong_type_is_refused_before_the_run_writes_anything(tmp_path, hopper_data):
@@ -1290,7 +1295,7 @@ def test_unknown_algorithm_and_environment():
     assert TrainConfig(dataset="data/tiny.hdf5", env="hopper").validate().env == "hopper"
 
 
-def test_a_files_recorded_environment_names_its_domain(tmp_path, hopper_data):
+def test_a_files_recorded_environment_names_its_domain(tmp_path, hopper_data, monkeypatch):
     import h5py
 
     from rollout_files import write_rollout_d4rl
@@ -1326,7 +1331,12 @@ def test_a_files_recorded_environment_names_its_domain(tmp_path, hopper_data):
     argv = ["train", "--algo", "td3bc", "--dataset", str(data), "--steps", "10", "--batch-size", "32", "--hidden",
             "32", "32", "--eval-interval", "10", "--eval-episodes", "1", "--eval-max-steps", "20",
             "--out-dir", str(tmp_path / "runs"), "--no-progress"]
+    import torchrl_duq.data.loaders as loaders
+
+    reads = []
+    monkeypatch.setattr(loaders, "recorded_env", lambda path, _read=loaders.recorded_env: reads.append(path) or _read(path))
     assert main(argv) == 0
+    assert reads == [data]  # the file's record read once (three times: the command, train() and its message)
 
 
 def test_dataset_shape_mismatch_errors_before_training(tmp_path, hopper_data, monkeypatch):

@@ -101,8 +101,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 def run(args: argparse.Namespace) -> int:
     from torchrl_duq.train.loop import RunFiles, train
 
-    cfg = config_from_args(args)
-    finished = RunFiles(cfg.validate().run_dir()).finished_result(cfg.steps)
+    cfg = config_from_args(args).validate()  # env filled in: train() and run_dir() read no file's record again
+    finished = RunFiles(cfg.run_dir()).finished_result(cfg.steps)
     result = train(cfg)
     if finished is not None:  # nothing trained: say so, beside the result it reprints
         print(f"{cfg.run_dir()} had finished at {result['steps']:,} steps: nothing was trained, and its result "

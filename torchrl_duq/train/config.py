@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_duq._argtypes import scalar_bool
 from torchrl_duq.envs import ENVS, env_info
 
 __all__ = ["ALGOS", "ConfigMismatchError", "TrainConfig"]
@@ -418,9 +419,11 @@ def _is_bool(value: Any) -> bool:
 
 
 def _as_bool(value: Any) -> bool:
-    if _is_bool(value):
-        return bool(value)
-    raise _WrongType
+    # strict: no 0 / 1, since the value is saved to config.json as a boolean
+    flag = scalar_bool(value)
+    if flag is None:
+        raise _WrongType
+    return flag
 
 
 def _as_int(value: Any) -> int:
@@ -505,6 +508,8 @@ def _typed(config: TrainConfig) -> dict[str, Any]:
             _whole_number(value) if kind.startswith("an integer") else yaml_number(value), str
         ):
             hint = f" pass the number itself, unquoted (from a grid or JSON file, {value!r} is read as a number)."
+        elif _is_bool(value) and kind.startswith("True"):
+            hint = " pass one boolean, not an array of them."
         elif _is_bool(value):
             hint = " a boolean is not a number here."
         raise ValueError(
