@@ -913,6 +913,10 @@ def _datasets(runs: list[dict]) -> str:
             f"{f'{score:.1f}' if score is not None else '–'} | "
             f"{D4RL_MEDIUM_SCORES.get(env, '–')} | v{version} | {_made_on(meta)} | {counts[key]} |"
         )
+    lines.append(
+        "\nD4RL's medium: the normalised score near which D4RL's own medium datasets sit, as the datasets "
+        "issue (4) gives them; no D4RL file can be downloaded here to check them against."
+    )
     if any(key[4] < 2 for key in seen):
         lines.append(
             "\nGenerator v1 (datasets made before the fix): each rollout env's first episode stored the "
