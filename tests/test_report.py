@@ -591,7 +591,8 @@ def test_datasets_table_names_the_generator_and_flags_mixed_seeds(tmp_path, monk
     assert "| hopper | – | – | – | – | 40.0 | 44.0 | v1 | not recorded | 1 |" in lines
     assert "| hopper | – | – | – | – | 40.0 | 44.0 | v2 | not recorded | 1 |" in lines
     assert "Generator v1 (datasets made before the fix)" in page
-    assert "D4RL's medium: the normalised score near which D4RL's own medium datasets sit, as the datasets issue (4)" in page
+    assert ("D4RL's medium: the normalised score near which D4RL's own medium datasets sit, from the figures of this "
+            "project's datasets issue (#4)") in page
     assert "Warning: the seeds of CQL original on hopper differ in dataset generator v1 / v2." in page
     assert "made more than once" not in page
     # a v1 and a v2 file made on one machine have the same returns (the fix moved 16 states, not a

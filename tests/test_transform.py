@@ -1876,7 +1876,8 @@ class TestErrors:
         with pytest.raises(ValueError, match=r"normalize must be True or False, got 'yes' \(a str\)"):
             DUQTransform(normalize="yes")
         assert DUQTransform(normalize=np.bool_(False)).normalize is False
-        assert DUQTransform(normalize=torch.tensor([False])).normalize is False and DUQTransform(normalize=1).normalize is True
+        assert [DUQTransform(normalize=v).normalize for v in (torch.tensor([False]), np.array(True), np.array([False]), 1)] == [
+            False, True, False, True]
         for several in (np.array([True, False]), torch.tensor([True, True]), torch.tensor([1])):
             with pytest.raises(ValueError, match="normalize must be True or False"):
                 DUQTransform(normalize=several)

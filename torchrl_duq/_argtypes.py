@@ -10,8 +10,9 @@ from typing import Any
 def scalar_bool(value: Any) -> bool | None:
     """``value`` as a Python bool if it is one boolean, else None.
 
-    One boolean: Python's, a numpy bool scalar or 0-d array, a one-element torch bool tensor.
-    Not a string (``"no"`` is truthy), a number or an array of several.
+    One boolean: Python's, or a numpy or torch bool array of one element (a numpy bool scalar,
+    ``np.array([True])``, ``torch.tensor(True)``). Not a string (``"no"`` is truthy), a number or
+    an array of several.
 
     Examples:
         >>> import numpy as np, torch
@@ -22,12 +23,20 @@ def scalar_bool(value: Any) -> bool | None:
     """
     if isinstance(value, bool):
         return value
-    dtype = getattr(value, "dtype", None)
-    if getattr(dtype, "kind", None) == "b" and getattr(value, "shape", None) == ():  # numpy's
-        return bool(value)
-    if str(dtype) == "torch.bool" and callable(getattr(value, "numel", None)) and value.numel() == 1:
+    if is_bool_array(value) and _size(value) == 1:
         return bool(value)
     return None
+
+
+def is_bool_array(value: Any) -> bool:
+    """Whether ``value`` is a numpy (scalar included) or torch array of booleans, of any size."""
+    dtype = getattr(value, "dtype", None)
+    return getattr(dtype, "kind", None) == "b" or str(dtype) == "torch.bool"
+
+
+def _size(array: Any) -> int:
+    size = getattr(array, "size", None)  # numpy's attribute; torch's is a method
+    return size if isinstance(size, int) else array.numel()
 
 
 def _int_at_least(low: int, words: str):

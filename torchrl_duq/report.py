@@ -914,8 +914,9 @@ def _datasets(runs: list[dict]) -> str:
             f"{D4RL_MEDIUM_SCORES.get(env, '–')} | v{version} | {_made_on(meta)} | {counts[key]} |"
         )
     lines.append(
-        "\nD4RL's medium: the normalised score near which D4RL's own medium datasets sit, as the datasets "
-        "issue (4) gives them; no D4RL file can be downloaded here to check them against."
+        "\nD4RL's medium: the normalised score near which D4RL's own medium datasets sit, from the figures "
+        "of this project's datasets issue (#4); not checked against D4RL's files, which the machines that "
+        "made these results could not download."
     )
     if any(key[4] < 2 for key in seen):
         lines.append(

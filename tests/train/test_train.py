@@ -1125,7 +1125,11 @@ def test_numpy_scalars_and_arrays_are_read_as_pythons(tmp_path):
     with pytest.raises(ValueError, match=r"duq must be True or False, got array\(\[ True, False\]\) \(type ndarray\): "
                                          r"pass one boolean, not an array of them"):
         TrainConfig(duq=np.array([True, False])).validate()
-    assert TrainConfig(duq=torch.tensor([False]), out_dir=tmp_path).validate().duq is False
+    with pytest.raises(ValueError, match=r"duq must be True or False, got tensor\(\[ True, False\]\) \(type Tensor\): "
+                                         r"pass one boolean"):
+        TrainConfig(duq=torch.tensor([True, False])).validate()
+    # one boolean in an array of either library (numpy's one-element array was read before, and is still)
+    assert [TrainConfig(duq=v, out_dir=tmp_path).validate().duq for v in (torch.tensor([False]), np.array([True]))] == [False, True]
 
 
 def test_a_wrong_type_is_refused_before_the_run_writes_anything(tmp_path, hopper_data):

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchrl_duq._argtypes import scalar_bool
+from torchrl_duq._argtypes import is_bool_array, scalar_bool
 from torchrl_duq.envs import ENVS, env_info
 
 __all__ = ["ALGOS", "ConfigMismatchError", "TrainConfig"]
@@ -508,7 +508,7 @@ def _typed(config: TrainConfig) -> dict[str, Any]:
             _whole_number(value) if kind.startswith("an integer") else yaml_number(value), str
         ):
             hint = f" pass the number itself, unquoted (from a grid or JSON file, {value!r} is read as a number)."
-        elif _is_bool(value) and kind.startswith("True"):
+        elif is_bool_array(value) and kind.startswith("True"):
             hint = " pass one boolean, not an array of them."
         elif _is_bool(value):
             hint = " a boolean is not a number here."
