@@ -1119,6 +1119,8 @@ def test_numpy_scalars_and_arrays_are_read_as_pythons(tmp_path):
     assert json.loads(json.dumps(cfg.to_dict()))["seed"] == 2 and cfg.run_dir().name == "seed2"
     with pytest.raises(ValueError, match=r"seed must be an integer, got np.True_ .*a boolean is not a number here"):
         TrainConfig(seed=np.bool_(True)).validate()
+    with pytest.raises(ValueError, match=r"seed must be an integer, got tensor\(True\) .*a boolean is not a number here"):
+        TrainConfig(seed=torch.tensor(True)).validate()
     with pytest.raises(ValueError, match=r"seed must be an integer, got '1.5' \(type str\): fix the value"):
         TrainConfig(seed="1.5").validate()  # (no "pass the number itself": 1.5 is refused too)
     # numpy raised its own "truth value of an array ... is ambiguous" for an array of booleans

@@ -415,7 +415,7 @@ class _WrongType(Exception):
 
 
 def _is_bool(value: Any) -> bool:
-    return isinstance(value, bool) or getattr(getattr(value, "dtype", None), "kind", None) == "b"  # numpy's too
+    return isinstance(value, bool) or is_bool_array(value)  # numpy's and torch's too
 
 
 def _as_bool(value: Any) -> bool:
