@@ -230,7 +230,7 @@ class TrainConfig:
         if not isinstance(self.loss_kwargs, dict):
             raise ValueError(
                 f"TrainConfig.loss_kwargs must be a mapping of the loss's keyword arguments, e.g. "
-                f"{{\"min_q_weight\": 10.0}}; got {self.loss_kwargs!r}."
+                f"{{\"min_q_weight\": 5.0}}; got {self.loss_kwargs!r}."
             )
         for name in ("state_norm", "reward_scale"):
             if getattr(self, name) not in (None, True, False):

@@ -1062,7 +1062,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     prepare = batch_transform(preprocess.get("state_loc"), preprocess.get("state_scale"), preprocess.get("reward_scale"))
     if "state_loc" in preprocess:
         env = env.append_transform(env_transform(preprocess["state_loc"].to(cfg.device), preprocess["state_scale"].to(cfg.device)))
-    prepare_device = None
+    prepare_device = torch.device("cpu")  # where the statistics are (the CPU, as checkpoints keep them)
 
     step, evals, logger_state = 0, [], None
     cpu = cpu_model()
@@ -1200,8 +1200,11 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     while step < cfg.steps:
         batch = replay_buffer.sample(cfg.batch_size)
         if prepare is not None:
-            if batch.device != prepare_device:  # a buffer on a GPU: the statistics go where its batches are
-                prepare, prepare_device = prepare.to(batch.device), batch.device
+            # a buffer on a GPU: the statistics go where its batches' states are (a batch's own
+            # device is None where its storage was given none)
+            where = batch.get("observation").device
+            if where != prepare_device:
+                prepare, prepare_device = prepare.to(where), where
             batch = prepare(batch)
         update_actor = step % agent.actor_every == 0
         losses = update(batch, update_actor)

@@ -83,6 +83,12 @@ def episode_returns(data: TensorDictBase, reward_key=("next", "reward")) -> torc
     row does not start from this row's next state, as IQL's ``split_into_trajectories``
     decides (a gap of more than 1e-6), and at the end of the data. Sums in float64.
 
+    Every episode counts, cut ones too, as in IQL's code (whose D4RL files cut only their last):
+    in a file whose rollout envs each cut their last episode (this project's generator v2, about
+    32 a file), the smallest return is often a cut fragment's, which widens the range that
+    :func:`return_scale` divides by (``torchrl-duq dataset info`` gives the complete episodes'
+    range beside it).
+
     Examples:
         >>> from tensordict import TensorDict
         >>> obs = torch.tensor([[0.0], [1.0], [5.0], [6.0]])
