@@ -766,8 +766,9 @@ def test_cql_multiplier_at_the_end_is_read_from_the_results():
         "and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as offline SAC does; "
         "n counts the runs that recorded it): "
         "hopper original 0.5 (n=2), DUQ 0.867 (n=1); halfcheetah original 0.0126 (n=1). It is tuned as in "
-        "d3rlpy's default CQL, whose learning rates are the paper's; d3rlpy's own D4RL script fixes α' at 1 instead "
-        "(alpha_learning_rate=0), which these runs do not."
+        "d3rlpy's default CQL, whose learning rates are the paper's; d3rlpy's pre-2.0 D4RL script fixed α' at 1 instead "
+        "(alpha_learning_rate=0), which these runs do not, and its 2.x one tunes it from e at 3e-4 with weight 10 "
+        "on D4RL's medium-v0 datasets."
     ]
     assert _multiplier_reading(runs[-1:]) == []
 
@@ -922,7 +923,7 @@ def test_cql_with_alpha_fixed_is_read_beside_table1s_cql(tmp_path, monkeypatch):
     grid = tmp_path / "fixed.yaml"
     grid.write_text("out_dir: fixed\nbase: {algo: cql, dataset: walker2d-medium, steps: 20, loss_kwargs: {with_lagrange: false}}\n"
                     "grid: {duq: [false, true], seed: [0, 1]}\n")
-    line = ("- CQL with α' fixed at 1 (`with_lagrange: false`, as d3rlpy's D4RL script has it; the runs of "
+    line = ("- CQL with α' fixed at 1 (`with_lagrange: false`, as d3rlpy's pre-2.0 D4RL script had it; the runs of "
             f"`{grid}`, not in Table 1), final score: walker2d original 20 (n=1), DUQ 7.5 (n=1); Table 1's CQL "
             "(α' tuned) on the same environments: walker2d original 2 (n=2), DUQ 2 (n=1). With fewer than 3 seeds "
             "a cell, a diagnostic, not a result.")

@@ -1075,8 +1075,9 @@ def _multiplier_reading(runs: list[dict]) -> list[str]:
     return [f"- CQL's Lagrange multiplier α' at the end of training (1 at the start; it weighs the conservative "
             f"penalty and shrinks while the penalty's gap stays under its threshold, so near 0 CQL trains as "
             f"offline SAC does; n counts the runs that recorded it): {_env_reward_means(ends)}. It is tuned as in d3rlpy's default CQL, whose learning "
-            f"rates are the paper's; d3rlpy's own D4RL script fixes α' at 1 instead (alpha_learning_rate=0), which "
-            f"these runs do not."]
+            f"rates are the paper's; d3rlpy's pre-2.0 D4RL script fixed α' at 1 instead (alpha_learning_rate=0), which "
+            f"these runs do not, and its 2.x one tunes it from e at 3e-4 with weight 10 on D4RL's medium-v0 "
+            f"datasets."]
 
 
 def _fixed_alpha_reading(finished: list[dict], scores: dict, grids=()) -> list[str]:
@@ -1097,7 +1098,7 @@ def _fixed_alpha_reading(finished: list[dict], scores: dict, grids=()) -> list[s
         return []
     tuned = {(env, reward): scores["cql", reward, env] for env in {env for env, _ in ends} for reward in REWARDS
              if ("cql", reward, env) in scores}
-    line = (f"- CQL with α' fixed at 1 (`with_lagrange: false`, as d3rlpy's D4RL script has it; the runs of "
+    line = (f"- CQL with α' fixed at 1 (`with_lagrange: false`, as d3rlpy's pre-2.0 D4RL script had it; the runs of "
             f"{', '.join(f'`{g}`' for g in where)}, not in Table 1), final score: {_env_reward_means(ends)}")
     if tuned:
         line += f"; Table 1's CQL (α' tuned) on the same environments: {_env_reward_means(tuned)}"
