@@ -30,7 +30,7 @@ def scalar_bool(value: Any) -> bool | None:
 
 def is_bool_array(value: Any) -> bool:
     """Whether ``value`` is a numpy (scalar included) or torch array of booleans, of any size."""
-    dtype = getattr(value, "dtype", None)
+    dtype = getattr(value, "dtype", None)  # (by name: the console script imports this module without torch)
     return getattr(dtype, "kind", None) == "b" or str(dtype) == "torch.bool"
 
 
