@@ -1878,7 +1878,9 @@ class TestErrors:
         assert DUQTransform(normalize=np.bool_(False)).normalize is False
         assert [DUQTransform(normalize=v).normalize for v in (torch.tensor([False]), np.array(True), np.array([False]), 1)] == [
             False, True, False, True]
-        for several in (np.array([True, False]), torch.tensor([True, True]), torch.tensor([1])):
+        # (a meta tensor holds no value: torch's own "cannot be called on meta tensors" before)
+        for several in (np.array([True, False]), torch.tensor([True, True]), torch.tensor([1]),
+                        torch.tensor(True, device="meta")):
             with pytest.raises(ValueError, match="normalize must be True or False"):
                 DUQTransform(normalize=several)
 

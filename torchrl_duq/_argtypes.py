@@ -11,8 +11,8 @@ def scalar_bool(value: Any) -> bool | None:
     """``value`` as a Python bool if it is one boolean, else None.
 
     One boolean: Python's, or a numpy or torch bool array of one element (a numpy bool scalar,
-    ``np.array([True])``, ``torch.tensor(True)``). Not a string (``"no"`` is truthy), a number or
-    an array of several.
+    ``np.array([True])``, ``torch.tensor(True)``). Not a string (``"no"`` is truthy), a number,
+    an array of several or a meta tensor (which holds no value to read).
 
     Examples:
         >>> import numpy as np, torch
@@ -23,7 +23,7 @@ def scalar_bool(value: Any) -> bool | None:
     """
     if isinstance(value, bool):
         return value
-    if is_bool_array(value) and _size(value) == 1:
+    if is_bool_array(value) and _size(value) == 1 and not getattr(value, "is_meta", False):
         return bool(value)
     return None
 

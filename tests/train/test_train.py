@@ -1130,6 +1130,10 @@ def test_numpy_scalars_and_arrays_are_read_as_pythons(tmp_path):
     with pytest.raises(ValueError, match=r"duq must be True or False, got tensor\(\[ True, False\]\) \(type Tensor\): "
                                          r"pass one boolean"):
         TrainConfig(duq=torch.tensor([True, False])).validate()
+    # a meta tensor holds no value (torch's own "cannot be called on meta tensors" before)
+    with pytest.raises(ValueError, match=r"duq must be True or False, got tensor\(\.\.\., device='meta', size=\(\), dtype=torch.bool\) "
+                                         r"\(type Tensor\): a meta tensor holds no value: pass True or False"):
+        TrainConfig(duq=torch.tensor(True, device="meta")).validate()
     # one boolean in an array of either library (numpy's one-element array was read before, and is still)
     assert [TrainConfig(duq=v, out_dir=tmp_path).validate().duq for v in (torch.tensor([False]), np.array([True]))] == [False, True]
 

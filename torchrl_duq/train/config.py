@@ -509,7 +509,8 @@ def _typed(config: TrainConfig) -> dict[str, Any]:
         ):
             hint = f" pass the number itself, unquoted (from a grid or JSON file, {value!r} is read as a number)."
         elif is_bool_array(value) and kind.startswith("True"):
-            hint = " pass one boolean, not an array of them."
+            hint = (" a meta tensor holds no value: pass True or False." if getattr(value, "is_meta", False)
+                    else " pass one boolean, not an array of them.")
         elif _is_bool(value):
             hint = " a boolean is not a number here."
         raise ValueError(
