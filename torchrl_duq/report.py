@@ -126,7 +126,11 @@ def _stale_settings(config: dict) -> str | None:
         return None  # nothing recorded to compare (and no agent to build)
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     now = settings_for(TrainConfig.from_dict({k: v for k, v in config.items() if k in names}))
-    return ", ".join(f"{k} {was!r} (now {new!r})" for k, (was, new) in settings_differences(config, now).items()) or None
+    return _settings_text(settings_differences(config, now)) or None
+
+
+def _settings_text(differences: dict[str, tuple]) -> str:
+    return ", ".join(f"{k} {was!r} (now {now!r})" for k, (was, now) in differences.items())
 
 
 def collect_runs(runs_dir: str | Path) -> list[dict]:
@@ -557,35 +561,26 @@ def grid_status(grid_path: str | Path) -> dict:
         >>> status["runs"], status["finished"], status["not_started"], status["steps_left"]
         (4, 0, 4, {'cql': 2000, 'iql': 2000})
     """
-    from torchrl_duq.sweep import expand_grid, load_grid
-    from torchrl_duq.train import ConfigMismatchError
+    from torchrl_duq.sweep import expand_grid, load_grid, run_standing
     from torchrl_duq.train.loop import RunFiles
 
     configs = expand_grid(load_grid(grid_path))
     finished, in_progress, restarted, new, stale, mismatch = 0, [], {}, 0, [], []
     steps_left = defaultdict(int)
     for cfg in configs:
-        files = RunFiles(cfg.run_dir())
-        saved = files.read_config()
-        if saved is not None:
-            try:
-                cfg.check_same_run(saved, files.dir)
-            except ConfigMismatchError:
-                # another configuration's run in this one's folder (sweep --dry-run: "mismatch"):
-                # never this grid's result, whatever it finished
+        standing, settings = run_standing(cfg)
+        if standing == "finished":
+            finished += 1
+            continue
+        if standing != "unfinished":  # to train again, from step 0
+            if standing == "mismatch":
                 mismatch.append(str(cfg.run_dir()))
-                new += 1
-                steps_left[cfg.algo] += cfg.steps
-                continue
-        if files.finished_result(cfg.steps) is not None:
-            why = _stale_settings(saved or {})
-            if why is None:
-                finished += 1
-                continue
-            stale.append((str(cfg.run_dir()), why))  # to train again, from step 0
+            else:
+                stale.append((str(cfg.run_dir()), _settings_text(settings)))
             new += 1
             steps_left[cfg.algo] += cfg.steps
             continue
+        files = RunFiles(cfg.run_dir())
         evals, previous = files.read_evals(), files.read_previous()
         if evals or previous:
             in_progress.append((str(cfg.run_dir()), evals[-1]["step"] if evals else 0, cfg.steps))

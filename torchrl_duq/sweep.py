@@ -273,7 +273,27 @@ def _status(cfg: TrainConfig) -> str:
         return "unreadable"  # run, it fails naming the file and the fix; the rest of the grid goes on
 
 
-def _read_status(cfg: TrainConfig) -> str:
+def run_standing(cfg: TrainConfig) -> tuple[str, dict[str, tuple]]:
+    """Where the run folder of ``cfg`` stands against ``cfg`` and this code: ``(standing, settings)``.
+
+    - ``"mismatch"``: the folder holds another configuration's run: never this configuration's
+      result, whatever it finished;
+    - ``"stale"``: it finished under other algorithm settings than this code's, the defaults having
+      changed since (``settings``: ``{setting: (recorded, now)}``, empty for the other standings);
+      it trains again from step 0 once moved away;
+    - ``"finished"``: its result is this configuration's, at its budget;
+    - ``"unfinished"``: anything else (nothing yet, in progress, finished at a smaller budget).
+
+    The sweep (what it skips) and the report's grid status (what it counts) both read it.
+
+    Raises:
+        RunFileError: a run file that cannot be read.
+
+    Examples:
+        >>> import tempfile
+        >>> run_standing(TrainConfig(algo="iql", out_dir=tempfile.mkdtemp()))
+        ('unfinished', {})
+    """
     from torchrl_duq.train import ConfigMismatchError, RunFiles
     from torchrl_duq.train.factories import settings_for
     from torchrl_duq.train.loop import settings_differences
@@ -284,11 +304,25 @@ def _read_status(cfg: TrainConfig) -> str:
         try:
             cfg.check_same_run(saved, files.dir)
         except ConfigMismatchError:
-            return "mismatch"  # run, it fails with the difference; never counted as this config's result
-    if files.finished_result(cfg.steps) is not None:
-        if settings_differences(saved or {}, settings_for(cfg)):
-            return "mismatch"  # finished under other algorithm settings (the defaults changed since)
-        return "finished"
+            return "mismatch", {}
+    if files.finished_result(cfg.steps) is None:
+        return "unfinished", {}
+    if saved is not None and saved.get("loss_settings") is not None:  # (none recorded: nothing to compare)
+        differences = settings_differences(saved, settings_for(cfg))
+        if differences:
+            return "stale", differences
+    return "finished", {}
+
+
+def _read_status(cfg: TrainConfig) -> str:
+    from torchrl_duq.train import RunFiles
+
+    standing, _ = run_standing(cfg)
+    if standing in ("finished", "mismatch"):
+        return standing  # a mismatch is run: it fails with the difference
+    if standing == "stale":
+        return "mismatch"  # run, it fails naming the settings that changed
+    files = RunFiles(cfg.run_dir())
     # a run finished at a smaller budget continues from its checkpoint
     if files.read_result() is not None:
         return "interrupted" if files.checkpoint.exists() else "restart"
