@@ -111,6 +111,7 @@ def test_parameter_errors():
 
 class TestLloyd:
     @pytest.mark.filterwarnings("ignore::torchrl_duq.kmeans.DegenerateFitWarning")
+    @pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")  # scikit-learn's twin of it
     def test_it_stops_when_no_label_changes(self):
         # 200 distinct points, 256 clusters: the empty clusters' relocation moved centres on every
         # iteration (the shift never reached tol), so the fit ran all 300; scikit-learn stops at 2

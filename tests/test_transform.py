@@ -280,7 +280,7 @@ class TestCache:
 
     def test_extend_after_fit_writes_the_column(self):
         td, _, next_group = hand_built()
-        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), sampler=SamplerWithoutReplacement(), batch_size=200)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), sampler=SamplerWithoutReplacement(), batch_size=100)
         rb.extend(td[:50])
         duq = DUQTransform(n_clusters=3, seed=0).fit(td)  # fitted on all 100, not on the buffer
         rb.append_transform(duq)
@@ -291,7 +291,7 @@ class TestCache:
         # the multiple of 3 just below 2**62 marks the column as DUQ's; code % 3 is the cluster
         assert torch.equal(codes[50:], (2**62 // 3 * 3) + fingerprint[50:] * 3 + duq.predict(td[50:]))
         assert torch.equal(codes[50:] % 3, duq.predict(td[50:]))
-        batch = rb.sample(100)
+        batch = rb.sample()
         expected = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
         torch.testing.assert_close(batch["next", "reward"].squeeze(1), expected)
 
@@ -1375,6 +1375,7 @@ class TestEnvs:
         finally:
             env.close()
 
+    @pytest.mark.filterwarnings("ignore:Nested TransformedEnvs are automatically unwrapped")  # TorchRL's, as meant
     def test_trans_env(self):
         duq = fitted_on_mock(ContinuousActionVecMockEnv())
         env = TransformedEnv(TransformedEnv(ContinuousActionVecMockEnv(), RewardScaling(1.0, 1.0)), duq)
@@ -1673,7 +1674,7 @@ class TestErrors:
         rb.append_transform(in_rb)
         rb.extend(td[:5].clone())
         assert not any("duq_cluster" in str(k) for k in rb.storage._storage.keys(True, True))
-        batch = rb.sample(16)
+        batch = rb.sample()
         weights = flat.weight(batch["next", "agents", "observation"]).unsqueeze(-1)
         torch.testing.assert_close(batch["next", "agents", "reward"], batch["next", "agents", "reward_original"] * weights)
         # a reward shared by the agents cannot take per-agent weights: named, nothing written

@@ -746,6 +746,7 @@ def test_make_dataset_workers(tmp_path):
     assert not torch.equal(td["action"][:50], td["action"][101:151])
 
 
+@pytest.mark.filterwarnings("ignore:hopper-medium. the dataset's normalised score")  # 300 steps are no medium data
 def test_small_dataset_cached(tmp_path):
     from torchrl_duq.data import small_dataset
 
