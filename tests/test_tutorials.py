@@ -13,6 +13,7 @@ TUTORIALS = ROOT / "tutorials"
 FIGURES = {
     "duq_in_five_minutes.py": ["duq_counts.png", "duq_weights.png"],
     "train_cql_with_duq.py": ["cql_learning_curves.png"],
+    "train_bcq_with_duq.py": ["bcq_learning_curves.png"],
     "duq_in_an_env.py": ["env_weights.png"],
     "choosing_clusters_and_range.py": [
         "clusters_inertia.png",
@@ -87,6 +88,34 @@ def test_train_cql_with_duq(run_tutorial):
         batch["next", "reward"], batch["next", "reward_original"] * ns["duq"].weight(batch["next", "observation"]).unsqueeze(-1)
     )
     assert ("next", "reward_original") not in ns["rb_original"].sample().keys(True)
+
+
+def test_train_bcq_with_duq(run_tutorial):
+    from torchrl_duq import BCQLoss, normalized_score
+    from torchrl_duq.train import evaluate
+
+    ns = run_tutorial("train_bcq_with_duq.py")
+    assert ns["train"].__code__.co_filename == str(TUTORIALS / "train_bcq_with_duq.py")
+    steps = list(range(0, ns["TOTAL_STEPS"] + 1, ns["EVAL_EVERY"]))
+    original, shaped = ns["histories"]["original reward"], ns["histories"]["DUQ reward"]
+    for history in (original, shaped):
+        assert history["step"] == steps and all(math.isfinite(v) for v in history["score"])
+    # the VAE never sees a reward: the same reconstruction errors to the bit; the critics part
+    assert original["vae_recon"][1:] == shaped["vae_recon"][1:] and ns["same_vae"] is True
+    assert original["loss_qvalue"][1:] != shaped["loss_qvalue"][1:]
+    # the loss the tutorial prints: its VAE loss is its two terms, its TD errors are in the batch
+    loss_td, batch = ns["loss_td"], ns["batch"]
+    assert isinstance(ns["loss_module"], BCQLoss) and ns["loss_module"].num_samples == ns["NUM_SAMPLES"]
+    torch.testing.assert_close(loss_td["loss_vae"], loss_td["vae_recon"] + 0.5 * loss_td["vae_kl"])
+    assert batch["td_error"].shape == (ns["BATCH_SIZE"],)
+    torch.testing.assert_close(
+        batch["next", "reward"], batch["next", "reward_original"] * ns["duq"].weight(batch["next", "observation"]).unsqueeze(-1)
+    )
+    # the policy acts inside the bounds, and its score is evaluate()'s, the same episodes at every call
+    spec = ns["action_spec"]
+    assert bool(((ns["acted"]["action"] >= spec.space.low) & (ns["acted"]["action"] <= spec.space.high)).all())
+    returns = evaluate(ns["policy"], ns["eval_env"], episodes=ns["EVAL_EPISODES"], max_steps=ns["EVAL_MAX_STEPS"], seed=ns["SEED"])
+    assert ns["score"](ns["policy"]) == float(normalized_score("hopper", returns).mean())
 
 
 def test_choosing_clusters_and_range(run_tutorial):
