@@ -91,6 +91,8 @@ def test_train_cql_with_duq(run_tutorial):
 
 
 def test_train_bcq_with_duq(run_tutorial):
+    from torch.nn.utils import parameters_to_vector as vector
+
     from torchrl_duq import BCQLoss, normalized_score
     from torchrl_duq.train import evaluate
 
@@ -100,7 +102,24 @@ def test_train_bcq_with_duq(run_tutorial):
     original, shaped = ns["histories"]["original reward"], ns["histories"]["DUQ reward"]
     for history in (original, shaped):
         assert history["step"] == steps and all(math.isfinite(v) for v in history["score"])
-    # the VAE never sees a reward: the same reconstruction errors to the bit; the critics part
+    # the three optimisers share out the loss's trainable parameters, each one to one optimiser
+    fresh, optimizers, _ = ns["make_bcq"]()
+    groups = [[id(p) for group in opt.param_groups for p in group["params"]] for opt in optimizers.values()]
+    trainable = {id(p) for p in fresh.parameters() if p.requires_grad}
+    assert sum(map(len, groups)) == len(trainable) and set().union(*map(set, groups)) == trainable
+
+    def networks(loss):
+        return {"actor": vector(loss.actor_network_params.flatten_keys().values()),
+                "critic": vector(loss.qvalue_network_params.flatten_keys().values()),
+                "vae": vector(loss.vae_network.parameters())}
+
+    # every network trained, in both runs; the VAE, which sees no reward, to the same bits in both,
+    # its losses too; the critics part
+    start, (after_original, after_shaped) = networks(fresh), (networks(loss) for _, loss in ns["runs"].values())
+    for after in (after_original, after_shaped):
+        assert all(not torch.equal(after[name], start[name]) for name in start)
+    assert torch.equal(after_original["vae"], after_shaped["vae"])
+    assert not torch.equal(after_original["critic"], after_shaped["critic"])
     assert original["vae_recon"][1:] == shaped["vae_recon"][1:] and ns["same_vae"] is True
     assert original["loss_qvalue"][1:] != shaped["loss_qvalue"][1:]
     # the loss the tutorial prints: its VAE loss is its two terms, its TD errors are in the batch
@@ -111,10 +130,13 @@ def test_train_bcq_with_duq(run_tutorial):
     torch.testing.assert_close(
         batch["next", "reward"], batch["next", "reward_original"] * ns["duq"].weight(batch["next", "observation"]).unsqueeze(-1)
     )
-    # the policy acts inside the bounds, and its score is evaluate()'s, the same episodes at every call
+    # the policy acts inside the bounds; an evaluation leaves torch's generator as it found it and
+    # starts its episodes alike at every call
     spec = ns["action_spec"]
     assert bool(((ns["acted"]["action"] >= spec.space.low) & (ns["acted"]["action"] <= spec.space.high)).all())
+    state = torch.get_rng_state()
     returns = evaluate(ns["policy"], ns["eval_env"], episodes=ns["EVAL_EPISODES"], max_steps=ns["EVAL_MAX_STEPS"], seed=ns["SEED"])
+    assert torch.equal(torch.get_rng_state(), state)
     assert ns["score"](ns["policy"]) == float(normalized_score("hopper", returns).mean())
 
 

@@ -36,8 +36,8 @@ transform on the buffer.
 #
 # By default each agent trains for 2,000 gradient steps on a 50k-transition
 # ``hopper-medium`` dataset, with Fujimoto's 10 sampled actions in the
-# critic's target and 100 when acting: a few minutes per agent on one CPU
-# thread, enough to see the loop work, not to compare scores.
+# critic's target and 100 when acting: minutes per agent on a CPU, enough to
+# see the loop work, not to compare scores.
 # ``TORCHRL_DUQ_TUTORIAL_FULL=1`` (or ``FULL_RUN = True``) switches to the
 # paper's budget (1M transitions, 400 epochs) with d3rlpy's 100 sampled
 # actions in the target, as the package's trainer has them; days of CPU time.
@@ -71,7 +71,8 @@ else:
 
 EVAL_SAMPLES = 100  # candidate actions per state when acting (Fujimoto's and d3rlpy's)
 BATCH_SIZE = 256  # the paper's
-GAMMA, TAU, LR = 0.99, 0.005, 1e-3  # the paper's BCQ learning rate (Section 5.2), for all three networks
+# the paper's 1e-3 for BCQ's actor and critic (Section 5.2); the VAE's too, as in Fujimoto's code and d3rlpy
+GAMMA, TAU, LR = 0.99, 0.005, 1e-3
 SEED = 0
 device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
@@ -122,8 +123,10 @@ print(f"mean DUQ weight per dataset state: {duq.fit_summary()['state_weight_mean
 #
 # with ``num_samples`` actions :math:`a_i` per next state and
 # :math:`\lambda = 0.75`; the actor maximises :math:`Q_1(s, \xi_\phi(s, G_\omega(s)))`;
-# the VAE minimises its reconstruction error plus half its KL divergence. The
-# networks are built with the env's action spec, whose bounds they clip to.
+# the VAE minimises its squared reconstruction error plus 0.5 times its KL
+# divergence to :math:`\mathcal{N}(0, 1)`, each averaged over its dimensions
+# (as in Fujimoto's code). The networks are built with the env's action spec,
+# whose bounds they clip to.
 
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -151,12 +154,15 @@ def make_bcq():
         in_keys=["observation", "action"],
     )
     vae = BCQVAE(obs_dim, act_dim, num_cells=HIDDEN, action_spec=action_spec)
+    # deactivate_vmap: the two Q networks one after the other, which at these sizes on a CPU is faster than vmap
     loss = BCQLoss(actor, qvalue, vae, action_spec=action_spec, lmbda=0.75, num_samples=NUM_SAMPLES,
-                   deactivate_vmap=True)  # the Q networks one after the other: faster than vmap on a CPU
+                   deactivate_vmap=True)
     loss.make_value_estimator(gamma=GAMMA)
     loss.to(device)
+    # (the actor's parameters hold its action bounds too, as buffers: no optimiser's to move)
+    actor_params = [p for p in loss.actor_network_params.flatten_keys().values() if p.requires_grad]
     optimizers = {
-        "actor": torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=LR),
+        "actor": torch.optim.Adam(actor_params, lr=LR),
         "critic": torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=LR),
         "vae": torch.optim.Adam(loss.vae_network.parameters(), lr=LR),
     }
@@ -173,7 +179,11 @@ print(loss_module)
 # Three losses, one per optimiser, and diagnostics: the VAE's two terms, the
 # mean prediction and target of the Q networks. The losses touch disjoint
 # parameters (the actor's loss sees frozen Q networks and detached VAE
-# actions), so their sum is back-propagated once. The loss also writes each
+# actions), so their sum is back-propagated once. All three gradients are then
+# taken at the step's starting parameters, where Fujimoto's code and d3rlpy
+# update the VAE, then the critic, then the actor, each after the one before:
+# a lag of one step at a learning rate of 1e-3 (the package's trainer does as
+# this loop does). The loss also writes each
 # transition's TD error into the batch (``"td_error"``), where a prioritised
 # buffer reads its priorities.
 
@@ -194,8 +204,9 @@ print("TD errors in the batch:", batch["td_error"].shape)
 # and takes the one of the highest :math:`Q_1`. It reads the loss's live
 # parameters at every call, so one policy serves the whole run. Its candidates
 # are random draws: :func:`torchrl_duq.train.evaluate` seeds them (and the
-# env) on a fork of torch's generator, so that every evaluation plays the same
-# episodes and the training's own draws go on as if there had been none.
+# env) on a fork of torch's generator, so that every evaluation starts its
+# episodes from the same seeds and the training's own draws go on as if there
+# had been none.
 
 from torchrl_duq.train import evaluate
 
@@ -224,6 +235,7 @@ LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_vae")
 
 
 def train(rb, label):
+    """The run's evaluation history, and its trained loss (its networks)."""
     loss_module, optimizers, target_updater = make_bcq()
     policy = loss_module.make_policy(num_samples=EVAL_SAMPLES)
     history = {"step": [0], "score": [score(policy)], "loss_qvalue": [float("nan")], "vae_recon": [float("nan")]}
@@ -248,10 +260,11 @@ def train(rb, label):
                 sums[key] = 0.0
             pbar.write(f"[{label}] step {step:>7}: normalised score {history['score'][-1]:6.1f}, "
                        f"mean Q loss {history['loss_qvalue'][-1]:.3f}")
-    return history
+    return history, loss_module
 
 
-histories = {"original reward": train(rb_original, "BCQ"), "DUQ reward": train(rb_duq, "BCQ + DUQ")}
+runs = {"original reward": train(rb_original, "BCQ"), "DUQ reward": train(rb_duq, "BCQ + DUQ")}
+histories = {label: history for label, (history, _) in runs.items()}
 
 ######################################################################
 # What DUQ changed
@@ -296,10 +309,12 @@ print("final normalised scores:", {k: round(v, 1) for k, v in final.items()})
 # Where to go next
 # ----------------
 #
-# * ``torchrl-duq train --algo bcq --dataset hopper-medium --duq`` trains this
-#   BCQ at full size with checkpoints, resumption and a results file (d3rlpy's
-#   100 sampled actions in the target; ``--loss-kwargs '{"num_samples": 10}'``
-#   gives Fujimoto's 10). ``torchrl_duq.train.make_agent`` builds its networks,
-#   loss and optimisers for a loop of your own.
+# * ``torchrl-duq train --algo bcq --dataset hopper-medium --duq --steps 1562500``
+#   trains this BCQ for the paper's 400 epochs, with checkpoints, resumption and
+#   a results file, on the 1M-transition ``hopper-medium`` (make it first with
+#   ``torchrl-duq dataset make hopper-medium``), with d3rlpy's 100 sampled actions
+#   in the target (``--loss-kwargs '{"num_samples": 10}'`` gives Fujimoto's 10).
+#   ``torchrl_duq.train.make_agent`` builds its networks, loss and optimisers for
+#   a loop of your own.
 # * The results page (``results/README.md``) has BCQ's row of the paper's
 #   Table 1 on our datasets.

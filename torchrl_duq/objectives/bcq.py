@@ -227,8 +227,9 @@ class BCQLoss(LossModule):
     `"Off-Policy Deep Reinforcement Learning without Exploration" <https://arxiv.org/abs/1812.02900>`_.
     Three losses are computed from one batch:
 
-    - ``loss_vae``: the reconstruction error of the conditional VAE plus half its
-      KL divergence to :math:`\mathcal{N}(0, 1)`;
+    - ``loss_vae``: the squared reconstruction error of the conditional VAE plus
+      ``kl_weight`` (0.5) times its KL divergence to :math:`\mathcal{N}(0, 1)`, each
+      averaged over its dimensions (as in Fujimoto's code);
     - ``loss_qvalue``: the regression of both Q networks on the soft clipped
       double-Q target, maximised over ``num_samples`` perturbed VAE actions of
       the next state,
