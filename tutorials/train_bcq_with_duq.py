@@ -36,8 +36,9 @@ transform on the buffer.
 #
 # By default each agent trains for 2,000 gradient steps on a 50k-transition
 # ``hopper-medium`` dataset, with Fujimoto's 10 sampled actions in the
-# critic's target and 100 when acting: minutes per agent on a CPU, enough to
-# see the loop work, not to compare scores.
+# critic's target and 100 when acting: about 9 minutes per agent on our 2-core
+# machine beside two other trainers, enough to see the loop work, not to
+# compare scores.
 # ``TORCHRL_DUQ_TUTORIAL_FULL=1`` (or ``FULL_RUN = True``) switches to the
 # paper's budget (1M transitions, 400 epochs) with d3rlpy's 100 sampled
 # actions in the target, as the package's trainer has them; days of CPU time.
@@ -276,7 +277,7 @@ histories = {label: history for label, (history, _) in runs.items()}
 # draw the same batches and the same random latents (torch's generator is
 # seeded alike and the evaluations do not touch it), so the VAE trains exactly
 # alike in both: its reconstruction error is the same number, step for step,
-# while the Q losses part (DUQ's smaller rewards make smaller Q values).
+# while the critics, regressed on other targets, part.
 
 same_vae = histories["original reward"]["vae_recon"][1:] == histories["DUQ reward"]["vae_recon"][1:]
 print("the VAE trained alike in both runs:", same_vae)
