@@ -122,11 +122,13 @@ print(f"mean DUQ weight per dataset state: {duq.fit_summary()['state_weight_mean
 #     y = r + \gamma (1 - d) \max_{a_i}\big[\lambda \min_j Q'_j(s', a_i) + (1 - \lambda) \max_j Q'_j(s', a_i)\big],
 #     \quad a_i = \xi'_\phi(s', G_\omega(s')),
 #
-# with ``num_samples`` actions :math:`a_i` per next state and
-# :math:`\lambda = 0.75`; the actor maximises :math:`Q_1(s, \xi_\phi(s, G_\omega(s)))`;
-# the VAE minimises its squared reconstruction error plus 0.5 times its KL
-# divergence to :math:`\mathcal{N}(0, 1)`, each averaged over its dimensions
-# (as in Fujimoto's code). The networks are built with the env's action spec,
+# with ``num_samples`` actions :math:`a_i` per next state, :math:`\lambda = 0.75`
+# and :math:`d` the ``("next", "terminated")`` flag (an episode cut by the time
+# limit bootstraps), the primes marking the target networks. The actor
+# maximises :math:`Q_1(s, \xi_\phi(s, G_\omega(s)))`; the VAE minimises its
+# squared reconstruction error plus 0.5 times its KL divergence to
+# :math:`\mathcal{N}(0, 1)`, each averaged over its dimensions (as in
+# Fujimoto's code). The networks are built with the env's action spec,
 # whose bounds they clip to.
 
 from tensordict.nn import TensorDictModule
@@ -160,7 +162,7 @@ def make_bcq():
                    deactivate_vmap=True)
     loss.make_value_estimator(gamma=GAMMA)
     loss.to(device)
-    # (the actor's parameters hold its action bounds too, as buffers: no optimiser's to move)
+    # the actor's parameters include its action bounds, buffers that are not trained: left out
     actor_params = [p for p in loss.actor_network_params.flatten_keys().values() if p.requires_grad]
     optimizers = {
         "actor": torch.optim.Adam(actor_params, lr=LR),
@@ -184,9 +186,8 @@ print(loss_module)
 # taken at the step's starting parameters, where Fujimoto's code and d3rlpy
 # update the VAE, then the critic, then the actor, each after the one before:
 # a lag of one step at a learning rate of 1e-3 (the package's trainer does as
-# this loop does). The loss also writes each
-# transition's TD error into the batch (``"td_error"``), where a prioritised
-# buffer reads its priorities.
+# this loop does). The loss also writes each transition's TD error into the
+# batch (``"td_error"``), where a prioritised buffer reads its priorities.
 
 batch = rb_duq.sample().to(device)
 loss_td = loss_module(batch)
