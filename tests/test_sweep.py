@@ -409,7 +409,7 @@ class TestRun:
         assert mp.active_children() == [] and time.monotonic() - started < 30
 
     def test_a_finished_run_of_another_config_is_not_skipped(self, tmp_path, hopper_file):
-        from torchrl_duq.sweep import _status
+        from torchrl_duq.sweep import _status, run_standing
 
         spec = tiny_grid(tmp_path, hopper_file, algo=["td3bc"])
         (cfg,) = expand_grid(spec)
@@ -417,13 +417,14 @@ class TestRun:
         spec["base"]["batch_size"] = 16  # the grid changed; the run directory is the same
         (changed,) = expand_grid(spec)
         assert (_status(cfg), _status(changed)) == ("finished", "mismatch")
+        assert (run_standing(cfg), run_standing(changed)) == (("finished", {}), ("mismatch", {}))
         (record,) = run_sweep([changed], parallel=1, threads=1, progress=False)
         assert record["status"] == "failed" and "ConfigMismatchError" in record["error"] and "batch_size" in record["error"]
 
     def test_a_run_finished_under_other_algorithm_settings_is_not_counted(self, tmp_path, hopper_file):
         import json
 
-        from torchrl_duq.sweep import _status
+        from torchrl_duq.sweep import _status, run_standing
         from torchrl_duq.train import ConfigMismatchError, RunFiles, train
 
         spec = tiny_grid(tmp_path, hopper_file, algo=["td3bc"])
@@ -434,7 +435,8 @@ class TestRun:
         assert saved["loss_settings"]["alpha"] == 2.5 and _status(cfg) == "finished"
         # the code's defaults changed after the run finished (as CQL's did): not this code's result
         (files.dir / "config.json").write_text(json.dumps({**saved, "loss_settings": {**saved["loss_settings"], "alpha": 5.0}}))
-        assert _status(cfg) == "mismatch"
+        # the sweep runs it (to fail naming the settings); the report counts it stale, by what changed
+        assert _status(cfg) == "mismatch" and run_standing(cfg) == ("stale", {"alpha": (5.0, 2.5)})
         with pytest.raises(ConfigMismatchError, match=r"other algorithm settings than this code's \(alpha: saved 5.0 vs now 2.5\)"):
             train(cfg)
         (record,) = run_sweep([cfg], parallel=1, threads=1, progress=False)
