@@ -1375,10 +1375,10 @@ class TestEnvs:
         finally:
             env.close()
 
-    @pytest.mark.filterwarnings("ignore:Nested TransformedEnvs are automatically unwrapped")  # TorchRL's, as meant
     def test_trans_env(self):
         duq = fitted_on_mock(ContinuousActionVecMockEnv())
-        env = TransformedEnv(TransformedEnv(ContinuousActionVecMockEnv(), RewardScaling(1.0, 1.0)), duq)
+        # (unwrapped into one env, TorchRL's default, asked for: its warning is once per process)
+        env = TransformedEnv(TransformedEnv(ContinuousActionVecMockEnv(), RewardScaling(1.0, 1.0)), duq, auto_unwrap=True)
         check_env_specs(env)
         self._check_rollout(env, duq)
 

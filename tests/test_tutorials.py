@@ -137,6 +137,7 @@ def test_train_bcq_with_duq(run_tutorial):
     state = torch.get_rng_state()
     returns = evaluate(ns["policy"], ns["eval_env"], episodes=ns["EVAL_EPISODES"], max_steps=ns["EVAL_MAX_STEPS"], seed=ns["SEED"])
     assert torch.equal(torch.get_rng_state(), state)
+    torch.manual_seed(123)  # elsewhere: the second evaluation's draws must be evaluate's own seed's
     assert ns["score"](ns["policy"]) == float(normalized_score("hopper", returns).mean())
 
 

@@ -42,7 +42,8 @@ from typing import Any, Callable, NamedTuple
 from torchrl_duq._argtypes import positive_int
 from torchrl_duq.train.config import SEQUENCE_FIELDS, TrainConfig, _resolved, yaml_number
 
-__all__ = ["expand_grid", "expected_seconds", "load_grid", "measured_speeds", "parse_duration", "parse_only", "run_sweep", "select"]
+__all__ = ["expand_grid", "expected_seconds", "load_grid", "measured_speeds", "parse_duration", "parse_only", "run_standing",
+           "run_sweep", "select"]
 
 _FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 
@@ -741,7 +742,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parallel", type=positive_int, default=None,
                         help="local runs side by side (default: CPU count, / --threads when given; 1 for GPU runs)")
     parser.add_argument("--threads", type=positive_int, default=None, help="torch threads per run (default: CPU count / --parallel locally, 1 on Ray)")
-    parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default: start a local one)")
+    parser.add_argument("--ray-address", default=None, help="an existing Ray cluster's head, HOST:PORT (default: "
+                        "Ray's own: $RAY_ADDRESS, else a cluster started on this machine, else a new local one)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, run nothing")
     parser.add_argument(
         "--only", action="append", default=[], metavar="FIELD=VALUE[,VALUE]",
