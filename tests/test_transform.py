@@ -1880,10 +1880,10 @@ class TestErrors:
         assert [DUQTransform(normalize=v).normalize for v in (torch.tensor([False]), np.array(True), np.array([False]), 1)] == [
             False, True, False, True]
         # (a meta tensor holds no value: torch's own "cannot be called on meta tensors" before)
-        for several in (np.array([True, False]), torch.tensor([True, True]), torch.tensor([1]),
-                        torch.tensor(True, device="meta")):
+        for not_one_boolean in (np.array([True, False]), torch.tensor([True, True]), torch.tensor([1]),
+                                torch.tensor(True, device="meta")):
             with pytest.raises(ValueError, match="normalize must be True or False"):
-                DUQTransform(normalize=several)
+                DUQTransform(normalize=not_one_boolean)
 
     @pytest.mark.parametrize("argument", ["state_key", "action_key", "reward_key", "original_reward_key", "cache_key"])
     def test_a_key_that_is_not_a_tensordict_key_is_named(self, argument):
