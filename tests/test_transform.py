@@ -365,7 +365,7 @@ class TestCache:
         other["next", "observation"] = other["next", "observation"].flip(0)
         rb.extend(other)  # the buffer is full: overwrites every row
         rb.append_transform(duq)
-        with pytest.warns(UserWarning, match="None of the 100 sampled rows.*If the stored data were replaced, the weights are right"):
+        with pytest.warns(UserWarning, match="None of the 100 sampled rows.*If the stored data were replaced, or another.*the weights are right"):
             batch = rb.sample()
         # the new rows' s' (fitted on the old rows' states, whose groups the new ones share)
         new_next_group = hand_built(seed=1)[2].flip(0)
@@ -406,6 +406,30 @@ class TestCache:
             batch = rb.sample()
         torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * clone.weight(batch).unsqueeze(1))
         assert second.fit_token_ != clone.fit_token_
+
+    def test_a_fit_of_other_n_clusters_replaces_the_column_unless_given_its_own(self, monkeypatch):
+        # two DUQs of other K fitted on one buffer share the column by default: the later fit's
+        # replaces the earlier's, which then searches (right weights) and says why, naming the
+        # refit among the causes; with a cache_key each, both keep their look-up
+        td, _, next_group = hand_built()
+        rb = full_buffer(td)
+        first = DUQTransform(n_clusters=3, seed=0).fit(rb)
+        DUQTransform(n_clusters=4, seed=0).fit(rb)
+        rb.append_transform(first)
+        with pytest.warns(UserWarning, match=r"None of the 100 sampled rows.*or another DUQTransform \(other "
+                          r"n_clusters or features\) was fitted on this buffer since.*label\(rb\) restores"):
+            batch = rb.sample()
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1),
+                                   td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]]))
+        rb = full_buffer(td)
+        first = DUQTransform(n_clusters=3, seed=0, cache_key="duq_k3").fit(rb)
+        second = DUQTransform(n_clusters=4, seed=0, cache_key="duq_k4").fit(rb)
+        stored = rb.storage._storage
+        assert torch.equal(stored["next", "duq_k3"] % 3, first.predict(td))
+        assert torch.equal(stored["next", "duq_k4"] % 4, second.predict(td))
+        rb.append_transform(first)
+        monkeypatch.setattr(DUQTransform, "_assign", lambda *a: pytest.fail("searched a labelled batch"))
+        sample_shaped_silently(rb, td, next_group)
 
     @pytest.mark.parametrize("weight_on", ["next", "current"])
     def test_label_writes_a_loaded_fits_column(self, weight_on, monkeypatch):
@@ -817,6 +841,29 @@ class TestReplayBuffers:
         duq = DUQTransform(n_clusters=3, seed=0, state_key="obs").fit(rb)
         torch.testing.assert_close(duq.loc_, td["observation"].mean(0))
         rb.append_transform(duq)
+        batch = rb.sample()
+        torch.testing.assert_close((batch["next", "reward"] / batch["next", "reward_original"]).squeeze(1),
+                                   expected_weight(next_group[batch["index"]]))
+
+    def test_a_transform_making_the_states_but_not_the_next_ones_is_refused_at_fit(self):
+        # CatTensors of s's parts alone: sampling would lack s' and blame state_key; fit says it,
+        # before the transform or the storage changes
+        from torchrl.envs import CatTensors
+
+        td, _, next_group = hand_built()
+        td["x"], td["y"] = td["observation"][:, :1], td["observation"][:, 1:]
+        td["next", "x"], td["next", "y"] = td["next", "observation"][:, :1], td["next", "observation"][:, 1:]
+        rb = full_buffer(td)
+        rb.append_transform(CatTensors(in_keys=["x", "y"], out_key="obs", del_keys=False))
+        duq = DUQTransform(n_clusters=3, seed=0, state_key="obs")
+        with pytest.raises(ValueError, match=r"make the states 'obs' but not the next states \('next', 'obs'\).*"
+                           r"out_key=\('next', 'obs'\).*weight_on='current'"):
+            duq.fit(rb)
+        assert not duq.is_fitted and ("next", "duq_cluster") not in rb.storage._storage.keys(True)
+        current = DUQTransform(n_clusters=3, seed=0, state_key="obs", weight_on="current").fit(rb)  # needs s alone
+        torch.testing.assert_close(current.loc_, td["observation"].mean(0))
+        rb.append_transform(CatTensors(in_keys=[("next", "x"), ("next", "y")], out_key=("next", "obs"), del_keys=False))
+        rb.append_transform(DUQTransform(n_clusters=3, seed=0, state_key="obs").fit(rb))
         batch = rb.sample()
         torch.testing.assert_close((batch["next", "reward"] / batch["next", "reward_original"]).squeeze(1),
                                    expected_weight(next_group[batch["index"]]))
@@ -1625,6 +1672,24 @@ class TestErrors:
         batch = deliberate.sample()
         w = keeps.weights_[keeps.predict(batch["next", "observation"])].unsqueeze(-1)
         torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * w)
+    @pytest.mark.parametrize("reward_key", [("next", "reward"), "reward"])
+    def test_appended_inverted_is_refused_on_extend(self, reward_key):
+        # rb.append_transform(duq, invert=True) runs the env's pass on whole transitions on extend:
+        # it failed on a missing reward (the default keys), or stored r * W(s) where W(s') was asked
+        # and then refused every sample as shaped (a root reward)
+        td, _, _ = hand_built()
+        if reward_key == "reward":
+            td["reward"] = td["next"].pop("reward")
+        before = td.clone()
+        duq = DUQTransform(n_clusters=3, seed=0, reward_key=reward_key,
+                           original_reward_key="reward_original" if reward_key == "reward" else ("next", "reward_original")).fit(td)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=10)
+        rb.append_transform(duq, invert=True)
+        with pytest.raises(RuntimeError, match=r"a whole transition.*invert=True.*append it without invert=True.*duq\(td\)\. "
+                           r"Nothing was written"):
+            rb.extend(td)
+        assert len(rb) == 0 and (td == before).all()
+
     def test_not_fitted(self):
         duq = DUQTransform(n_clusters=3)
         assert not hasattr(duq, "weights_")

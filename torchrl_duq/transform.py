@@ -734,6 +734,16 @@ class DUQTransform(Transform):
                 or not torch.equal(after.to(torch.float32), before.to(torch.float32))
             ):
                 changed.add(key)
+        if (self.weight_on == "next" and self.features == "state" and stored.get(state_key, None) is None
+                and seen.get(state_key, None) is not None and seen.get(next_key, None) is None):
+            # the transforms make s (CatTensors, RenameTransform) and no s': every sample would
+            # fail on the missing next states, with a hint at state_key rather than at the transforms
+            raise ValueError(
+                f"The buffer's transforms before this DUQTransform make the states {state_key!r} but not the "
+                f"next states {next_key!r}, which each sample weighs (weight_on='next'). Make those too (a "
+                f"second transform of the 'next' entries, e.g. CatTensors(in_keys=[('next', ...), ...], "
+                f"out_key={next_key!r})), or weigh each transition by its state (weight_on='current')."
+            )
         if (next_key != state_key and stored.get(next_key, None) is not None and stored.get(state_key, None) is not None
                 and (next_key in changed) != (state_key in changed)):
             # the fit clusters s as the transforms give it and sampling weighs s' as they give it:
@@ -974,8 +984,9 @@ class DUQTransform(Transform):
             "before this DUQTransform after its fit, the weights are those of transformed states "
             "measured against centroids of the stored ones: fit again after adding it (fit(rb) "
             "clusters the states as the buffer's transforms give them). If the stored data were "
-            "replaced, the weights are right (every row is searched), and label(rb) restores "
-            "the look-up.",
+            "replaced, or another DUQTransform (other n_clusters or features) was fitted on this "
+            "buffer since and its column replaced this one's, the weights are right (every row is "
+            "searched), and label(rb) restores this transform's look-up.",
             UserWarning,
             stacklevel=_user_stacklevel(),
         )
@@ -1321,6 +1332,17 @@ class DUQTransform(Transform):
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         # What TorchRL runs on a step's output alone (Compose._call, ...): it holds s', not s.
+        if isinstance(next_tensordict.get("next", None), TensorDictBase):
+            # A whole transition, which no step's output is: TorchRL's invert wrapper hands extend's
+            # data here (rb.append_transform(duq, invert=True)). Weighed as a step's output, its
+            # root would be read as s', which is s there, and the sampling pass would refuse the
+            # stored rows as shaped.
+            raise RuntimeError(
+                "DUQTransform got a whole transition (it holds a 'next' entry) where TorchRL passes a "
+                "step's output: rb.append_transform(duq, invert=True) does this on extend. DUQ shapes "
+                "the reward when a buffer samples: append it without invert=True. To store shaped "
+                "rewards instead, extend a buffer that holds no DUQ with duq(td). Nothing was written."
+            )
         if self.weight_on == "current":
             raise RuntimeError(
                 "weight_on='current' weighs each step by its state s, which a step's output "
