@@ -360,6 +360,52 @@ def test_env_given_against_the_one_the_file_records(tmp_path):
     assert load_dataset(write_d4rl(tmp_path / "anonymous.hdf5", arrays), env="walker2d").metadata["env"] == "walker2d"
 
 
+def _raw_d4rl(path, **arrays):
+    # a D4RL file as any tool may write it: h5py, none of write_d4rl's checks
+    with h5py.File(path, "w") as f:
+        for key, value in arrays.items():
+            f[key] = value
+    return path
+
+
+@pytest.mark.parametrize("next_states", [False, True])
+def test_files_the_reader_cannot_trust_are_refused_and_left_as_they_were(tmp_path, next_states):
+    # row i holds state i; episodes: rows 0-2 (a timeout at 2) and 3-5
+    n = 6
+    obs = np.repeat(np.arange(n, dtype=np.float32)[:, None], OBS, 1)
+    arrays = dict(observations=obs, actions=np.zeros((n, ACT), np.float32), rewards=np.zeros(n, np.float32),
+                  terminals=np.zeros(n, bool), timeouts=np.eye(n, dtype=bool)[2])
+    if next_states:
+        arrays["next_observations"] = np.append(obs[1:], obs[-1:] + 1, axis=0)
+    # an 'episode' column against the flags: trusted, it joined the timeout's row 2 to row 3's state
+    # (without next_observations) and numbered both episodes 0
+    path = _raw_d4rl(tmp_path / "episode.hdf5", **arrays, episode=np.zeros(n, np.int64))
+    before = path.read_bytes()
+    with pytest.raises(DatasetError, match=r"'episode' column does not number the episodes .*row 3: 0, where "
+                       r"the flags give 1.*Write the file again without the column"):
+        load_dataset(path, env="hopper")
+    assert path.read_bytes() == before
+    # the same rows numbered by the flags load as D4RL's rule says
+    td = load_dataset(_raw_d4rl(tmp_path / "ok.hdf5", **arrays, episode=np.repeat([0, 1], 3)), env="hopper")[:]
+    kept = [0, 1, 2, 3, 4, 5] if next_states else [0, 1, 3, 4]  # no s' for a timeout's or the file's last row
+    assert td["observation"][:, 0].tolist() == kept
+    assert td["next", "observation"][:, 0].tolist() == [k + 1 for k in kept]
+    assert td["episode"].tolist() == ([0, 0, 0, 1, 1, 1] if next_states else [0, 0, 1, 1])
+    assert td["next", "truncated"].squeeze(-1).tolist() == ([False, False, True, False, False, False] if next_states
+                                                            else [False, True, False, True])
+    # next states of another shape than the states: a bare numpy broadcast error before
+    wide = dict(arrays, next_observations=np.zeros((n, 17), np.float32))
+    with pytest.raises(DatasetError, match=r"next_observations has rows of shape \(17,\) and observations of shape \(11,\)"):
+        load_dataset(_raw_d4rl(tmp_path / "wide.hdf5", **wide), env="hopper")
+    # no transitions: a tensordict error (with next_observations) or an empty buffer (without)
+    with pytest.raises(DatasetError, match=r"holds no transitions \(its arrays are empty\)"):
+        load_dataset(_raw_d4rl(tmp_path / "empty.hdf5", **{k: v[:0] for k, v in arrays.items()}), env="hopper")
+    if not next_states:  # one row, cut by a timeout: its next state is not in the file
+        one = {k: v[2:3] for k, v in arrays.items()}
+        with pytest.raises(DatasetError, match=r"each of its rows is the last of an episode that did not terminate"):
+            load_dataset(_raw_d4rl(tmp_path / "one.hdf5", **one), env="hopper")
+
+
 def test_missing_keys(tmp_path):
     path = tmp_path / "partial.hdf5"
     with h5py.File(path, "w") as f:
@@ -783,6 +829,12 @@ def test_writers_refuse_what_their_readers_would_and_keep_the_old_file(tmp_path,
     joined = {k: np.concatenate([v, v]) for k, v in tr.items()}
     with pytest.raises(DatasetError, match=r"'episode' column does not number .*row 16: 0, where the flags give 3"):
         write_d4rl(d4rl_file, joined)
+    wider = dict(tr, next_observations=np.zeros((len(tr["observations"]), 17), np.float32))
+    with pytest.raises(DatasetError, match=r"write_d4rl\(.*next_observations has rows of shape \(17,\) and "
+                       r"observations of shape \(11,\).* Nothing was written"):
+        write_d4rl(d4rl_file, wider)
+    with pytest.raises(DatasetError, match=r"write_d4rl\(.*\): no transitions to write"):
+        write_d4rl(d4rl_file, {k: v[:0] for k, v in tr.items()})
     renumbered = dict(joined, episode=np.concatenate([tr["episode"], tr["episode"] + 3]))
     assert read_d4rl(write_d4rl(tmp_path / "joined.hdf5", renumbered))[0]["episode"].tolist() == renumbered["episode"].tolist()
     assert d4rl_file.read_bytes() == before and not list(tmp_path.glob("*.tmp"))

@@ -70,6 +70,10 @@ class DatasetError(ValueError):
         "Is this the dataset of another environment?"
     )
     LENGTHS = "{path}: the D4RL arrays have different lengths {lengths}; each needs one row per transition."
+    NEXT_SHAPE = (
+        "{path}: next_observations has rows of shape {next_shape} and observations of shape {shape}; "
+        "each next state is a state of the same environment, of the same shape."
+    )
     NO_TIMEOUTS = (
         "{path} has no 'timeouts' (D4RL's v0 files record none), so where an episode was cut by its "
         "time limit is not in the file. Pass max_episode_steps=1000 (the MuJoCo tasks' limit) to "
@@ -169,8 +173,18 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
     lengths = {k: len(v) for k, v in arrays.items()}
     if len(set(lengths.values())) != 1:
         raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths) + " Nothing was written.")
-    if "episode" in arrays:
-        _check_episode_column(path, arrays)
+    if not lengths["observations"]:
+        raise DatasetError(f"write_d4rl({path}): no transitions to write.")
+    _check_next_shape(f"write_d4rl({path})", arrays, " Nothing was written.")
+    mismatch = _episode_column_mismatch(arrays)
+    if mismatch is not None:
+        row, got, expected = mismatch
+        raise DatasetError(
+            f"write_d4rl({path}): the 'episode' column does not number the episodes its terminals and "
+            f"timeouts delimit (row {row}: {got}, where the flags give {expected}; transitions joined "
+            "from several files each numbered from 0?). Drop the column (the reader numbers episodes "
+            "from the flags) or renumber it. Nothing was written."
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")  # (x.hdf5 and x.h5 apart)
     try:
@@ -198,22 +212,28 @@ def _episodes_of(ends: np.ndarray) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(ends[:-1])]).astype(np.int64)
 
 
-def _check_episode_column(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """An ``episode`` column, which read_d4rl trusts over the flags, must number the flags' episodes:
-    it steps by one right after each terminal or timeout row, and nowhere else."""
-    episode = arrays["episode"].reshape(-1)
+def _episode_column_mismatch(arrays: dict[str, np.ndarray]) -> tuple[int, int, int] | None:
+    """Where an ``episode`` column, which read_d4rl trusts over the flags, does not number the flags'
+    episodes (it steps by one right after each terminal or timeout row, and nowhere else): the first
+    such row, its id and the flags' id; ``None`` where it does, or there is no column."""
+    if "episode" not in arrays:
+        return None
+    episode = np.asarray(arrays["episode"]).reshape(-1)
     if len(episode) == 0:
-        return
+        return None
     ends = np.asarray(arrays["terminals"]).reshape(-1).astype(bool) | np.asarray(arrays["timeouts"]).reshape(-1).astype(bool)
     expected = episode[0] + _episodes_of(ends)
-    if not np.array_equal(episode, expected):
-        row = int(np.flatnonzero(episode != expected)[0])
-        raise DatasetError(
-            f"write_d4rl({path}): the 'episode' column does not number the episodes its terminals and "
-            f"timeouts delimit (row {row}: {int(episode[row])}, where the flags give {int(expected[row])}; "
-            "transitions joined from several files each numbered from 0?). Drop the column (the reader "
-            "numbers episodes from the flags) or renumber it. Nothing was written."
-        )
+    if np.array_equal(episode, expected):
+        return None
+    row = int(np.flatnonzero(episode != expected)[0])
+    return row, int(episode[row]), int(expected[row])
+
+
+def _check_next_shape(path: str | Path, arrays: dict[str, np.ndarray], then: str) -> None:
+    # before anything reads the two as one layout (the chaining check subtracts them)
+    if "next_observations" in arrays and arrays["next_observations"].shape[1:] != arrays["observations"].shape[1:]:
+        raise DatasetError(DatasetError.NEXT_SHAPE.format(
+            path=path, next_shape=arrays["next_observations"].shape[1:], shape=arrays["observations"].shape[1:]) + then)
 
 
 #: the rule by which read_d4rl derives the next states of a file that has none (recorded in the
@@ -296,6 +316,9 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     if len(set(lengths.values())) != 1:
         raise DatasetError(DatasetError.LENGTHS.format(path=path, lengths=lengths)
                            + " Was the file cut while it was written? Make it again.")
+    if not lengths["observations"]:
+        raise DatasetError(f"{path} holds no transitions (its arrays are empty): make it again.")
+    _check_next_shape(path, out, "")
     for flag in ("terminals", "timeouts"):
         if flag in out:
             out[flag] = _flat_flags(out[flag], flag, path)
@@ -303,6 +326,17 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     if "timeouts" not in out:
         out["timeouts"] = count_timeouts(out["terminals"], max_episode_steps)
     out["timeouts"] = out["timeouts"].astype(bool)
+    mismatch = _episode_column_mismatch(out)
+    if mismatch is not None:
+        # trusted, it would join rows across an episode end (and, without next_observations, take
+        # the next episode's first state for a timeout's next state)
+        row, got, expected = mismatch
+        raise DatasetError(
+            f"{path}: its 'episode' column does not number the episodes its terminals and timeouts "
+            f"delimit (row {row}: {got}, where the flags give {expected}), so it would join rows across "
+            "an episode end. Write the file again without the column (the reader then numbers episodes "
+            "from the flags; write_d4rl refuses such a column) or renumber it."
+        )
     if "next_observations" not in out and max_episode_steps is not None:
         # timeouts recorded, but not every one (some of D4RL's v1 files record none, D4RL issue
         # #86): a run longer than the time limit holds several episodes, and the next row of its
@@ -366,6 +400,12 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
         # the kept rows that now end their episode (the dropped row was its last) are cut there
         ends_here = np.append(out["episode"][1:] != out["episode"][:-1], True)
         out["timeouts"] = out["timeouts"] | (ends_here & ~out["terminals"])
+        if not len(out["observations"]):
+            raise DatasetError(
+                f"{path} has no next_observations, and each of its rows is the last of an episode that did not "
+                "terminate (cut by a timeout or by the file's end), whose next state is not in the file (D4RL's "
+                "qlearning_dataset drops those rows too): no transition is left to load."
+            )
     return out, metadata
 
 
