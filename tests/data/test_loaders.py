@@ -845,10 +845,10 @@ def test_writers_refuse_what_their_readers_would_and_keep_the_old_file(tmp_path,
 
     folder = tmp_path / "minari" / "bad-v0"
     bad = [dict(episodes[0], observations=episodes[0]["observations"][:-1])]
-    with pytest.raises(DatasetError, match="episode 0 has 5 observations for 5 steps.*T \\+ 1"):
+    with pytest.raises(DatasetError, match="episode 0 has 5 observations, 5 actions, 5 rewards, 5 terminations and 5 truncations; Minari stores T \\+ 1"):
         write_minari(folder, bad, dataset_id="bad-v0", observation_space=_box(OBS), action_space=_box(ACT))
     bad = [dict(episodes[1], truncations=episodes[1]["truncations"][:-1])]
-    with pytest.raises(DatasetError, match="episode 0 has 7 rewards but \\{'truncations': 6\\}"):
+    with pytest.raises(DatasetError, match="episode 0 has 8 observations, 7 actions, 7 rewards, 7 terminations and 6 truncations"):
         write_minari(folder, bad, dataset_id="bad-v0", observation_space=_box(OBS), action_space=_box(ACT))
     assert not folder.exists() or not list(folder.rglob("*.hdf5")) and not list(folder.rglob("*.tmp"))
     # an id Minari could not parse or find there
@@ -895,10 +895,13 @@ def test_read_minari_names_what_is_wrong(tmp_path, d4rl_file, minari_dir):
 
     with pytest.raises(DatasetError, match=r"episode_0 lacks \['truncations'\]"):
         read_minari(minari_with(drop("episode_0", "truncations")))
-    with pytest.raises(DatasetError, match=r"episode_1 has 7 rewards but \{'actions': 6\}"):
+    with pytest.raises(DatasetError, match=r"episode_1 has 8 observations, 6 actions, 7 rewards, 7 terminations and 7 truncations"):
         read_minari(minari_with(shorten("episode_1", "actions")))
-    with pytest.raises(DatasetError, match=r"episode_2 has 4 rewards but \{'terminations': 3\}"):
+    with pytest.raises(DatasetError, match=r"episode_2 has 5 observations, 4 actions, 4 rewards, 3 terminations and 4 truncations"):
         read_minari(minari_with(shorten("episode_2", "terminations")))
+    # a short rewards array was said as wrong observations ("8 observations for 6 steps")
+    with pytest.raises(DatasetError, match=r"episode_1 has 8 observations, 7 actions, 6 rewards, 7 terminations and 7 truncations"):
+        read_minari(minari_with(shorten("episode_1", "rewards")))
 
 
 def test_column_rewards_are_squeezed_as_d4rl_does(tmp_path, episodes):

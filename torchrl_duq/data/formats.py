@@ -758,16 +758,16 @@ _EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "truncati
 
 
 def _check_episode(ep: dict, where: str) -> None:
-    # Minari's layout: T + 1 observations, T of everything else
-    steps = len(ep["rewards"])
-    if len(ep["observations"]) != steps + 1:
+    # Minari's layout: T + 1 observations, T of everything else. Every length is said: a short
+    # rewards array would otherwise read as wrong observations
+    names = ("observations", "actions", "rewards", "terminations", "truncations")
+    lengths = {n: len(ep[n]) for n in names}
+    steps = lengths["actions"]
+    if lengths["observations"] != steps + 1 or any(lengths[n] != steps for n in names[2:]):
+        said = ", ".join(f"{lengths[n]} {n}" for n in names[:-1]) + f" and {lengths[names[-1]]} {names[-1]}"
         raise DatasetError(
-            f"{where} has {len(ep['observations'])} observations for {steps} steps; "
-            f"Minari stores T + 1 observations per episode."
+            f"{where} has {said}; Minari stores T + 1 observations and T of each other array per episode."
         )
-    wrong = {n: len(ep[n]) for n in ("actions", "terminations", "truncations") if len(ep[n]) != steps}
-    if wrong:
-        raise DatasetError(f"{where} has {steps} rewards but {wrong}: every step needs one of each.")
 
 
 def validate_transitions(transitions: dict[str, np.ndarray], env: str, source: str | Path) -> dict[str, np.ndarray]:
