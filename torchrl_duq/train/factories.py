@@ -249,7 +249,10 @@ def make_iql(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
     1000 / (the dataset's episode-return range): the training loop does
     (:attr:`TrainConfig.reward_scale`), on the reward after DUQ's shaping. Its actor's
     learning rate follows a cosine decay over the paper's 1M steps; that is not applied here
-    (over the grid's 50k steps it would lower the rate by 0.6% at most).
+    (over the grid's 50k steps it would lower the rate by 0.6% at most; the authors' later code
+    decays over the run's own steps, to 0 at its end, which this reading of a truncated 1M-step
+    run does not copy). The layers keep PyTorch's default initialisation, as d3rlpy's do, where
+    the authors' code initialises them orthogonally with gain sqrt(2).
     """
     act_dim = spec.shape[-1]
     actor = _gaussian_actor(cfg, spec, obs_dim, act_dim, TanhMeanFixedStd(act_dim, *IQL_LOG_STD_RANGE), IndependentNormal)
@@ -272,7 +275,9 @@ def make_td3bc(cfg: TrainConfig, spec: TensorSpec, obs_dim: int) -> Agent:
 
     The paper also standardises states with the dataset's mean and standard deviation
     (+ 1e-3): the training loop does (:attr:`TrainConfig.state_norm`), in its batches and
-    in the evaluation env, so this agent's networks read standardised states.
+    in the evaluation env, so this agent's networks read standardised states. The actor
+    updates on steps 0, 2, 4, ... (TorchRL's own TD3+BC script's phase), the authors' code on
+    the 2nd, 4th, ...: as many updates.
     """
     act_dim = spec.shape[-1]
     actor = TensorDictSequential(
