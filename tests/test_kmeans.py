@@ -74,6 +74,21 @@ def test_float64_points_far_from_the_origin_keep_their_spread():
     torch.testing.assert_close(centers.double(), torch.stack([x[labels == j].mean(0) for j in (0, 1)]), rtol=0, atol=0.01)
 
 
+def test_integer_points_far_from_the_origin_keep_their_spread():
+    # 1e8 + {0, 3, 6, 9}: float32's step there is 8, so a cast before centring merged the values
+    # into two clusters (counts 0, 0, ~2000, ~2000, inertia 0)
+    g = torch.Generator().manual_seed(0)
+    value = 3 * torch.randint(0, 4, (4000, 1), generator=g)
+    x = 100_000_000 + value
+    km = KMeans(4, seed=0).fit(x)
+    assert len(set(zip(value.squeeze(1).tolist(), km.labels_.tolist()))) == 4  # the four values, exactly
+    assert sorted(km.counts_.tolist()) == sorted(torch.bincount(value.squeeze(1) // 3).tolist())
+    assert km.inertia_ == 0.0 and torch.equal(km.predict(x), km.labels_)
+    assert km.cluster_centers_.dtype == torch.float64  # as scikit-learn gives them (float32 rounded 1e8 + 3 to 1e8)
+    torch.testing.assert_close(km.cluster_centers_.sort(0).values.squeeze(1),
+                               torch.tensor([1e8, 1e8 + 3, 1e8 + 6, 1e8 + 9], dtype=torch.float64), rtol=0, atol=1e-5)
+
+
 def test_parameter_errors():
     x = torch.randn(100, 2)
     with pytest.raises(ValueError, match="coarse_size=10 is below n_clusters=64.*coarse_size >= n_clusters"):
@@ -89,6 +104,8 @@ def test_parameter_errors():
             KMeans(4, seed=seed).fit(x)
     with pytest.raises(ValueError, match="init_size must be an int >= 0 or None"):
         KMeans(4, init_size=30.5).fit(x)
+    with pytest.raises(ValueError, match=r"coarse_size must be an int >= n_clusters or None \(its default: 64 per cluster\), got -1"):
+        KMeans(4, coarse_size=-1).fit(x)  # (said "0 and None: its default", and 0 is refused)
     with pytest.raises(ValueError, match="max_no_improvement must be an int >= 0, or None to turn the check off, got -1"):
         KMeans(4, algorithm="minibatch", max_no_improvement=-1).fit(x)
     # what torch's generators take, and the defaults' spellings, as before

@@ -258,6 +258,13 @@ class KMeans:
     with one seed may differ in the last bits (and a point on a boundary may
     change cluster); on CPU a seed gives the same fit.
 
+    Distances are computed in float32, on points centred on their mean (in float64 first for
+    float64 and integer points), as ``x . c - |c|^2 / 2``: a point whose two nearest centres
+    are closer in squared distance than about 1e-7 of its squared distance from the mean may
+    take the farther one, so structure finer than a few 1e-4 of the data's extent is not
+    resolved (scikit-learn's float64 fit is exact there). DUQ's z-scored states are far from
+    that; ``labels_`` and :meth:`predict` always agree.
+
     Args:
         n_clusters (int): number of clusters ``K``.
 
@@ -284,7 +291,7 @@ class KMeans:
 
     Attributes:
         cluster_centers_ (Tensor): ``[K, D]`` centres, float32 (float64 for float64
-            points, as in scikit-learn).
+            and integer points, as in scikit-learn).
         labels_ (Tensor): ``[N]`` index of each fitted point's centre.
         counts_ (Tensor): ``[K]`` points per centre (the Voronoi cell sizes).
         inertia_ (float): sum of squared distances to the nearest centre.
@@ -360,10 +367,12 @@ class KMeans:
         for name in ("max_iter", "batch_size"):
             if not _int_at_least(getattr(self, name), 1):
                 raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}.")
-        for name in ("init_size", "coarse_size"):
-            value = getattr(self, name)
-            if value is not None and not _int_at_least(value, 0):
-                raise ValueError(f"{name} must be an int >= 0 or None (0 and None: its default), got {value!r}.")
+        if self.init_size is not None and not _int_at_least(self.init_size, 0):
+            raise ValueError(f"init_size must be an int >= 0 or None (0 and None: its default), got {self.init_size!r}.")
+        if self.coarse_size is not None and not _int_at_least(self.coarse_size, 0):
+            raise ValueError(
+                f"coarse_size must be an int >= n_clusters or None (its default: 64 per cluster), got {self.coarse_size!r}."
+            )
         if self.coarse_size is not None and self.coarse_size < self.n_clusters:
             raise ValueError(
                 f"coarse_size={self.coarse_size} is below n_clusters={self.n_clusters}: the first Lloyd "
@@ -396,9 +405,9 @@ class KMeans:
         return self._centred(x[index], device)
 
     def _centred(self, rows: torch.Tensor, device) -> torch.Tensor:
-        # float64 rows are centred before they are rounded to float32: data far
-        # from the origin keep their spread (rounded first, 1e5 +- 1e-3 collapses)
-        if rows.dtype == torch.float64:
+        # float64 and integer rows are centred before they are rounded to float32: data far
+        # from the origin keep their spread (rounded first, 1e5 +- 1e-3 or 1e8 + 3 collapses)
+        if rows.dtype == torch.float64 or not rows.dtype.is_floating_point:
             return (rows.to(device) - self._shift.to(device, torch.float64)).float()
         return rows.to(device=device, dtype=torch.float32) - self._shift
 
@@ -476,8 +485,8 @@ class KMeans:
                 DegenerateFitWarning,
                 stacklevel=2,
             )
-        # in the input's precision where it is float64 (scikit-learn's convention)
-        out = torch.float64 if x_dtype == torch.float64 else torch.float32
+        # in float64 for float64 and integer points (scikit-learn's convention), else float32
+        out = torch.float64 if x_dtype == torch.float64 or not x_dtype.is_floating_point else torch.float32
         self.cluster_centers_ = centers.to(out) + self._shift.to(out)
         # the centres labels_ were scored against: predict scores against them too (the centres
         # less the shift again differ in their last bits, which moves points on a boundary)
