@@ -929,9 +929,12 @@ def test_cql_with_alpha_fixed_is_read_beside_table1s_cql(tmp_path, monkeypatch):
             "a cell, a diagnostic, not a result.")
     page = write_report("runs", "out", grids=[str(grid)])["readme_path"].read_text()
     assert line in page.splitlines()
+    # the page reads the diagnostic's runs, so its header counts them (it said "3 runs, 3 finished")
+    assert "from the run files (6 runs, 5 finished)" in page.splitlines()[2]
     # on the diagnostic's own page its runs are Table 1's: no such line
     page = write_report("fixed", "out2", grids=[str(grid)])["readme_path"].read_text()
     assert "fixed at 1" not in page and "| CQL | original | **20.00 (n=1)** |" in page.splitlines()
+    assert "from the run files (3 runs, 2 finished)" in page.splitlines()[2]  # each run once
 
 
 def test_a_run_of_another_configuration_in_a_grids_folder_is_not_counted_as_finished(tmp_path, monkeypatch):

@@ -1362,8 +1362,11 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     diff_table, rows = _differences(scores, envs, other_files)
     for row in rows:
         row["other_files"] = (row["algo"], row["env"], row["reward"]) in other_files
-    # a sweep setting may point at Table 1's own runs (grid_clusters.yaml): count each run once
-    all_runs = list({Path(run["dir"]).resolve(): run for run in [*runs, *(r for sweep in sweeps for r in sweep)]}.values())
+    # a sweep setting may point at Table 1's own runs (grid_clusters.yaml): count each run once; the
+    # grids' runs elsewhere (a diagnostic grid's, which the reading quotes) are the page's too
+    grid_runs = [r for grid in grids for r in _current(collect_grid_runs(grid))]
+    all_runs = list({Path(run["dir"]).resolve(): run
+                     for run in [*runs, *(r for sweep in sweeps for r in sweep), *grid_runs]}.values())
     file_decimals = _page_decimals(runs, sweeps)  # one way to print each file, wherever the page names it
     versions = defaultdict(int)
     for run in all_runs:
