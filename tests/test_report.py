@@ -265,7 +265,7 @@ def test_results_page_from_hand_built_runs(tmp_path, monkeypatch):
     assert "| BCQ | 4 | 10 | 256 | 2.56 | 400 | every 10000 steps, 10 episodes | – |" in lines
     # 30 steps at 2.5 updates/s = 12 s = 0.0 CPU-hours.
     assert any(line.startswith(f"- `{grid}` plans: 6 CQL runs of 20 steps") and line.endswith(
-        "Left to run: CQL 30 steps ≈ 0.0 CPU-hours of updates at 2.5 updates/s.") for line in lines)
+        "Left to run: CQL 30 steps ≈ 0.0 CPU-hours of updates at 2.50 updates/s.") for line in lines)
     assert "| CQL | DUQ | **42.00 ± 2.00 (n=2)** | – |" in lines
     assert "| BCQ | original | – | 50.00 ± 0.00 (n=2) |" in lines
     # DUQ - original next to the paper's: 42 - 15 = +27 beyond 2.83 + 7.07 (ddof = 1); 0 within 1.41 + 0.

@@ -661,7 +661,9 @@ def _work_left(status: dict, speeds: dict[str, float]) -> str:
         steps = status["steps_left"][algo]
         text = f"{ALGO_NAMES.get(algo, algo)} {steps:,} steps"
         if algo in speeds:
-            text += f" ≈ {steps / speeds[algo] / 3600:.1f} CPU-hours of updates at {speeds[algo]:.1f} updates/s"
+            # the speed to the digits the hours were computed with (4.96, not 5.0, for 48.2 h)
+            speed = f"{speeds[algo]:.2f}" if speeds[algo] < 10 else f"{speeds[algo]:.1f}"
+            text += f" ≈ {steps / speeds[algo] / 3600:.1f} CPU-hours of updates at {speed} updates/s"
         else:
             text += " (no speed measured yet)"
         parts.append(text)
