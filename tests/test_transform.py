@@ -1264,6 +1264,41 @@ class TestEnvs:
         with pytest.raises(RuntimeError, match="after ObservationNorm, which follows this DUQTransform and writes \\['observation'\\].*Put the DUQTransform after ObservationNorm with a fit of the states as ObservationNorm gives them.*features='state'"):
             env.rollout(2)
 
+    def test_state_action_features_weigh_the_action_where_duq_sits(self):
+        # The step's input reaches DUQ's _step after every inverse pass: an action rescaling in
+        # front of DUQ (whose inverse runs after DUQ's) rescaled the action DUQ weighed, so that a
+        # policy's a was weighed as 2a, unlike the same rollout in a buffer with DUQ
+        from torchrl.data import Bounded
+        from torchrl.envs import Transform
+
+        class HalveSpec(Transform):  # the policy acts in half the env's box; the env gets 2a
+            def __init__(self):
+                super().__init__(in_keys_inv=["action"], out_keys_inv=["action"])
+
+            def _inv_apply_transform(self, action):
+                return action * 2.0
+
+            def transform_input_spec(self, input_spec):
+                spec = input_spec["full_action_spec", "action"]
+                input_spec["full_action_spec", "action"] = Bounded(spec.space.low / 2, spec.space.high / 2, shape=spec.shape)
+                return input_spec
+
+        g = torch.Generator().manual_seed(0)
+        td = TensorDict({"observation": torch.randn(4000, 7, generator=g),
+                         "action": torch.rand(4000, 7, generator=g) - 0.5}, batch_size=[4000])
+        duq = DUQTransform(n_clusters=16, sigmoid_range=(-3.0, 3.0), features="state_action", seed=0).fit(td)
+        weighed = {}
+        for order, transforms in (("policy side", (HalveSpec(), with_reward(duq.clone()))),
+                                  ("env side", (with_reward(duq.clone()), HalveSpec()))):
+            env = TransformedEnv(ContinuousActionVecMockEnv(), Compose(*transforms))
+            torch.manual_seed(0)
+            rollout = env.rollout(30, break_when_any_done=False)
+            weighed[order] = (rollout["next", "reward"] / rollout["next", "reward_original"]).squeeze(-1)
+            features = torch.cat([rollout["observation"], rollout["action"] * (2.0 if order == "env side" else 1.0)], -1)
+            torch.testing.assert_close(weighed[order], duq.weight(features))  # the action as DUQ's place sees it
+        assert not torch.equal(duq.weight(torch.cat([rollout["observation"], rollout["action"]], -1)),
+                               duq.weight(torch.cat([rollout["observation"], 2 * rollout["action"]], -1)))
+
     def test_a_fit_of_stored_states_behind_an_envs_state_transform_warns_once(self):
         # fitted on a buffer's raw states, then put in an env after an ObservationNorm: the buffer's
         # check warned of that order, the env's said nothing
@@ -1384,9 +1419,11 @@ class TestEnvs:
             space = env.reward_spec.space
             assert (space.low.item(), space.high.item()) == expected
             check_env_specs(env)
-            # the kept original keeps the clipped range
-            kept = env.observation_spec["reward_original"].space
-            assert (kept.low.item(), kept.high.item()) == (low, high)
+            # the kept original, which a reset sets to 0 (as RewardSum's episode_reward), holds 0
+            # too (its spec was the clipped range, which the reset's value lay outside)
+            kept = env.observation_spec["reward_original"]
+            assert (kept.space.low.item(), kept.space.high.item()) == expected
+            assert kept.is_in(env.reset()["reward_original"])
             # and TorchRL's spec API called directly says the same as the env
             clipped = env.transform[0].transform_reward_spec(env.base_env.full_reward_spec.clone())
             direct = env.transform[1].transform_reward_spec(clipped)["reward"].space
@@ -1512,6 +1549,8 @@ class TestEnvs:
         td = env.reset()
         assert td["duq_state_weight"].dtype == torch.float32
         torch.testing.assert_close(td["duq_state_weight"], single.weights_[single.predict(td)], rtol=0, atol=0)
+        spec = env.observation_spec["duq_state_weight"]  # a weight, in [0, 1] (it was unbounded)
+        assert (spec.space.low.item(), spec.space.high.item()) == (0.0, 1.0) and spec.is_in(td["duq_state_weight"])
 
     def test_an_env_without_the_reward_key_is_named(self):
         duq = DUQTransform(n_clusters=4, reward_key=("next", "rew"), seed=0).fit(torch.randn(100, 7))

@@ -476,6 +476,7 @@ class DUQTransform(Transform):
         state = super().__getstate__()
         state.pop("_fit_buffers", None)  # weak references: for set_container's check only
         state.pop("_units_passed", None)  # a check's memo of this process's statistics objects
+        state.pop("_step_action", None)  # an env step's action, between its inverse pass and _step
         return state
 
     def clone(self) -> "DUQTransform":
@@ -1108,7 +1109,15 @@ class DUQTransform(Transform):
                 f"td = td.exclude({key!r}))")
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.parent is None and self._shaped_before(tensordict):
+        if self.parent is not None:
+            if self.features == "state_action":
+                # The env's step input reaches _step after every inverse pass, those of the
+                # transforms before this one (which run after it: an action rescaling) too: keep
+                # the action as it is here, where this transform sits, for this step's _step
+                action = tensordict.get(self._env_key(self.action_key), None)
+                self.__dict__["_step_action"] = None if action is None else action.clone()
+            return tensordict  # an env's inverse pass carries actions in: nothing to label
+        if self._shaped_before(tensordict):
             # stored, its column would mark the buffer's every later batch shaped (and zero the
             # original reward of the rows written before), so that every sample fails
             raise ValueError(
@@ -1120,10 +1129,9 @@ class DUQTransform(Transform):
                 "extending."
             )
         # Data written to a buffer after the fit get their cluster column, so
-        # that sampling them stays a look-up. In an env the inverse pass
-        # carries actions in, and there is nothing to label.
+        # that sampling them stays a look-up.
         if (
-            self.is_fitted and self.cache_key is not None and self.parent is None
+            self.is_fitted and self.cache_key is not None
             and not self.__dict__.get("_states_transformed") and not self._inverse_after_me()
         ):
             self._check_cache_target(tensordict, extended=True)
@@ -1194,6 +1202,10 @@ class DUQTransform(Transform):
             return self._weigh_step(next_tensordict, weights)
         if self.weight_on == "current":
             self._check_state_kept_after()
+        if self.features == "state_action":
+            action = self.__dict__.pop("_step_action", None)  # (a step's own: taken once)
+            if action is not None:
+                tensordict = tensordict.copy().set(self._env_key(self.action_key), action)
         return self._weigh_step(next_tensordict, self._state_weight(next_tensordict if self.weight_on == "next" else tensordict))
 
     def _check_state_kept_after(self) -> None:
@@ -1404,10 +1416,8 @@ class DUQTransform(Transform):
         return tensordict_reset
 
     def _state_weight_spec(self, observation_spec: Composite):
-        from torchrl.data import Unbounded
-
         state = observation_spec[self.state_key]
-        return Unbounded(shape=state.shape[:-1], device=state.device, dtype=torch.float32)
+        return Bounded(low=0.0, high=1.0, shape=state.shape[:-1], device=state.device, dtype=torch.float32)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Adds the kept original reward, as the env's reward spec (what TorchRL's RewardSum does).
@@ -1420,7 +1430,7 @@ class DUQTransform(Transform):
         key = self._env_key(self.original_reward_key)
         if key is None or self.parent is None or key in observation_spec.keys(True, True):
             return observation_spec
-        observation_spec[key] = self._env_reward_spec(self.parent.full_reward_spec).clone()
+        observation_spec[key] = _holding_zero(self._env_reward_spec(self.parent.full_reward_spec))
         return observation_spec
 
     def _env_reward_spec(self, reward_specs: Composite):
@@ -1438,13 +1448,7 @@ class DUQTransform(Transform):
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
         """The env's reward specs, the shaped reward's widened where it is bounded: ``r * W`` with
         ``W`` in (0, 1) lies between ``min(low, 0)`` and ``max(high, 0)``."""
-        reward_key = self._env_key(self.reward_key)
-        spec = self._env_reward_spec(reward_spec)
-        if isinstance(spec, Bounded):
-            reward_spec[reward_key] = Bounded(
-                low=spec.space.low.clamp(max=0), high=spec.space.high.clamp(min=0),
-                shape=spec.shape, device=spec.device, dtype=spec.dtype,
-            )
+        reward_spec[self._env_key(self.reward_key)] = _holding_zero(self._env_reward_spec(reward_spec))
         return reward_spec
 
     def transform_output_spec(self, output_spec: Composite) -> Composite:
@@ -1469,9 +1473,19 @@ class DUQTransform(Transform):
                     "the transform once, or give a deliberately second DUQTransform another "
                     "original_reward_key."
                 )
-            output_spec["full_observation_spec"][key] = self._env_reward_spec(output_spec["full_reward_spec"]).clone()
+            # the reset writes 0 there (as RewardSum's episode_reward): a bounded reward's spec holds it
+            output_spec["full_observation_spec"][key] = _holding_zero(self._env_reward_spec(output_spec["full_reward_spec"]))
         output_spec["full_reward_spec"] = self.transform_reward_spec(output_spec["full_reward_spec"])
         return output_spec
+
+
+def _holding_zero(spec):
+    """A copy of a reward's spec that holds 0 too: a bounded one widened to ``min(low, 0)`` and
+    ``max(high, 0)`` (``r * W`` with ``W`` in (0, 1) lies there, and a reset writes 0)."""
+    if not isinstance(spec, Bounded):
+        return spec.clone()
+    return Bounded(low=spec.space.low.clamp(max=0), high=spec.space.high.clamp(min=0),
+                   shape=spec.shape, device=spec.device, dtype=spec.dtype)
 
 
 #: a cluster column's codes are at least the multiple of K just below this (below it without the mark)
