@@ -1196,7 +1196,8 @@ class DUQTransform(Transform):
                     f"weight_on='current' weighs each step by W(s), which this DUQTransform records under "
                     f"{self.state_weight_key!r} at reset and in each step's output; the step's input holds "
                     "none. Step from the env's reset() output or from the previous step's (step_mdp), as "
-                    "env.rollout does."
+                    "env.rollout does, and keep the entry in a transform after this one that selects or "
+                    "excludes entries (ExcludeTransform, SelectTransform)."
                 )
             self._record_state_weight(next_tensordict)
             return self._weigh_step(next_tensordict, weights)
@@ -1221,7 +1222,7 @@ class DUQTransform(Transform):
                         f"weight_on='current' reads each step's state s from the env's input, after "
                         f"{type(t).__name__}, which follows this DUQTransform and writes "
                         f"{sorted(map(str, written & keys))}: s would be weighed in other units than the "
-                        f"s' it was fitted on. Put the DUQTransform after {type(t).__name__} with a fit of the "
+                        f"states it was fitted on. Put the DUQTransform after {type(t).__name__} with a fit of the "
                         f"states as {type(t).__name__} gives them (fit a buffer whose transforms hold it), or "
                         "weigh states alone (features='state'), whose W(s) is recorded where DUQ sees s."
                     )
