@@ -280,6 +280,40 @@ def test_local_runs_side_by_side_fit_the_cores(monkeypatch, tmp_path, parallel, 
     assert seen == [(expected[0], {expected[1]})]
 
 
+def test_loss_kwargs_in_scientific_notation_match_as_the_config_reads_them(tmp_path):
+    # YAML 1.1's 5e-1 is a string: the config read it as 0.5, while an override's match and
+    # --only compared the string, so an override spelled as in base matched no run
+    import yaml
+
+    spec = yaml.safe_load(f"out_dir: {tmp_path}\nbase: {{algo: cql, loss_kwargs: {{min_q_weight: 5e-1}}}}\n"
+                          "grid: {seed: [0, 1]}\noverrides:\n  - {match: {seed: 1, loss_kwargs: {min_q_weight: 5e-1}}, "
+                          "set: {gamma: 0.9}}\n")
+    configs = expand_grid(spec)
+    assert [(c.loss_kwargs, c.gamma) for c in configs] == [({"min_q_weight": 0.5}, 0.99), ({"min_q_weight": 0.5}, 0.9)]
+    for spelling in ("5e-1", "0.5"):
+        assert select(configs, parse_only([f"loss_kwargs={{min_q_weight: {spelling}}}"])) == configs
+    assert select(configs, parse_only(["loss_kwargs={min_q_weight: 5e-2}"])) == []
+
+
+def test_a_runs_threads_are_its_share_of_the_runs_asked_for_not_of_those_left(monkeypatch, tmp_path):
+    # --parallel 2 on 2 cores resuming one run: it trained at 2 threads, where its earlier rows and
+    # the time limit's estimate are at 1
+    import torchrl_duq.sweep as sweep
+
+    seen = []
+
+    def run_processes(jobs, n, admit=None):
+        seen.append((n, {args[1] for _, args in jobs}))
+        return iter(())
+
+    monkeypatch.setattr(sweep.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(sweep, "_run_processes", run_processes)
+    (config,) = expand_grid({"out_dir": str(tmp_path), "grid": {"seed": [0]}})
+    run_sweep([config], parallel=2, progress=False)
+    run_sweep([config], progress=False)  # the default: a run per core
+    assert seen == [(1, {1}), (1, {1})]
+
+
 class TestRun:
     def test_local_runs_then_skips(self, tmp_path, hopper_file):
         configs = expand_grid(tiny_grid(tmp_path, hopper_file))
@@ -460,6 +494,20 @@ class TestRun:
         failed, done = records[str(bad.dir)], records[str(good.dir)]
         assert failed["status"] == "failed" and "RunFileError" in failed["error"] and "evals.jsonl line 2" in failed["error"]
         assert done["status"] == "done" and bad.evals.read_text() == conflict
+
+    def test_a_damaged_file_beside_a_checkpoint_is_listed_unreadable(self, tmp_path, hopper_file):
+        # a checkpoint made the run "interrupted" before either file was read (--dry-run said so,
+        # where the README says "unreadable"); an intact checkpoint still reads as interrupted
+        from torchrl_duq import sweep
+
+        configs = expand_grid(tiny_grid(tmp_path, hopper_file, algo=["td3bc"], seed=[0, 1, 2]))
+        cut, garbage, intact = (RunFiles(cfg.run_dir()) for cfg in configs)
+        for files in (cut, garbage, intact):
+            files.write_evals([{"step": 10, "score_mean": 1.0, "updates_per_s": 10.0}])
+            files.save_checkpoint({"step": 10})
+        cut.evals.write_text(cut.evals.read_text() + '{"step": 20, "sco')  # a line cut short
+        garbage.checkpoint.write_bytes(b"garbage")
+        assert [sweep._status(cfg) for cfg in configs] == ["unreadable", "unreadable", "interrupted"]
 
     def test_a_ray_task_runs_in_the_drivers_folder(self, tmp_path, monkeypatch):
         # a task runs in its worker's own folder, where the grid's relative out_dir and dataset

@@ -324,10 +324,26 @@ def _read_status(cfg: TrainConfig) -> str:
     if standing == "stale":
         return "mismatch"  # run, it fails naming the settings that changed
     files = RunFiles(cfg.run_dir())
+    # what the run will read, read now, so that a damaged file is listed unreadable (RunFileError),
+    # not interrupted: its rows, and its checkpoint where that is not an intact zip (torch.save's)
+    files.read_evals()
+    if files.checkpoint.exists() and not _intact_zip(files.checkpoint):
+        files.load_checkpoint()  # (a checkpoint torch still reads is one)
     # a run finished at a smaller budget continues from its checkpoint
     if files.read_result() is not None:
         return "interrupted" if files.checkpoint.exists() else "restart"
     return files.status()
+
+
+def _intact_zip(path: Path) -> bool:
+    # every member's CRC checks (a cut or overwritten torch.save file fails), without unpickling
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return archive.testzip() is None
+    except (OSError, zipfile.BadZipFile):
+        return False
 
 
 def _die_with_parent() -> None:
@@ -673,9 +689,13 @@ def run_sweep(
     if backend == "local" and parallel is None and any(c.device.startswith("cuda") for c in todo):
         parallel = 1  # not one run per core on one GPU; --parallel says how many share it
     if backend == "local":
-        # threads given alone: as many runs side by side as their threads fit in the cores
-        parallel = max(1, min(parallel or max(1, cores // (threads or 1)), len(todo) or 1))
-        threads = threads or max(1, cores // parallel)
+        # threads given alone: as many runs side by side as their threads fit in the cores. Each
+        # run's share is of the runs asked for side by side, not of those left: a lone run resumed
+        # by `--parallel 2` trained at 2 threads, against its earlier rows' 1 (other numbers, and
+        # the time limit's estimate judged it by 1-thread rows)
+        asked = parallel or max(1, cores // (threads or 1))
+        threads = threads or max(1, cores // asked)
+        parallel = max(1, min(asked, len(todo) or 1))
         if parallel * threads > cores:
             warnings.warn(f"{parallel} runs side by side at {threads} torch threads each take {parallel * threads} "
                           f"threads on {cores} cores: they slow each other, and their timed rows with them. "

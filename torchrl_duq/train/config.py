@@ -26,14 +26,19 @@ ALGOS: dict[str, tuple[float, float]] = {
 
 
 def yaml_number(value: Any) -> Any:
-    """``value`` as a float if it is a string that spells one, else unchanged.
+    """``value`` as a float if it is a string that spells one, else unchanged; a dict's values
+    and a list's items read so too.
 
     YAML 1.1 (PyYAML) reads ``1e-4`` as a string: it needs a dot (``1.0e-4``) to be a float.
 
     Examples:
-        >>> yaml_number("1e-4"), yaml_number("cql"), yaml_number(3)
-        (0.0001, 'cql', 3)
+        >>> yaml_number("1e-4"), yaml_number("cql"), yaml_number(3), yaml_number({"min_q_weight": "5e-1"})
+        (0.0001, 'cql', 3, {'min_q_weight': 0.5})
     """
+    if isinstance(value, dict):  # a grid's loss_kwargs, matched or selected as the config reads them
+        return {k: yaml_number(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(yaml_number(v) for v in value)
     if isinstance(value, str):
         try:
             return float(value)
