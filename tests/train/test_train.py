@@ -1077,6 +1077,7 @@ def test_learning_rates():
         ("vae_hidden", (256, -1), r"vae_hidden must be positive layer widths"),
         ("loss_kwargs", [1], r"loss_kwargs must be a mapping"),  # "'list' object is not a mapping"
         ("logger", "mlfow", r"logger must be one of \['', 'csv', .*got 'mlfow'"),
+        ("seed", -1, r"seed must be >= 0, got -1"),  # a grid's -1 trained into seed-1/ (--seed refused it)
     ],
 )
 def test_bad_values_are_named_before_anything_runs(field, value, match):

@@ -250,6 +250,8 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.checkpoint_interval must be >= 0 (0: at evaluations only), got {self.checkpoint_interval}."
             )
+        if self.seed < 0:  # as the command line's --seed: a grid's -1 trained into seed-1/
+            raise ValueError(f"TrainConfig.seed must be >= 0, got {self.seed}.")
         return dataclasses.replace(
             self,
             env=env,
