@@ -219,8 +219,13 @@ class TestSelect:
         lines = capsys.readouterr().out.splitlines()
         assert lines == [f"new          {tmp_path}/hopper/sac-original/seed0",
                          f"restart      {tmp_path}/hopper/sac-original/seed1", "2 runs"]
-        with pytest.raises(ValueError, match="No run of .* matches --only algo=iql"):
+        with pytest.raises(ValueError, match=r"--only algo: no run of .* has algo 'iql'; its runs' values: \"cql\", \"sac\""):
             main(["sweep", str(grid), "--dry-run", "--only", "algo=iql"])
+        # a typo beside a value that matches: sac alone was swept, without a word
+        with pytest.raises(ValueError, match=r"--only algo: no run of .* has algo 'sacc'"):
+            main(["sweep", str(grid), "--dry-run", "--only", "algo=sac,sacc"])
+        with pytest.raises(ValueError, match=r"--only seed: no run of .* has seed 2 or 3; its runs' values: 0, 1"):
+            main(["sweep", str(grid), "--dry-run", "--only", "seed=0,2,3"])
         # a run another process trains now is listed as running, by the pid its lock names
         from torchrl_duq.train.loop import run_lock
 

@@ -808,7 +808,16 @@ def _duration_argument(text: str) -> float:
 
 def run(args: argparse.Namespace) -> int:
     grid = expand_grid(load_grid(args.grid))
-    configs = select(grid, parse_only(args.only))
+    only = parse_only(args.only)
+    for name, values in only.items():
+        # a value no run of the grid takes is a typo, which the others' matches would hide
+        # (--only algo=sac,sacc ran sac alone, without a word)
+        missing = [value for value in values if not select(grid, {name: [value]})]
+        if missing:
+            taken = sorted({json.dumps(_jsonable(cfg.to_dict()[name])) for cfg in grid})
+            raise ValueError(f"--only {name}: no run of {args.grid} has {name} "
+                             f"{' or '.join(map(repr, missing))}; its runs' values: {', '.join(taken)}.")
+    configs = select(grid, only)
     if getattr(args, "device", None):
         configs = [dataclasses.replace(cfg, device=args.device).validate() for cfg in configs]
     if not configs:
