@@ -110,6 +110,21 @@ def test_console_reports_a_locked_run_in_one_line(monkeypatch, capsys):
     assert capsys.readouterr().err.startswith("torchrl-duq train: error: RunLockedError: runs/x is being trained")
 
 
+def test_duq_options_without_duq_are_said_before_the_run(monkeypatch, capsys):
+    # --n-clusters 2048 without --duq trained on the original reward, without a word
+    import torchrl_duq.train.loop as loop
+
+    trained = []
+    monkeypatch.setattr(loop, "train", lambda cfg: trained.append(cfg) or {"steps": 1})
+    assert cli.main(["train", "--n-clusters", "2048", "--sigmoid-range", "-25", "10", "--out-dir", "/nonexistent"]) == 0
+    err = capsys.readouterr().err
+    assert "--n-clusters, --sigmoid-range have no effect without --duq: this run trains on the original reward" in err
+    assert [cfg.duq for cfg in trained] == [False]
+    for argv in (["train", "--duq", "--n-clusters", "2048"], ["train", "--n-clusters", "1024"]):  # read, or the default
+        assert cli.main([*argv, "--out-dir", "/nonexistent"]) == 0
+        assert "no effect without --duq" not in capsys.readouterr().err
+
+
 def test_bad_numbers_and_json_are_refused_by_the_parser_naming_the_flag(capsys, tmp_path, monkeypatch):
     # they went through to a traceback (torch.set_num_threads(-1)), a run of every grid point that
     # failed, or a minute of rollout before the refusal

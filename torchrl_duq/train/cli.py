@@ -14,7 +14,7 @@ import sys
 from torchrl_duq._argtypes import json_object, non_negative_int, positive_int
 from torchrl_duq.train.config import ALGOS, TrainConfig
 
-__all__ = ["add_arguments", "config_from_args", "run"]
+__all__ = ["add_arguments", "config_from_args", "ignored_duq_options", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -98,10 +98,35 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig.from_dict({k: v for k, v in vars(args).items() if k in names})
 
 
+#: the options only a DUQ run reads, as the command line spells them
+DUQ_OPTIONS = {"n_clusters": "--n-clusters", "sigmoid_range": "--sigmoid-range", "weight_on": "--weight-on",
+               "reward_scale_on": "--reward-scale-on"}
+
+
+def ignored_duq_options(cfg: TrainConfig) -> list[str]:
+    """The DUQ options a run without DUQ was given other values of than their defaults: it reads none.
+
+    Examples:
+        >>> ignored_duq_options(TrainConfig(n_clusters=2048)), ignored_duq_options(TrainConfig(duq=True, n_clusters=2048))
+        (['--n-clusters'], [])
+    """
+    if cfg.duq:
+        return []
+    def value(v):  # a range as a list (from JSON) or a tuple alike
+        return tuple(v) if isinstance(v, (list, tuple)) else v
+
+    defaults = TrainConfig()
+    return [flag for name, flag in DUQ_OPTIONS.items() if value(getattr(cfg, name)) != value(getattr(defaults, name))]
+
+
 def run(args: argparse.Namespace) -> int:
     from torchrl_duq.train.loop import RunFiles, train
 
     cfg = config_from_args(args).validate()  # env filled in: train() and run_dir() read no file's record again
+    ignored = ignored_duq_options(cfg)
+    if ignored:  # (--duq forgotten?) said before the run, which trains on the original reward
+        print(f"torchrl-duq train: {', '.join(ignored)} {'has' if len(ignored) == 1 else 'have'} no effect without "
+              "--duq: this run trains on the original reward.", file=sys.stderr)
     finished = RunFiles(cfg.run_dir()).finished_result(cfg.steps)
     result = train(cfg)
     if finished is not None:  # nothing trained: say so, beside the result it reprints
