@@ -60,6 +60,10 @@ class TestExpand:
             "list.yaml": ("- grid: {seed: [0]}\n", r"list.yaml holds list \[\{'grid'"),
             "bad.yaml": ("grid: {seed: [0\n", r"bad.yaml is not valid YAML \("),
             "bad.json": ('{"grid": ', r"bad.json is not valid JSON \("),
+            # a key given twice: PyYAML and json kept the last without a word
+            "twice.yaml": ("grid:\n  seed: [0, 1, 2]\n  algo: [sac]\n  seed: [0]\n",
+                           r"twice.yaml is not valid YAML \(.*'seed' is given twice in one mapping: keep one"),
+            "twice.json": ('{"grid": {"seed": [0, 1, 2], "seed": [0]}}', r"twice.json gives \['seed'\] twice in one object"),
         }
         for name, (text, message) in cases.items():
             (tmp_path / name).write_text(text)

@@ -48,6 +48,24 @@ __all__ = ["expand_grid", "expected_seconds", "load_grid", "measured_speeds", "p
 _FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 
 
+def _unique_key_loader():
+    # PyYAML keeps the last of a key given twice (seed: [0] ... seed: [1]) without a word
+    import yaml
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        def construct_mapping(self, node, deep=False):
+            seen = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=deep)
+                if key in seen:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"{key!r} is given twice in one mapping: keep one", key_node.start_mark)
+                seen.add(key)
+            return super().construct_mapping(node, deep=deep)
+
+    return UniqueKeyLoader
+
+
 def load_grid(path: str | Path) -> dict:
     r"""Reads a grid file (YAML, or JSON by its ``.json`` suffix).
 
@@ -63,15 +81,22 @@ def load_grid(path: str | Path) -> dict:
         raise FileNotFoundError(f"No grid file at {path}.")
     text = path.read_text()
     if path.suffix == ".json":
+        def unique(pairs):
+            keys = [k for k, _ in pairs]
+            twice = sorted({k for k in keys if keys.count(k) > 1})
+            if twice:
+                raise ValueError(f"{path} gives {twice} twice in one object: keep one of each.")
+            return dict(pairs)
+
         try:
-            spec = json.loads(text)
+            spec = json.loads(text, object_pairs_hook=unique)
         except json.JSONDecodeError as err:
             raise ValueError(f"{path} is not valid JSON ({err}).") from None
     else:
         import yaml
 
         try:
-            spec = yaml.safe_load(text)
+            spec = yaml.load(text, Loader=_unique_key_loader())  # noqa: S506 (a SafeLoader)
         except yaml.YAMLError as err:
             raise ValueError(f"{path} is not valid YAML ({err}).") from None
     if not isinstance(spec, dict):
