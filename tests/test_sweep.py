@@ -69,6 +69,9 @@ class TestExpand:
             (tmp_path / name).write_text(text)
             with pytest.raises(ValueError, match=message):
                 load_grid(tmp_path / name)
+        with pytest.raises(ValueError, match=r"The grid gives out_dir twice, 'a' at the top and 'b' in base: keep one"):
+            expand_grid({"out_dir": "a", "base": {"out_dir": "b"}, "grid": {"seed": [0]}})  # the top won, unsaid
+        assert {c.out_dir for c in expand_grid({"out_dir": "a", "base": {"out_dir": "a"}, "grid": {"seed": [0]}})} == {"a"}
         with pytest.raises(ValueError, match=r"The grid's base must be a mapping of TrainConfig fields, e.g. base: "
                                              r"\{steps: 50000\}; got \[\{'steps': 10\}\]"):
             expand_grid({"base": [{"steps": 10}], "grid": {"seed": [0]}})

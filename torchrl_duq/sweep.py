@@ -159,6 +159,9 @@ def expand_grid(spec: dict) -> list[TrainConfig]:
         _check_fields(rule["match"], f"overrides[{i}].match")
         _check_fields(rule["set"], f"overrides[{i}].set")
     if "out_dir" in spec:
+        if "out_dir" in base and base["out_dir"] != spec["out_dir"]:
+            raise ValueError(f"The grid gives out_dir twice, {spec['out_dir']!r} at the top and {base['out_dir']!r} in "
+                             "base: keep one.")
         base["out_dir"] = spec["out_dir"]
     for name, values in grid.items():
         if not isinstance(values, list) or not values:
