@@ -382,7 +382,7 @@ def test_files_the_reader_cannot_trust_are_refused_and_left_as_they_were(tmp_pat
     path = _raw_d4rl(tmp_path / "episode.hdf5", **arrays, episode=np.zeros(n, np.int64))
     before = path.read_bytes()
     with pytest.raises(DatasetError, match=r"'episode' column does not number the episodes .*row 3: 0, where "
-                       r"the flags give 1.*Write the file again without the column"):
+                       r"the flags give 1\).*It would join rows across an episode end: write the file again without the column"):
         load_dataset(path, env="hopper")
     assert path.read_bytes() == before
     # the same rows numbered by the flags load as D4RL's rule says

@@ -176,15 +176,10 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
     if not lengths["observations"]:
         raise DatasetError(f"write_d4rl({path}): no transitions to write.")
     _check_next_shape(f"write_d4rl({path})", arrays, " Nothing was written.")
-    mismatch = _episode_column_mismatch(arrays)
-    if mismatch is not None:
-        row, got, expected = mismatch
-        raise DatasetError(
-            f"write_d4rl({path}): the 'episode' column does not number the episodes its terminals and "
-            f"timeouts delimit (row {row}: {got}, where the flags give {expected}; transitions joined "
-            "from several files each numbered from 0?). Drop the column (the reader numbers episodes "
-            "from the flags) or renumber it. Nothing was written."
-        )
+    _check_episode_column(
+        f"write_d4rl({path})", arrays, "; transitions joined from several files each numbered from 0?",
+        "Drop the column (the reader numbers episodes from the flags) or renumber it. Nothing was written.",
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")  # (x.hdf5 and x.h5 apart)
     try:
@@ -212,21 +207,23 @@ def _episodes_of(ends: np.ndarray) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(ends[:-1])]).astype(np.int64)
 
 
-def _episode_column_mismatch(arrays: dict[str, np.ndarray]) -> tuple[int, int, int] | None:
-    """Where an ``episode`` column, which read_d4rl trusts over the flags, does not number the flags'
-    episodes (it steps by one right after each terminal or timeout row, and nowhere else): the first
-    such row, its id and the flags' id; ``None`` where it does, or there is no column."""
+def _check_episode_column(where: str | Path, arrays: dict[str, np.ndarray], cause: str, fix: str) -> None:
+    """An ``episode`` column, which read_d4rl trusts over the flags, must number the flags' episodes:
+    it steps by one right after each terminal or timeout row, and nowhere else."""
     if "episode" not in arrays:
-        return None
+        return
     episode = np.asarray(arrays["episode"]).reshape(-1)
     if len(episode) == 0:
-        return None
+        return
     ends = np.asarray(arrays["terminals"]).reshape(-1).astype(bool) | np.asarray(arrays["timeouts"]).reshape(-1).astype(bool)
     expected = episode[0] + _episodes_of(ends)
     if np.array_equal(episode, expected):
-        return None
+        return
     row = int(np.flatnonzero(episode != expected)[0])
-    return row, int(episode[row]), int(expected[row])
+    raise DatasetError(
+        f"{where}: the 'episode' column does not number the episodes its terminals and timeouts delimit "
+        f"(row {row}: {int(episode[row])}, where the flags give {int(expected[row])}{cause}). {fix}"
+    )
 
 
 def _check_next_shape(path: str | Path, arrays: dict[str, np.ndarray], then: str) -> None:
@@ -326,17 +323,12 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     if "timeouts" not in out:
         out["timeouts"] = count_timeouts(out["terminals"], max_episode_steps)
     out["timeouts"] = out["timeouts"].astype(bool)
-    mismatch = _episode_column_mismatch(out)
-    if mismatch is not None:
-        # trusted, it would join rows across an episode end (and, without next_observations, take
-        # the next episode's first state for a timeout's next state)
-        row, got, expected = mismatch
-        raise DatasetError(
-            f"{path}: its 'episode' column does not number the episodes its terminals and timeouts "
-            f"delimit (row {row}: {got}, where the flags give {expected}), so it would join rows across "
-            "an episode end. Write the file again without the column (the reader then numbers episodes "
-            "from the flags; write_d4rl refuses such a column) or renumber it."
-        )
+    # trusted, the column would join rows across an episode end (and, without next_observations,
+    # take the next episode's first state for a timeout's next state)
+    _check_episode_column(
+        path, out, "", "It would join rows across an episode end: write the file again without the column (the "
+        "reader then numbers episodes from the flags; write_d4rl refuses such a column) or renumber it.",
+    )
     if "next_observations" not in out and max_episode_steps is not None:
         # timeouts recorded, but not every one (some of D4RL's v1 files record none, D4RL issue
         # #86): a run longer than the time limit holds several episodes, and the next row of its
