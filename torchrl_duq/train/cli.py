@@ -112,6 +112,7 @@ def ignored_duq_options(cfg: TrainConfig) -> list[str]:
     """
     if cfg.duq:
         return []
+
     def value(v):  # a range as a list (from JSON) or a tuple alike
         return tuple(v) if isinstance(v, (list, tuple)) else v
 
