@@ -1077,13 +1077,14 @@ def _multiplier_reading(runs: list[dict]) -> list[str]:
             f"datasets."]
 
 
-def _fixed_alpha_reading(finished: list[dict], scores: dict, grids=()) -> list[str]:
-    """The final scores of CQL with α' fixed (``with_lagrange: false``) in ``grids`` whose runs are
-    not on this page (its diagnostic grid has a page of its own), beside this page's CQL."""
+def _fixed_alpha_reading(finished: list[dict], scores: dict, grid_runs: dict | None = None) -> list[str]:
+    """The final scores of CQL with α' fixed (``with_lagrange: false``) in the grids' runs
+    (``grid_runs``: each grid's, by its path) that are not on this page (its diagnostic grid has a
+    page of its own), beside this page's CQL."""
     here = {Path(run["dir"]).resolve() for run in finished}
     ends, where = defaultdict(list), []
-    for grid in grids:
-        for run in _current(collect_grid_runs(grid)):
+    for grid, runs in (grid_runs or {}).items():
+        for run in runs:
             cfg = run["config"]
             if (run["result"] is None or Path(run["dir"]).resolve() in here or cfg["algo"] != "cql"
                     or (cfg.get("loss_kwargs") or {}).get("with_lagrange", True)):
@@ -1366,9 +1367,9 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
         row["other_files"] = (row["algo"], row["env"], row["reward"]) in other_files
     # a sweep setting may point at Table 1's own runs (grid_clusters.yaml): count each run once; the
     # grids' runs elsewhere (a diagnostic grid's, which the reading quotes) are the page's too
-    grid_runs = [r for grid in grids for r in _current(collect_grid_runs(grid))]
+    grid_runs = {grid: _current(collect_grid_runs(grid)) for grid in grids}  # read once, for the count and the reading
     all_runs = list({Path(run["dir"]).resolve(): run
-                     for run in [*runs, *(r for sweep in sweeps for r in sweep), *grid_runs]}.values())
+                     for run in [*runs, *(r for sweep in sweeps for r in sweep), *(r for g in grid_runs.values() for r in g)]}.values())
     file_decimals = _page_decimals(runs, sweeps)  # one way to print each file, wherever the page names it
     versions = defaultdict(int)
     for run in all_runs:
@@ -1490,7 +1491,7 @@ def readme(runs: list[dict], *, sweeps: Sequence[list[dict]] = (), grids=(), com
     if curve_envs:
         parts.append("## Learning curves\n")
         parts += [f"![{env}](curves_{env}.png)\n" for env in curve_envs]
-    extra = _level_reading(finished, scores) + _multiplier_reading(finished) + _fixed_alpha_reading(finished, scores, grids)
+    extra = _level_reading(finished, scores) + _multiplier_reading(finished) + _fixed_alpha_reading(finished, scores, grid_runs)
     extra += _reward_scale_reading(finished)
     extra += [line for sweep in sweeps for line in _sweep_reading(list(sweep), scores, finished)]
     extra += _restart_reading(all_runs)

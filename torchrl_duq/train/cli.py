@@ -98,11 +98,6 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig.from_dict({k: v for k, v in vars(args).items() if k in names})
 
 
-#: the options only a DUQ run reads, as the command line spells them
-DUQ_OPTIONS = {"n_clusters": "--n-clusters", "sigmoid_range": "--sigmoid-range", "weight_on": "--weight-on",
-               "reward_scale_on": "--reward-scale-on"}
-
-
 def ignored_duq_options(cfg: TrainConfig) -> list[str]:
     """The DUQ options a run without DUQ was given other values of than their defaults: it reads none.
 
@@ -117,7 +112,8 @@ def ignored_duq_options(cfg: TrainConfig) -> list[str]:
         return tuple(v) if isinstance(v, (list, tuple)) else v
 
     defaults = TrainConfig()
-    return [flag for name, flag in DUQ_OPTIONS.items() if value(getattr(cfg, name)) != value(getattr(defaults, name))]
+    return ["--" + name.replace("_", "-") for name in sorted(TrainConfig.DUQ_FIELDS)
+            if value(getattr(cfg, name)) != value(getattr(defaults, name))]
 
 
 def run(args: argparse.Namespace) -> int:

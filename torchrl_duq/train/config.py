@@ -338,7 +338,7 @@ class TrainConfig:
             elif f.type in ("int", "int | None") and f.name in data:
                 data[f.name] = _whole_number(value)
         if isinstance(data.get("loss_kwargs"), dict):  # a grid's {"alpha": 1e-4} too
-            data["loss_kwargs"] = {k: yaml_number(v) for k, v in data["loss_kwargs"].items()}
+            data["loss_kwargs"] = yaml_number(data["loss_kwargs"])
         for key in SEQUENCE_FIELDS:
             if isinstance(data.get(key), (list, tuple)):  # JSON's lists; anything else validate() names
                 data[key] = tuple(_whole_number(v) if key != "sigmoid_range" else v for v in data[key])
