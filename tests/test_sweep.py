@@ -1,6 +1,7 @@
 import dataclasses
 import json
 import os
+import re
 import socket
 import warnings
 
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 from torchrl_duq.sweep import expand_grid, load_grid, parse_only, run_sweep, select
-from torchrl_duq.train import RunFiles
+from torchrl_duq.train import RunFiles, TrainConfig
 
 
 @pytest.fixture(scope="module")
@@ -130,6 +131,23 @@ class TestExpand:
         assert [(c.algo, c.steps == 10, c.state_norm) for c in runs] == [("td3bc", True, None), ("sac", False, None)]
         assert [c.algo for c in select(runs, {"state_norm": [True]})] == ["td3bc"]
         assert [c.algo for c in select(runs, {"state_norm": [None]})] == ["td3bc", "sac"]
+
+    def test_a_learning_rate_left_to_the_algorithm_matches_as_it_trains(self, tmp_path, capsys):
+        # actor_lr: null is the paper's rate (CQL 1e-4, BCQ 1e-3): --only and a resume read it so
+        runs = expand_grid({"grid": {"algo": ["cql", "bcq", "sac"]}})
+        assert [c.algo for c in select(runs, {"actor_lr": [1e-4]})] == ["cql"]
+        assert [c.algo for c in select(runs, {"critic_lr": [1e-3]})] == ["bcq"]
+        assert [c.algo for c in select(runs, {"actor_lr": [None]})] == ["cql", "bcq", "sac"]
+        assert TrainConfig(algo="cql").differences(TrainConfig(algo="cql", actor_lr=1e-4).to_dict()) == {}
+        assert TrainConfig(algo="cql").differences(TrainConfig(algo="cql", actor_lr=3e-4).to_dict()) == {
+            "actor_lr": (3e-4, 1e-4)}
+        # a rate no run trains with names the rates they do
+        grid = tmp_path / "grid.yaml"
+        grid.write_text(f"out_dir: {tmp_path / 'runs'}\ngrid:\n  algo: [cql, bcq]\n")
+        from torchrl_duq.cli import main
+
+        with pytest.raises(ValueError, match=r"no run of .*grid.yaml has actor_lr 0.0005; its runs' values: 0.0001, 0.001\."):
+            main(["sweep", str(grid), "--only", "actor_lr=5e-4", "--dry-run"])
 
     def test_ray_refusals_and_warnings_come_before_any_run_file_is_read(self, tmp_path, monkeypatch):
         import torchrl_duq.sweep as sweep
@@ -683,8 +701,9 @@ class TestTimeLimit:
                             speeds={"sac": 1.0, "td3bc": 100.0})
         by_algo = {r["run"].split("/")[-2].split("-")[0]: r for r in records}
         assert by_algo["td3bc"]["status"] == "done" and by_algo["sac"]["status"] == "deferred"
-        assert by_algo["sac"]["error"] == ("expected to need 0.0 h (20 steps at 1.0 updates/s), "
-                                           "0.0 h of the time limit left")
+        # in seconds, where hours to 0.1 read "0.0 h" on both sides
+        assert re.fullmatch(r"expected to need 22 s \(20 steps at 1\.00 updates/s\), 1[0-5] s of the time limit left",
+                            by_algo["sac"]["error"]), by_algo["sac"]["error"]
         assert RunFiles(configs[0].run_dir()).status() == "new" and not configs[0].run_dir().exists()
         # a run of unmeasured speed is not held back
         (record,) = run_sweep(configs[:1], parallel=1, threads=1, progress=False, time_limit=15.0, speeds={})
@@ -861,7 +880,7 @@ class TestTimeLimit:
         assert main(["sweep", str(grid), "--time-limit", "30m"]) == 0
         out = capsys.readouterr().out.splitlines()
         assert "0 done, 0 already finished, 0 being trained by another process, 0 failed, 2 left for next time (--time-limit)" in out
-        assert f"deferred {tmp_path}/runs/hopper/cql-original/seed1: expected to need 1.0 h (36,000 steps at 11.0 updates/s), 0.5 h of the time limit left" in out
+        assert f"deferred {tmp_path}/runs/hopper/cql-original/seed1: expected to need 1.0 h (36,000 steps at 11.0 updates/s), 30 min of the time limit left" in out
 
 
 def test_records_come_back_in_the_grids_order_whatever_order_the_runs_finish_in(tmp_path, monkeypatch):

@@ -32,6 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from torchrl_duq.envs import ENVS
+from torchrl_duq.sweep import speed_text
 from torchrl_duq.train.config import TrainConfig, _resolved
 
 __all__ = [
@@ -662,8 +663,7 @@ def _work_left(status: dict, speeds: dict[str, float]) -> str:
         text = f"{ALGO_NAMES.get(algo, algo)} {steps:,} steps"
         if algo in speeds:
             # the speed to the digits the hours were computed with (4.96, not 5.0, for 48.2 h)
-            speed = f"{speeds[algo]:.2f}" if speeds[algo] < 10 else f"{speeds[algo]:.1f}"
-            text += f" ≈ {steps / speeds[algo] / 3600:.1f} CPU-hours of updates at {speed} updates/s"
+            text += f" ≈ {steps / speeds[algo] / 3600:.1f} CPU-hours of updates at {speed_text(speeds[algo])} updates/s"
         else:
             text += " (no speed measured yet)"
         parts.append(text)

@@ -42,8 +42,8 @@ from typing import Any, Callable, NamedTuple
 from torchrl_duq._argtypes import positive_int
 from torchrl_duq.train.config import SEQUENCE_FIELDS, TrainConfig, _resolved, yaml_number
 
-__all__ = ["expand_grid", "expected_seconds", "load_grid", "measured_speeds", "parse_duration", "parse_only", "run_standing",
-           "run_sweep", "select"]
+__all__ = ["duration_text", "expand_grid", "expected_seconds", "load_grid", "measured_speeds", "parse_duration", "parse_only",
+           "run_standing", "run_sweep", "select", "speed_text"]
 
 _FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 
@@ -749,8 +749,8 @@ def run_sweep(
                 if need <= left:
                     return None
                 return {"run": str(cfg.run_dir()), "status": "deferred",
-                        "error": f"expected to need {need / 3600:.1f} h ({_steps_left(cfg):,} steps at "
-                                 f"{known[cfg.algo]:.1f} updates/s), {max(left, 0.0) / 3600:.1f} h of the time limit left"}
+                        "error": f"expected to need {duration_text(need)} ({_steps_left(cfg):,} steps at "
+                                 f"{speed_text(known[cfg.algo])} updates/s), {duration_text(left)} of the time limit left"}
 
         for index, record, exitcode in _run_processes(jobs, parallel, admit):
             if record is None:
@@ -810,6 +810,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def duration_text(seconds: float) -> str:
+    """A time as the sweep's messages give it: hours to 0.1 from one hour, else minutes or seconds.
+
+    Examples:
+        >>> [duration_text(s) for s in (7560.0, 3600.0, 740.0, 22.4, -3.0)]
+        ['2.1 h', '1.0 h', '12 min', '22 s', '0 s']
+    """
+    seconds = max(seconds, 0.0)
+    if seconds >= 3600:
+        return f"{seconds / 3600:.1f} h"
+    if seconds >= 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds:.0f} s"
+
+
+def speed_text(updates_per_s: float) -> str:
+    """A speed to the digits a time computed from it needs: 4.69, not 4.7, below 10 updates/s.
+
+    Examples:
+        >>> [speed_text(v) for v in (4.694, 0.051, 12.34)]
+        ['4.69', '0.05', '12.3']
+    """
+    return f"{updates_per_s:.2f}" if updates_per_s < 10 else f"{updates_per_s:.1f}"
+
+
 def parse_duration(text: str) -> float:
     """Seconds in ``"2h30m"``, ``"150m"``, ``"1.5h"``, ``"90s"`` or plain seconds (``"5400"``).
 
@@ -842,7 +867,8 @@ def run(args: argparse.Namespace) -> int:
         # (--only algo=sac,sacc ran sac alone, without a word)
         missing = [value for value in values if not select(grid, {name: [value]})]
         if missing:
-            taken = sorted({json.dumps(_jsonable(cfg.to_dict()[name])) for cfg in grid})
+            # as the runs train: a learning rate left to the algorithm (null) is its paper's
+            taken = sorted({json.dumps(_jsonable(_resolved(cfg.to_dict())[name])) for cfg in grid})
             raise ValueError(f"--only {name}: no run of {args.grid} has {name} "
                              f"{' or '.join(map(repr, missing))}; its runs' values: {', '.join(taken)}.")
     configs = select(grid, only)
@@ -870,7 +896,7 @@ def run(args: argparse.Namespace) -> int:
         for cfg, status in zip(configs, statuses):
             need = expected_seconds(cfg, speeds) if status not in ("finished", "mismatch", "unreadable") else None
             holder = lock_holder(cfg.run_dir()) if status != "finished" else None
-            line = f"{'running' if holder else status:12s} {cfg.run_dir()}" + (f"  ~{need / 3600:.1f} h" if need is not None else "")
+            line = f"{'running' if holder else status:12s} {cfg.run_dir()}" + (f"  ~{duration_text(need)}" if need is not None else "")
             print(line + (f"  (being trained by pid {holder['pid']})" if holder else ""))
         print(f"{len(configs)} runs")
         return 0

@@ -527,11 +527,15 @@ def _typed(config: TrainConfig) -> dict[str, Any]:
 
 
 def _resolved(config: dict[str, Any]) -> dict[str, Any]:
-    # the preprocessing fields with None replaced by what the algorithm's paper does
+    # the fields whose None stands for the algorithm's paper (the preprocessing, the learning
+    # rates) with None replaced by what that paper does
     out = dict(config)
     for name, algos in TrainConfig.PAPER_PREPROCESSING.items():
         if out.get(name) is None:
             out[name] = out.get("algo") in algos
+    for name, paper in zip(("actor_lr", "critic_lr"), ALGOS.get(out.get("algo"), (None, None))):
+        if out.get(name) is None:
+            out[name] = paper
     return out
 
 
