@@ -904,6 +904,54 @@ def test_read_minari_names_what_is_wrong(tmp_path, d4rl_file, minari_dir):
         read_minari(minari_with(shorten("episode_1", "rewards")))
 
 
+def test_flags_other_than_0_and_1_are_refused_by_readers_and_writers(tmp_path, d4rl_file, minari_dir, episodes):
+    # as a bool a NaN or a 0.5 reads as true: an episode end that the data never had
+    from torchrl_duq.data.formats import minari_data_file, read_d4rl, read_minari
+
+    tr = episodes_to_transitions(episodes)
+    n = len(tr["rewards"])
+    ends = tr["terminals"].astype(np.float32)
+    nan = ends.copy()
+    nan[[3, 9]] = np.nan
+    path = _raw_d4rl(tmp_path / "nan.hdf5", **dict(tr, terminals=nan))
+    before = path.read_bytes()
+    with pytest.raises(DatasetError, match=r"nan\.hdf5: terminals holds nan at row 3 \(2 rows hold values other than 0 "
+                       r"and 1\); a flag is true or false, and as a bool this nan would read as True\. Repair the file's terminals\."):
+        read_d4rl(path)
+    assert path.read_bytes() == before
+    half = np.zeros(n, np.float64)
+    half[5] = 0.5
+    with pytest.raises(DatasetError, match=r"timeouts holds 0\.5 at row 5 \(1 rows"):
+        load_dataset(_raw_d4rl(tmp_path / "half.hdf5", **dict(tr, timeouts=half)), env="hopper")
+    # integers 0 and 1 (and float ones, as some D4RL files keep them) are flags
+    arrays, _ = read_d4rl(_raw_d4rl(tmp_path / "int.hdf5", **dict(tr, terminals=tr["terminals"].astype(np.int8))))
+    assert arrays["terminals"].dtype == bool and arrays["terminals"].tolist() == tr["terminals"].tolist()
+    # the writers refuse them before anything is written
+    before = d4rl_file.read_bytes()
+    with pytest.raises(DatasetError, match=r"write_d4rl\(.*\): terminals holds nan at row 3 .* Nothing was written\."):
+        write_d4rl(d4rl_file, dict(tr, terminals=nan))
+    assert d4rl_file.read_bytes() == before
+    twos = [dict(ep, truncations=np.full(len(ep["rewards"]), 2)) for ep in episodes]
+    with pytest.raises(DatasetError, match=r"write_minari\(.*\): episode 0: truncations holds 2 at row 0 \(5 rows .* "
+                       r"Nothing was written\."):
+        write_minari(tmp_path / "minari" / "two-v0", twos, dataset_id="two-v0", observation_space=_box(OBS),
+                     action_space=_box(ACT))
+    assert not (tmp_path / "minari" / "two-v0").exists()
+    # and a Minari file's
+    folder = tmp_path / "bad-minari"
+    data = minari_data_file(folder)
+    data.parent.mkdir(parents=True)
+    data.write_bytes(minari_data_file(minari_dir).read_bytes())
+    with h5py.File(data, "a") as f:
+        values = f["episode_1"]["terminations"][()].astype(np.float32)
+        values[2] = -1.0
+        del f["episode_1"]["terminations"]
+        f["episode_1"]["terminations"] = values
+    with pytest.raises(DatasetError, match=r"main_data\.hdf5: episode_1: terminations holds -1\.0 at row 2 .* "
+                       r"Repair the file's terminations\."):
+        read_minari(folder)
+
+
 def test_column_rewards_are_squeezed_as_d4rl_does(tmp_path, episodes):
     tr = episodes_to_transitions(episodes)
     rb = load_dataset(write_d4rl(tmp_path / "col.hdf5", dict(tr, rewards=tr["rewards"][:, None]), {"env": "hopper"}))

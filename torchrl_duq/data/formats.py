@@ -74,6 +74,10 @@ class DatasetError(ValueError):
         "{path}: next_observations has rows of shape {next_shape} and observations of shape {shape}; "
         "each next state is a state of the same environment, of the same shape."
     )
+    FLAG_VALUES = (
+        "{path}: {name} holds {value!r} at row {row} ({count} rows hold values other than 0 and 1); a flag is "
+        "true or false, and as a bool this {value!r} would read as {as_bool}."
+    )
     NO_TIMEOUTS = (
         "{path} has no 'timeouts' (D4RL's v0 files record none), so where an episode was cut by its "
         "time limit is not in the file. Pass max_episode_steps=1000 (the MuJoCo tasks' limit) to "
@@ -104,8 +108,8 @@ def episodes_to_transitions(episodes: list[dict]) -> dict[str, np.ndarray]:
         (array([1., 2., 3.]), array([0, 0, 0, 1, 1, 1]))
     """
     cat = np.concatenate
-    terminals = cat([e["terminations"] for e in episodes]).astype(bool)
-    timeouts = cat([e["truncations"] for e in episodes]).astype(bool)
+    terminals = _check_flag_values("the episodes", cat([e["terminations"] for e in episodes]), "terminations", "")
+    timeouts = _check_flag_values("the episodes", cat([e["truncations"] for e in episodes]), "truncations", "")
     last = np.cumsum([len(e["rewards"]) for e in episodes]) - 1
     timeouts[last[~terminals[last]]] = True
     return {
@@ -176,6 +180,8 @@ def write_d4rl(path: str | Path, transitions: dict[str, np.ndarray], metadata: d
     if not lengths["observations"]:
         raise DatasetError(f"write_d4rl({path}): no transitions to write.")
     _check_next_shape(f"write_d4rl({path})", arrays, " Nothing was written.")
+    for flag in ("terminals", "timeouts"):
+        _check_flag_values(f"write_d4rl({path})", arrays[flag], flag, " Nothing was written.")
     _check_episode_column(
         f"write_d4rl({path})", arrays, "; transitions joined from several files each numbered from 0?",
         "Drop the column (the reader numbers episodes from the flags) or renumber it. Nothing was written.",
@@ -318,11 +324,9 @@ def read_d4rl(path: str | Path, max_episode_steps: int | None = None) -> tuple[d
     _check_next_shape(path, out, "")
     for flag in ("terminals", "timeouts"):
         if flag in out:
-            out[flag] = _flat_flags(out[flag], flag, path)
-    out["terminals"] = out["terminals"].astype(bool)
+            out[flag] = _check_flag_values(path, _flat_flags(out[flag], flag, path), flag, f" Repair the file's {flag}.")
     if "timeouts" not in out:
         out["timeouts"] = count_timeouts(out["terminals"], max_episode_steps)
-    out["timeouts"] = out["timeouts"].astype(bool)
     # trusted, the column would join rows across an episode end (and, without next_observations,
     # take the next episode's first state for a timeout's next state)
     _check_episode_column(
@@ -491,6 +495,18 @@ def _flat_flags(values: np.ndarray, name: str, path: Path) -> np.ndarray:
     return values
 
 
+def _check_flag_values(where: str | Path, values: np.ndarray, name: str, then: str) -> np.ndarray:
+    # flags stored as numbers (some D4RL files keep float32 terminals) must be 0 or 1: bool() reads
+    # a NaN or a 0.5 as true, an end of episode the data never had
+    if values.dtype != bool:
+        bad = np.flatnonzero(~np.isin(values, (0, 1)))
+        if len(bad):
+            value = values.reshape(-1)[bad[0]].item()
+            raise DatasetError(DatasetError.FLAG_VALUES.format(
+                path=where, name=name, value=value, row=int(bad[0]), count=len(bad), as_bool=bool(value)) + then)
+    return values.astype(bool)
+
+
 def count_timeouts(terminals: np.ndarray, max_episode_steps: int) -> np.ndarray:
     """The time-limit cuts of a file that records none (D4RL's v0 files).
 
@@ -593,7 +609,7 @@ def write_minari(
             f"<root>/{where}, as minari.load_dataset and TorchRL look for it there. Nothing was written."
         )
     for i, ep in enumerate(episodes):  # before anything is written
-        _check_episode(ep, f"write_minari({dataset_dir}): episode {i}")
+        _check_episode(ep, f"write_minari({dataset_dir}): episode {i}", " Nothing was written.")
     if not episodes:
         raise DatasetError(f"write_minari({dataset_dir}): no episodes to write.")
     data_dir.mkdir(parents=True, exist_ok=True)
@@ -707,7 +723,7 @@ def read_minari(dataset_dir: str | Path) -> tuple[dict[str, np.ndarray], dict]:
             if absent:
                 raise DatasetError(f"{h5_path}: {k} lacks {absent}; a Minari episode holds {list(_EPISODE_KEYS)}.")
             ep = {n: _read(h5_path, g[n]) for n in _EPISODE_KEYS}
-            _check_episode(ep, f"{h5_path}: {k}")
+            _check_episode(ep, f"{h5_path}: {k}", " Repair the file's {name}.")
             episodes.append(ep)
     if not episodes:
         raise DatasetError(f"{h5_path} holds no episode_* groups.")
@@ -749,7 +765,7 @@ def _id_ranges(ids: list[int]) -> str:
 _EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
 
 
-def _check_episode(ep: dict, where: str) -> None:
+def _check_episode(ep: dict, where: str, fix: str) -> None:
     # Minari's layout: T + 1 observations, T of everything else. Every length is said: a short
     # rewards array would otherwise read as wrong observations
     names = ("observations", "actions", "rewards", "terminations", "truncations")
@@ -760,6 +776,8 @@ def _check_episode(ep: dict, where: str) -> None:
         raise DatasetError(
             f"{where} has {said}; Minari stores T + 1 observations and T of each other array per episode."
         )
+    for name in ("terminations", "truncations"):
+        _check_flag_values(where, np.asarray(ep[name]), name, fix.format(name=name))
 
 
 def validate_transitions(transitions: dict[str, np.ndarray], env: str, source: str | Path) -> dict[str, np.ndarray]:
