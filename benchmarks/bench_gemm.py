@@ -11,7 +11,9 @@ products (``dY @ W`` and ``dY.T @ X``).
 oneDNN is reached through ``torch.utils.mkldnn`` (``to_mkldnn`` on both operands each call,
 its conversions timed too); it has no autograd, so this measures what a custom autograd
 function around it could gain, not a path the training takes. Variants alternate in timed
-blocks so that a busy neighbour slows both alike.
+blocks so that a busy neighbour slows both alike. Both paths compute in fp32: the script stops
+if their products differ by more than ``RTOL`` of the largest entry (as a path that rounded its
+operands to bf16 would).
 
     python benchmarks/bench_gemm.py --threads 1
 """
@@ -28,6 +30,31 @@ from provenance import provenance
 
 def _onednn_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
     return torch._C._nn.mkldnn_linear(x.to_mkldnn(), w.to_mkldnn(), b.to_mkldnn() if b is not None else None).to_dense()
+
+
+#: the largest |default - oneDNN| allowed, relative to the largest |entry| of the default's product.
+#: At these shapes (a scratch check, not kept) fp32 products differ by ~1e-6 of it (another
+#: summation order), products of bf16-rounded operands by ~2e-3.
+RTOL = 1e-4
+
+
+def difference(default: torch.Tensor, onednn: torch.Tensor, what: str = "the product") -> float:
+    """The largest ``|default - onednn|``; stops the script if it exceeds ``RTOL`` of ``default``'s largest entry.
+
+    Examples:
+        >>> difference(torch.tensor([100.0, -2.0]), torch.tensor([100.001, -2.0]))  # doctest: +ELLIPSIS
+        0.00099...
+        >>> difference(torch.tensor([100.0, -2.0]), torch.tensor([100.1, -2.0]), "forward")
+        Traceback (most recent call last):
+        ...
+        SystemExit: forward: oneDNN's fp32 result differs from the default's by 0.1, more than 0.0001 of its largest entry (100): not the same arithmetic
+    """
+    diff = float((default - onednn).abs().max())
+    scale = float(default.abs().max())
+    if not diff <= RTOL * scale:
+        raise SystemExit(f"{what}: oneDNN's fp32 result differs from the default's by {diff:.2g}, more than {RTOL:g} "
+                         f"of its largest entry ({scale:.3g}): not the same arithmetic")
+    return diff
 
 
 def products(rows: int, width: int = 256):
@@ -57,7 +84,7 @@ def main() -> None:
     for rows in args.rows:
         flop = 2 * rows * 256 * 256
         for name, (default, onednn) in products(rows).items():
-            diff = float((default() - onednn()).abs().max())
+            diff = difference(default(), onednn(), f"{rows} rows, {name}")
             times = {"default": [], "onednn": []}
             for block in range(args.blocks + 1):  # block 0 warms up
                 for variant, fn in (("default", default), ("onednn", onednn)):

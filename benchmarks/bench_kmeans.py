@@ -10,7 +10,8 @@ k-means++ on all points, Lloyd to tol=1e-4: the paper's setup) and
 standardisation, k-means, counts, weights) with its defaults (at most 20 Lloyd
 iterations on a subsample, then 20 on all points), and with ``max_iter=300``,
 which runs to scikit-learn's tolerance. Every line prints seconds, inertia relative to scikit-learn's
-KMeans, and the speed-up over it. ``--weights`` also compares what DUQ makes of each fit: every
+KMeans, and the speed-up over it; every fit's inertia is its centres scored by one function
+(:func:`_inertia`), not each library's own figure. ``--weights`` also compares what DUQ makes of each fit: every
 state's weight W(s) at the paper's range (-10, 25), against the reference fit (scikit-learn's KMeans,
 or ``max_iter=300`` with ``--skip-sklearn``), beside a second seed of our defaults, which
 measures how far two equally good fits differ anyway. Both libraries get the same thread count
@@ -93,12 +94,14 @@ def main() -> None:
 
     weights = {}
 
-    def record(name, seconds, inertia, extra="", centers=None, cpu=None):
+    def record(name, seconds, centers, extra="", cpu=None, compare_weights=True):
+        centers = torch.as_tensor(centers, dtype=torch.float32)
+        inertia = _inertia(states, centers)  # every fit scored alike, after its clock stopped
         rows.append((name, seconds, inertia, extra))
         cpu_s = f" (CPU {cpu:.2f} s)" if cpu is not None else ""
         print(f"{name:38s} {seconds:8.2f} s{cpu_s}  inertia {inertia:.6g} {extra}", flush=True)
-        if args.weights and centers is not None:
-            weights[name] = _state_weights(states, torch.as_tensor(centers, dtype=torch.float32), args.k)
+        if args.weights and compare_weights:
+            weights[name] = _state_weights(states, centers, args.k)
 
     runs = [
         ("DUQTransform.fit (torch, defaults)", {}, 0),  # max_iter=20 per stage
@@ -109,8 +112,9 @@ def main() -> None:
     def ours(label, kwargs, seed, compare_weights=True):
         t0, c0 = time.perf_counter(), time.process_time()
         duq = DUQTransform(n_clusters=args.k, normalize=False, seed=seed, kmeans_kwargs=kwargs).fit(states)
-        record(label, time.perf_counter() - t0, float(duq.inertia_), f"n_iter={int(duq.n_iter_)}",
-               duq.cluster_centers_ if compare_weights else None, cpu=time.process_time() - c0)
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+        record(label, seconds, duq.cluster_centers_, f"n_iter={int(duq.n_iter_)}", cpu=cpu,
+               compare_weights=compare_weights)
 
     for label, kwargs, seed in runs:
         ours(label, kwargs, seed)
@@ -120,12 +124,12 @@ def main() -> None:
         with threadpool_limits(args.threads):
             t0, c0 = time.perf_counter(), time.process_time()
             mb = MiniBatchKMeans(n_clusters=args.k, random_state=0).fit(x)
-            record("sklearn MiniBatchKMeans (defaults)", time.perf_counter() - t0, _inertia(states, mb), "",
-                   mb.cluster_centers_, cpu=time.process_time() - c0)
+            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+            record("sklearn MiniBatchKMeans (defaults)", seconds, mb.cluster_centers_, "", cpu=cpu)
             t0, c0 = time.perf_counter(), time.process_time()
             sk = SkKMeans(n_clusters=args.k, random_state=0).fit(x)
-            record("sklearn KMeans (defaults)", time.perf_counter() - t0, float(sk.inertia_), f"n_iter={sk.n_iter_}",
-                   sk.cluster_centers_, cpu=time.process_time() - c0)
+            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+            record("sklearn KMeans (defaults)", seconds, sk.cluster_centers_, f"n_iter={sk.n_iter_}", cpu=cpu)
         base_t, base_i = rows[-1][1], rows[-1][2]
         # ours once more after scikit-learn's long fit: the load may have moved meanwhile
         ours("DUQTransform.fit (defaults, after)", {}, 0, compare_weights=False)
@@ -151,13 +155,23 @@ def _state_weights(states: torch.Tensor, centers: torch.Tensor, k: int) -> torch
     return counts_to_weights(counts, (-10.0, 25.0)).double()[labels]
 
 
-def _inertia(states: torch.Tensor, estimator) -> float:
-    # MiniBatchKMeans' own inertia_ is that of its last batch pass; score all points.
+def _inertia(states: torch.Tensor, centers: torch.Tensor) -> float:
+    """The sum over ``states`` of the squared distance to the nearest of ``centers``: each point's
+    nearest centre found in float32, its distance to it taken in float64 (the float32 scores
+    ``|x|^2 - 2 x.c + |c|^2`` lose digits to cancellation). One function for every fit, since the
+    libraries' own figures differ (MiniBatchKMeans' ``inertia_`` is that of its last batch).
+
+    Examples:
+        >>> _inertia(torch.tensor([[1.0, 1.0], [9.0, -1.0], [4.0, 0.0]]), torch.tensor([[0.0, 0.0], [10.0, 0.0]]))
+        20.0
+    """
     from torchrl_duq.functional import augment_centers, nearest_center
 
-    centers = torch.as_tensor(estimator.cluster_centers_, dtype=torch.float32)
-    _, dist = nearest_center(states, augment_centers(centers), return_distances=True)
-    return float(dist.sum(dtype=torch.float64))
+    centers = torch.as_tensor(centers, dtype=torch.float32)
+    labels = nearest_center(states, augment_centers(centers))
+    centers64 = centers.double()
+    return float(sum((x.double() - centers64[i]).square().sum()  # in chunks of 65,536 points
+                     for x, i in zip(states.split(1 << 16), labels.split(1 << 16))))
 
 
 if __name__ == "__main__":

@@ -53,6 +53,30 @@ class _NoOp(Transform):
         return tensordict
 
 
+def check_batches(batches: dict, duq, norm: bool) -> dict[str, bool]:
+    """What one batch of each buffer, drawn alike, must show: DUQ's rewards are the search's (with
+    ``norm``, the original rewards times the searched weights of the normalised states, and those
+    of the fit with its units check off), its kept originals are the baseline's rewards, the
+    rewards changed, and (without ``norm``) every row's column code was valid and looked up."""
+    names = list(batches)
+    col, base = batches[names[2]], batches["baseline"]
+    if not torch.equal(col["index"], base["index"]):
+        raise SystemExit("the buffers drew other rows: the check compares nothing")
+    flags = {}
+    if norm:  # the weights of the normalised states the baseline's norm gives, searched
+        weights = duq.weight(base["next", "observation"]).unsqueeze(-1)
+        flags["same rewards"] = torch.allclose(col["next", "reward"], base["next", "reward"] * weights) and torch.equal(
+            col["next", "reward"], batches[names[3]]["next", "reward"])
+    else:
+        flags["same rewards"] = torch.equal(col["next", "reward"], batches[names[3]]["next", "reward"])
+    flags["originals kept"] = torch.equal(col["next", "reward_original"], base["next", "reward"])
+    flags["shaped"] = not torch.equal(col["next", "reward"], base["next", "reward"])
+    if not norm:  # the look-up did look up: every sampled row's column code is valid for its state
+        labels, stale = duq._cached_labels(col, duq._features(col, duq._feature_key(duq.state_key)))
+        flags["every row looked up"] = labels is not None and stale is None
+    return flags
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=1_000_000)
@@ -99,23 +123,10 @@ def main() -> None:
     for name, rb in buffers.items():
         torch.manual_seed(0)
         batches[name] = rb.sample()
-    col, base_batch = batches[names[2]], batches["baseline"]
-    assert torch.equal(col["index"], base_batch["index"]), "the buffers drew other rows"
-    kept = torch.equal(col["next", "reward_original"], base_batch["next", "reward"])
-    shaped = not torch.equal(col["next", "reward"], base_batch["next", "reward"])
-    if args.norm:  # the weights of the normalised states the baseline's norm gives, searched
-        weights = duq.weight(base_batch["next", "observation"]).unsqueeze(-1)
-        same = torch.allclose(col["next", "reward"], base_batch["next", "reward"] * weights) and torch.equal(
-            col["next", "reward"], batches["duq (the same, units check off)"]["next", "reward"])
-        looked_up = True  # (nothing to look up)
-    else:
-        same = torch.equal(col["next", "reward"], batches["duq (search per batch)"]["next", "reward"])
-        # and the look-up did look up: every sampled row's column code is valid for its state
-        labels, stale = duq._cached_labels(col, duq._features(col, duq._feature_key(duq.state_key)))
-        looked_up = labels is not None and stale is None
-    if not (same and kept and shaped and looked_up):
-        raise SystemExit(f"DUQ's look-up and search disagree: same rewards {same}, originals kept {kept}, "
-                         f"shaped {shaped}, every row looked up {looked_up}")
+    flags = check_batches(batches, duq, args.norm)
+    checked = ", ".join(f"{flag} {value}" for flag, value in flags.items())
+    if not all(flags.values()):
+        raise SystemExit(f"DUQ's sampled rewards fail the check: {checked}")
 
     times = {name: [] for name in buffers}
     for name, rb in buffers.items():
@@ -131,8 +142,7 @@ def main() -> None:
     print(provenance())
     print(f"{args.n} transitions, batch {args.batch}, k={args.k}, threads={args.threads}, "
           f"{args.rounds} rounds of {args.samples} samples" + (", an ObservationNorm in every buffer" if args.norm else ""))
-    print("the searched weights of the normalised states shape the rewards: True" if args.norm else
-          "look-up and search give the same shaped rewards on the same rows, every row looked up: True")
+    print(f"checks on one batch of each buffer: {checked}")
     for name, values in times.items():
         med = statistics.median(values)
         paired = [v / b for v, b in zip(values, times["baseline"])]  # each round against its baseline

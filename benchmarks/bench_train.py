@@ -9,6 +9,8 @@ timed blocks so that a noisy neighbour on the CPU slows both alike.
   default ``torch.optim.Adam`` per parameter group, then ``SoftUpdate.step()``;
   TD3+BC's delayed steps run the critic's loss alone, as TorchRL's ``td3_bc.py``
   does (``qvalue_loss``). TorchRL's defaults: vmap over the Q networks, out-of-place ReLU.
+  BCQ's plain is this project's ``BCQLoss`` with its blocked target (``target_rows=4096``), as
+  ours: its ratio leaves out what the blocks gain over one pass (``bench_bcq_target.py``).
 - ``ours``: :func:`torchrl_duq.train.make_update` on the factories' agent with
   ``fast_kernels`` (fused Adam, a loop over the Q networks, in-place ReLU);
   ``ours+bf16`` adds CPU bfloat16 autocast.
@@ -16,8 +18,9 @@ timed blocks so that a noisy neighbour on the CPU slows both alike.
   whole loss and drop the actor's terms, as before the agent's ``critic_loss``.
 - ``--compile``: ours' update around ``torch.compile(loss)`` (forward and backward
   through AOTAutograd; the optimiser steps stay eager, as they graph-break), on
-  TorchRL's default vmap networks, since with ``deactivate_vmap`` the compiled
-  loss recompiles at every call (a guard on tensordict's ``SUPPORTED_NODES``).
+  plain's agent: TorchRL's default vmap networks, since with ``deactivate_vmap`` the compiled
+  loss recompiles at every call (a guard on tensordict's ``SUPPORTED_NODES``), and with them
+  plain's unfused Adam and out-of-place ReLU.
 - ``--duq``: the extra time of sampling through a fitted DUQ transform, as a
   share of ours' update.
 

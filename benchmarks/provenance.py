@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import torch
@@ -22,13 +23,31 @@ def _git_commit() -> str:
     return version["git_commit"][:12] + (" (uncommitted changes)" if version["git_dirty"] else "")
 
 
+#: the libraries besides torch whose versions change a benchmark's figures
+LIBRARIES = ("scikit-learn", "threadpoolctl", "torchrl", "tensordict")
+
+
+def _versions() -> str:
+    versions = []
+    for name in LIBRARIES:
+        try:
+            versions.append(f"{name} {metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            versions.append(f"{name} not installed")
+    return ", ".join(versions)
+
+
 def provenance() -> str:
-    """``# python <argv>`` then the date, code version, CPU, core count, load average, torch and the
-    vector instructions torch's kernels use (a CPU model name such as "AMD EPYC" covers several).
+    """``# python <argv>`` then the date, code version, CPU, core count, load average, torch, the
+    vector instructions torch's kernels use (a CPU model name such as "AMD EPYC" covers several)
+    and the versions of scikit-learn, threadpoolctl, TorchRL and tensordict.
 
     Examples:
-        >>> provenance().splitlines()[0].startswith("# ")
+        >>> provenance().splitlines()[0].startswith("# python ")
         True
+        >>> second = provenance().splitlines()[1]
+        >>> [name in second for name in ("load average", "torch threads", "scikit-learn", "tensordict")]
+        [True, True, True, True]
     """
     load = " ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -36,5 +55,5 @@ def provenance() -> str:
         f"# python {' '.join(sys.argv)}\n"
         f"# {time.strftime('%Y-%m-%d %H:%M:%S %Z')}, code {_git_commit()}, {cpu_model()} ({cores} cores), "
         f"load average {load}, torch {torch.__version__}, {torch.get_num_threads()} torch threads, "
-        f"CPU capability {torch.backends.cpu.get_cpu_capability()}"
+        f"CPU capability {torch.backends.cpu.get_cpu_capability()}, {_versions()}"
     )

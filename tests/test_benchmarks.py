@@ -4,12 +4,15 @@ machine is lent (its smoke mode, on the CPU).
 No timing is asserted here (speed is measured in benchmarks/, never in tests): the script's steps
 run at toy sizes and its k-means rows must agree with scikit-learn's fit.
 """
+import doctest
+import importlib
 import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,6 +39,24 @@ def test_bench_gpu_smoke_runs_every_step():
                        ["| cql", "cpu"],
                        ["| bcq", "cpu vs cpu: 2 identical batches, relative loss difference at step 1 0.0e+00, max 0.0e+00"],
                        ["| bcq", "cpu"]]  # the loss check: the CPU against itself is exact
+
+
+@pytest.mark.parametrize("module", ["provenance", "bench_kmeans", "bench_gemm"])
+def test_benchmark_modules_docstring_examples_hold(module, monkeypatch):
+    # pytest's doctest collection covers tests/ and torchrl_duq/ only, not benchmarks/
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    results = doctest.testmod(importlib.import_module(module),
+                              optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    assert results.attempted > 0 and results.failed == 0, results
+
+
+def test_paired_ratio_on_hand_set_blocks(monkeypatch):
+    # the figure the README quotes: each block against its round's plain block, their median and
+    # range, then the ratio of the medians
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    from bench_train import paired_ratio
+
+    assert paired_ratio([2.0, 3.0, 4.0], [1.0, 2.0, 2.0]) == "2.00 (paired blocks 1.50–2.00; ratio of medians 1.50)"
 
 
 def test_loss_checks_relative_difference_on_hand_set_losses(monkeypatch):
@@ -65,13 +86,37 @@ def test_bench_train_runs_both_loops_and_checks_they_train_alike():
 
 def test_bench_sample_checks_the_look_up_against_the_search():
     lines = _bench("bench_sample.py", "--n", "3000", "--k", "16", "--rounds", "1", "--samples", "2")
-    assert "look-up and search give the same shaped rewards on the same rows, every row looked up: True" in lines
+    assert ("checks on one batch of each buffer: same rewards True, originals kept True, shaped True, "
+            "every row looked up True") in lines
     assert [line.split()[0] for line in lines[-4:]] == ["baseline", "no-op", "duq", "duq"]
+
+
+def test_bench_sample_stops_when_the_look_up_and_the_search_disagree(monkeypatch):
+    # the check on the real batches, with the look-up's rewards moved off the search's
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import bench_sample
+
+    real = bench_sample.check_batches
+
+    def moved(batches, duq, norm):
+        column = batches["duq (cluster column)"]
+        column["next", "reward"] = column["next", "reward"] + 1.0
+        return real(batches, duq, norm)
+
+    monkeypatch.setattr(bench_sample, "check_batches", moved)
+    monkeypatch.setattr(sys, "argv", ["bench_sample.py", "--n", "3000", "--k", "16", "--rounds", "1", "--samples", "2"])
+    threads = torch.get_num_threads()
+    try:
+        with pytest.raises(SystemExit, match=r"fail the check: same rewards False, originals kept True, shaped True, "
+                                             r"every row looked up True$"):
+            bench_sample.main()
+    finally:
+        torch.set_num_threads(threads)  # main sets one thread for this process
 
 
 def test_bench_sample_with_a_norm_checks_the_shaped_rewards_and_times_the_units_check():
     lines = _bench("bench_sample.py", "--n", "3000", "--k", "16", "--rounds", "1", "--samples", "2", "--norm")
-    assert "the searched weights of the normalised states shape the rewards: True" in lines
+    assert "checks on one batch of each buffer: same rewards True, originals kept True, shaped True" in lines
     assert [line.split(" us per")[0].rsplit(maxsplit=1)[0].strip() for line in lines[-4:]] == [
         "baseline", "no-op transform", "duq (through the norm, search per batch)", "duq (the same, units check off)"]
 
@@ -85,10 +130,17 @@ def test_bench_bcq_target_blocks_give_the_one_pass_td_errors():
 
 def test_bench_kmeans_scores_every_method_against_sklearn():
     lines = _bench("bench_kmeans.py", "--n", "3000", "--k", "16")
-    rows = {line.rsplit(maxsplit=2)[0].strip(): float(line.split()[-1].rstrip("%")) for line in lines
-            if line.startswith(("DUQTransform.fit (torch", "sklearn ")) and line.endswith("%")}
-    assert rows["sklearn KMeans (defaults)"] == 0.0 and len(rows) == 4
-    assert abs(rows["DUQTransform.fit (torch, defaults)"]) < 10  # within 10% of scikit-learn's inertia
+    inertia = {m.group(1): float(m.group(2)) for m in
+               (re.match(r"(\S.*?)\s+[\d.]+ s \(CPU [\d.]+ s\)  inertia (\S+)", line) for line in lines) if m}
+    relative = {line.rsplit(maxsplit=2)[0].strip(): float(line.split()[-1].rstrip("%")) for line in lines
+                if re.match(r"(DUQTransform\.fit|sklearn) .*x\s+[+-]\d+\.\d+%$", line)}
+    assert len(inertia) == len(relative) == 5
+    for name, value in relative.items():  # each percentage is its fit's inertia against scikit-learn KMeans'
+        expected = 100 * (inertia[name] / inertia["sklearn KMeans (defaults)"] - 1)
+        assert abs(value - expected) < 0.01, (name, value, expected)
+    # the same seed fitted again after scikit-learn's fits: the same centres, scored alike
+    assert inertia["DUQTransform.fit (defaults, after)"] == inertia["DUQTransform.fit (torch, defaults)"]
+    assert abs(relative["DUQTransform.fit (torch, defaults)"]) < 10  # within 10% of scikit-learn's inertia
 
 
 def test_bench_kmeans_names_the_dataset_file_it_clustered(hopper_rollout_file):
