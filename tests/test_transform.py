@@ -679,7 +679,11 @@ class TestStateDict:
         torch.testing.assert_close(doubled.weight(td).float(), expected)
         doubled.sigmoid_range = (-1.0, 1.0)  # re-shaped weights keep the module's dtype (were float32)
         assert doubled.weights_.dtype == torch.float64
-        torch.testing.assert_close(doubled.weights_, counts_to_weights(duq.counts_, (-1.0, 1.0)).double())
+        # and its precision: the float64 sigmoid, not float32's rounded to float64 (~2e-8 off)
+        exact = counts_to_weights(duq.counts_, (-1.0, 1.0), dtype=torch.float64)
+        assert torch.equal(doubled.weights_, exact) and not torch.equal(exact, counts_to_weights(duq.counts_, (-1.0, 1.0)).double())
+        refit = DUQTransform(n_clusters=3, seed=0, sigmoid_range=(-1.0, 1.0)).double().fit(td)
+        assert torch.equal(refit.weights_, exact)
 
     def test_load_keeps_a_fitted_modules_dtype_and_old_pickles_load(self):
         td, _, _ = hand_built()
@@ -687,6 +691,16 @@ class TestStateDict:
         doubled = copy.deepcopy(duq).double()
         doubled.load_state_dict(duq.state_dict())  # float32 values into a float64 module
         assert doubled.cluster_centers_.dtype == torch.float64 and doubled.counts_.dtype == torch.int64
+        # unfitted too, as PyTorch loads into a cast module (it went back to float32 before)
+        unfitted = DUQTransform(n_clusters=3).double()
+        unfitted.load_state_dict(duq.state_dict())
+        assert [getattr(unfitted, n).dtype for n in ("loc_", "scale_", "cluster_centers_", "weights_", "inertia_")] == [
+            torch.float64] * 5 and unfitted.counts_.dtype == torch.int64
+        single = DUQTransform(n_clusters=3)
+        single.load_state_dict(unfitted.state_dict())  # and a float32 module keeps float32 (the inertia is float64)
+        assert [getattr(single, n).dtype for n in ("cluster_centers_", "weights_", "inertia_")] == [
+            torch.float32, torch.float32, torch.float64]
+        torch.testing.assert_close(single.weight(td), duq.weight(td))
         # a module pickled when sigmoid_range was a plain attribute
         import pickle
 
@@ -695,6 +709,24 @@ class TestStateDict:
         loaded = pickle.loads(pickle.dumps(old))
         assert loaded.sigmoid_range == (-10.0, 25.0) and "sigmoid_range=(-10.0, 25.0)" in repr(loaded)
         torch.testing.assert_close(loaded.weight(td), duq.weight(td))
+
+    def test_a_partial_load_of_the_range_alone_reshapes_the_counts_kept(self):
+        # TorchRL's EnvCreator loads a state_dict whose tensors it removed (strict=False): the range
+        # was set and the weights kept, so that sigmoid_range, fit_summary and state_dict told of another
+        td, _, _ = hand_built()
+        saved = DUQTransform(n_clusters=3, seed=0, sigmoid_range=(-1.0, 1.0)).fit(td)
+        duq = saved.clone()
+        duq.sigmoid_range = (-10.0, 25.0)
+        with pytest.warns(UserWarning, match=r"The state_dict's sigmoid_range \(-1.0, 1.0\) replaces this transform's "
+                          r"\(-10.0, 25.0\), and re-shapes its counts \(the state_dict holds no fit"):
+            duq.load_state_dict({"_extra_state": saved.state_dict()["_extra_state"]}, strict=False)
+        assert duq.sigmoid_range == (-1.0, 1.0) and torch.equal(duq.weights_, saved.weights_)
+        # with the fit, the loaded weights are the fit's own (not re-shaped), as before
+        other = DUQTransform(n_clusters=3, seed=1, sigmoid_range=(-1.0, 1.0)).fit(td)
+        with pytest.warns(UserWarning, match=r"The loaded fit's sigmoid_range \(-1.0, 1.0\) replaces"):
+            fresh = DUQTransform(n_clusters=3)
+            fresh.load_state_dict(other.state_dict())
+        assert torch.equal(fresh.weights_, other.weights_)
 
     def test_rb_state_dict_carries_the_fit(self):
         td, _, _ = hand_built()
@@ -1121,9 +1153,9 @@ class TestReplayBuffers:
         duq = DUQTransform(n_clusters=3, seed=0).fit(first)
         first.append_transform(duq)
         duq.fit(second)  # refitted, still held by the first
-        with pytest.raises(AttributeError, match="held by the transforms of a replay buffer it was fitted on"):
+        with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was fitted on"):
             second.append_transform(duq)
-        with pytest.raises(AttributeError, match="held by the transforms of a replay buffer it was fitted on"):
+        with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was fitted on"):
             TransformedEnv(ContinuousActionVecMockEnv(), duq)
 
     def test_a_stored_fit_saved_before_fit_through_was_recorded_is_checked_as_one(self):
@@ -1335,7 +1367,7 @@ class TestEnvs:
                           lambda: TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq)),
                           lambda: other_env.append_transform(duq), lambda: other_env.insert_transform(0, duq),
                           lambda: other_rb.append_transform(duq), lambda: other_rb.insert_transform(0, duq)):
-            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer it was fitted on.*duq.clone\(\).*Nothing was added"):
+            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was fitted on.*duq.clone\(\).*Nothing was added"):
                 take_over()
             assert duq.__dict__["_container"]() is rb.transform  # still the buffer's
             # and the refused env or buffer is as it was (TorchRL lists a transform before setting its container)
@@ -1366,6 +1398,62 @@ class TestEnvs:
         rb.transform.pop(0)
         moved = TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq))
         assert moved.transform[1] is duq and duq.parent is not None
+
+    def test_a_buffers_duq_fitted_elsewhere_or_copied_with_it_stays_there(self):
+        # only fit(rb) made the buffer's DUQ its own: fitted on the buffer's storage or on the data,
+        # or in a copy of the buffer (deepcopy, torch.save), the env took it over, and the buffer
+        # then stored the env's shaped rollouts and failed every later sample
+        import io
+
+        td, _, _ = hand_built()
+
+        def storage_fit(rb):
+            return DUQTransform(n_clusters=3, seed=0).fit(rb.storage)
+
+        def data_fit_then_sampled(rb):
+            return DUQTransform(n_clusters=3, seed=0).fit(td)
+
+        def copied(rb, how):
+            rb.append_transform(DUQTransform(n_clusters=3, seed=0).fit(rb))
+            return how(rb).transform[0]
+
+        def saved(rb):
+            buffer = io.BytesIO()
+            torch.save(rb, buffer)
+            buffer.seek(0)
+            return torch.load(buffer, weights_only=False)
+
+        for name, make in (("storage", storage_fit), ("data", data_fit_then_sampled),
+                           ("deepcopy", lambda rb: copied(rb, copy.deepcopy)), ("saved", lambda rb: copied(rb, saved))):
+            rb = full_buffer(td)
+            duq = make(rb)
+            if name in ("storage", "data"):
+                rb.append_transform(duq)
+            else:
+                rb = duq.__dict__["_container"]()  # the copy's own transforms (a Compose)
+            if name == "data":
+                rb.sample()  # through the buffer: known as its own from then on
+            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was fitted on, "
+                               r"sampled or extended through, or a copy of one\).*duq.clone\(\)"):
+                TransformedEnv(ContinuousActionVecMockEnv(), duq)
+            assert duq.__dict__["_container"]() is (rb.transform if name in ("storage", "data") else rb), name
+        # fitted on the data and never sampled, the buffer's Compose is not known to be a buffer's:
+        # TorchRL's rule then (a clone is the fix the README gives)
+        rb = full_buffer(td)
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        rb.append_transform(duq)
+        clone = duq.clone()
+        env = TransformedEnv(ContinuousActionVecMockEnv(), clone)
+        assert env.transform is clone and "_held_by_buffer" not in clone.__dict__
+        # the buffer extended through first is known too: taken out of it, the DUQ may go
+        rb = full_buffer(td[:50])
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        rb.append_transform(duq)
+        rb.extend(td[50:])
+        with pytest.raises(AttributeError, match="held by the transforms of a replay buffer"):
+            TransformedEnv(ContinuousActionVecMockEnv(), duq)
+        rb.transform.pop(0)
+        assert TransformedEnv(ContinuousActionVecMockEnv(), duq).transform is duq
 
     def test_an_env_checks_the_units_a_buffers_fit_went_through(self):
         # a fit through the buffer's ObservationNorm (of s and s', the buffer's names) in an env:

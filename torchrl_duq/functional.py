@@ -216,7 +216,7 @@ def nearest_center(
 
 
 def counts_to_weights(
-    counts: torch.Tensor, sigmoid_range: Sequence[float] = (-10.0, 25.0)
+    counts: torch.Tensor, sigmoid_range: Sequence[float] = (-10.0, 25.0), *, dtype: torch.dtype = torch.float32
 ) -> torch.Tensor:
     r"""Shapes per-cluster counts :math:`|R_i|` into DUQ weights in :math:`(0, 1)`.
 
@@ -235,8 +235,12 @@ def counts_to_weights(
         sigmoid_range (pair of float, optional): ``(low, high)``, ``low < high``.
             Default: ``(-10.0, 25.0)``, the paper's Table 2.
 
+    Keyword Args:
+        dtype (torch.dtype, optional): the weights' floating dtype (computed in float64, then
+            rounded to it). Default: ``torch.float32``.
+
     Returns:
-        a float32 tensor ``[K]``.
+        a tensor ``[K]`` of ``dtype``.
 
     Raises:
         ValueError: ``counts`` is not one-dimensional and non-empty, or holds a NaN, an
@@ -260,9 +264,9 @@ def counts_to_weights(
         )
     c_min, c_max = c.min(), c.max()
     if c_max == c_min:
-        return torch.ones_like(c, dtype=torch.float32)
+        return torch.ones_like(c, dtype=dtype)
     x = low + (c - c_min) / (c_max - c_min) * (high - low)
-    return torch.sigmoid(x).float()
+    return torch.sigmoid(x).to(dtype)
 
 
 def _check_range(sigmoid_range: Sequence[float]) -> tuple[float, float]:

@@ -40,6 +40,8 @@ __all__ = ["DUQTransform"]
 _UNITS_KEPT = (Compose, DTypeCastTransform, RenameTransform, CatTensors)
 
 _FITTED = ("loc_", "scale_", "cluster_centers_", "counts_", "weights_", "inertia_", "n_iter_", "fit_token_")
+#: the fitted buffers in the module's float dtype (float32, or float64 after .double())
+_MODULE_DTYPE = ("loc_", "scale_", "cluster_centers_", "weights_")
 
 
 class DUQTransform(Transform):
@@ -340,7 +342,7 @@ class DUQTransform(Transform):
         self.__dict__["_sigmoid_range"] = low_high
         if "_buffers" in self.__dict__ and self.is_fitted:
             old = self.weights_  # keeps its device and dtype (after .double(), say)
-            self.weights_ = counts_to_weights(self.counts_, low_high).to(device=old.device, dtype=old.dtype)
+            self.weights_ = counts_to_weights(self.counts_, low_high, dtype=old.dtype).to(old.device)
 
     def __setstate__(self, state: dict) -> None:
         # modules pickled before sigmoid_range became a property kept it as a plain attribute
@@ -377,15 +379,22 @@ class DUQTransform(Transform):
         # checked in _load_from_state_dict before anything is copied; the loaded
         # weights are the fit's own, so the range is set without re-shaping them
         loaded = _check_range(state["sigmoid_range"])
+        with_fit = self.__dict__.pop("_loading_fit", True)
         if loaded != self.sigmoid_range:
             warnings.warn(
-                f"The loaded fit's sigmoid_range {loaded} replaces this transform's "
-                f"{self.sigmoid_range}; set transform.sigmoid_range after loading to re-shape "
-                "the loaded counts with another range.",
+                (f"The loaded fit's sigmoid_range {loaded} replaces this transform's "
+                 f"{self.sigmoid_range}; set transform.sigmoid_range after loading to re-shape "
+                 "the loaded counts with another range.") if with_fit else
+                (f"The state_dict's sigmoid_range {loaded} replaces this transform's {self.sigmoid_range}, "
+                 "and re-shapes its counts (the state_dict holds no fit: a partial load, as TorchRL's "
+                 "EnvCreator makes); set transform.sigmoid_range after loading for another range."),
                 UserWarning,
                 stacklevel=_user_stacklevel(),
             )
-        self.__dict__["_sigmoid_range"] = loaded
+        if with_fit:
+            self.__dict__["_sigmoid_range"] = loaded
+        else:  # (strict=False without the buffers) the range of the weights kept: re-shaped as the setter does
+            self.sigmoid_range = loaded
         fitted_on = state.get("fit_states")  # (absent from the fits of older code: not known)
         self.__dict__["_fit_states"] = fitted_on
         self.__dict__["_states_transformed"] = fitted_on == "transformed"
@@ -432,16 +441,23 @@ class DUQTransform(Transform):
                     f"This state_dict holds {k} clusters but the transform has n_clusters={self.n_clusters}."
                 )
         # A fit replaces the transform's own (or its emptiness): buffers take the
-        # shape and dtype of what is loaded; an unfitted state_dict unfits. New
-        # tensors, never copies into the old ones, which another transform may share.
+        # shape of what is loaded; an unfitted state_dict unfits. New tensors, never
+        # copies into the old ones, which another transform may share.
         for name in _FITTED:
             value = state_dict.get(prefix + name)
             mine = self._buffers[name]
             if value is not None:
-                # a fitted buffer keeps its dtype (after .double(), say), as a copy into it did
-                dtype = mine.dtype if mine.numel() and mine.is_floating_point() and value.is_floating_point() else value.dtype
-                self._buffers[name] = torch.empty_like(value, device=mine.device, dtype=dtype)
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+                # the buffers that follow the module's float dtype keep it, fitted or not (after
+                # .double(), say), as PyTorch's load into a cast module does; the others (counts,
+                # the float64 inertia) are loaded as they were saved
+                follows = name in _MODULE_DTYPE and mine.is_floating_point() and value.is_floating_point()
+                self._buffers[name] = torch.empty_like(value, device=mine.device, dtype=mine.dtype if follows else value.dtype)
+        # for set_extra_state: the range belongs to loaded weights, or to the ones this transform keeps
+        self.__dict__["_loading_fit"] = any(value is not None for value in given.values())
+        try:
+            super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        finally:
+            self.__dict__.pop("_loading_fit", None)
 
     def set_container(self, container) -> None:
         # TorchRL refuses a transform whose parent (an env) is set, but lets an env or another buffer
@@ -449,12 +465,9 @@ class DUQTransform(Transform):
         # buffer's DUQ into the env without a word, and the buffer's guard against shaped rollouts,
         # which reads "no parent" as "in a buffer", went off with it. A Compose of the user's may
         # hand it on (TorchRL flattens a Compose appended to another), so the rule is the buffer's:
-        # the DUQ of a buffer it was fitted on stays among that buffer's transforms.
+        # the DUQ of a buffer it was fitted on, sampled or extended through stays among its transforms.
         if container is not None:
-            for ref in self.__dict__.get("_fit_buffers", ()):
-                held = getattr(ref(), "_transform", None)
-                if held is None:
-                    continue
+            for held in self._buffers_holding():
                 inside = list(_walk(held))
                 if any(t is self for t in inside) and not any(t is container for t in inside):
                     # TorchRL's Compose.append and insert put it in their list first: take it out
@@ -465,16 +478,47 @@ class DUQTransform(Transform):
                             if listed[i] is self:
                                 del listed[i]
                     raise AttributeError(
-                        "This DUQTransform is held by the transforms of a replay buffer it was fitted on, and a "
-                        "transform has one container (its checks would read the other's): give the env or the "
-                        "other buffer duq.clone(), a copy with the same fit, or take it out of the buffer first "
-                        "(rb.transform.pop(i)). Nothing was added."
+                        "This DUQTransform is held by the transforms of a replay buffer (one it was fitted on, "
+                        "sampled or extended through, or a copy of one), and a transform has one container (its "
+                        "checks would read the other's): give the env or the other buffer duq.clone(), a copy "
+                        "with the same fit, or take it out of the buffer first (rb.transform.pop(i)). Nothing "
+                        "was added."
                     )
         super().set_container(container)
 
+    def _outer_compose(self):
+        # the outermost Compose holding this transform (a buffer's own, on its sampling path), or None
+        outer = None
+        for container, _ in self._holding_composes():
+            outer = container
+        return outer
+
+    def _buffers_holding(self) -> list:
+        # the transforms (Composes) of the replay buffers known to hold this one: those it was fitted
+        # on, those it was sampled or extended through, and, in a copy of such a buffer (deepcopy,
+        # pickle), the Compose it came in
+        held = [getattr(ref(), "_transform", None) for ref in self.__dict__.get("_fit_buffers", ())]
+        held += [ref() for ref in self.__dict__.get("_buffer_composes", ())]
+        if self.__dict__.get("_held_by_buffer"):
+            held.append(self._outer_compose())
+        return [h for h in held if h is not None]
+
+    def _note_buffer(self) -> None:
+        # called on a buffer's sampling and extend paths: the Compose they go through is a buffer's
+        outer = self._outer_compose()
+        if outer is None:
+            return
+        known = self.__dict__.get("_buffer_composes", ())
+        if not any(ref() is outer for ref in known):
+            self.__dict__["_buffer_composes"] = [ref for ref in known if ref() is not None] + [weakref.ref(outer)]
+
     def __getstate__(self) -> dict:
         state = super().__getstate__()
-        state.pop("_fit_buffers", None)  # weak references: for set_container's check only
+        # weak references, for set_container's check only: a copy knows whether it came in a buffer's transforms
+        held = self._buffers_holding()
+        state["_held_by_buffer"] = any(t is self for h in held for t in _walk(h))
+        state.pop("_fit_buffers", None)
+        state.pop("_buffer_composes", None)
         state.pop("_units_passed", None)  # a check's memo of this process's statistics objects
         state.pop("_step_action", None)  # an env step's action, between its inverse pass and _step
         return state
@@ -484,7 +528,8 @@ class DUQTransform(Transform):
         other = super().clone()
         # its own container, which its checks are about: warned of afresh (TorchRL's clone copies
         # __dict__), and no buffer of the original's holds it
-        for name in ("_fit_buffers", "_warned_units", "_warned_stale", "_warned_inverse", "_units_passed"):
+        for name in ("_fit_buffers", "_buffer_composes", "_held_by_buffer", "_warned_units", "_warned_stale",
+                     "_warned_inverse", "_units_passed"):
             other.__dict__.pop(name, None)
         for name in _FITTED:
             other._buffers[name] = self._buffers[name].clone()
@@ -672,8 +717,8 @@ class DUQTransform(Transform):
             codes = self._column(storage_td, cache_features, cache_labels, int(token))
         # Everything is computed: only now are the transform and the storage changed. The float
         # buffers keep the module's dtype (float32, or float64 after .double(), fitted or not)
-        weights = counts_to_weights(counts, self.sigmoid_range)
-        kept = {name: self._buffers[name].dtype for name in ("loc_", "scale_", "cluster_centers_", "weights_")}
+        kept = {name: self._buffers[name].dtype for name in _MODULE_DTYPE}
+        weights = counts_to_weights(counts, self.sigmoid_range, dtype=kept["weights_"])
         self.loc_ = loc.to(kept["loc_"])
         self.scale_ = scale.to(kept["scale_"])
         self.cluster_centers_ = centers.to(kept["cluster_centers_"])
@@ -687,9 +732,14 @@ class DUQTransform(Transform):
         self.__dict__["_states_transformed"] = transformed
         self.__dict__["_fit_states"] = fit_states
         self.__dict__["_fit_through"] = fit_through
-        if isinstance(data, ReplayBuffer):  # every buffer it was fitted on, for set_container
-            buffers = [ref for ref in self.__dict__.get("_fit_buffers", ()) if ref() is not None and ref() is not data]
-            self.__dict__["_fit_buffers"] = [*buffers, weakref.ref(data)]
+        # every buffer it was fitted on, for set_container: the buffer, or those reading the storage
+        # it was given (TorchRL's storages list them: Storage.attach)
+        fitted_on = [data] if isinstance(data, ReplayBuffer) else [
+            b for b in getattr(data, "_attached_entities", ()) if isinstance(b, ReplayBuffer)]
+        if fitted_on:
+            buffers = [ref for ref in self.__dict__.get("_fit_buffers", ())
+                       if ref() is not None and not any(ref() is b for b in fitted_on)]
+            self.__dict__["_fit_buffers"] = [*buffers, *map(weakref.ref, fitted_on)]
         for said in ("_warned_units", "_warned_stale", "_units_passed"):  # a new fit is checked afresh
             self.__dict__.pop(said, None)
         if codes is not None:
@@ -1096,6 +1146,7 @@ class DUQTransform(Transform):
         if self.original_reward_key is None:
             self._check_once(None, "replay buffer")  # no column marks a shaped batch: look for another DUQ before this one
         self._check_units_before_me()
+        self._note_buffer()
         weights = self._weights_for(tensordict)
         return self._reshape_reward(tensordict.copy(), reward, self.reward_key, self.original_reward_key, weights)
 
@@ -1128,6 +1179,7 @@ class DUQTransform(Transform):
                 f"sample would fail; nothing was written. {_upper_first(self._restore_hint())} before "
                 "extending."
             )
+        self._note_buffer()
         # Data written to a buffer after the fit get their cluster column, so
         # that sampling them stays a look-up.
         if (
