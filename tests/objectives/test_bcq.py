@@ -475,7 +475,7 @@ def test_losses_and_policy_against_a_hand_computation():
         loss_q[i] = ((pred - y[i]) ** 2).sum()
         td_error[i] = (pred - y[i]).abs().max()
     torch.testing.assert_close(out["loss_qvalue"].double(), loss_q, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(out["target_value"].double(), y.mean(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out["target_value"].double(), y, rtol=1e-5, atol=1e-5)  # per sample (reduction="none")
     torch.testing.assert_close(data["td_error"].double(), td_error, rtol=1e-5, atol=1e-5)
     # the actor's loss: -Q_1(s, xi(s, G(s))) with G(s) the first candidate and xi the identity
     actor_expected = torch.stack([-q(w, b, obs[i], candidates[0])[0] for i in range(n)])
@@ -518,3 +518,76 @@ def test_the_vae_squashes_clips_its_latent_and_clamps_its_log_std_by_hand():
     _, mean, std = vae(torch.zeros(2, 3), torch.zeros(2, 1))
     torch.testing.assert_close(mean, torch.zeros(2, 2))
     torch.testing.assert_close(std, torch.tensor([[math.exp(15.0), math.exp(-4.0)]] * 2))
+
+
+def test_an_estimator_given_built_and_set_vmap_randomness_work_as_in_torchrls_losses():
+    # the next value went under tensor_keys.state_action_value, where an estimator built apart
+    # (whose keys the loss does not set) read "state_value" and found None
+    from torchrl.objectives.value import TD0Estimator
+
+    data = make_data()
+    reference = make_loss()
+    reference.make_value_estimator(gamma=0.9)
+    expected = losses(reference, data)
+    for given in (TD0Estimator(gamma=0.9, value_network=None), TD0Estimator):
+        loss = make_loss()
+        loss.load_state_dict(reference.state_dict(), strict=False)
+        loss.make_value_estimator(given, **({} if isinstance(given, TD0Estimator) else {"gamma": 0.9, "value_network": None}))
+        got = losses(loss, data)
+        for key in ("loss_qvalue", "loss_actor", "loss_vae", "target_value"):
+            torch.testing.assert_close(got[key], expected[key])
+    # TorchRL's losses rebuild their vmap with the new randomness (it raised NotImplementedError)
+    reference.set_vmap_randomness("different")
+    assert reference.vmap_randomness == "different"
+    torch.testing.assert_close(losses(reference, data)["loss_qvalue"], expected["loss_qvalue"])  # no dropout: the same
+
+
+def test_reduction_none_gives_a_batch_shaped_output_of_per_sample_values():
+    data = make_data(n=12).reshape(3, 4)  # a [B, T] batch, as TorchRL's losses take
+    mean = make_loss()
+    mean.make_value_estimator(gamma=0.99)
+    each = make_loss(reduction="none")
+    each.load_state_dict(mean.state_dict())
+    each.make_value_estimator(gamma=0.99)
+    per_sample, reduced = losses(each, data), losses(mean, data)
+    assert per_sample.batch_size == (3, 4) and per_sample[0].batch_size == (4,)
+    for key in ("loss_qvalue", "loss_actor", "loss_vae", "vae_recon", "vae_kl", "pred_value", "target_value"):
+        assert per_sample[key].shape == (3, 4), key
+        torch.testing.assert_close(per_sample[key].mean(), reduced[key])
+    assert reduced.batch_size == () and all(v.shape == () for v in reduced.values())
+
+
+def test_missing_entries_and_wrong_specs_are_named_with_the_fix():
+    from torchrl.data import Composite
+
+    loss = make_loss()
+    loss.make_value_estimator(gamma=0.99)
+    for key, name in ((("next", "observation"), r"\('next', 'observation'\) \(tensor_keys.observation under 'next'\)"),
+                      ("action", r"'action' \(tensor_keys.action\)")):
+        with pytest.raises(KeyError, match=rf"BCQLoss reads {name}, which the batch lacks; it holds .*loss.set_keys\("):
+            loss(make_data().exclude(key))
+    # an actor writing another key than the action it perturbs: the fix is the actor's, not set_keys
+    actor = TensorDictModule(BCQPerturbation(N_OBS, N_ACT, num_cells=(8,)), ["observation", "action"], ["perturbed"])
+    qvalue = ValueOperator(MLP(N_OBS + N_ACT, 1, num_cells=(8,)), in_keys=["observation", "action"])
+    with pytest.raises(KeyError, match=r"writes \['perturbed'\]: have the actor write the action it reads, 'action'\."):
+        BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)))(make_data())
+    # specs: a Composite without the action's key, a batched env's, one of another action size
+    spec = Composite({("agent", "act"): Bounded(-1.0, 1.0, shape=(N_ACT,))})
+    with pytest.raises(KeyError, match=r"bounds of 'action' in the Composite action_spec, which holds \('agent', 'act'\): pass the action's own"):
+        make_loss(bounds=None, action_spec=spec)
+    assert make_loss(bounds=None, action_spec=spec[("agent", "act")]).max_action.tolist() == [1.0] * N_ACT
+    with pytest.raises(ValueError, match=r"action spec of shape \(4, 2\), a batched env's: .*action_spec_unbatched"):
+        BCQPerturbation(N_OBS, N_ACT, action_spec=Bounded(-1.0, 1.0, shape=(4, N_ACT)))
+    with pytest.raises(ValueError, match=rf"The action bounds have 3 and 3 values for an action of {N_ACT}"):
+        BCQPerturbation(N_OBS, N_ACT, bounds=(torch.zeros(3), torch.ones(3)))
+    actor = TensorDictModule(BCQPerturbation(N_OBS, N_ACT, num_cells=(8,)), ["observation", "action"], ["action"])
+    with pytest.raises(ValueError, match=rf"action bounds of 3 values but its BCQPerturbation acts in {N_ACT} dimensions"):
+        BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)), action_spec=Bounded(-1.0, 1.0, shape=(3,)))
+
+
+def test_the_policys_keys_are_the_losss_as_they_are_now():
+    loss = make_loss()
+    policy = loss.make_policy()
+    assert (policy.in_keys, policy.out_keys) == (["observation"], ["action"])
+    loss.set_keys(observation="obs", action="act")  # built before, it reported the old keys
+    assert (policy.in_keys, policy.out_keys) == (["obs"], ["act"])

@@ -34,9 +34,20 @@ def _bounds(action_spec: TensorSpec | None, bounds, action_key: NestedKey = "act
         )
     if action_spec is not None:
         if isinstance(action_spec, Composite):
+            if unravel_key(action_key) not in action_spec.keys(True, True):
+                raise KeyError(
+                    f"BCQ reads the bounds of {action_key!r} in the Composite action_spec, which holds "
+                    f"{', '.join(sorted(map(str, action_spec.keys(True, True))))}: pass the action's own Bounded spec "
+                    "(action_spec=spec[key])."
+                )
             action_spec = action_spec[action_key]
         if not isinstance(action_spec, Bounded):
             raise ValueError(f"BCQ needs a Bounded action spec, got {type(action_spec).__name__}.")
+        if len(action_spec.shape) > 1:
+            raise ValueError(
+                f"BCQ got an action spec of shape {tuple(action_spec.shape)}, a batched env's: pass the bounds "
+                "of one action, the env's action_spec_unbatched."
+            )
         low, high = action_spec.space.low, action_spec.space.high
     else:
         low, high = bounds
@@ -63,13 +74,24 @@ def _module_bounds_or_default(action_spec, bounds, action_dim: int):
     """A BCQ module's ``(low, high)``: from ``action_spec`` or ``bounds`` (one of them), else ``(-1, 1)``."""
     if action_spec is None and bounds is None:
         bounds = (-1.0, 1.0)
-    return (b.expand(action_dim) for b in _bounds(action_spec, bounds))
+    low, high = _bounds(action_spec, bounds)
+    if low.numel() not in (1, action_dim) or high.numel() not in (1, action_dim):
+        raise ValueError(
+            f"The action bounds have {low.numel()} and {high.numel()} values for an action of {action_dim}: "
+            "give one bound for all dimensions or one per dimension (the env's action spec)."
+        )
+    return low.reshape(-1).expand(action_dim), high.reshape(-1).expand(action_dim)
 
 
 def _check_module_bounds(found, low: torch.Tensor, high: torch.Tensor) -> None:
     """The loss's bounds must be the ones its BCQ modules (:func:`_module_bounds`) clip to (they do the clipping)."""
     for sub, mine in found:
-        if not all(torch.allclose(m, b.expand_as(m)) for m, b in zip(mine, (low, high))):
+        if any(b.numel() not in (1, m.numel()) for m, b in zip(mine, (low, high))):
+            raise ValueError(
+                f"BCQLoss has action bounds of {low.numel()} values but its {type(sub).__name__} acts in "
+                f"{mine[0].numel()} dimensions: give the loss the spec (or bounds) of the modules' action."
+            )
+        if not all(torch.allclose(m, b.reshape(-1).expand_as(m)) for m, b in zip(mine, (low, high))):
             raise ValueError(
                 f"BCQLoss has action bounds ({low.tolist()}, {high.tolist()}) but its "
                 f"{type(sub).__name__} was built with ({mine[0].tolist()}, {mine[1].tolist()}), and it is the "
@@ -282,7 +304,8 @@ class BCQLoss(LossModule):
         deactivate_vmap (bool, optional): loop over the Q networks instead of
             ``vmap``-ing them (faster on CPU). Default: ``False``.
         reduction (str, optional): ``"mean"``, ``"sum"`` or ``"none"`` (per-sample
-            losses), as in TorchRL's losses. Default: ``"mean"``.
+            losses, and diagnostics, in an output of the batch's shape), as in TorchRL's
+            losses. Default: ``"mean"``.
         use_prioritized_weights (str or bool, optional): weigh the per-sample losses by a
             batch's ``"priority_weight"`` (``True`` or ``"auto"``: when it holds one) or never
             (``False``), as in TorchRL's losses. Default: ``"auto"``.
@@ -423,8 +446,13 @@ class BCQLoss(LossModule):
         self.num_samples = int(num_samples)
         self.kl_weight = float(kl_weight)
         self.loss_function = loss_function
+        self.deactivate_vmap = deactivate_vmap
+        self._make_vmap()
+
+    def _make_vmap(self) -> None:
+        # (again on set_vmap_randomness, as TorchRL's losses rebuild theirs)
         self._vmap_qvalue = _vmap_func(
-            self.qvalue_network, randomness=self.vmap_randomness, pseudo_vmap=deactivate_vmap
+            self.qvalue_network, randomness=self.vmap_randomness, pseudo_vmap=self.deactivate_vmap
         )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -460,10 +488,12 @@ class BCQLoss(LossModule):
                     "action=...), or build the module on those keys."
                 )
             if unravel_key(out_key) not in map(unravel_key, module.out_keys):
+                # the actor perturbs the action it is fed: it reads and writes tensor_keys.action
+                fix = (f"have the actor write the action it reads, {out_key!r}" if name == "actor_network" else
+                       f"call loss.set_keys({out_name}=...) with its output key, or have the module write {out_key!r}")
                 raise KeyError(
                     f"BCQLoss reads {name}'s output at {out_key!r} (tensor_keys.{out_name}), but it writes "
-                    f"{list(module.out_keys)}: call loss.set_keys({out_name}=...) with its output key, or have "
-                    f"the module write {out_key!r}."
+                    f"{list(module.out_keys)}: {fix}."
                 )
         self._keys_checked = True
 
@@ -554,22 +584,22 @@ class BCQLoss(LossModule):
 
     def vae_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """The VAE's reconstruction + ``kl_weight`` * KL loss and its two parts."""
-        obs = tensordict.get(self.tensor_keys.observation)
-        action = tensordict.get(self.tensor_keys.action)
+        obs = self._read(tensordict, self.tensor_keys.observation, "observation")
+        action = self._read(tensordict, self.tensor_keys.action, "action")
         recon, mean, std = self.vae_network(obs, action)
         # per sample: the mean over the action (and latent) dimensions
         recon_loss = (recon - action).pow(2).mean(-1)
         kl = (-0.5 * (1 + (std.pow(2)).log() - mean.pow(2) - std.pow(2))).mean(-1)
         weights = self._maybe_get_priority_weight(tensordict)
         loss = self._reduce_loss(recon_loss + self.kl_weight * kl, tensordict=tensordict, weights=weights)
-        return loss, {"vae_recon": recon_loss.detach().mean(), "vae_kl": kl.detach().mean()}
+        return loss, {"vae_recon": self._diagnostic(recon_loss), "vae_kl": self._diagnostic(kl)}
 
     def qvalue_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """The Q regression on the soft clipped double-Q target."""
         obs_key = self.tensor_keys.observation
         batch = tensordict.batch_size
         with torch.no_grad():
-            next_obs = tensordict.get(("next", obs_key))
+            next_obs = self._read(tensordict, ("next", obs_key), "observation")
             flat = next_obs.reshape(-1, next_obs.shape[-1])
             latent_dim = getattr(self.vae_network, "latent_dim", None)
             z = None
@@ -587,19 +617,40 @@ class BCQLoss(LossModule):
             # steps_to_next_obs (n-step data): the estimator discounts by gamma ** n
             steps_key = self.value_estimator.tensor_keys.steps_to_next_obs
             target_td = tensordict.select("next", steps_key, strict=False).clone(False)
-            target_td.set(("next", self.tensor_keys.state_action_value), next_value)
+            # where the estimator reads it (its own key when it was given built: make_value_estimator(TD0Estimator(...)))
+            target_td.set(("next", self.value_estimator.tensor_keys.value), next_value)
             target_value = self.value_estimator.value_estimate(target_td).squeeze(-1)
         pred = self._qvalues(
-            tensordict.get(obs_key), tensordict.get(self.tensor_keys.action), self.qvalue_network_params
+            self._read(tensordict, obs_key, "observation"), self._read(tensordict, self.tensor_keys.action, "action"),
+            self.qvalue_network_params,
         )
         loss = distance_loss(pred, target_value.expand_as(pred), loss_function=self.loss_function).sum(0)
         loss = self._reduce_loss(loss, tensordict=tensordict, weights=self._maybe_get_priority_weight(tensordict))
         td_error = (pred - target_value).abs().detach().max(0).values
-        return loss, {"td_error": td_error, "pred_value": pred.detach().mean(), "target_value": target_value.mean()}
+        return loss, {"td_error": td_error, "pred_value": self._diagnostic(pred.mean(0)),
+                      "target_value": self._diagnostic(target_value)}
+
+    @staticmethod
+    def _read(tensordict: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
+        # a missing entry named, as TorchRL's losses name theirs (tensordict 0.15's get gives None)
+        value = tensordict.get(key, None)
+        if value is None:
+            where = f"tensor_keys.{name}" + (" under 'next'" if isinstance(key, tuple) and key[0] == "next" else "")
+            held = ", ".join(sorted(map(str, tensordict.keys(True, True))))
+            raise KeyError(
+                f"BCQLoss reads {key!r} ({where}), which the batch lacks; it holds {held}. Name the "
+                f"entry with loss.set_keys({name}=...)."
+            )
+        return value
+
+    def _diagnostic(self, per_sample: torch.Tensor) -> torch.Tensor:
+        # the batch's mean, or per sample with the per-sample losses (reduction="none")
+        per_sample = per_sample.detach()
+        return per_sample if self.reduction == "none" else per_sample.mean()
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``-Q_1(s, xi(s, a))`` for detached VAE actions ``a``."""
-        obs = tensordict.get(self.tensor_keys.observation)
+        obs = self._read(tensordict, self.tensor_keys.observation, "observation")
         with torch.no_grad():
             sampled = self.vae_network.decode(obs)
         action = self._perturb(obs, sampled, self.actor_network_params)
@@ -614,8 +665,10 @@ class BCQLoss(LossModule):
         loss_qvalue, meta_q = self.qvalue_loss(tensordict)
         loss_actor, _ = self.actor_loss(tensordict)
         tensordict.set(self.tensor_keys.priority, meta_q.pop("td_error"))
+        # per sample (reduction="none"), a TensorDict of the batch's shape, as TorchRL's losses give
         return TensorDict(
-            {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "loss_vae": loss_vae, **meta_vae, **meta_q}
+            {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "loss_vae": loss_vae, **meta_vae, **meta_q},
+            batch_size=tensordict.batch_size if self.reduction == "none" else [],
         )
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
@@ -679,8 +732,16 @@ class BCQPolicy(TensorDictModuleBase):
         # Not a submodule: the policy must not own (and re-register) the loss's parameters.
         self.__dict__["loss"] = loss
         self.num_samples = int(num_samples or loss.num_samples)
-        self.in_keys = [loss.tensor_keys.observation]
-        self.out_keys = [loss.tensor_keys.action]
+
+    # the loss's keys as they are now (a later loss.set_keys moves them), as forward reads them
+    @property
+    def in_keys(self) -> list:
+        return [self.loss.tensor_keys.observation]
+
+    @property
+    def out_keys(self) -> list:
+        return [self.loss.tensor_keys.action]
+
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
