@@ -70,6 +70,11 @@ def test_duq_in_five_minutes(run_tutorial):
     c = counted.double()
     torch.testing.assert_close(duq.weights_.double(), torch.sigmoid(-10.0 + (c - c.min()) / (c.max() - c.min()) * 35.0),
                                rtol=1e-6, atol=1e-7)
+    # "fit only added one integer column; the stored values are never changed"
+    stored = rb.storage._storage
+    assert stored["next", "duq_cluster"].dtype == torch.int64
+    assert [k for k in stored.keys(True, True) if "duq" in str(k)] == [("next", "duq_cluster")]
+    torch.testing.assert_close(stored["next", "reward"][batch["index"]], batch["next", "reward_original"], rtol=0, atol=0)
 
 
 def test_train_cql_with_duq(run_tutorial):
@@ -88,6 +93,15 @@ def test_train_cql_with_duq(run_tutorial):
         batch["next", "reward"], batch["next", "reward_original"] * ns["duq"].weight(batch["next", "observation"]).unsqueeze(-1)
     )
     assert ("next", "reward_original") not in ns["rb_original"].sample().keys(True)
+    # the same networks and evaluation episodes at the start, then apart
+    original, shaped = ns["histories"]["original reward"], ns["histories"]["DUQ reward"]
+    assert original["score"][0] == shaped["score"][0]
+    assert original["loss_qvalue"][1:] != shaped["loss_qvalue"][1:]
+    # the four optimisers share out the loss's trainable parameters, each one to one optimiser
+    fresh, _, optimizers, _ = ns["make_cql"]()
+    groups = [[id(p) for group in opt.param_groups for p in group["params"]] for opt in optimizers.values()]
+    trainable = {id(p) for p in fresh.parameters() if p.requires_grad}
+    assert sum(map(len, groups)) == len(trainable) and set().union(*map(set, groups)) == trainable
 
 
 def test_train_bcq_with_duq(run_tutorial):
@@ -146,6 +160,10 @@ def test_choosing_clusters_and_range(run_tutorial):
     inertia = ns["inertia"]
     assert len(inertia) == len(ns["CLUSTER_GRID"]) >= 3
     assert all(a > b for a, b in zip(inertia, inertia[1:])), f"inertia does not fall with n_clusters: {inertia}"
+    # the prose: no elbow, each doubling keeps about the same share of the distortion
+    halving = ns["halving"]
+    assert halving == [b / a for a, b in zip(inertia, inertia[1:])]
+    assert 0.5 < min(halving) and max(halving) < 0.75 and max(halving) - min(halving) < 0.1, halving
     share = ns["share"]
     for low_mid_high in share.values():
         assert sum(low_mid_high) == pytest.approx(1.0)
@@ -154,12 +172,15 @@ def test_choosing_clusters_and_range(run_tutorial):
     assert share[(-10.0, 50.0)][2] >= share[(-10.0, 25.0)][2]
     # state features ignore the action; state-action features do not
     assert torch.equal(ns["w_s_data"], ns["w_s_random"])
-    assert not torch.equal(ns["w_sa_data"], ns["w_sa_random"])
+    assert float(ns["w_sa_random"].mean()) < float(ns["w_sa_data"].mean())  # random actions weigh less
     assert float(ns["d_random"].mean()) > float(ns["d_data"].mean())
     # weight_on changes which state is looked up, not the clustering
     torch.testing.assert_close(ns["duq_current"].cluster_centers_, ns["duq"].cluster_centers_)
     first = ns["first"]
     assert int(first.sum()) == int(ns["data"]["episode"].unique().numel())
+    # "on average they agree" in the middle of the episodes
+    middle = ns["middle"]
+    assert abs(float(ns["w_next"][middle].mean()) - float(ns["w_current"][middle].mean())) < 0.02
 
 
 def test_duq_in_an_env(run_tutorial):

@@ -63,7 +63,9 @@ from torchrl_duq import DUQTransform
 from torchrl_duq.data import small_dataset
 
 rb = small_dataset("hopper-medium", size=DATASET_SIZE, batch_size=256, progress=False)
-data = rb[:]  # the whole dataset as one TensorDict
+# the whole dataset as one TensorDict: TorchRL 0.15 hands back the storage's own TensorDict
+# here, not a copy, so do not change it in place (``duq.label(rb)`` below adds its column to it)
+data = rb[:]
 print(data)
 
 # The episodes are stored one after the other: a new episode id marks a
@@ -81,9 +83,16 @@ time_in_episode = index - torch.cummax(torch.where(first, index, 0), 0).values
 # The paper picks ``n_clusters`` "based on the distortion observed in the
 # discretization process": the k-means objective, the sum of squared
 # distances of the (standardised) states to their centroid, which the fitted
-# transform exposes as ``inertia_``. It always falls as ``n_clusters`` grows;
-# what we look for is where it stops falling fast (the "elbow"): past it,
-# more regions mostly split well-covered areas further.
+# transform exposes as ``inertia_``. It always falls as ``n_clusters`` grows,
+# and on data with a few separate modes it stops falling fast once each mode
+# has its regions (an "elbow"): past it, more regions mostly split
+# well-covered areas further. Hopper's states have no such modes: each
+# doubling of ``n_clusters`` cuts the distortion by about the same factor
+# (printed below), so there is no elbow to read. We choose by the other two
+# checks instead: enough states per region that the sparse tail is not noise
+# (the paper's 512 to 4096 regions for 1M transitions hold 244 to 1,953
+# states each), and no single region dwarfing the others. The rest of the
+# tutorial uses ``N_CLUSTERS`` = 256: about 390 states per region here.
 #
 # The shape of the counts matters as much. We plot each fit's sorted counts
 # divided by their mean: a flat curve means every region is equally visited
@@ -92,8 +101,8 @@ time_in_episode = index - torch.cummax(torch.where(first, index, 0), 0).values
 # scaled onto the sigmoid's range, the right end matters too: the single
 # largest region sets the scale for all the others. The third panel shows
 # the mean weight per dataset state at the paper's range ``(-10, 25)``
-# (``fit_summary()["state_weight_mean"]``, which every DUQ training run since
-# the fit summary was added records in its ``result.json``).
+# (``fit_summary()["state_weight_mean"]``, which a DUQ training run records in
+# its ``result.json``).
 
 fits, mean_weight, early_share = {}, [], []
 for k in CLUSTER_GRID:
@@ -109,6 +118,9 @@ for k in CLUSTER_GRID:
           f"(largest region: {early_share[-1]:.0%} of its states in an episode's first 3 steps)")
 
 inertia = [float(fits[k].inertia_) for k in CLUSTER_GRID]
+# the distortion kept by each doubling: near-equal factors mean a smooth fall, no elbow
+halving = [after / before for before, after in zip(inertia, inertia[1:])]
+print("inertia(2k) / inertia(k):", ", ".join(f"{r:.2f}" for r in halving))
 
 ######################################################################
 # Read the printout with the figure below. With few regions, the largest
@@ -333,10 +345,9 @@ fig.savefig(OUT / "state_vs_state_action.png", dpi=120)
 #   reward there, each for its own reason.
 #
 # Whether they do depends on ``n_clusters``, on the data and on where the
-# k-means happens to cut the start area: regenerating this tutorial's data
-# with 16 of its 100k states corrected once turned a sharp split of the first
-# steps (a mean W(s) near 0 against a mean W(s') near 1) into none. So look
-# at the numbers printed below for your own fit.
+# k-means happens to cut the start area: small changes to either can make or
+# remove a sharp split of the first steps (a mean W(s) near 0 against a mean
+# W(s') near 1). So look at the numbers printed below for your own fit.
 
 duq_current = DUQTransform(n_clusters=N_CLUSTERS, weight_on="current", seed=SEED).fit(data)
 torch.testing.assert_close(duq_current.cluster_centers_, duq.cluster_centers_)  # the same clustering
@@ -375,11 +386,12 @@ fig.savefig(OUT / "weight_on.png", dpi=120)
 # Summary
 # -------
 #
-# * Pick ``n_clusters`` near the elbow of the distortion curve, with enough
-#   states per region that the sparse tail is not noise (the paper's 512 to
-#   4096 regions for 1M transitions hold 244 to 1,953 states on average),
-#   and check that no single region (such as the initial states) dwarfs the
-#   others: the weights are scaled by the largest count.
+# * Pick ``n_clusters`` with enough states per region that the sparse tail is
+#   not noise (the paper's 512 to 4096 regions for 1M transitions hold 244 to
+#   1,953 states on average), at the elbow of the distortion curve where the
+#   data has one (Hopper's has none), and check that no single region (such
+#   as the initial states) dwarfs the others: the weights are scaled by the
+#   largest count.
 # * The range's ``low`` sets how much of the data is penalised, its ``high``
 #   how much keeps its reward; try ranges with ``set_sigmoid_range``, which
 #   costs no refit.

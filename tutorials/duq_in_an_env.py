@@ -98,8 +98,10 @@ print(env.transform)
 #
 # Each step's reward is now the env's reward times :math:`W(s')`, the weight
 # of the state the step led to. The original is kept under
-# ``("next", "reward_original")``. We roll out the behaviour policy that made
-# the dataset, and random actions.
+# ``("next", "reward_original")``: sum that one for the task's own return (an
+# evaluation in this env would otherwise report shaped returns). We roll out
+# the behaviour policy that made the dataset, and random actions, and read
+# each step's weight with ``duq.weight`` (the same fit as the env's clone).
 
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -109,7 +111,8 @@ with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
 random_td = env.rollout(STEPS, break_when_any_done=False)
 
 for name, td in (("behaviour policy", behaviour), ("random actions", random_td)):
-    weights = td["next", "reward"] / td["next", "reward_original"]
+    weights = duq.weight(td)  # W(s') of each step, from ("next", "observation")
+    torch.testing.assert_close(td["next", "reward"], td["next", "reward_original"] * weights.unsqueeze(-1))
     print(f"{name}: mean W(s') {weights.mean():.3f} over {td.numel()} steps")
 
 ######################################################################
@@ -118,7 +121,7 @@ for name, td in (("behaviour policy", behaviour), ("random actions", random_td))
 # episodes seldom go. Just after a reset it is near 1: every episode of the
 # dataset starts there.
 
-w_random = (random_td["next", "reward"] / random_td["next", "reward_original"]).squeeze(-1)
+w_random = duq.weight(random_td)
 ends = random_td["next", "done"].squeeze(-1)
 to_end = torch.full_like(ends, -1, dtype=torch.long)  # steps to the end of each step's episode
 next_end = None
@@ -133,7 +136,7 @@ print(f"random actions, {int(ends.sum())} falls: mean W(s') {w_falls:.3f} at the
 
 fig, ax = plt.subplots(figsize=(7, 3))
 for name, td in (("behaviour policy", behaviour), ("random actions", random_td)):
-    ax.plot((td["next", "reward"] / td["next", "reward_original"]).squeeze(-1)[:300], label=name, lw=1)
+    ax.plot(duq.weight(td)[:300], label=name, lw=1)
 for i in torch.nonzero(ends[:300]).flatten().tolist():
     ax.axvline(i, color="tab:orange", alpha=0.3, lw=0.8)  # the random actions' falls
 ax.set_xlabel("env step (shaded: the random actions' falls)")
@@ -172,6 +175,18 @@ td["next", "reward"] = behaviour["next", "reward_original"]
 online.extend(td)
 batch = online.sample()
 print(f"online batch: shaped reward {batch['next', 'reward'].mean():.3f}, original {batch['next', 'reward_original'].mean():.3f}")
+
+######################################################################
+# So online fine-tuning has two coherent set-ups, and one weighing each:
+#
+# * the env holds DUQ and its rollouts go to a buffer *without* one: they are
+#   stored shaped, with the original reward beside them;
+# * the env holds none and the buffer holds ``duq.clone()``: rollouts are
+#   stored as the env gave them and shaped on sampling, as above.
+#
+# A TorchRL collector feeds either: ``for data in SyncDataCollector(env,
+# policy, frames_per_batch=1000, total_frames=...): rb.extend(data)``, where
+# the collector's ``data`` are rollouts like ``behaviour``.
 
 ######################################################################
 # Beside ObservationNorm

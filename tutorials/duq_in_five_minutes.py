@@ -147,7 +147,9 @@ except NotFittedError as err:
 # The stored transitions' values are never changed; ``fit`` only added one integer column,
 # ``("next", "duq_cluster")``, with a code per transition (its region and a
 # fingerprint of its state, checked on sampling), so that sampling costs a
-# table look-up rather than a nearest-centroid search.
+# table look-up rather than a nearest-centroid search. (A memory-mapped or
+# locked buffer, such as TorchRL's ``D4RLExperienceReplay``, gets no column:
+# every sample is searched, with the same weights.)
 
 rb.append_transform(duq)
 batch = rb.sample()
@@ -175,12 +177,25 @@ print(f"mean reward: original {batch['next', 'reward_original'].mean():.3f}, "
       f"DUQ {batch['next', 'reward'].mean():.3f}")
 
 ######################################################################
+# DUQ and your reward
+# ~~~~~~~~~~~~~~~~~~~
+#
+# A weight multiplies the reward, so its effect depends on the reward's sign:
+# this dataset's rewards are positive, and a rare region pays less; a
+# *negative* reward there would become milder, a rare region penalised *less*
+# (``torchrl-duq dataset info`` prints a dataset's ``negative_reward_share``;
+# our medium datasets hold under 1%). Mind the order of an affine reward
+# transform such as ``RewardScaling`` in the buffer too: scaling then weighing
+# is not weighing then scaling. And report returns in the original reward:
+# the training tutorials evaluate in an env without DUQ.
+
+######################################################################
 # Figure 2: the DUQ metric
 # ------------------------
 #
 # The paper's Figure 2 shows the raw metric, the number of dataset states in
-# each region, with the regions sorted from the emptiest to the fullest. Its
-# scale depends on the dataset size and on ``n_clusters`` (the paper's
+# each region; we sort the regions from the emptiest to the fullest, as its
+# Figure 3 orders them. Its scale depends on the dataset size and on ``n_clusters`` (the paper's
 # reaches about 3000 with 1024 regions on 1M states); that is why it is
 # rescaled onto a fixed sigmoid range before use.
 
@@ -235,11 +250,13 @@ fig.savefig(OUT / "duq_weights.png", dpi=120)
 # Where to go next
 # ----------------
 #
-# * :doc:`train_cql_with_duq` trains CQL on this buffer with and without DUQ.
+# * :doc:`train_cql_with_duq` trains CQL on this buffer with and without DUQ,
+#   and :doc:`train_bcq_with_duq` BCQ.
 # * :doc:`choosing_clusters_and_range` picks ``n_clusters`` and the range,
 #   and compares state and state-action clustering.
 # * The fit lives in registered buffers: ``duq.state_dict()`` saves it,
 #   ``duq.to("cuda")`` moves it, and the transform also works inside a
-#   :class:`~torchrl.envs.TransformedEnv` for online fine-tuning.
+#   :class:`~torchrl.envs.TransformedEnv` for online fine-tuning
+#   (:doc:`duq_in_an_env`).
 
 print("figures written to", OUT.resolve())

@@ -37,10 +37,9 @@ resumption. Here we write the loop out, the way TorchRL's
 #
 # By default the tutorial trains each agent for 2,000 gradient steps on a
 # 50k-transition dataset: several minutes per agent on one CPU thread (the
-# package's trainer runs this CQL at a median of 6.4 to 7.4 updates/s on one
-# thread of our 2-core machines, by CPU: results/README.md's budget table,
-# from its run files; no GPU timing has been made yet); far too short for a
-# meaningful score, but
+# package's trainer's CQL speed per CPU, from its run files, is in
+# results/README.md's budget table; no GPU timing has been made yet); far
+# too short for a meaningful score, but
 # enough to see the loop work.
 # ``TORCHRL_DUQ_TUTORIAL_FULL=1`` (or ``FULL_RUN = True`` below) switches to
 # the paper's budget: a 1M-transition dataset, 400 epochs of it (its
@@ -123,7 +122,8 @@ print(f"mean DUQ weight per dataset state: {mean_weight:.2f}")
 #
 # :func:`torchrl_duq.make_env` builds the Gymnasium ``Hopper-v5`` task as a
 # TorchRL env with float32 observations. Its specs tell us the sizes of the
-# networks and the action bounds.
+# networks and the action bounds. It holds no DUQ: the scores are returns of
+# the original reward, the only ones comparable across the two runs.
 
 from torchrl_duq import make_env, normalized_score
 
@@ -217,7 +217,11 @@ print(loss_module)
 #
 # A TorchRL loss takes a batch and returns a TensorDict of ``loss_*``
 # entries (plus a few diagnostics such as ``alpha`` and ``entropy``). Each
-# optimiser minimises its own entries. The losses detach what each optimiser
+# optimiser minimises its own entries, and one is left out:
+# ``loss_actor_bc``, the behaviour-cloning loss that TorchRL's own offline
+# CQL script trains the actor on for its first steps (``policy_eval_start``).
+# d3rlpy, whose settings we follow, has no such warm-up, so the loop below
+# sums the others (``LOSS_KEYS``), not every ``loss_*`` entry. The losses detach what each optimiser
 # must not move (the actor's loss sees frozen Q networks, the Lagrange
 # multiplier's loss a frozen CQL penalty), so their sum can be
 # back-propagated once, as TorchRL's own offline CQL script does.
@@ -304,7 +308,8 @@ histories = {"original reward": train(rb_original, "CQL"), "DUQ reward": train(r
 # ``FULL_RUN = True`` for the real comparison. Note that DUQ shrinks the
 # rewards (a mean weight below 1), so the Q values, and with them the
 # critic's loss, live on a smaller scale: compare the runs by score, not by
-# loss.
+# loss. CQL's Lagrange threshold (``lagrange_thresh``) is in those Q units,
+# so the same threshold is a looser constraint on the smaller DUQ values.
 
 fig, (ax_score, ax_loss) = plt.subplots(1, 2, figsize=(10, 3.8))
 for label, history in histories.items():
