@@ -677,6 +677,9 @@ class TestStateDict:
         doubled = copy.deepcopy(duq).double()
         assert doubled.cluster_centers_.dtype == torch.float64
         torch.testing.assert_close(doubled.weight(td).float(), expected)
+        # cast after the fit, the weights are recomputed at float64 (not float32's values in float64)
+        assert torch.equal(doubled.weights_, counts_to_weights(duq.counts_, duq.sigmoid_range, dtype=torch.float64))
+        assert torch.equal(copy.deepcopy(doubled).float().weights_, duq.weights_)  # and back
         doubled.sigmoid_range = (-1.0, 1.0)  # re-shaped weights keep the module's dtype (were float32)
         assert doubled.weights_.dtype == torch.float64
         # and its precision: the float64 sigmoid, not float32's rounded to float64 (~2e-8 off)
@@ -694,6 +697,7 @@ class TestStateDict:
         # unfitted too, as PyTorch loads into a cast module (it went back to float32 before)
         unfitted = DUQTransform(n_clusters=3).double()
         unfitted.load_state_dict(duq.state_dict())
+        assert torch.equal(unfitted.weights_, counts_to_weights(duq.counts_, duq.sigmoid_range, dtype=torch.float64))
         assert [getattr(unfitted, n).dtype for n in ("loc_", "scale_", "cluster_centers_", "weights_", "inertia_")] == [
             torch.float64] * 5 and unfitted.counts_.dtype == torch.int64
         single = DUQTransform(n_clusters=3)

@@ -344,6 +344,19 @@ class DUQTransform(Transform):
             old = self.weights_  # keeps its device and dtype (after .double(), say)
             self.weights_ = counts_to_weights(self.counts_, low_high, dtype=old.dtype).to(old.device)
 
+    def _apply(self, fn, *args, **kwargs):
+        # .double() (and any cast or move) through nn.Module: the weights, the counts' sigmoid, are
+        # then recomputed in float64 rather than kept as float32's values in a float64 tensor
+        out = super()._apply(fn, *args, **kwargs)
+        self._rederive_weights()
+        return out
+
+    def _rederive_weights(self) -> None:
+        weights = self._buffers.get("weights_")
+        if weights is not None and weights.numel() and weights.dtype == torch.float64 and self.is_fitted:
+            self._buffers["weights_"] = counts_to_weights(
+                self._buffers["counts_"], self.sigmoid_range, dtype=weights.dtype).to(weights.device)
+
     def __setstate__(self, state: dict) -> None:
         # modules pickled before sigmoid_range became a property kept it as a plain attribute
         if "sigmoid_range" in state:
@@ -458,6 +471,7 @@ class DUQTransform(Transform):
             super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         finally:
             self.__dict__.pop("_loading_fit", None)
+        self._rederive_weights()  # a float32 fit loaded into a float64 module: its weights at float64
 
     def set_container(self, container) -> None:
         # TorchRL refuses a transform whose parent (an env) is set, but lets an env or another buffer
