@@ -268,7 +268,10 @@ LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_cql", "loss_alpha", "loss_alpha_
 
 def train(rb, label):
     loss_module, actor, optimizers, target_updater = make_cql()
-    eval_env.set_seed(SEED)  # the same evaluation episodes for both runs
+    # the same evaluation episodes for both runs (within a run, each evaluation goes on from the
+    # env's last seed; torchrl_duq.train.evaluate, which the BCQ tutorial uses, starts every
+    # evaluation from the same episodes instead)
+    eval_env.set_seed(SEED)
     history = {"step": [0], "score": [evaluate(actor)], "loss_qvalue": [float("nan")]}
     q_losses = []
     pbar = tqdm.tqdm(range(1, TOTAL_STEPS + 1), desc=label, disable=FAST)
