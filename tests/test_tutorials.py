@@ -239,13 +239,17 @@ def test_tutorials_are_sphinx_gallery_files():
 def test_the_gallery_builds_in_the_readers_order(tmp_path):
     # docs/conf.py turns the tutorials into a sphinx-gallery; converted without running them
     # (plot_gallery=0), with every warning an error: a broken reST cell or :doc: link fails here
+    import shutil
     import subprocess
     import sys
 
+    # in a copy: sphinx-gallery writes the converted tutorials beside conf.py
+    for folder in ("docs", "tutorials"):
+        shutil.copytree(TUTORIALS.parent / folder, tmp_path / folder, ignore=shutil.ignore_patterns("_build", "tutorials"))
     done = subprocess.run([sys.executable, "-m", "sphinx", "-W", "-q", "-b", "html", "-D", "plot_gallery=0",
-                           str(TUTORIALS.parent / "docs"), str(tmp_path)], capture_output=True, text=True, timeout=300)
+                           str(tmp_path / "docs"), str(tmp_path / "html")], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
-    index = (tmp_path / "tutorials" / "index.html").read_text()
+    index = (tmp_path / "html" / "tutorials" / "index.html").read_text()
     linked = list(dict.fromkeys(re.findall(r'href="([a-z_]+)\.html"', index)))
     listed = re.findall(r":doc:`([a-z_]+)`", (TUTORIALS / "README.rst").read_text())
     assert linked == listed and sorted(listed) == sorted(name[:-3] for name in FIGURES)
