@@ -1458,6 +1458,16 @@ class TestEnvs:
             TransformedEnv(ContinuousActionVecMockEnv(), duq)
         rb.transform.pop(0)
         assert TransformedEnv(ContinuousActionVecMockEnv(), duq).transform is duq
+        # a Compose of the user's called on data is no buffer's: handed on to a buffer afterwards
+        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+        pipeline = Compose(RewardScaling(loc=0.0, scale=2.0, in_keys=[("next", "reward")]), duq)
+        pipeline(td)
+        rb = full_buffer(td)
+        rb.append_transform(pipeline)  # (TorchRL flattens it into the buffer's)
+        assert rb.transform[1] is duq
+        rb.sample()
+        with pytest.raises(AttributeError, match="held by the transforms of a replay buffer"):
+            TransformedEnv(ContinuousActionVecMockEnv(), duq)
 
     def test_an_env_checks_the_units_a_buffers_fit_went_through(self):
         # a fit through the buffer's ObservationNorm (of s and s', the buffer's names) in an env:

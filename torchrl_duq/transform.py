@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numbers
 import secrets
+import sys
 import warnings
 import weakref
 from typing import Any, Iterator, Sequence
@@ -508,23 +509,36 @@ class DUQTransform(Transform):
         return outer
 
     def _buffers_holding(self) -> list:
-        # the transforms (Composes) of the replay buffers known to hold this one: those it was fitted
-        # on, those it was sampled or extended through, and, in a copy of such a buffer (deepcopy,
-        # pickle), the Compose it came in
+        # the transforms (Composes) of the replay buffers known to hold this one (those it was fitted
+        # on or sampled or extended through) and, in a copy of such a buffer (deepcopy, pickle), the
+        # Compose it came in
         held = [getattr(ref(), "_transform", None) for ref in self.__dict__.get("_fit_buffers", ())]
-        held += [ref() for ref in self.__dict__.get("_buffer_composes", ())]
         if self.__dict__.get("_held_by_buffer"):
             held.append(self._outer_compose())
         return [h for h in held if h is not None]
 
     def _note_buffer(self) -> None:
-        # called on a buffer's sampling and extend paths: the Compose they go through is a buffer's
+        # On a sampling or extend path: the replay buffer calling holds this transform, known from
+        # now on. It is a few frames up (its sample or extend, then its Compose); a Compose of the
+        # user's called directly is no buffer's and is not noted. Once known, a look-up.
         outer = self._outer_compose()
         if outer is None:
             return
-        known = self.__dict__.get("_buffer_composes", ())
-        if not any(ref() is outer for ref in known):
-            self.__dict__["_buffer_composes"] = [ref for ref in known if ref() is not None] + [weakref.ref(outer)]
+        known = self.__dict__.get("_fit_buffers", ())
+        if any(getattr(ref(), "_transform", None) is outer for ref in known):
+            return
+        from torchrl.data import ReplayBuffer
+
+        frame = sys._getframe(1)
+        for _ in range(12):
+            if frame is None:
+                return
+            caller = frame.f_locals.get("self")
+            if isinstance(caller, ReplayBuffer):
+                if getattr(caller, "_transform", None) is outer:
+                    self.__dict__["_fit_buffers"] = [ref for ref in known if ref() is not None] + [weakref.ref(caller)]
+                return
+            frame = frame.f_back
 
     def __getstate__(self) -> dict:
         state = super().__getstate__()
@@ -532,7 +546,6 @@ class DUQTransform(Transform):
         held = self._buffers_holding()
         state["_held_by_buffer"] = any(t is self for h in held for t in _walk(h))
         state.pop("_fit_buffers", None)
-        state.pop("_buffer_composes", None)
         state.pop("_units_passed", None)  # a check's memo of this process's statistics objects
         state.pop("_step_action", None)  # an env step's action, between its inverse pass and _step
         return state
@@ -542,8 +555,8 @@ class DUQTransform(Transform):
         other = super().clone()
         # its own container, which its checks are about: warned of afresh (TorchRL's clone copies
         # __dict__), and no buffer of the original's holds it
-        for name in ("_fit_buffers", "_buffer_composes", "_held_by_buffer", "_warned_units", "_warned_stale",
-                     "_warned_inverse", "_units_passed"):
+        for name in ("_fit_buffers", "_held_by_buffer", "_warned_units", "_warned_stale", "_warned_inverse",
+                     "_units_passed"):
             other.__dict__.pop(name, None)
         for name in _FITTED:
             other._buffers[name] = self._buffers[name].clone()
