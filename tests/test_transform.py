@@ -1157,9 +1157,9 @@ class TestReplayBuffers:
         duq = DUQTransform(n_clusters=3, seed=0).fit(first)
         first.append_transform(duq)
         duq.fit(second)  # refitted, still held by the first
-        with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was fitted on"):
+        with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was appended to"):
             second.append_transform(duq)
-        with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was fitted on"):
+        with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was appended to"):
             TransformedEnv(ContinuousActionVecMockEnv(), duq)
 
     def test_a_stored_fit_saved_before_fit_through_was_recorded_is_checked_as_one(self):
@@ -1371,7 +1371,7 @@ class TestEnvs:
                           lambda: TransformedEnv(ContinuousActionVecMockEnv(), Compose(RewardScaling(loc=1.0, scale=1.0), duq)),
                           lambda: other_env.append_transform(duq), lambda: other_env.insert_transform(0, duq),
                           lambda: other_rb.append_transform(duq), lambda: other_rb.insert_transform(0, duq)):
-            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was fitted on.*duq.clone\(\).*Nothing was added"):
+            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was appended to.*duq.clone\(\).*Nothing was added"):
                 take_over()
             assert duq.__dict__["_container"]() is rb.transform  # still the buffer's
             # and the refused env or buffer is as it was (TorchRL lists a transform before setting its container)
@@ -1437,18 +1437,22 @@ class TestEnvs:
                 rb = duq.__dict__["_container"]()  # the copy's own transforms (a Compose)
             if name == "data":
                 rb.sample()  # through the buffer: known as its own from then on
-            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was fitted on, "
-                               r"sampled or extended through, or a copy of one\).*duq.clone\(\)"):
+            with pytest.raises(AttributeError, match=r"held by the transforms of a replay buffer \(one it was appended to, "
+                               r"fitted on, sampled or extended through, or a copy of one\).*duq.clone\(\)"):
                 TransformedEnv(ContinuousActionVecMockEnv(), duq)
             assert duq.__dict__["_container"]() is (rb.transform if name in ("storage", "data") else rb), name
-        # fitted on the data and never sampled, the buffer's Compose is not known to be a buffer's:
-        # TorchRL's rule then (a clone is the fix the README gives)
-        rb = full_buffer(td)
-        duq = DUQTransform(n_clusters=3, seed=0).fit(td)
-        rb.append_transform(duq)
-        clone = duq.clone()
-        env = TransformedEnv(ContinuousActionVecMockEnv(), clone)
-        assert env.transform is clone and "_held_by_buffer" not in clone.__dict__
+        # fitted on the data and appended, never sampled (append_transform, insert_transform or the
+        # constructor's transform=): the buffer is known from the append; a clone is the fix
+        for hold in (lambda rb, duq: rb.append_transform(duq), lambda rb, duq: rb.insert_transform(0, duq),
+                     lambda rb, duq: TensorDictReplayBuffer(storage=LazyTensorStorage(10), transform=duq)):
+            rb = full_buffer(td)
+            duq = DUQTransform(n_clusters=3, seed=0).fit(td)
+            kept = hold(rb, duq)  # (the constructor's buffer is kept alive, as a user's would be)
+            with pytest.raises(AttributeError, match="held by the transforms of a replay buffer"):
+                TransformedEnv(ContinuousActionVecMockEnv(), duq)
+            clone = duq.clone()
+            env = TransformedEnv(ContinuousActionVecMockEnv(), clone)
+            assert env.transform is clone and "_held_by_buffer" not in clone.__dict__ and kept is not None
         # the buffer extended through first is known too: taken out of it, the DUQ may go
         rb = full_buffer(td[:50])
         duq = DUQTransform(n_clusters=3, seed=0).fit(td)

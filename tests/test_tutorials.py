@@ -187,7 +187,7 @@ def test_duq_in_an_env(run_tutorial):
     ns = run_tutorial("duq_in_an_env.py")
     duq, rb, env = ns["duq"], ns["rb"], ns["env"]
     # the buffer's DUQ was refused by the env, which holds its cast and a clone of the same fit
-    assert "held by the transforms of a replay buffer (one it was fitted on" in ns["refused"]
+    assert "held by the transforms of a replay buffer (one it was appended to" in ns["refused"]
     assert [type(t).__name__ for t in env.transform] == ["DoubleToFloat", "DUQTransform"]
     clone = env.transform[1]
     assert clone is not duq and torch.equal(clone.weights_, duq.weights_) and duq in list(rb.transform)

@@ -493,13 +493,15 @@ class DUQTransform(Transform):
                             if listed[i] is self:
                                 del listed[i]
                     raise AttributeError(
-                        "This DUQTransform is held by the transforms of a replay buffer (one it was fitted on, "
-                        "sampled or extended through, or a copy of one), and a transform has one container (its "
-                        "checks would read the other's): give the env or the other buffer duq.clone(), a copy "
-                        "with the same fit, or take it out of the buffer first (rb.transform.pop(i)). Nothing "
-                        "was added."
+                        "This DUQTransform is held by the transforms of a replay buffer (one it was appended "
+                        "to, fitted on, sampled or extended through, or a copy of one), and a transform has one "
+                        "container (its checks would read the other's): give the env or the other buffer "
+                        "duq.clone(), a copy with the same fit, or take it out of the buffer first "
+                        "(rb.transform.pop(i)). Nothing was added."
                     )
         super().set_container(container)
+        if isinstance(container, Compose):  # appended to a buffer (rb.append_transform, transform=...)?
+            self._note_calling_buffer()
 
     def _outer_compose(self):
         # the outermost Compose holding this transform (a buffer's own, on its sampling path), or None
@@ -519,24 +521,31 @@ class DUQTransform(Transform):
 
     def _note_buffer(self) -> None:
         # On a sampling or extend path: the replay buffer calling holds this transform, known from
-        # now on. It is a few frames up (its sample or extend, then its Compose); a Compose of the
-        # user's called directly is no buffer's and is not noted. Once known, a look-up.
+        # now on; a Compose of the user's called directly is no buffer's and is not noted. Once
+        # known, a look-up.
         outer = self._outer_compose()
         if outer is None:
             return
         known = self.__dict__.get("_fit_buffers", ())
-        if any(getattr(ref(), "_transform", None) is outer for ref in known):
-            return
+        if not any(getattr(ref(), "_transform", None) is outer for ref in known):
+            self._note_calling_buffer()
+
+    def _note_calling_buffer(self) -> None:
+        # The replay buffer whose method (append_transform, its constructor, sample, extend) is a
+        # few frames up this call, if one is: it holds this transform from now on (read through
+        # its _transform when checked, which its constructor has not set yet)
         from torchrl.data import ReplayBuffer
 
-        frame = sys._getframe(1)
+        frame = sys._getframe(2)
         for _ in range(12):
             if frame is None:
                 return
             caller = frame.f_locals.get("self")
-            if isinstance(caller, ReplayBuffer):
-                if getattr(caller, "_transform", None) is outer:
-                    self.__dict__["_fit_buffers"] = [ref for ref in known if ref() is not None] + [weakref.ref(caller)]
+            # (by type: isinstance asks an object's __class__, which a proxy's __getattr__ may recurse on)
+            if issubclass(type(caller), ReplayBuffer):
+                known = [ref for ref in self.__dict__.get("_fit_buffers", ()) if ref() is not None]
+                if not any(ref() is caller for ref in known):
+                    self.__dict__["_fit_buffers"] = [*known, weakref.ref(caller)]
                 return
             frame = frame.f_back
 
