@@ -22,6 +22,14 @@ class TestCountsToWeights:
         assert w.dtype == torch.float32
         assert w.tolist() == pytest.approx([sigmoid(-2), 0.5, sigmoid(2)], rel=1e-6)
 
+    def test_dtype_must_be_floating(self):
+        # an integer dtype truncated every weight to 0, where equal counts still gave 1
+        for bad in (torch.int64, torch.bool, None, "float64"):
+            with pytest.raises(TypeError, match="dtype must be a floating torch dtype"):
+                F.counts_to_weights(torch.tensor([0, 50, 100]), dtype=bad)
+        w = F.counts_to_weights(torch.tensor([0, 50, 100]), (-2.0, 2.0), dtype=torch.float64)
+        assert w.dtype == torch.float64 and w.tolist() == [1 / (1 + math.exp(2.0)), 0.5, 1 / (1 + math.exp(-2.0))]
+
     def test_equal_counts_give_ones(self):
         assert F.counts_to_weights(torch.tensor([7, 7, 7])).tolist() == [1.0, 1.0, 1.0]
 
@@ -71,6 +79,12 @@ class TestStandardization:
         assert scale[1].item() == 1.0
         assert F.standardize(x, loc, scale)[:, 1].tolist() == [0.0, 0.0, 0.0]
 
+    def test_points_must_be_a_matrix(self):
+        # 1-D points gave a [N]-shaped "mean" without a word; 3-D a broadcast error
+        for bad in (torch.tensor([0.0, 2.0, 4.0]), torch.zeros(2, 3, 4)):
+            with pytest.raises(ValueError, match=r"standardization_stats takes \[N, D\] points, got shape"):
+                F.standardization_stats(bad)
+
     def test_no_rows(self):
         with pytest.raises(ValueError, match=r"No rows to standardise \(shape \(0, 3\)\)"):
             F.standardization_stats(torch.zeros(0, 3))
@@ -102,6 +116,13 @@ class TestNearestCenter:
         c[70] = 1.0
         # every other centre sits at 0; a point at 1.0 ties between 5 and 70
         assert F.nearest_center(torch.tensor([[1.0]]), F.augment_centers(c)).tolist() == [5]
+
+    def test_no_centroids_and_a_bad_chunk_size_are_named(self):
+        with pytest.raises(ValueError, match=r"got no centroids \(a \[D \+ 1, 0\] matrix\)"):
+            F.nearest_center(torch.zeros(3, 2), F.augment_centers(torch.zeros(0, 2)))
+        for bad in (0, -1, 2.5, True):
+            with pytest.raises(ValueError, match="chunk_size must be a positive int"):
+                F.nearest_center(torch.zeros(3, 2), F.augment_centers(torch.eye(2)), chunk_size=bad)
 
     def test_dimension_mismatch(self):
         with pytest.raises(ValueError, match="3 features but the centroids have 2"):

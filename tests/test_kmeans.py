@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -386,6 +388,39 @@ class TestErrors:
         centers, labels, _, _ = fit_centers(x, 2, backend=estimator)
         assert sorted(torch.bincount(labels).tolist()) == [10, 20]
         np.testing.assert_allclose(np.asarray(centers), estimator.cluster_centers_, rtol=1e-6)  # its own centres
+
+
+def test_given_centres_start_lloyd_on_all_points_as_in_sklearn():
+    # with init, the subsample stage ran first: max_iter=1 made two iterations, other centres than
+    # scikit-learn's, and with seed=None two fits of one init differed
+    from sklearn.cluster import KMeans as SkKMeans
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(size=(1000, 2)), rng.normal(size=(1000, 2)) + 3])  # 2000 >= 2 * 64 * 3
+    for max_iter in (1, 2, 300):
+        sk = SkKMeans(3, init=x[:3], n_init=1, max_iter=max_iter).fit(x)
+        ours = KMeans(3, init=x[:3], max_iter=max_iter).fit(x)
+        np.testing.assert_allclose(ours.cluster_centers_.numpy(), sk.cluster_centers_, atol=1e-5)
+        assert ours.n_iter_ == min(max_iter, sk.n_iter_) and torch.equal(ours.labels_, torch.from_numpy(sk.labels_))
+    x32 = rng.normal(size=(4000, 2)).astype(np.float32)
+    fits = [KMeans(8, init=x32[:8], max_iter=3).fit(x32).cluster_centers_ for _ in range(2)]
+    assert torch.equal(*fits)
+    # an init that requires grad is not followed by autograd (a warning on .item() before)
+    points = torch.randn(500, 3, generator=torch.Generator().manual_seed(0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        km = KMeans(3, init=points[:3].clone().requires_grad_()).fit(points)
+    assert not km.cluster_centers_.requires_grad
+
+
+def test_fit_and_predict_under_inference_mode():
+    # inference tensors keep no version counter: fit read it and failed
+    x = torch.randn(3000, 4, generator=torch.Generator().manual_seed(0))
+    outside = KMeans(5, seed=0).fit(x)
+    with torch.inference_mode():
+        inside = KMeans(5, seed=0).fit(x)
+        assert torch.equal(inside.predict(x), outside.labels_)
+    assert torch.equal(inside.cluster_centers_, outside.cluster_centers_) and torch.equal(inside.labels_, outside.labels_)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")

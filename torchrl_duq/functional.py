@@ -6,7 +6,7 @@ One definition of each formula lives here:
 * :func:`augment_centers` / :func:`nearest_center` — the Voronoi assignment of
   Eq. (4), :math:`\\arg\\min_i \\|x - c_i\\|^2`;
 * :func:`counts_to_weights` — the sigmoid shaping of the counts :math:`|R_i|`
-  (Eq. 6) into :math:`W_i \\in (0, 1)`.
+  (Eq. 6) into :math:`W_i \\in (0, 1)` (in float32 the largest round to 1).
 """
 from __future__ import annotations
 
@@ -71,6 +71,11 @@ def standardization_stats(
         >>> loc, scale
         (tensor([1., 5.]), tensor([1., 1.]))
     """
+    if x.dim() != 2:
+        raise ValueError(
+            f"standardization_stats takes [N, D] points, got shape {tuple(x.shape)}; one feature is "
+            "x.unsqueeze(1), a batch of several dims x.reshape(-1, x.shape[-1])."
+        )
     n = x.shape[0]
     if n == 0:
         raise ValueError(f"No rows to standardise (shape {tuple(x.shape)}): a mean and a spread need data.")
@@ -107,7 +112,9 @@ def augment_centers(centers: torch.Tensor) -> torch.Tensor:
 
     Since :math:`\|x - c\|^2 = \|x\|^2 - 2\,(x \cdot c - \tfrac12\|c\|^2)`, the
     nearest centroid maximises :math:`x \cdot c - \tfrac12\|c\|^2`; the last row
-    holds :math:`-\tfrac12\|c\|^2` so that one ``addmm`` gives every score.
+    holds :math:`-\tfrac12\|c\|^2` so that one ``addmm`` gives every score. The matrix
+    is float32 whatever the centroids' dtype (:func:`nearest_center` scores float32
+    points: centre or standardise float64 ones first).
 
     Examples:
         >>> augment_centers(torch.tensor([[1.0, 2.0]]))
@@ -118,6 +125,11 @@ def augment_centers(centers: torch.Tensor) -> torch.Tensor:
     c = centers.to(torch.float32)
     half_sq = -0.5 * c.square().sum(1, keepdim=True)
     return torch.cat([c, half_sq], 1).T.contiguous()
+
+
+def _version_of(t: torch.Tensor) -> int | None:
+    # a tensor's in-place write counter; an inference tensor keeps none (None: unknown)
+    return None if t.is_inference() else t._version
 
 
 def _rows_per_chunk(k: int) -> int:
@@ -197,8 +209,12 @@ def nearest_center(
             "(float32 points, centred or standardised first if they lie far from the origin)."
         )
     n, k = x.shape[0], centers_aug.shape[1]
+    if k == 0:
+        raise ValueError("nearest_center got no centroids (a [D + 1, 0] matrix): fit at least one cluster.")
     if chunk_size is None:
         chunk_size = _rows_per_chunk(k)
+    elif not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive int (rows scored at a time), got {chunk_size!r}.")
     weight, bias = centers_aug[:-1], centers_aug[-1]
     labels = torch.empty(n, dtype=torch.long, device=x.device)
     dist = torch.empty(n, dtype=torch.float32, device=x.device) if return_distances else None
@@ -237,7 +253,8 @@ def counts_to_weights(
 
     Keyword Args:
         dtype (torch.dtype, optional): the weights' floating dtype (computed in float64, then
-            rounded to it). Default: ``torch.float32``.
+            rounded to it; in float32 the largest weights at the paper's range round to 1).
+            Default: ``torch.float32``.
 
     Returns:
         a tensor ``[K]`` of ``dtype``.
@@ -256,6 +273,8 @@ def counts_to_weights(
     if not isinstance(counts, torch.Tensor) or counts.ndim != 1 or counts.numel() == 0:
         got = tuple(counts.shape) if isinstance(counts, torch.Tensor) else type(counts).__name__
         raise ValueError(f"counts must be a non-empty 1-D tensor [K] of per-cluster counts, got {got}.")
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise TypeError(f"dtype must be a floating torch dtype (weights lie in (0, 1)), got {dtype!r}.")
     c = counts.to(torch.float64)
     if not torch.isfinite(c).all() or (c < 0).any():
         raise ValueError(

@@ -2,7 +2,11 @@
 
 :class:`KMeans` follows :class:`sklearn.cluster.KMeans`: the constructor stores
 parameters, :meth:`KMeans.fit` returns ``self``, fitted attributes end in an
-underscore. :func:`fit_centers` is the one entry point the DUQ transform uses;
+underscore. It is not a drop-in estimator: one run (no ``n_init``), ``seed`` for
+``random_state``, ``init`` of ``"k-means++"`` or an array only, no ``y`` or
+``sample_weight`` in ``fit``, no ``transform``/``score``/``get_params`` (so no
+``sklearn.base.clone`` or ``Pipeline``), and torch tensors out for numpy in.
+:func:`fit_centers` is the one entry point the DUQ transform uses;
 it also runs scikit-learn's estimators (the paper's choice) or any estimator
 with ``fit`` and ``cluster_centers_``.
 """
@@ -22,6 +26,7 @@ from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
 from torchrl_duq.functional import (
     _block_of,
     _rows_per_chunk,
+    _version_of,
     augment_centers,
     iter_chunks,
     nearest_center,
@@ -45,7 +50,8 @@ def _as_tensor(x: Any) -> torch.Tensor:
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"Expected a tensor or numpy array of points, got {type(x).__name__}.")
     if x.ndim != 2 or x.shape[1] == 0:
-        raise ValueError(f"Expected points of shape [N, D] with D >= 1 features, got shape {tuple(x.shape)}.")
+        hint = " (one feature per point: x.reshape(-1, 1); a single point: x.reshape(1, -1))" if x.ndim == 1 else ""
+        raise ValueError(f"Expected points of shape [N, D] with D >= 1 features, got shape {tuple(x.shape)}{hint}.")
     if x.dtype == torch.bool or x.is_complex():
         raise TypeError(f"Expected real-valued points, got dtype {x.dtype}.")
     return x.detach()  # (clustering is not differentiated through)
@@ -243,7 +249,9 @@ class KMeans:
     that points that cannot change cluster are not scored again; ``algorithm="minibatch"`` runs Sculley's mini-batch
     updates, reading only ``batch_size`` points at a time, for data that do not
     fit in memory. Lloyd stops, as scikit-learn's does, when the centres move
-    less than ``tol`` or when an iteration changes no label. Either way
+    less than ``tol`` or when an iteration changes no label (scikit-learn counts
+    one iteration more there, the pass that finds the labels unchanged; the
+    centres and labels are the same). Either way
     ``labels_`` and ``counts_`` are those of the final centres (the bounds'
     labels are exact; mini-batch ends with a full pass), and agree with
     :meth:`predict`.
@@ -282,7 +290,9 @@ class KMeans:
             convention). Default: ``10``.
         coarse_size (int, optional): Lloyd first converges on a random subsample
             of this many points, then polishes on all; no subsample when it is at
-            least half of ``N``. Default: ``64 * n_clusters``.
+            least half of ``N``, or when ``init`` gives the centres (Lloyd starts
+            from them on all points, ``max_iter`` iterations at most, as in
+            scikit-learn). Default: ``64 * n_clusters``.
         seed (int, optional): seed of the run's own generator. Default: ``None``.
         device (str or torch.device, optional): where to compute; by default the
             data's device.
@@ -296,7 +306,7 @@ class KMeans:
         counts_ (Tensor): ``[K]`` points per centre (the Voronoi cell sizes).
         inertia_ (float): sum of squared distances to the nearest centre.
         n_iter_ (int): Lloyd iterations over both stages (subsample, then all
-            points; up to ``2 * max_iter``), or mini-batch steps.
+            points; up to ``2 * max_iter`` from a k-means++ start), or mini-batch steps.
 
     Examples:
         >>> x = torch.cat([torch.randn(100, 2) * 0.1, torch.randn(50, 2) * 0.1 + 5])
@@ -359,6 +369,8 @@ class KMeans:
     def _check_params(self, n: int, d: int) -> None:
         if not _int_at_least(self.n_clusters, 1):
             raise ValueError(f"n_clusters must be a positive int, got {self.n_clusters!r}.")
+        if n == 0:
+            raise ValueError("No points to cluster (0 rows): fit needs at least n_clusters points.")
         if self.n_clusters > n:
             raise ValueError(
                 f"n_clusters={self.n_clusters} is larger than the number of points ({n}); "
@@ -439,7 +451,7 @@ class KMeans:
             rows = lambda index: self._read(raw, index.to(raw.device), device)  # noqa: E731
         k = self.n_clusters
         if isinstance(self.init, torch.Tensor):
-            centers = self._centred(self.init, device)
+            centers = self._centred(self.init.detach(), device)
         else:
             init_size = self.init_size or max(20 * k, 10_000)
             init_size = min(n, max(init_size, k))
@@ -448,7 +460,8 @@ class KMeans:
         if self.algorithm == "lloyd":
             coarse = self.coarse_size if self.coarse_size is not None else 64 * k
             n_iter = 0
-            if coarse < n // 2:
+            # given centres are where Lloyd starts, as in scikit-learn: no subsample stage first
+            if coarse < n // 2 and not isinstance(self.init, torch.Tensor):
                 # Lloyd's early iterations move centres far and need every point
                 # scored again; run them on a subsample, then polish on all
                 # points, where the bounds let most points skip.
@@ -490,7 +503,7 @@ class KMeans:
         self.cluster_centers_ = centers.to(out) + self._shift.to(out)
         # the centres labels_ were scored against: predict scores against them too (the centres
         # less the shift again differ in their last bits, which moves points on a boundary)
-        self._scored = (self.cluster_centers_, self.cluster_centers_._version, centers)
+        self._scored = (self.cluster_centers_, _version_of(self.cluster_centers_), centers)
         self.labels_ = labels
         self.counts_ = counts
         self.inertia_ = float(dist.sum(dtype=torch.float64))
@@ -621,7 +634,8 @@ class KMeans:
             )
         check_finite(x)  # as scikit-learn's predict: a NaN row has no nearest centre
         fitted, version, scored = self.__dict__.get("_scored", (None, None, None))
-        if fitted is not centers or version != centers._version:  # centres set or edited by hand after the fit
+        # centres set or edited by hand after the fit (or of unknown version: recomputed)
+        if fitted is not centers or version is None or version != _version_of(centers):
             scored = (centers - self._shift.to(centers.dtype)).float()
         return self._assign(x, scored, centers.device)[0]
 

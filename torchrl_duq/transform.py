@@ -27,6 +27,7 @@ from torchrl_duq._argtypes import scalar_bool
 from torchrl_duq.exceptions import DegenerateFitWarning, NotFittedError
 from torchrl_duq.functional import (
     _check_range,
+    _version_of,
     augment_centers,
     counts_to_weights,
     nearest_center,
@@ -1026,8 +1027,9 @@ class DUQTransform(Transform):
         # replaced (the cache holds the buffer itself, so a new tensor can never
         # pass for it) or written in place (load_state_dict copies into it).
         cached = self.__dict__.get(name)
-        if cached is None or cached[0] is not source or cached[1] != source._version:
-            cached = (source, source._version, make(source))
+        version = _version_of(source)  # (None for an inference tensor: recomputed each time)
+        if cached is None or cached[0] is not source or version is None or cached[1] != version:
+            cached = (source, version, make(source))
             self.__dict__[name] = cached
         return cached[2]
 
