@@ -173,6 +173,15 @@ def test_choosing_clusters_and_range(run_tutorial):
     # state features ignore the action; state-action features do not
     assert torch.equal(ns["w_s_data"], ns["w_s_random"])
     assert float(ns["w_sa_random"].mean()) < float(ns["w_sa_data"].mean())  # random actions weigh less
+
+    def separation(higher, lower):  # P(a draw of `higher` exceeds one of `lower`): the ROC AUC
+        return float(torch.searchsorted(lower.sort().values, higher).double().mean()) / len(lower)
+
+    # "the distance separates much better": random actions lie farther from the data's centroids
+    # far more often than they weigh less (here ~0.86 against ~0.53)
+    by_distance = separation(ns["d_random"], ns["d_data"])
+    by_weight = separation(ns["w_sa_data"], ns["w_sa_random"])
+    assert by_distance > 0.75 and by_distance > by_weight + 0.2, (by_distance, by_weight)
     assert float(ns["d_random"].mean()) > float(ns["d_data"].mean())
     # weight_on changes which state is looked up, not the clustering
     torch.testing.assert_close(ns["duq_current"].cluster_centers_, ns["duq"].cluster_centers_)
