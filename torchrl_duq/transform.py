@@ -343,8 +343,7 @@ class DUQTransform(Transform):
         low_high = _check_range(sigmoid_range)
         self.__dict__["_sigmoid_range"] = low_high
         if "_buffers" in self.__dict__ and self.is_fitted:
-            old = self.weights_  # keeps its device and dtype (after .double(), say)
-            self.weights_ = counts_to_weights(self.counts_, low_high, dtype=old.dtype).to(old.device)
+            self.weights_ = self._weights_from_counts()
 
     def _apply(self, fn, *args, **kwargs):
         # .double() (and any cast or move) through nn.Module: the weights, the counts' sigmoid, are
@@ -356,8 +355,13 @@ class DUQTransform(Transform):
     def _rederive_weights(self) -> None:
         weights = self._buffers.get("weights_")
         if weights is not None and weights.numel() and weights.dtype == torch.float64 and self.is_fitted:
-            self._buffers["weights_"] = counts_to_weights(
-                self._buffers["counts_"], self.sigmoid_range, dtype=weights.dtype).to(weights.device)
+            self._buffers["weights_"] = self._weights_from_counts()
+
+    def _weights_from_counts(self) -> torch.Tensor:
+        # the fit's counts through the sigmoid of this range, in the weights' device and dtype
+        # (float32, or float64 after .double())
+        old = self._buffers["weights_"]
+        return counts_to_weights(self._buffers["counts_"], self.sigmoid_range, dtype=old.dtype).to(old.device)
 
     def __setstate__(self, state: dict) -> None:
         # modules pickled before sigmoid_range became a property kept it as a plain attribute
@@ -481,7 +485,8 @@ class DUQTransform(Transform):
         # buffer's DUQ into the env without a word, and the buffer's guard against shaped rollouts,
         # which reads "no parent" as "in a buffer", went off with it. A Compose of the user's may
         # hand it on (TorchRL flattens a Compose appended to another), so the rule is the buffer's:
-        # the DUQ of a buffer it was fitted on, sampled or extended through stays among its transforms.
+        # the DUQ of a buffer it was appended to, fitted on, sampled or extended through stays among its
+        # transforms.
         if container is not None:
             for held in self._buffers_holding():
                 inside = list(_walk(held))
@@ -512,9 +517,9 @@ class DUQTransform(Transform):
         return outer
 
     def _buffers_holding(self) -> list:
-        # the transforms (Composes) of the replay buffers known to hold this one (those it was fitted
-        # on or sampled or extended through) and, in a copy of such a buffer (deepcopy, pickle), the
-        # Compose it came in
+        # the transforms (Composes) of the replay buffers known to hold this one (those it was appended
+        # to, fitted on, sampled or extended through) and, in a copy of such a buffer (deepcopy,
+        # pickle), the Compose it came in
         held = [getattr(ref(), "_transform", None) for ref in self.__dict__.get("_fit_buffers", ())]
         if self.__dict__.get("_held_by_buffer"):
             held.append(self._outer_compose())
@@ -544,11 +549,16 @@ class DUQTransform(Transform):
             caller = frame.f_locals.get("self")
             # (by type: isinstance asks an object's __class__, which a proxy's __getattr__ may recurse on)
             if issubclass(type(caller), ReplayBuffer):
-                known = [ref for ref in self.__dict__.get("_fit_buffers", ()) if ref() is not None]
-                if not any(ref() is caller for ref in known):
-                    self.__dict__["_fit_buffers"] = [*known, weakref.ref(caller)]
+                self._know_buffers([caller])
                 return
             frame = frame.f_back
+
+    def _know_buffers(self, buffers: list) -> None:
+        # the replay buffers known to hold this transform, for set_container (weak references,
+        # each once; those since collected dropped)
+        known = [ref for ref in self.__dict__.get("_fit_buffers", ())
+                 if ref() is not None and not any(ref() is b for b in buffers)]
+        self.__dict__["_fit_buffers"] = [*known, *map(weakref.ref, buffers)]
 
     def __getstate__(self) -> dict:
         state = super().__getstate__()
@@ -771,12 +781,8 @@ class DUQTransform(Transform):
         self.__dict__["_fit_through"] = fit_through
         # every buffer it was fitted on, for set_container: the buffer, or those reading the storage
         # it was given (TorchRL's storages list them: Storage.attach)
-        fitted_on = [data] if isinstance(data, ReplayBuffer) else [
-            b for b in getattr(data, "_attached_entities", ()) if isinstance(b, ReplayBuffer)]
-        if fitted_on:
-            buffers = [ref for ref in self.__dict__.get("_fit_buffers", ())
-                       if ref() is not None and not any(ref() is b for b in fitted_on)]
-            self.__dict__["_fit_buffers"] = [*buffers, *map(weakref.ref, fitted_on)]
+        self._know_buffers([data] if isinstance(data, ReplayBuffer) else [
+            b for b in getattr(data, "_attached_entities", ()) if isinstance(b, ReplayBuffer)])
         for said in ("_warned_units", "_warned_stale", "_units_passed"):  # a new fit is checked afresh
             self.__dict__.pop(said, None)
         if codes is not None:

@@ -300,11 +300,8 @@ class TrainConfig:
 
     def lr(self) -> tuple[float, float]:
         """``(actor_lr, critic_lr)`` with the paper's defaults filled in."""
-        actor, critic = ALGOS[self.algo]
-        return (
-            actor if self.actor_lr is None else self.actor_lr,
-            critic if self.critic_lr is None else self.critic_lr,
-        )
+        rates = _resolved({"algo": self.algo, "actor_lr": self.actor_lr, "critic_lr": self.critic_lr})
+        return rates["actor_lr"], rates["critic_lr"]
 
     def run_dir(self) -> Path:
         """The run's directory, ``<out_dir>/<env>/<algo>-<duq|duq-current|original>/seed<seed>``.
