@@ -1442,9 +1442,14 @@ class TestEnvs:
                 TransformedEnv(ContinuousActionVecMockEnv(), duq)
             assert duq.__dict__["_container"]() is (rb.transform if name in ("storage", "data") else rb), name
         # fitted on the data and appended, never sampled (append_transform, insert_transform or the
-        # constructor's transform=): the buffer is known from the append; a clone is the fix
+        # constructor's transform=, alone or in a Compose of the user's that the buffer keeps whole):
+        # the buffer is known from the append; a clone is the fix
+        def scaled(duq):
+            return Compose(RewardScaling(loc=0.0, scale=2.0, in_keys=[("next", "reward")]), duq)
+
         for hold in (lambda rb, duq: rb.append_transform(duq), lambda rb, duq: rb.insert_transform(0, duq),
-                     lambda rb, duq: TensorDictReplayBuffer(storage=LazyTensorStorage(10), transform=duq)):
+                     lambda rb, duq: TensorDictReplayBuffer(storage=LazyTensorStorage(10), transform=duq),
+                     lambda rb, duq: TensorDictReplayBuffer(storage=LazyTensorStorage(10), transform=scaled(duq))):
             rb = full_buffer(td)
             duq = DUQTransform(n_clusters=3, seed=0).fit(td)
             kept = hold(rb, duq)  # (the constructor's buffer is kept alive, as a user's would be)

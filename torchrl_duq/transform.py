@@ -509,6 +509,14 @@ class DUQTransform(Transform):
         if isinstance(container, Compose):  # appended to a buffer (rb.append_transform, transform=...)?
             self._note_calling_buffer()
 
+    def train(self, mode: bool = True) -> "DUQTransform":
+        # A replay buffer's constructor sets its transform to eval mode: a Compose of the user's that
+        # it keeps whole (transform=Compose(..., duq)) told this transform of no buffer when it was
+        # built, and this call is the buffer's first word to it
+        super().train(mode)
+        self._note_calling_buffer()
+        return self
+
     def _outer_compose(self):
         # the outermost Compose holding this transform (a buffer's own, on its sampling path), or None
         outer = None
