@@ -571,11 +571,18 @@ def test_missing_entries_and_wrong_specs_are_named_with_the_fix():
     qvalue = ValueOperator(MLP(N_OBS + N_ACT, 1, num_cells=(8,)), in_keys=["observation", "action"])
     with pytest.raises(KeyError, match=r"writes \['perturbed'\]: have the actor write the action it reads, 'action'\."):
         BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)))(make_data())
-    # specs: a Composite without the action's key, a batched env's, one of another action size
+    # specs: a Composite without the action's key (refused at the first forward), a batched env's,
+    # one of another action size
     spec = Composite({("agent", "act"): Bounded(-1.0, 1.0, shape=(N_ACT,))})
-    with pytest.raises(KeyError, match=r"bounds of 'action' in the Composite action_spec, which holds \('agent', 'act'\): pass the action's own"):
-        make_loss(bounds=None, action_spec=spec)
+    unkeyed = make_loss(bounds=None, action_spec=spec)
+    unkeyed.make_value_estimator(gamma=0.99)
+    assert unkeyed.min_action is None
+    with pytest.raises(KeyError, match=r"bounds of 'action' in the Composite action_spec, which holds \('agent', 'act'\): pass the "
+                       r"action's own Bounded spec \(action_spec=spec\[key\]\), or name the action's key in it with loss.set_keys"):
+        unkeyed(make_data())
     assert make_loss(bounds=None, action_spec=spec[("agent", "act")]).max_action.tolist() == [1.0] * N_ACT
+    with pytest.raises(ValueError, match="exactly one of 'action_spec' and 'bounds'"):
+        make_loss(bounds=(-1.0, 1.0), action_spec=spec)
     with pytest.raises(ValueError, match=r"action spec of shape \(4, 2\), a batched env's: .*action_spec_unbatched"):
         BCQPerturbation(N_OBS, N_ACT, action_spec=Bounded(-1.0, 1.0, shape=(4, N_ACT)))
     with pytest.raises(ValueError, match=rf"The action bounds have 3 and 3 values for an action of {N_ACT}"):
@@ -583,6 +590,39 @@ def test_missing_entries_and_wrong_specs_are_named_with_the_fix():
     actor = TensorDictModule(BCQPerturbation(N_OBS, N_ACT, num_cells=(8,)), ["observation", "action"], ["action"])
     with pytest.raises(ValueError, match=rf"action bounds of 3 values but its BCQPerturbation acts in {N_ACT} dimensions"):
         BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,)), action_spec=Bounded(-1.0, 1.0, shape=(3,)))
+
+
+def test_a_composite_spec_is_read_at_the_action_key_set_keys_names():
+    # an env's full_action_spec: read at tensor_keys.action as set_keys leaves it, as SACLoss reads
+    # its spec late (construction refused a Composite without the default key, and a later
+    # set_keys(action=...) was never read)
+    from torchrl.data import Composite
+
+    key = ("agent", "act")
+    spec = Composite({key: Bounded(-2.0, 2.0, shape=(N_ACT,)), "action": Bounded(-1.0, 1.0, shape=(N_ACT,))})
+
+    def build():
+        actor = TensorDictModule(BCQPerturbation(N_OBS, N_ACT, num_cells=(8,), action_spec=spec[key]),
+                                 ["observation", key], [key])
+        qvalue = ValueOperator(MLP(N_OBS + N_ACT, 1, num_cells=(8,)), in_keys=["observation", key],
+                               out_keys=["state_action_value"])
+        loss = BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(8,), action_spec=spec[key]), action_spec=spec)
+        loss.make_value_estimator(gamma=0.99)
+        return loss
+
+    data = make_data().rename_key_("action", key)
+    loss = build()
+    # 'action' is in the spec, at bounds the modules were not built with: left to the first forward
+    assert loss.min_action is None
+    loss.set_keys(action=key)
+    assert loss.min_action.tolist() == [-2.0] * N_ACT and loss.max_action.tolist() == [2.0] * N_ACT
+    assert [k for k in loss.state_dict() if k.endswith("_action")] == ["min_action", "max_action"]
+    assert torch.isfinite(loss(data)["loss_qvalue"])
+    loss.set_keys(action="action")  # back to the default key, whose bounds are not the modules'
+    assert loss.min_action is None
+    with pytest.raises(ValueError, match=r"BCQLoss has action bounds \(\[-1.0, -1.0\], \[1.0, 1.0\]\) but its BCQPerturbation "
+                       r"was built with \(\[-2.0, -2.0\], \[2.0, 2.0\]\)"):
+        loss(make_data())
 
 
 def test_the_policys_keys_are_the_losss_as_they_are_now():

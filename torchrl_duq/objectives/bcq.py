@@ -25,7 +25,7 @@ from torchrl.objectives.value import ValueEstimatorBase
 __all__ = ["BCQLoss", "BCQPerturbation", "BCQPolicy", "BCQVAE"]
 
 
-def _bounds(action_spec: TensorSpec | None, bounds, action_key: NestedKey = "action"):
+def _bounds(action_spec: TensorSpec | None, bounds, action_key: NestedKey = "action", fix: str = ""):
     """Low and high action bounds from a spec or a ``(low, high)`` pair."""
     if (action_spec is None) == (bounds is None):
         raise ValueError(
@@ -38,7 +38,7 @@ def _bounds(action_spec: TensorSpec | None, bounds, action_key: NestedKey = "act
                 raise KeyError(
                     f"BCQ reads the bounds of {action_key!r} in the Composite action_spec, which holds "
                     f"{', '.join(sorted(map(str, action_spec.keys(True, True))))}: pass the action's own Bounded spec "
-                    "(action_spec=spec[key])."
+                    f"(action_spec=spec[key]){fix}."
                 )
             action_spec = action_spec[action_key]
         if not isinstance(action_spec, Bounded):
@@ -56,6 +56,9 @@ def _bounds(action_spec: TensorSpec | None, bounds, action_key: NestedKey = "act
     if (low > high).any():
         raise ValueError(f"BCQ got a low action bound above the high one: low={low}, high={high}.")
     return low, high
+
+
+_NAME_THE_ACTION = ", or name the action's key in it with loss.set_keys(action=key)"
 
 
 def _module_bounds(modules) -> list[tuple[nn.Module, tuple[torch.Tensor, torch.Tensor]]]:
@@ -281,8 +284,11 @@ class BCQLoss(LossModule):
             ``decode(observation) -> action`` fits.
 
     Keyword Args:
-        action_spec (TensorSpec, optional): a bounded action spec. Exclusive
-            with ``bounds``.
+        action_spec (TensorSpec, optional): a bounded action spec, or a
+            ``Composite`` holding one (an env's ``full_action_spec``), read at
+            ``tensor_keys.action`` as :meth:`set_keys` leaves it: a Composite
+            without that key, or whose bounds there are not the modules', is
+            refused at the first forward. Exclusive with ``bounds``.
         bounds (tuple, optional): ``(low, high)`` action bounds. Exclusive with
             ``action_spec``. Default (neither): the bounds the actor's and VAE's BCQ modules
             were built with, which must agree; they do the clipping.
@@ -432,8 +438,14 @@ class BCQLoss(LossModule):
         found = _module_bounds((actor_network, vae_network))
         if action_spec is None and bounds is None and found:
             bounds = found[0][1]  # the modules' own: they do the clipping (checked to agree below)
-        low, high = _bounds(action_spec, bounds, self.tensor_keys.action)
-        _check_module_bounds(found, low, high)
+        # A Composite spec (an env's full_action_spec) is read at the action's key as it is now and
+        # again when set_keys names another, as SACLoss reads its spec late: where the key is not
+        # in it yet, or its bounds are not the modules', the first forward refuses it
+        self._action_spec = action_spec if isinstance(action_spec, Composite) else None
+        low = high = None
+        if self._action_spec is None or bounds is not None:  # (a spec and bounds both are refused)
+            low, high = _bounds(action_spec, bounds, self.tensor_keys.action)
+            _check_module_bounds(found, low, high)
         self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
         self.convert_to_functional(
             qvalue_network, "qvalue_network", num_qvalue_nets, create_target_params=delay_qvalue
@@ -441,6 +453,8 @@ class BCQLoss(LossModule):
         self.vae_network = vae_network
         self.register_buffer("min_action", low)
         self.register_buffer("max_action", high)
+        if self._action_spec is not None:
+            self._read_spec_bounds(strict=False)
         self.num_qvalue_nets = num_qvalue_nets
         self.lmbda = float(lmbda)
         self.num_samples = int(num_samples)
@@ -465,6 +479,22 @@ class BCQLoss(LossModule):
             )
         self._in_keys = None
         self._keys_checked = False
+        if self.__dict__.get("_action_spec") is not None and "min_action" in self._buffers:
+            self._read_spec_bounds(strict=False)
+
+    def _read_spec_bounds(self, strict: bool) -> None:
+        # A Composite spec's bounds of the action under the loss's key, checked against those its
+        # modules clip to; what does not fit is refused (strict) or left to the first forward (None)
+        try:
+            low, high = _bounds(self._action_spec, None, self.tensor_keys.action, _NAME_THE_ACTION)
+            _check_module_bounds(_module_bounds((self.actor_network, self.vae_network)), low, high)
+        except (KeyError, ValueError):
+            if strict:
+                raise
+            self.min_action = self.max_action = None
+            return
+        device = next(iter(self.parameters()), low).device
+        self.min_action, self.max_action = low.to(device), high.to(device)
 
     def _check_network_keys(self) -> None:
         """The loss feeds its actor and Q networks ``(observation, action)`` under its
@@ -474,6 +504,8 @@ class BCQLoss(LossModule):
         if self._keys_checked:
             return
         keys = self.tensor_keys
+        if self.min_action is None:  # a Composite spec that did not fit the action's key
+            self._read_spec_bounds(strict=True)
         fed = [unravel_key(keys.observation), unravel_key(keys.action)]
         networks = (
             ("actor_network", self.actor_network, keys.action, "action"),
