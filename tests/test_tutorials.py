@@ -215,6 +215,11 @@ def test_duq_in_an_env(run_tutorial):
     batch = ns["batch"]
     torch.testing.assert_close(batch["next", "reward_original"], ns["behaviour"]["next", "reward_original"][batch["index"]])
     torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * duq.weight(batch).unsqueeze(-1))
+    # the collector's batches, from the env holding the clone, are stored shaped beside the original
+    kept = ns["kept"]
+    assert len(ns["collected"]) == ns["STEPS"] and ("next", "reward_original") in kept.keys(True)
+    assert float((kept["next", "reward"] - kept["next", "reward_original"]).abs().max()) > 0.01
+    torch.testing.assert_close(kept["next", "reward"], kept["next", "reward_original"] * duq.weight(kept).unsqueeze(-1))
     # the buffer's norm gives z-scores, fitted through
     sample = ns["normed"].sample()["observation"]
     assert float(sample.mean(0).abs().max()) < 0.25 and float((sample.std(0) - 1).abs().max()) < 0.25

@@ -13,6 +13,8 @@ DUQ in an environment, beside other transforms
         ``duq.clone()``;
       * how DUQ composes with :class:`~torchrl.envs.ObservationNorm`, in a
         replay buffer and in an env;
+      * how a :class:`~torchrl.collectors.Collector`'s batches reach a buffer
+        with the weighing done once;
       * what it refuses, and how to do what was meant instead.
 
     .. grid-item-card::  :octicon:`list-unordered;1em;` Prerequisites
@@ -184,9 +186,24 @@ print(f"online batch: shaped reward {batch['next', 'reward'].mean():.3f}, origin
 # * the env holds none and the buffer holds ``duq.clone()``: rollouts are
 #   stored as the env gave them and shaped on sampling, as above.
 #
-# A TorchRL collector feeds either: ``for data in SyncDataCollector(env,
-# policy, frames_per_batch=1000, total_frames=...): rb.extend(data)``, where
-# the collector's ``data`` are rollouts like ``behaviour``.
+# A TorchRL :class:`~torchrl.collectors.Collector` feeds either. Here, the
+# first: the env holding the clone collects with the behaviour policy, and a
+# buffer without DUQ stores its batches shaped, the original reward beside
+# them. (For the second, collect in an env without DUQ into ``online``.)
+
+from torchrl.collectors import Collector
+
+# (the policy is an MLP and needs no InitTracker: TorchRL 0.15 warns of one missing from any env
+# unless told whether to add it)
+collector = Collector(env, actor, frames_per_batch=STEPS // 2, total_frames=STEPS,
+                      auto_register_policy_transforms=False)
+collected = TensorDictReplayBuffer(storage=LazyTensorStorage(STEPS), batch_size=64)
+for data in collector:
+    collected.extend(data.reshape(-1))
+collector.shutdown()
+kept = collected.storage[:]
+print(f"collected {len(collected)} steps: stored reward {kept['next', 'reward'].mean():.3f}, "
+      f"original {kept['next', 'reward_original'].mean():.3f}")
 
 ######################################################################
 # Beside ObservationNorm
