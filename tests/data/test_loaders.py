@@ -9,9 +9,10 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_duq.data import DatasetError, load_dataset, make_dataset, write_d4rl, write_minari
-from torchrl_duq.data.formats import episodes_to_transitions
+from torchrl_duq.data.formats import episodes_to_transitions, minari_data_file
 from torchrl_duq.envs import env_info
 
 OBS, ACT = 11, 3  # hopper
@@ -750,6 +751,31 @@ def test_make_dataset_small(tmp_path):
     assert len(load_dataset("hopper-medium", root=tmp_path)) == 200
 
 
+def test_a_failed_overwrite_leaves_the_old_dataset_whole(tmp_path, monkeypatch):
+    # make_dataset deleted the old pair before writing: an error in the D4RL write left a new Minari
+    # folder and no D4RL file (and a training run reading the old file lost it)
+    import torchrl_duq.data.generate as generate
+
+    make_dataset("hopper-medium", size=120, root=tmp_path, num_envs=2, progress=False)
+    paths = generate.dataset_paths("hopper-medium", tmp_path)
+    before = {key: (path if key == "d4rl" else minari_data_file(path)).read_bytes() for key, path in paths.items()}
+
+    def fails(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(generate, "write_d4rl", fails)
+    with pytest.raises(OSError, match="disk full"):
+        make_dataset("hopper-medium", size=80, root=tmp_path, num_envs=2, progress=False, overwrite=True)
+    assert paths["d4rl"].read_bytes() == before["d4rl"]
+    assert minari_data_file(paths["minari"]).read_bytes() == before["minari"]
+    assert sorted(p.name for p in paths["minari"].parent.iterdir()) == ["hopper-medium-v0"]  # nothing staged left
+    monkeypatch.undo()
+    make_dataset("hopper-medium", size=80, root=tmp_path, num_envs=2, progress=False, overwrite=True)
+    assert len(load_dataset("hopper-medium", root=tmp_path)) == 80
+    assert len(load_dataset(paths["minari"])) == 80
+    assert sorted(p.name for p in paths["minari"].parent.iterdir()) == ["hopper-medium-v0"]
+
+
 def test_make_dataset_records_whether_it_is_in_the_medium_band(tmp_path, monkeypatch):
     import torchrl_duq.data.generate as generate
 
@@ -787,6 +813,10 @@ def test_make_dataset_workers(tmp_path):
     make_dataset("hopper-medium", size=201, root=tmp_path, format="d4rl", num_envs=2, workers=2, progress=False)
     rb = load_dataset("hopper-medium", root=tmp_path)
     assert len(rb) == 201 and rb.metadata["workers"] == 2
+    assert rb.metadata["num_envs"] == 2
+    # each worker's envs, at most: shares of 2 and 1 steps ran 2 envs and 1 (1 was recorded)
+    make_dataset("hopper-medium", size=3, root=tmp_path / "tiny", format="d4rl", num_envs=4, workers=2, progress=False)
+    assert load_dataset("hopper-medium", root=tmp_path / "tiny").metadata["num_envs"] == 2
     # the two workers drew different actions
     td = _storage(rb)
     assert not torch.equal(td["action"][:50], td["action"][101:151])
@@ -958,6 +988,34 @@ def test_column_rewards_are_squeezed_as_d4rl_does(tmp_path, episodes):
     torch.testing.assert_close(_storage(rb)["next", "reward"][:, 0], torch.from_numpy(tr["rewards"]).float())
 
 
+def test_rollouts_and_policy_evaluations_sample_whatever_exploration_type_is_set():
+    # the actor sampled through its default interaction type only: under a caller's
+    # DETERMINISTIC context a dataset (its metadata saying "stochastic") held the mode's actions
+    import gymnasium as gym
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_duq.data import make_actor, rollout
+    from torchrl_duq.data.behaviour import _evaluate
+
+    actor = make_actor(OBS, ACT)
+
+    def both():
+        torch.manual_seed(0)
+        episodes = rollout(actor, "hopper", size=60, seed=0, num_envs=2, progress=False)
+        torch.manual_seed(0)
+        return np.concatenate([ep["actions"] for ep in episodes]), _evaluate(actor, gym.make("Hopper-v5"), 1, seed=0)
+
+    actions, returns = both()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        np.testing.assert_array_equal(both()[0], actions)
+        assert both()[1] == returns
+        with torch.no_grad():  # the mode the context gives is not what was sampled
+            td = actor(TensorDict(observation=torch.zeros(1, OBS)))
+    torch.manual_seed(0)
+    with torch.no_grad():
+        assert not torch.equal(actor(TensorDict(observation=torch.zeros(1, OBS)))["action"], td["action"])
+
+
 def test_rollout_episodes_start_from_their_reset_state():
     # generator v1 kept views of the stepped observation rows: each env's first episode
     # stored its second-to-last state as its first one
@@ -996,6 +1054,10 @@ def test_make_dataset_records_its_generator_and_checks_the_policy_first(tmp_path
     # a policy given by name, as load_policy takes it
     by_name = make_dataset("hopper-medium", size=30, root=tmp_path / "n", format="d4rl", policy="hopper-medium", progress=False)
     assert json.loads(h5py.File(by_name, "r").attrs["torchrl_duq"])["policy_file"] == "hopper-medium.pt"
+    # a path without .pt is no name (it was looked up as an environment: "Unknown environment")
+    with pytest.raises(ValueError, match=r"policy='my/policy' is a path, and a policy file ends in \.pt"):
+        make_dataset("hopper-medium", size=30, root=tmp_path / "p", policy="my/policy", progress=False)
+    assert not (tmp_path / "p").exists()
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")  # Minari's advice on authors and permalinks

@@ -13,7 +13,8 @@ then written to ``torchrl_duq/data/policies/<domain>-medium.pt`` with a JSON
 record and the training log.
 
 Training checkpoints (networks, optimisers, replay buffer, step counter and
-RNG states) go to ``<run_dir>/<domain>-medium/checkpoint.pt`` after each evaluation; running
+RNG states) go to ``<run_dir>/<domain>-medium/checkpoint.pt`` after each evaluation that does
+not end the run (an in-band one saves the policy instead); running
 the same command again resumes from there (the episode in progress at the
 checkpoint is restarted).
 """
@@ -194,12 +195,14 @@ class BehaviourConfig:
 
 
 def _evaluate(actor, env, episodes: int, seed: int) -> list[float]:
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
     returns = []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
         done, ret = False, 0.0
         while not done:
-            with torch.no_grad():
+            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # as the data sample it
                 td = actor(TensorDict(observation=torch.as_tensor(obs, dtype=torch.float32)))
             obs, r, term, trunc, _ = env.step(td["action"].numpy())
             ret += float(r)

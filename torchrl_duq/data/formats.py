@@ -9,11 +9,14 @@ TorchRL's layout from either.
 * D4RL: one ``.hdf5`` file with the six keys above, one row per transition;
   ``terminals`` is the MDP's termination, ``timeouts`` a truncation (time
   limit, or the end of the data). Our files also carry their metadata as a
-  JSON string in the root attribute ``"torchrl_duq"``.
+  JSON string in the root attribute ``"torchrl_duq"``; they hold none of
+  D4RL's ``infos/*`` (action log-probabilities, ``qpos``/``qvel``) or
+  ``metadata/*`` policy groups.
 * Minari (>= 0.5): ``<datasets_root>/<dataset_id>/data/main_data.hdf5`` holding
   ``episode_{i}`` groups (``observations`` of length ``T + 1``, ``actions``,
-  ``rewards``, ``terminations``, ``truncations``, ``infos``) and
-  ``data/metadata.json`` with the serialised spaces and the env spec.
+  ``rewards``, ``terminations``, ``truncations``, and ``infos``, which our
+  files leave empty where Minari's ``DataCollector`` stores each step's
+  info) and ``data/metadata.json`` with the serialised spaces and the env spec.
 """
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import shutil
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -122,6 +123,7 @@ def rollout(
         (40, ['actions', 'complete', 'observations', 'return'])
     """
     import gymnasium as gym
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
     from tqdm import tqdm
 
     info = env_info(env_name)
@@ -168,7 +170,8 @@ def rollout(
                     held += len(started[index]["act"])
                 running = [None if q is not None and q >= later else q for q in running]
                 active = [i for i in range(num_envs) if running[i] is not None]
-                with torch.no_grad():
+                # sampled, as D4RL's rollouts sample theirs, whatever exploration type a caller set
+                with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
                     batch = torch.as_tensor(obs[active], dtype=torch.float32)
                     actions = actor(TensorDict(observation=batch, batch_size=[len(active)]))["action"].numpy()
                 for j, i in enumerate(active):
@@ -285,6 +288,12 @@ def make_dataset(
         raise FileExistsError(f"Dataset {name!r} already exists at {existing}; pass overwrite=True (--overwrite) to replace it.")
     policy_file = Path(policy) if policy is not None else policy_path(name)
     if policy_file.suffix != ".pt":  # a name, as load_policy takes it
+        if policy_file.exists() or len(policy_file.parts) > 1:
+            raise ValueError(
+                f"make_dataset: policy={str(policy)!r} is a path, and a policy file ends in .pt (one that "
+                "`torchrl-duq dataset train-policy` saved); pass that file, or a domain name (hopper) for "
+                "its committed policy."
+            )
         policy_file = policy_path(str(policy))
     _, policy_meta = load_policy(policy_file)  # fail here, before any worker starts
     if policy_meta.get("env") not in (None, domain):
@@ -346,7 +355,7 @@ def make_dataset(
         "policy_sampling": "stochastic",
         "seed": seed,
         "size": size,
-        "num_envs": max(1, min(num_envs, min(shares))),
+        "num_envs": max(1, min(num_envs, shares[0])),  # (each worker's at most: the first share is the largest)
         "workers": workers,
         "generator_version": GENERATOR_VERSION,
         "episodes": len(episodes),
@@ -364,22 +373,33 @@ def make_dataset(
         "rollout_seconds": round(elapsed, 1),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    for key, path in targets.items():
-        if path.exists():
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
-    if "minari" in targets:
-        write_minari(
-            targets["minari"],
-            episodes,
-            dataset_id=targets["minari"].name,
-            observation_space=env.observation_space,
-            action_space=env.action_space,
-            env_spec_json=env.spec.to_json(),
-            metadata=metadata,
-            author="torchrl_duq",
-            algorithm_name="SAC (medium, stochastic rollouts)",
-        )
-    if "d4rl" in targets:
-        write_d4rl(targets["d4rl"], episodes_to_transitions(episodes), metadata)
-        return targets["d4rl"]
-    return targets["minari"]
+    # The old dataset stays whole until the new one is on disk: the Minari folder is written beside
+    # it and swapped in last, the D4RL file replaces its own atomically (write_d4rl), so a failed or
+    # interrupted write leaves the old pair (a training run reading it keeps it)
+    staging = None
+    try:
+        if "minari" in targets:
+            targets["minari"].parent.mkdir(parents=True, exist_ok=True)
+            staging = Path(tempfile.mkdtemp(prefix=f".{targets['minari'].name}.", dir=targets["minari"].parent))
+            write_minari(
+                staging / targets["minari"].name,
+                episodes,
+                dataset_id=targets["minari"].name,
+                observation_space=env.observation_space,
+                action_space=env.action_space,
+                env_spec_json=env.spec.to_json(),
+                metadata=metadata,
+                author="torchrl_duq",
+                algorithm_name="SAC (medium, stochastic rollouts)",
+            )
+        if "d4rl" in targets:
+            write_d4rl(targets["d4rl"], episodes_to_transitions(episodes), metadata)
+        if staging is not None:
+            target = targets["minari"]
+            if target.exists():
+                target.rename(staging / "replaced")
+            (staging / target.name).rename(target)
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+    return targets["d4rl"] if "d4rl" in targets else targets["minari"]
