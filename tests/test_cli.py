@@ -2,6 +2,7 @@
 import argparse
 import importlib
 import re
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -62,6 +63,10 @@ def test_console_reports_bad_input_in_one_line(capsys, monkeypatch):
     monkeypatch.setenv("TORCHRL_DUQ_TRACEBACK", "1")
     with pytest.raises(ValueError, match="Unknown dataset name 'hopper'"):
         cli.console(["demo", "--dataset", "hopper"])
+    # the top-level help says the exit codes the console gives
+    said = " ".join(cli.build_parser().format_help().split())
+    assert "2 bad input or settings, said in one line (TORCHRL_DUQ_TRACEBACK=1 shows its traceback)" in said
+    assert "130 interrupted (Ctrl-C)" in said
 
 
 def test_console_lets_internal_errors_through(monkeypatch, capsys):
@@ -149,6 +154,16 @@ def test_bad_numbers_and_json_are_refused_by_the_parser_naming_the_flag(capsys, 
     with pytest.raises(ValueError, match="sigmoid_range"):
         cli.main(["demo", "--sigmoid-range", "25", "-10", "--out-dir", str(tmp_path / "demo")])
     assert not (tmp_path / "demo").exists()
+    # more clusters than states (refused by the fit, after the rollout); and without --out-dir,
+    # no temporary run folder is left by a refused demo (one was made before the settings' check)
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", None)  # (read again from TMPDIR)
+    with pytest.raises(ValueError, match=r"--n-clusters 256 is more than the --size 100 states to cluster: give --n-clusters 100"):
+        cli.main(["demo", "--size", "100"])
+    with pytest.raises(ValueError, match="sigmoid_range"):
+        cli.main(["demo", "--sigmoid-range", "25", "-10"])
+    assert list((tmp_path / "tmp").iterdir()) == []
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["fit", "--help"], ["dataset", "make", "--help"], ["train", "--help"],

@@ -2208,8 +2208,9 @@ def test_fit_command_prints_the_fit_and_saves_it(hopper_rollout_file, tmp_path, 
 
     out = tmp_path / "duq.pt"
     assert main(["fit", str(hopper_rollout_file), "--n-clusters", "8", "--seed", "3", "--out", str(out)]) == 0
-    printed = capsys.readouterr().out
-    summary = json.loads(printed[: printed.rindex("}") + 1])
+    printed = capsys.readouterr()
+    summary = json.loads(printed.out)  # stdout is the JSON alone (| jq), the note goes to stderr
+    assert printed.err.strip() == f"saved the fitted state_dict to {out}"
     direct = DUQTransform(n_clusters=8, seed=3).fit(load_dataset(str(hopper_rollout_file)))
     assert summary["transitions"] == 300 and summary["fit_seconds"] >= 0
     assert {k: summary[k] for k in direct.fit_summary()} == direct.fit_summary()
@@ -2235,3 +2236,9 @@ def test_fit_command_judges_its_settings_before_loading_the_dataset(tmp_path, mo
     assert mine.read_text() == "my notes"
     with pytest.raises(IsADirectoryError, match=rf"--out {tmp_path} is a folder: name the file"):
         main(["fit", "hopper-medium", "--out", str(tmp_path)])
+    # a folder it cannot write to (torch.save failed after the fit); /proc refuses even root
+    with pytest.raises(PermissionError, match=r"--out /proc/duq.pt: cannot write in its folder /proc \(.*\); give a file in a folder"):
+        main(["fit", "hopper-medium", "--out", "/proc/duq.pt"])
+    from torchrl_duq.cli import console
+
+    assert console(["fit", "hopper-medium", "--out", "/proc/duq.pt"]) == 2  # one line, no traceback

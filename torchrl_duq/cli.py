@@ -42,7 +42,8 @@ class HelpFormatter(argparse.HelpFormatter):
 # What a user's bad input raises (a missing file, a bad value, a wrong type or key, a run that
 # another process trains): the console script prints the message and where it was raised, not
 # the traceback (TORCHRL_DUQ_TRACEBACK=1 shows it).
-USER_ERRORS = (ValueError, TypeError, KeyError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError)
+USER_ERRORS = (ValueError, TypeError, KeyError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
+               PermissionError)
 
 
 # What a Ctrl-C leaves, by command: a run's checkpoints and evaluations are written whole
@@ -59,7 +60,10 @@ INTERRUPTED = {
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="torchrl-duq", description="DUQ reward shaping for offline RL in TorchRL; each COMMAND has its own --help."
+        prog="torchrl-duq", description="DUQ reward shaping for offline RL in TorchRL; each COMMAND has its own --help.",
+        epilog="Exit status: 0 done; 1 done short of its goal (a sweep with failed runs, a train-policy run "
+        "out of --max-steps without a medium policy) or an error with its traceback; 2 bad input or "
+        "settings, said in one line (TORCHRL_DUQ_TRACEBACK=1 shows its traceback); 130 interrupted (Ctrl-C).",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_) in COMMANDS.items():

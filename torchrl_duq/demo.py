@@ -17,7 +17,11 @@ from torchrl_duq.train.config import ALGOS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", default="hopper-medium", help="the small dataset to make, e.g. walker2d-medium")
+    parser.add_argument(
+        "--dataset", default="hopper-medium",
+        help="the small dataset to make, e.g. walker2d-medium (kept for later demos under "
+        "$TORCHRL_DUQ_DATASETS/small or ~/.cache/torchrl_duq/datasets/small)",
+    )
     parser.add_argument("--size", type=positive_int, default=50_000, help="transitions to generate")
     parser.add_argument("--algo", default="td3bc", choices=sorted(ALGOS), help="the offline algorithm")
     parser.add_argument("--steps", type=positive_int, default=2_000, help="gradient steps")
@@ -43,7 +47,11 @@ def run(args: argparse.Namespace) -> int:
     from torchrl_duq.data import small_dataset
     from torchrl_duq.train import TrainConfig, train
 
-    out_dir = args.out_dir or tempfile.mkdtemp(prefix="torchrl-duq-demo-")
+    if args.n_clusters > args.size:  # the fit would refuse it, after the rollout
+        raise ValueError(
+            f"--n-clusters {args.n_clusters} is more than the --size {args.size} states to cluster: give "
+            f"--n-clusters {args.size} or fewer, or a larger --size."
+        )
     config = TrainConfig(
         algo=args.algo,
         dataset=args.dataset,
@@ -54,9 +62,11 @@ def run(args: argparse.Namespace) -> int:
         steps=args.steps,
         eval_interval=args.steps,
         eval_episodes=args.eval_episodes,
-        out_dir=out_dir,
+        out_dir=args.out_dir or "runs",  # (a placeholder: a temporary folder is made once the settings pass)
         num_threads=args.threads,
     ).validate()  # the settings' errors before a dataset is rolled out
+    if args.out_dir is None:
+        config.out_dir = tempfile.mkdtemp(prefix="torchrl-duq-demo-")
     _check_earlier_run(config, args.size)  # and a run of other settings in --out-dir, before the rollout too
     duq = DUQTransform(n_clusters=args.n_clusters, sigmoid_range=tuple(args.sigmoid_range), seed=args.seed)
     if args.threads:  # (0: torch's own)

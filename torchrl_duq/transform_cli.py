@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -38,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("torch", "sklearn"), default="torch", help="k-means: ours or scikit-learn's")
     parser.add_argument("--algorithm", choices=("lloyd", "minibatch"), default="lloyd", help="full-batch or mini-batch k-means")
     parser.add_argument("--no-normalize", action="store_true", help="cluster raw states")
-    parser.add_argument("--seed", type=int, default=0, help="k-means seed")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="k-means seed")
     parser.add_argument("--out", default=None, help="save the fitted state_dict here (a new file, unless --overwrite)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     parser.add_argument(
@@ -60,6 +62,16 @@ def run(args: argparse.Namespace) -> int:
         raise IsADirectoryError(f"--out {args.out} is a folder: name the file to save the fit to, e.g. {Path(args.out) / 'duq.pt'}.")
     if args.out is not None and Path(args.out).exists() and not args.overwrite:
         raise FileExistsError(f"--out {args.out} exists: give another file, or --overwrite to replace it.")
+    if args.out is not None:  # a folder it cannot write to failed in torch.save, after the fit
+        folder = Path(args.out).resolve().parent
+        try:
+            with tempfile.TemporaryFile(dir=folder):
+                pass
+        except OSError as err:
+            raise PermissionError(
+                f"--out {args.out}: cannot write in its folder {folder} ({err.strerror or err}); give a file in "
+                "a folder you can write to."
+            ) from err
     if args.threads:  # (0: torch's own)
         torch.set_num_threads(args.threads)
     # the settings are judged before the dataset loads (a 1M file takes seconds)
@@ -86,5 +98,5 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps(summary, indent=2))
     if args.out:
         torch.save(duq.state_dict(), args.out)
-        print(f"saved the fitted state_dict to {args.out}")
+        print(f"saved the fitted state_dict to {args.out}", file=sys.stderr)  # (stdout is the JSON alone)
     return 0

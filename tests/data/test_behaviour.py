@@ -126,8 +126,23 @@ def test_missing_policy_and_checkpoint_messages_keep_the_folders_asked_for(tmp_p
     )):
         export_checkpoint_policy(_config(tmp_path))
     monkeypatch.chdir(tmp_path)  # (no runs/behaviour/ there)
-    with pytest.raises(FileNotFoundError, match=r"start the run with `torchrl-duq dataset train-policy hopper-medium`\."):
-        export_checkpoint_policy(BehaviourConfig(env="hopper"))  # the default folders: no flags
+    # the default folders: the committed policy is confirmed, so the run needs a folder of its own
+    # (the hint had no flags, and that command is refused)
+    with pytest.raises(FileNotFoundError, match=r"start the run with `torchrl-duq dataset train-policy hopper-medium "
+                       r"--out-dir OUT_DIR` \(a folder of your own: the committed hopper-medium policy is confirmed"):
+        export_checkpoint_policy(BehaviourConfig(env="hopper"))
+    with pytest.raises(FileExistsError, match="is a confirmed policy"):  # what the old hint's command met
+        behaviour._refuse_confirmed(behaviour.POLICY_DIR / "hopper-medium.json", False, "it would replace it")
+    # a policy file of no domain's name, and a file that is no policy
+    with pytest.raises(FileNotFoundError, match=r"train-policy DOMAIN --out-dir .*` \(it writes <out-dir>/<domain>-medium.pt; "
+                       r"nonexist.pt names no domain\)"):
+        load_policy(tmp_path / "nonexist.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    (tmp_path / "broken.pt").write_bytes(b"not a pickle")
+    for bad, error in (("other.pt", "KeyError: 'meta'"), ("broken.pt", "")):
+        with pytest.raises(ValueError, match=rf"{bad} is not a behaviour policy as `torchrl-duq dataset train-policy` saves "
+                           rf"one \({error}.*pass such a file, or a domain name"):
+            load_policy(tmp_path / bad)
 
 
 def test_resume_refuses_other_settings_and_export_keeps_a_confirmed_policy(tmp_path, monkeypatch):

@@ -107,6 +107,11 @@ def test_cli_info_and_coverage(tmp_path, hopper_file, capsys):
     out = tmp_path / "c.png"
     assert main(["dataset", "coverage", str(hopper_file), "--out", str(out), "--samples", "100"]) == 0
     assert out.exists()
+    with pytest.raises(FileExistsError, match="--overwrite"):  # a second run keeps the first figure
+        main(["dataset", "coverage", str(hopper_file), "--out", str(out), "--samples", "100"])
+    out.write_bytes(b"old")
+    assert main(["dataset", "coverage", str(hopper_file), "--out", str(out), "--samples", "100", "--overwrite"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_cli_reads_a_file_that_does_not_say_its_env_with_env(tmp_path, hopper_file, capsys, monkeypatch):
@@ -184,6 +189,14 @@ def test_coverage_out_of_a_format_matplotlib_cannot_write_is_refused_before_load
     (tmp_path / "figs.png").mkdir()
     with pytest.raises(IsADirectoryError, match=r"--out .*figs.png is a folder; give a file path"):
         plot_coverage("hopper-medium", out=tmp_path / "figs.png")
+    # a folder without a suffix (it became figs.png beside it) and an existing figure
+    (tmp_path / "figs").mkdir()
+    with pytest.raises(IsADirectoryError, match=r"--out .*figs is a folder; give a file path, e.g. .*figs/coverage.png"):
+        plot_coverage("hopper-medium", out=tmp_path / "figs")
+    (tmp_path / "kept.pdf").write_bytes(b"a report")
+    with pytest.raises(FileExistsError, match=r"kept.pdf exists; pass overwrite=True \(--overwrite\) to replace it"):
+        plot_coverage("hopper-medium", out=tmp_path / "kept.pdf")
+    assert (tmp_path / "kept.pdf").read_bytes() == b"a report"
 
 
 def test_coverage_writes_the_format_its_suffix_names(tmp_path, hopper_file):

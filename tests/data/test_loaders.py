@@ -730,6 +730,18 @@ def test_no_overwrite_without_flag(tmp_path, d4rl_file):
     assert target.read_bytes() == before
 
 
+def test_a_root_that_is_a_file_is_refused_before_the_rollout(tmp_path, monkeypatch):
+    # it rolled out (minutes at 1M), then failed in mkdir with pathlib's bare NotADirectoryError
+    import torchrl_duq.data.generate as generate
+
+    monkeypatch.setattr(generate, "_rollout_worker", lambda *a: pytest.fail("rolled out first"))
+    (tmp_path / "mydata.hdf5").write_bytes(b"kept")
+    for fmt in ("d4rl", "minari"):
+        with pytest.raises(NotADirectoryError, match=r"mydata.hdf5 is a file, not a folder; give a dataset root folder \(root=, --root\)"):
+            make_dataset("hopper-medium", size=10, root=tmp_path / "mydata.hdf5", format=fmt)
+    assert (tmp_path / "mydata.hdf5").read_bytes() == b"kept"
+
+
 def test_make_dataset_small(tmp_path):
     path = make_dataset("hopper-medium", size=300, seed=1, root=tmp_path, num_envs=3, progress=False)
     rb = load_dataset("hopper-medium", root=tmp_path)
@@ -1055,8 +1067,9 @@ def test_make_dataset_records_its_generator_and_checks_the_policy_first(tmp_path
     by_name = make_dataset("hopper-medium", size=30, root=tmp_path / "n", format="d4rl", policy="hopper-medium", progress=False)
     assert json.loads(h5py.File(by_name, "r").attrs["torchrl_duq"])["policy_file"] == "hopper-medium.pt"
     # a path without .pt is no name (it was looked up as an environment: "Unknown environment")
-    with pytest.raises(ValueError, match=r"policy='my/policy' is a path, and a policy file ends in \.pt"):
-        make_dataset("hopper-medium", size=30, root=tmp_path / "p", policy="my/policy", progress=False)
+    for path in ("my/policy", "mypolicy.pth"):
+        with pytest.raises(ValueError, match=rf"policy='{path}' is a path, and a policy file ends in \.pt"):
+            make_dataset("hopper-medium", size=30, root=tmp_path / "p", policy=path, progress=False)
     assert not (tmp_path / "p").exists()
 
 
@@ -1172,6 +1185,9 @@ def test_a_caller_s_minari_metadata_without_env_leaves_the_env_to_the_caller(tmp
     assert len(rb) == 16
     with pytest.raises(DatasetError, match="Cannot tell the environment of"):
         load_dataset(folder)  # the folder's name says nothing either
+    # an unknown env= is named as such (it said the file's environment could not be told)
+    with pytest.raises(DatasetError, match=r"env='foo' \(--env on the command line\) is no domain this project knows\. Unknown environment 'foo'"):
+        load_dataset(folder, env="foo")
 
 
 def test_a_big_endian_d4rl_file_loads_value_for_value(tmp_path, episodes):

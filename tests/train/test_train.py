@@ -1102,6 +1102,8 @@ def test_bad_values_are_named_before_anything_runs(field, value, match):
         # "cannot unpack non-iterable int object" and "too many values to unpack"
         ("sigmoid_range", -10, r"sigmoid_range must be a pair of numbers \(low, high\)"),
         ("sigmoid_range", (1, 2, 3), r"sigmoid_range must be a pair of numbers"),
+        # infinite: refused by the transform only after the dataset loaded
+        ("sigmoid_range", (-10, float("inf")), r"sigmoid_range must satisfy low < high with finite values, got \(-10.0, inf\)"),
         ("dataset", None, r"dataset must be a string or a path, got None"),
         ("state_norm", "yes", r"state_norm must be True, False or None, got 'yes'"),
     ],

@@ -145,14 +145,26 @@ def load_policy(path_or_name: str | Path):
     if not path.exists():
         # a policy file elsewhere than the committed ones is trained into its own folder
         flag = "" if path.parent == POLICY_DIR else f" --out-dir {shlex.quote(str(path.parent))}"
+        try:
+            name, named = env_info(path.stem).name + "-medium", ""
+        except ValueError:  # a file name no domain is read from: train-policy names its files
+            name, named = "DOMAIN", f" (it writes <out-dir>/<domain>-medium.pt; {path.name} names no domain)"
         raise FileNotFoundError(
             f"No behaviour policy at {path}. Train one with "
-            f"`torchrl-duq dataset train-policy {path.stem}{flag}`."
+            f"`torchrl-duq dataset train-policy {name}{flag}`{named}."
         )
-    blob = torch.load(path, map_location="cpu", weights_only=True)
-    meta = blob["meta"]
-    actor = make_actor(meta["obs_dim"], meta["action_dim"], meta["hidden"], meta["depth"])
-    actor.load_state_dict(blob["state_dict"])
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        meta = blob["meta"]
+        actor = make_actor(meta["obs_dim"], meta["action_dim"], meta["hidden"], meta["depth"])
+        actor.load_state_dict(blob["state_dict"])
+    except Exception as err:  # another file's pickle, a checkpoint, a damaged file
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise ValueError(
+            f"{path} is not a behaviour policy as `torchrl-duq dataset train-policy` saves one "
+            f"({type(err).__name__}: {first[:200]}); pass such a file, or a domain name (hopper) for its "
+            "committed policy."
+        ) from err
     actor.eval()
     return actor, meta
 
@@ -441,10 +453,14 @@ def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None
     ckpt_path = Path(config.run_dir) / name / "checkpoint.pt"
     if not ckpt_path.exists():
         flag = "" if config.run_dir == BehaviourConfig.run_dir else f" --run-dir {shlex.quote(str(config.run_dir))}"
+        note = ""
         if Path(config.out_dir) != POLICY_DIR:  # (else it would export into the committed policies' folder)
             flag += f" --out-dir {shlex.quote(str(config.out_dir))}"
+        elif _is_confirmed(POLICY_DIR / f"{name}.json"):  # which that command would refuse to replace
+            flag += " --out-dir OUT_DIR"
+            note = f" (a folder of your own: the committed {name} policy is confirmed, and is not replaced)"
         raise FileNotFoundError(
-            f"No checkpoint at {ckpt_path}; start the run with `torchrl-duq dataset train-policy {name}{flag}`."
+            f"No checkpoint at {ckpt_path}; start the run with `torchrl-duq dataset train-policy {name}{flag}`{note}."
         )
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     cfg = BehaviourConfig(**{**ck["config"], "out_dir": config.out_dir})
@@ -459,10 +475,14 @@ def export_checkpoint_policy(config: BehaviourConfig, command: str | None = None
     return path
 
 
+def _is_confirmed(record: Path) -> bool:
+    # a confirmed policy's JSON record says provisional: false
+    return record.exists() and not json.loads(record.read_text()).get("provisional", True)
+
+
 def _refuse_confirmed(record: Path, overwrite: bool | None, what: str) -> None:
-    # a confirmed policy (its JSON says provisional: false) is replaced only when asked to
-    # (overwrite None: it cannot be asked)
-    if not overwrite and record.exists() and not json.loads(record.read_text()).get("provisional", True):
+    # a confirmed policy is replaced only when asked to (overwrite None: it cannot be asked)
+    if not overwrite and _is_confirmed(record):
         fix = "" if overwrite is None else ", or --overwrite (overwrite=True) to replace it"
         raise FileExistsError(f"{record} is a confirmed policy (provisional: false); {what}. Pass another --out-dir{fix}.")
 

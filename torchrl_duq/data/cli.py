@@ -52,8 +52,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="PNG path (default: <name>-coverage.png; .png added if it has no suffix)")
     p.add_argument("--dim", type=int, default=0, help="state dimension used as colour (default: 0)")
     p.add_argument("--method", default="pca", choices=["pca", "tsne"], help="2D projection")
-    p.add_argument("--samples", type=positive_int, default=5_000, help="points drawn from each source")
+    p.add_argument("--samples", type=positive_int, default=5_000,
+                   help="points drawn from each source, all the dataset's where it holds fewer (default: 5000)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the samples and the random exploration")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing figure at --out")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -118,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
             samples=args.samples,
             seed=args.seed,
             env=args.env,
+            overwrite=args.overwrite,
         )
         print(out)
         return 0

@@ -72,11 +72,13 @@ def project_2d(dataset_states: np.ndarray, other_states: np.ndarray, *, method: 
     raise ValueError(f"project_2d: method must be 'pca' or 'tsne', got {method!r}.")
 
 
-def _checked_out(out: Path) -> Path:
+def _checked_out(out: Path, overwrite: bool) -> Path:
     # the figure's path, checked before the data are read and projected (a minute for t-SNE):
     # savefig refused an unknown suffix (out.txt) only at the end
     from matplotlib.figure import Figure
 
+    if out.is_dir():  # (before a suffix is added: figs/ would have become figs.png beside it)
+        raise IsADirectoryError(f"plot_coverage: --out {out} is a folder; give a file path, e.g. {out / 'coverage.png'}.")
     if not out.suffix:
         out = out.with_suffix(".png")  # savefig would add it, and the path returned would not exist
     formats = Figure().canvas.get_supported_filetypes()
@@ -87,6 +89,10 @@ def _checked_out(out: Path) -> Path:
         )
     if out.is_dir():
         raise IsADirectoryError(f"plot_coverage: --out {out} is a folder; give a file path, e.g. {out / 'coverage.png'}.")
+    if out.exists() and not overwrite:
+        raise FileExistsError(
+            f"plot_coverage: {out} exists; pass overwrite=True (--overwrite) to replace it, or another --out."
+        )
     return out
 
 
@@ -100,6 +106,7 @@ def plot_coverage(
     samples: int = 5_000,
     seed: int = 0,
     env: str | None = None,
+    overwrite: bool = False,
 ) -> Path:
     """Writes a PNG of a dataset's states against random-exploration states.
 
@@ -111,9 +118,11 @@ def plot_coverage(
         out (str or Path, optional): the PNG. Default: ``<name>-coverage.png``.
         dim (int, optional): state dimension used as colour. Default: ``0``.
         method (str, optional): ``"pca"`` or ``"tsne"``. Default: ``"pca"``.
-        samples (int, optional): states drawn from each source. Default: ``5000``.
+        samples (int, optional): states drawn from each source (all the dataset's
+            where it holds fewer). Default: ``5000``.
         seed (int, optional): subsampling, exploration and projection seed. Default: ``0``.
         env (str, optional): the domain, for files that do not say.
+        overwrite (bool, optional): replace an existing figure at ``out``. Default: ``False``.
 
     Returns:
         the PNG's path.
@@ -133,7 +142,7 @@ def plot_coverage(
             f"{2 * samples} (dataset and random states): use --samples 16 or more, or --method pca."
         )
     label = Path(str(name_or_path)).stem if out is None else Path(out).stem
-    out = _checked_out(Path(out) if out is not None else Path(f"{label}-coverage.png"))
+    out = _checked_out(Path(out) if out is not None else Path(f"{label}-coverage.png"), overwrite)
     tr, metadata, env_name = load_transitions(name_or_path, root=root, env=env)
     obs = tr["observations"].astype(np.float64)
     if not 0 <= dim < obs.shape[1]:

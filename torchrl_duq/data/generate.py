@@ -286,9 +286,17 @@ def make_dataset(
     existing = [str(p) for p in targets.values() if p.exists()]
     if existing and not overwrite:
         raise FileExistsError(f"Dataset {name!r} already exists at {existing}; pass overwrite=True (--overwrite) to replace it.")
+    for target in targets.values():  # before the rollout (minutes at 1M), not when writing
+        folder = next(p for p in target.parents if p.exists())
+        if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+            what = "a file, not a folder" if not folder.is_dir() else "a folder this process cannot write to"
+            raise NotADirectoryError(
+                f"make_dataset: {name} goes to {target}, but {folder} is {what}; give a dataset root "
+                "folder (root=, --root) that can be made or written to."
+            )
     policy_file = Path(policy) if policy is not None else policy_path(name)
     if policy_file.suffix != ".pt":  # a name, as load_policy takes it
-        if policy_file.exists() or len(policy_file.parts) > 1:
+        if policy_file.suffix or policy_file.exists() or len(policy_file.parts) > 1:  # (a name has none of them)
             raise ValueError(
                 f"make_dataset: policy={str(policy)!r} is a path, and a policy file ends in .pt (one that "
                 "`torchrl-duq dataset train-policy` saved); pass that file, or a domain name (hopper) for "

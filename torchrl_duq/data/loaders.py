@@ -163,6 +163,8 @@ def _env_info_of(path: Path, metadata: dict, name_or_path, env: str | None):
     try:
         info = env_info(_env_of(metadata, name_or_path, env))
     except ValueError as err:
+        if env is not None:  # the domain given is the one not known, whatever the file says
+            raise DatasetError(f"env={env!r} (--env on the command line) is no domain this project knows. {err}") from err
         raise DatasetError(f"Cannot tell the environment of {path}; pass env='hopper' (or another domain; "
                            f"--env on the command line). {err}") from err
     recorded = _recorded_env(metadata) if env is not None else None
@@ -174,7 +176,7 @@ def _env_info_of(path: Path, metadata: dict, name_or_path, env: str | None):
         if theirs != info.name:
             # shapes cannot tell them apart (halfcheetah and walker2d: 17 states, 6 actions)
             raise DatasetError(
-                f"{path} records its environment as {recorded!r}, but env={env!r} was given: the run would "
+                f"{path} records its environment as {recorded!r}, but env={env!r} was given: a run would "
                 f"evaluate in {info.name} and score against its reference returns. Leave env out (it names "
                 "the domain of a file that records none), or load that environment's dataset."
             )

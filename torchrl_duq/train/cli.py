@@ -21,8 +21,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Adds one option per :class:`TrainConfig` field to ``parser``."""
     defaults = TrainConfig()
     parser.add_argument("--algo", choices=sorted(ALGOS), default=defaults.algo, help="offline algorithm")
-    parser.add_argument("--dataset", default=defaults.dataset, help="dataset name (hopper-medium) or file path")
-    parser.add_argument("--env", default=None, help="evaluation domain; default: from the dataset name")
+    parser.add_argument(
+        "--dataset", default=defaults.dataset,
+        help="dataset name (hopper-medium), found under $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets "
+        "(where `dataset make` writes it), or a file path",
+    )
+    parser.add_argument(
+        "--env", default=None,
+        help="evaluation domain; default: the one the dataset file records, else the one its name says",
+    )
     parser.add_argument(
         "--duq", action=argparse.BooleanOptionalAction, default=defaults.duq, help="reshape the reward with DUQ"
     )

@@ -204,11 +204,11 @@ class TrainConfig:
         if self.algo not in ALGOS:
             raise ValueError(f"Unknown algorithm {self.algo!r}. Known algorithms: {sorted(ALGOS)}.")
         env = env_info(self.env).name if self.env is not None else self._dataset_env()
-        low, high = self.sigmoid_range
         if self.weight_on not in ("next", "current"):
             raise ValueError(f"weight_on must be 'next' or 'current', got {self.weight_on!r}.")
-        if not low < high:
-            raise ValueError(f"sigmoid_range must be (low, high) with low < high, got {self.sigmoid_range}.")
+        from torchrl_duq.functional import _check_range
+
+        low, high = _check_range(self.sigmoid_range)  # finite, low < high: DUQTransform's rule, before any data load
         if self.reward_scale_on not in ("shaped", "original"):
             raise ValueError(f"reward_scale_on must be 'shaped' or 'original', got {self.reward_scale_on!r}.")
         if self.duq and self.reward_scale_on == "original" and not self.uses("reward_scale"):
