@@ -4,6 +4,7 @@ import os
 import re
 import socket
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -261,6 +262,19 @@ class TestSelect:
         # a lock file a killed process left names no one (the lock above removed the folder it made)
         (tmp_path / "hopper/sac-original/seed0").mkdir()
         (tmp_path / "hopper/sac-original/seed0/.lock").write_text(json.dumps({"pid": 2**22 + 1, "host": socket.gethostname()}))
+        assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac"]) == 0
+        assert capsys.readouterr().out.splitlines() == lines
+        # and so does one whose pid another process has taken since (it was listed as running):
+        # the process's start time, or the boot, is not the one the lock recorded
+        from torchrl_duq.train.loop import _process_identity, lock_holder
+
+        lock = tmp_path / "hopper/sac-original/seed0/.lock"
+        now = {"pid": os.getppid(), "host": socket.gethostname(), **_process_identity(os.getppid())}
+        lock.write_text(json.dumps(now))
+        assert lock_holder(lock.parent) == now and now["start"] > 0 and now["boot"]
+        for other in ({"start": now["start"] + 1}, {"boot": "another boot"}):
+            lock.write_text(json.dumps({**now, **other}))
+            assert lock_holder(lock.parent) is None
         assert main(["sweep", str(grid), "--dry-run", "--only", "algo=sac"]) == 0
         assert capsys.readouterr().out.splitlines() == lines
         # --device moves the runs, not their directories (a run's device is not part of it)
@@ -565,6 +579,14 @@ class TestRun:
         assert record["error"].startswith(f"FileNotFoundError: this node has no {tmp_path}/elsewhere, the driver's "
                                           "folder ([Errno 2] No such file or directory")
         assert "a shared filesystem" in record["error"]
+        # a node with a folder of its own at the driver's path: the driver's mark is not there
+        record = _run_one(cfg.to_dict(), torch.get_num_threads(), str(tmp_path), mark=".torchrl-duq-sweep-1-2")
+        assert record["status"] == "failed" and len(seen) == 1
+        assert record["error"].startswith(f"FileNotFoundError: this node's {tmp_path}/runs is not the driver's: the mark "
+                                          "the driver left there (.torchrl-duq-sweep-1-2) is missing")
+        (tmp_path / "runs").mkdir()
+        (tmp_path / "runs" / ".torchrl-duq-sweep-1-2").write_text("")
+        assert _run_one(cfg.to_dict(), torch.get_num_threads(), str(tmp_path), mark=".torchrl-duq-sweep-1-2")["status"] == "done"
 
     def test_a_dead_ray_worker_is_recorded_not_raised(self):
         from concurrent.futures.process import BrokenProcessPool
@@ -599,6 +621,8 @@ class TestRun:
             assert result["steps"] == 20 and result["duq"] == cfg.duq
             assert by_run[str(cfg.run_dir())]["final_score"] == result["final_score"] == files.read_evals()[-1]["score_mean"]
             assert [row["step"] for row in files.read_evals()] == [10, 20]
+        # the driver's marks, which each task found on the one node, are gone
+        assert not [p for cfg in configs for p in Path(cfg.out_dir).glob(".torchrl-duq-sweep*")]
 
 
 PARENT = """

@@ -99,12 +99,9 @@ def _read_run(run_dir: str | Path, steps: int | None = None) -> dict | None:
     evals, config = files.read_evals(), files.read_config()
     if not evals or config is None:
         return None
-    result = files.read_result()
     # the budget asked for (a grid's), else the run's own: a run extended past a grid's budget
-    # keeps that grid's result until its next evaluation, as the sweep counts it
-    budget = steps if steps is not None else config.get("steps") or 0
-    if result is not None and (evals[-1]["step"] != result["steps"] or result["steps"] < budget):
-        result = None
+    # keeps that grid's result until its next evaluation, as the sweep counts it (one rule)
+    result = files.finished_result(steps if steps is not None else config.get("steps") or 0)
     return {"dir": files.dir, "config": TrainConfig.with_defaults(config), "evals": evals, "result": result,
             "stale": _stale_settings(config) if result is not None else None}
 
@@ -489,6 +486,8 @@ def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> li
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from torchrl_duq.train.loop import _atomic_write
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -531,7 +530,7 @@ def plot_curves(runs: list[dict], out_dir: str | Path, *, window: int = 5) -> li
         ax.legend(fontsize=8)
         fig.tight_layout()
         path = out_dir / f"curves_{env}.png"
-        fig.savefig(path, dpi=120)
+        _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
         plt.close(fig)
         paths.append(path)
     return paths
@@ -1553,11 +1552,14 @@ def write_report(
     page = readme(runs, sweeps=sweeps, grids=grids, command=command or f"torchrl-duq report {runs_dir}")
     table = table1(_current(runs), file_decimals=_page_decimals(_current(runs), [_current(sweep) for sweep in sweeps]))
     out_dir.mkdir(parents=True, exist_ok=True)
+    # each file whole or not at all (a report killed midway leaves the old one, not a cut one)
+    from torchrl_duq.train.loop import _atomic_write
+
     table_path = out_dir / "table1.md"
-    table_path.write_text(TABLE1_CAPTION + table)
+    _atomic_write(table_path, lambda tmp: tmp.write_text(TABLE1_CAPTION + table))
     plots = plot_curves(_current(runs), out_dir, window=window)
     readme_path = out_dir / "README.md"
-    readme_path.write_text(page)
+    _atomic_write(readme_path, lambda tmp: tmp.write_text(page))
     return {"table": table, "table_path": table_path, "readme_path": readme_path, "plots": plots, "runs": len(runs)}
 
 

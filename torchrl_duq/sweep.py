@@ -389,7 +389,12 @@ def _die_with_parent() -> None:
             pass
 
 
-def _run_one(config: dict, threads: int, cwd: str | None = None) -> dict:
+#: the file a Ray sweep's driver leaves in each out_dir while its tasks run, which a task finds
+#: there only where the node shares the driver's disk
+_SHARED_MARK = ".torchrl-duq-sweep"
+
+
+def _run_one(config: dict, threads: int, cwd: str | None = None, mark: str | None = None) -> dict:
     # Runs in a worker process (or a Ray task): one run, its own thread budget. A Ray task runs
     # in its worker's own folder, on another node perhaps: ``cwd``, the driver's, makes the
     # grid's relative paths (out_dir, a dataset file) name the files the driver reads to skip
@@ -409,6 +414,14 @@ def _run_one(config: dict, threads: int, cwd: str | None = None) -> dict:
                     f"this node has no {cwd}, the driver's folder ({err}): a Ray cluster's nodes need the "
                     "grid's folder at the same path (a shared filesystem), as its out_dir and datasets are there"
                 ) from None
+        if mark is not None and not (Path(cfg.out_dir) / mark).exists():
+            # the same path on a disk of its own: its runs would be trained again, and written where
+            # the driver never reads them
+            raise FileNotFoundError(
+                f"this node's {Path(cfg.out_dir).resolve()} is not the driver's: the mark the driver left there "
+                f"({mark}) is missing. A Ray cluster's nodes need the grid's out_dir on a shared filesystem, "
+                "not a copy at the same path"
+            )
         torch.set_num_threads(threads)
         result = train(cfg)
         return {"run": str(cfg.run_dir()), "status": "done", "final_score": result["final_score"]}
@@ -771,11 +784,21 @@ def run_sweep(
 
         # a GPU run asks Ray for a GPU, so that Ray places it on a node that has one
         remote = {gpus: ray.remote(num_cpus=threads, num_gpus=gpus)(_run_one) for gpus in (0, 1)}
-        pending = {remote[int(c.device.startswith("cuda"))].remote(_ray_config(c), threads, os.getcwd()): c for c in todo}
-        while pending:
-            (done,), _ = ray.wait(list(pending), num_returns=1)
-            records.append(_collect(lambda: ray.get(done), pending.pop(done)))
-            bar.update(1)
+        mark = f"{_SHARED_MARK}-{os.getpid()}-{time.time_ns()}"  # this sweep's own, beside another's
+        marks = {Path(c.out_dir) / mark for c in todo}
+        try:
+            for path in marks:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(f"a Ray sweep's mark, while it runs (pid {os.getpid()})\n")
+            pending = {remote[int(c.device.startswith("cuda"))].remote(_ray_config(c), threads, os.getcwd(), mark): c
+                       for c in todo}
+            while pending:
+                (done,), _ = ray.wait(list(pending), num_returns=1)
+                records.append(_collect(lambda: ray.get(done), pending.pop(done)))
+                bar.update(1)
+        finally:
+            for path in marks:
+                path.unlink(missing_ok=True)
     bar.close()
     order = {str(c.run_dir()): i for i, c in enumerate(configs)}
     return sorted(records, key=lambda record: order.get(record["run"], len(order)))

@@ -442,6 +442,28 @@ def test_resume_continues_from_checkpoint(tmp_path, hopper_data):
     assert train(tiny(tmp_path, steps=45), hopper_data) == result
 
 
+def test_a_result_without_its_last_row_is_made_again_from_the_checkpoint(tmp_path, hopper_data):
+    # a copy of the folder taken while the run wrote its end (git add reads evals.jsonl before
+    # result.json) held the result and not its row: the sweep skipped the run for good, and the
+    # report left it out of Table 1 without a word
+    from torchrl_duq.report import collect_runs
+    from torchrl_duq.sweep import run_standing
+
+    cfg = tiny(tmp_path, steps=30)
+    first = train(cfg, hopper_data)
+    files = RunFiles(cfg.run_dir())
+    rows = files.read_evals()
+    files.write_evals(rows[:-1])  # as the copy holds them
+    assert files.finished_result(30) is None and files.status() == "interrupted"
+    assert run_standing(cfg.validate()) == ("unfinished", {})
+    assert collect_runs(tmp_path)[0]["result"] is None
+    again = train(cfg, hopper_data)  # from the checkpoint at step 30: the last evaluation again
+    strip = lambda r: {k: v for k, v in r.items() if k not in ("train_wall_s_this_session", "code_version")}  # noqa: E731
+    assert strip(again) == strip(first)
+    assert [loop._same_row(a, b) for a, b in zip(files.read_evals(), rows)] == [True, True]
+    assert run_standing(cfg.validate()) == ("finished", {}) and collect_runs(tmp_path)[0]["result"]["steps"] == 30
+
+
 def test_a_budget_extended_from_between_evaluations_keeps_the_later_rows_episodes(tmp_path, hopper_data, monkeypatch):
     # the evaluation seed follows the step's slot, not the row count: a run finished at 20 of
     # eval_interval 15 (rows at 15 and 20), then extended to 45, evaluates 30 and 45 on the
@@ -529,6 +551,41 @@ def test_a_restart_killed_while_it_keeps_the_earlier_rows_keeps_their_config(tmp
             train(cfg, hopper_data)
     assert without_timing(files.read_previous()) == without_timing(whole[:2])
     assert json.loads(files.previous_config.read_text()) == earlier
+
+
+def test_a_checkpoint_a_full_disk_cuts_short_is_named_and_the_last_one_kept(tmp_path, hopper_data, monkeypatch):
+    # torch.save reports a short write as "RuntimeError: [enforce fail at inline_container.cc:672] .
+    # unexpected pos 39040 vs 38932", which said nothing of the disk
+    cfg = tiny(tmp_path, steps=15)
+    train(cfg, hopper_data)
+    files = RunFiles(cfg.run_dir())
+    before = files.checkpoint.read_bytes()
+
+    def short_write(obj, path):
+        Path(path).write_bytes(b"PK")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 39040 vs 38932")
+
+    monkeypatch.setattr(torch, "save", short_write)
+    with pytest.raises(OSError, match=r"checkpoint.pt could not be written \(\[enforce fail.*\); \d+ MiB are free on its disk, and a "
+                       r"full disk gives this error\. The previous checkpoint is as it was"):
+        files.save_checkpoint({"step": 16})
+    assert files.checkpoint.read_bytes() == before and not list(files.dir.glob(".*.tmp"))
+
+
+def test_a_restart_from_step_0_moves_the_earlier_trainings_logs_aside(tmp_path, hopper_data):
+    # TorchRL's CSV logger appends: logs/ held both trainings' lines, steps 15, 30, 45, 15, ...
+    cfg = tiny(tmp_path, steps=45)
+    train(cfg, hopper_data)
+    run_dir = cfg.run_dir()
+    csv = lambda folder: [line.split(",")[0] for line in (folder / "scalars" / "score_mean.csv").read_text().split()]  # noqa: E731
+    assert csv(run_dir / "logs") == ["15", "30", "45"]
+    for attempt in ("logs.previous", "logs.previous.1"):
+        lose_checkpoint(cfg, keep_rows=3)
+        train(cfg, hopper_data)
+        assert csv(run_dir / "logs") == ["15", "30", "45"] and csv(run_dir / attempt) == ["15", "30", "45"]
+    # a resume from the checkpoint logs on into logs/
+    train(tiny(tmp_path, steps=60), hopper_data)
+    assert csv(run_dir / "logs") == ["15", "30", "45", "60"] and not (run_dir / "logs.previous.2").exists()
 
 
 def test_run_restarted_without_checkpoint_reproduces_and_keeps_its_earlier_evaluations(tmp_path, hopper_data):

@@ -21,6 +21,8 @@ A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
                      (where they did, the rows beyond it join evals.previous.jsonl)
     result.json      the final summary, written when the run finishes
     logs/            the TorchRL logger's output (CSV by default)
+    logs.previous/, logs.previous.N/
+                     an earlier training's logs/, moved aside by a restart from step 0
 
 A run with a ``result.json`` for at least its ``steps`` is finished and is not
 run again; a run with a ``checkpoint.pt`` resumes from it. The checkpoint is
@@ -36,9 +38,11 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import functools
+import itertools
 import json
 import math
 import os
+import shutil
 import socket
 import subprocess
 import time
@@ -142,7 +146,7 @@ def run_lock(run_dir: str | Path):
         raise RunLockedError(f"Could not take {path}: other processes kept replacing it.")
     try:
         os.ftruncate(fd, 0)
-        os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname()}).encode())
+        os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), **_process_identity(os.getpid())}).encode())
         yield
     finally:
         # unlinked while still held: whoever opened it meanwhile sees another file and retries
@@ -183,7 +187,25 @@ def lock_holder(run_dir: str | Path) -> dict | None:
         return None
     except PermissionError:  # alive, another user's
         pass
+    # a file a killed process left, its pid taken since by another process (or the machine booted
+    # again, or another machine of the same host name, on a shared disk): where both are known,
+    # the boot and the process's start time tell
+    now = _process_identity(pid)
+    if any(key in holder and key in now and holder[key] != now[key] for key in ("boot", "start")):
+        return None
     return holder
+
+
+def _process_identity(pid: int) -> dict:
+    # {"boot": this boot's id, "start": the process's start time in clock ticks since boot}, from
+    # Linux's /proc; what cannot be read is left out
+    out = {}
+    with contextlib.suppress(OSError):
+        out["boot"] = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        # the fields after the command name, which may hold spaces and brackets: starttime is field 22
+        out["start"] = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+    return out
 
 
 #: What ``git_dirty`` looks at: the code a run executes, not the run files a sweep keeps writing.
@@ -321,10 +343,16 @@ class RunFiles:
         return self._read_json(self.result)
 
     def finished_result(self, steps: int) -> dict | None:
-        """The ``result.json`` of a run finished at ``steps`` or more; None otherwise (a run
-        finished at a smaller budget continues from its checkpoint)."""
+        """The ``result.json`` of a run finished at ``steps`` or more, and the last word of its
+        evaluations (its last row at the result's step); None otherwise: a run finished at a
+        smaller budget continues from its checkpoint, and a result without its last row (a copy
+        of the folder taken while the run wrote its end: ``git add`` read ``evals.jsonl`` first)
+        is made again from it. The sweep, ``train`` and the report all count a run by this."""
         result = self.read_result()
-        return result if result is not None and result.get("steps", 0) >= steps else None
+        if result is None or result.get("steps", 0) < steps:
+            return None
+        rows = self.read_evals()
+        return result if rows and rows[-1]["step"] == result["steps"] else None
 
     @staticmethod
     def _read_rows(path: Path) -> list[dict]:
@@ -362,10 +390,18 @@ class RunFiles:
 
     def save_checkpoint(self, state: dict) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write(self.checkpoint, lambda tmp: torch.save(state, tmp))
+        try:
+            _atomic_write(self.checkpoint, lambda tmp: torch.save(state, tmp))
+        except RuntimeError as err:  # torch.save's writer reports a short write so ("unexpected pos")
+            free = shutil.disk_usage(self.dir).free
+            raise OSError(
+                f"{self.checkpoint} could not be written ({err}); {free / 2**20:.0f} MiB are free on its disk, "
+                "and a full disk gives this error. The previous checkpoint is as it was: free space and run "
+                "the same command to resume from it."
+            ) from err
 
     def status(self) -> str:
-        """``"finished"`` (a ``result.json``), ``"interrupted"`` (a checkpoint),
+        """``"finished"`` (a ``result.json`` with its last row: :meth:`finished_result`), ``"interrupted"`` (a checkpoint),
         ``"restart"`` (evaluation rows but no checkpoint) or ``"new"``.
 
         A sweep runner skips finished runs and calls :func:`train` again on the
@@ -373,7 +409,7 @@ class RunFiles:
         (its directory copied without the checkpoint) trains again from step 0,
         keeping its earlier rows in ``evals.previous.jsonl`` until it has re-done them.
         """
-        if self.result.exists():
+        if self.finished_result(0) is not None:
             return "finished"
         if self.checkpoint.exists():
             return "interrupted"
@@ -1093,6 +1129,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             # that made them) until re-done; evals.jsonl holds this training's rows only
             _keep_to_redo(files, earlier, saved)
             files.write_evals([])
+        _keep_earlier_logs(files)  # and logs/ this training's lines only (TorchRL's CSVs append)
     # a restart on another file of its dataset (made again, on another machine, say) cannot
     # reproduce the earlier training's rows: they are kept, not compared
     other_data = {}
@@ -1398,6 +1435,19 @@ def _compare_with_previous(files: RunFiles, row: dict) -> None:
             RuntimeWarning,
             stacklevel=2,
         )
+
+
+def _keep_earlier_logs(files: RunFiles) -> Path | None:
+    """Moves an earlier training's ``logs/`` (a run started again from step 0, without its
+    checkpoint) to the first free ``logs.previous``, ``logs.previous.1``, ...: TorchRL's CSV logger
+    appends, and the two trainings' lines would share the files, at the same steps. Returns where
+    they went (None: no earlier logs)."""
+    logs = files.dir / "logs"
+    if not logs.is_dir() or not any(logs.iterdir()):
+        return None
+    kept = next(path for i in itertools.count() if not (path := files.dir / ("logs.previous" + (f".{i}" if i else ""))).exists())
+    logs.rename(kept)
+    return kept
 
 
 def _make_logger(cfg: TrainConfig, files: RunFiles, state: dict | None):
