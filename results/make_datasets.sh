@@ -7,6 +7,11 @@
 # the v2 files from a temporary worktree of that commit with this checkout's .venv, skips the
 # files that are there, and prints each file's return mean and the CPU it was made on beside the
 # runs' (a file made on another CPU is another sample: see results/README.md, Datasets).
+# On an AVX-512 machine, hopper's file of the AMD EPYC runs is made with ATen's AVX2 kernels:
+#   ATEN_CPU_CAPABILITY=avx2 bash results/make_datasets.sh hopper
+# (return mean 1151.9039668 on the AMD EPYC of 2026-12-25, family 26, against 1149.1705919 without;
+# its walker2d, halfcheetah and ant files were those of the AMD runs without it). Each file's line
+# names the kernels torch takes under this call's settings: those that made it, if made by this call.
 # Usage: bash results/make_datasets.sh [ENV...]   (default: walker2d halfcheetah ant hopper; ~2 min
 # each on 2 cores; DATASETS_ROOT or $TORCHRL_DUQ_DATASETS or ~/.cache/torchrl_duq/datasets; SIZE, the
 # transitions, 1000000 unless set)
@@ -38,7 +43,9 @@ for cfg in pathlib.Path("results").rglob("config.json"):
     m = json.loads(cfg.read_text()).get("dataset_metadata") or {}
     if m.get("name") == f"{sys.argv[2]}-medium":
         seen[m.get("generator_version"), m.get("cpu"), m.get("return_mean")] += 1
-print(f"{sys.argv[1]}: generator v{meta.get('generator_version')}, {meta.get('cpu')}, return mean {meta.get('return_mean')}")
+import torch
+print(f"{sys.argv[1]}: generator v{meta.get('generator_version')}, {meta.get('cpu')}, return mean {meta.get('return_mean')} "
+      f"(torch's kernels in this call: {torch.backends.cpu.get_cpu_capability()})")
 for (version, cpu, mean), n in sorted(seen.items(), key=lambda kv: -kv[1]):
     mark = "  <- this file" if (version, cpu, mean) == (meta.get("generator_version"), meta.get("cpu"), meta.get("return_mean")) else ""
     print(f"  runs on v{version}, {cpu}, return mean {mean}: {n}{mark}")
