@@ -100,8 +100,11 @@ def _read_run(run_dir: str | Path, steps: int | None = None) -> dict | None:
     if not evals or config is None:
         return None
     # the budget asked for (a grid's), else the run's own: a run extended past a grid's budget
-    # keeps that grid's result until its next evaluation, as the sweep counts it (one rule)
+    # keeps that grid's result until its next evaluation (the sweep skips it still: its result
+    # is there, with its row)
     result = files.finished_result(steps if steps is not None else config.get("steps") or 0)
+    if result is not None and evals[-1]["step"] != result["steps"]:
+        result = None
     return {"dir": files.dir, "config": TrainConfig.with_defaults(config), "evals": evals, "result": result,
             "stale": _stale_settings(config) if result is not None else None}
 

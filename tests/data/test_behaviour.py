@@ -120,6 +120,14 @@ def test_missing_policy_and_checkpoint_messages_keep_the_folders_asked_for(tmp_p
         f"Train one with `torchrl-duq dataset train-policy walker2d-medium --out-dir {tmp_path}`."
     )):
         load_policy(tmp_path / "walker2d-medium.pt")
+    # a file of a domain's name that train-policy does not write (hopper.pt): the hint's command
+    # makes hopper-medium.pt, and says so (the same path given again met the same error)
+    for other in ("hopper.pt", "hopper-expert.pt"):
+        with pytest.raises(FileNotFoundError, match=re.escape(
+            f"Train one with `torchrl-duq dataset train-policy hopper-medium --out-dir {tmp_path}` (it writes "
+            f"{tmp_path / 'hopper-medium.pt'}, not {other}: pass that file)."
+        )):
+            load_policy(tmp_path / other)
     with pytest.raises(FileNotFoundError, match=re.escape(
         f"start the run with `torchrl-duq dataset train-policy hopper-medium --run-dir {tmp_path / 'runs'} "
         f"--out-dir {tmp_path / 'out'}`."

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import re
 import warnings
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -786,6 +787,24 @@ def test_a_failed_overwrite_leaves_the_old_dataset_whole(tmp_path, monkeypatch):
     assert len(load_dataset("hopper-medium", root=tmp_path)) == 80
     assert len(load_dataset(paths["minari"])) == 80
     assert sorted(p.name for p in paths["minari"].parent.iterdir()) == ["hopper-medium-v0"]
+    # stopped between the two renames (the old folder moved into the staging one, the new one not
+    # yet out): the old folder is put back, not deleted with the staging one
+    before = minari_data_file(paths["minari"]).read_bytes()
+    rename, stops = Path.rename, []
+
+    def stopped(self, target):
+        if Path(target) == paths["minari"] and not stops:
+            stops.append(self)
+            raise KeyboardInterrupt
+        return rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        make_dataset("hopper-medium", size=40, root=tmp_path, num_envs=2, progress=False, overwrite=True)
+    monkeypatch.undo()
+    assert len(stops) == 1 and minari_data_file(paths["minari"]).read_bytes() == before
+    assert len(load_dataset(paths["minari"])) == 80 and len(load_dataset("hopper-medium", root=tmp_path)) == 40
+    assert sorted(p.name for p in paths["minari"].parent.iterdir()) == ["hopper-medium-v0"]
 
 
 def test_make_dataset_records_whether_it_is_in_the_medium_band(tmp_path, monkeypatch):
@@ -1043,7 +1062,7 @@ def test_rollout_episodes_start_from_their_reset_state():
         np.testing.assert_array_equal(ep["observations"][0], reset)
 
 
-def test_make_dataset_records_its_generator_and_checks_the_policy_first(tmp_path):
+def test_make_dataset_records_its_generator_and_checks_the_policy_first(tmp_path, monkeypatch):
     from torchrl_duq.data.behaviour import policy_path
     from torchrl_duq.data.generate import GENERATOR_VERSION
 
@@ -1071,6 +1090,15 @@ def test_make_dataset_records_its_generator_and_checks_the_policy_first(tmp_path
         with pytest.raises(ValueError, match=rf"policy='{path}' is a path, and a policy file ends in \.pt"):
             make_dataset("hopper-medium", size=30, root=tmp_path / "p", policy=path, progress=False)
     assert not (tmp_path / "p").exists()
+    # a bare name that is a file here and no domain is a path too; a domain's name stays a name
+    # where a folder of that name is in the working directory (a runs/ folder holds hopper/)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mypolicy").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"policy='mypolicy' is a path, and a policy file ends in \.pt"):
+        make_dataset("hopper-medium", size=30, root=tmp_path / "p", policy="mypolicy", progress=False)
+    (tmp_path / "hopper").mkdir()
+    here = make_dataset("hopper-medium", size=30, root=tmp_path / "h", format="d4rl", policy="hopper", progress=False)
+    assert json.loads(h5py.File(here, "r").attrs["torchrl_duq"])["policy_file"] == "hopper-medium.pt"
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")  # Minari's advice on authors and permalinks

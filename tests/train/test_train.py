@@ -462,6 +462,11 @@ def test_a_result_without_its_last_row_is_made_again_from_the_checkpoint(tmp_pat
     assert strip(again) == strip(first)
     assert [loop._same_row(a, b) for a, b in zip(files.read_evals(), rows)] == [True, True]
     assert run_standing(cfg.validate()) == ("finished", {}) and collect_runs(tmp_path)[0]["result"]["steps"] == 30
+    # extended past the budget since, and stopped after a later evaluation: still finished at 30
+    # for the sweep (it once failed it: a checkpoint beyond its steps), progress for the report
+    files.write_evals(rows + [{**rows[-1], "step": 45}])
+    assert files.finished_result(30) == files.read_result() and files.finished_result(31) is None
+    assert run_standing(cfg.validate()) == ("finished", {}) and collect_runs(tmp_path)[0]["result"] is None
 
 
 def test_a_budget_extended_from_between_evaluations_keeps_the_later_rows_episodes(tmp_path, hopper_data, monkeypatch):
@@ -568,6 +573,11 @@ def test_a_checkpoint_a_full_disk_cuts_short_is_named_and_the_last_one_kept(tmp_
     monkeypatch.setattr(torch, "save", short_write)
     with pytest.raises(OSError, match=r"checkpoint.pt could not be written \(\[enforce fail.*\); \d+ MiB are free on its disk, and a "
                        r"full disk gives this error\. The previous checkpoint is as it was"):
+        files.save_checkpoint({"step": 16})
+    assert files.checkpoint.read_bytes() == before and not list(files.dir.glob(".*.tmp"))
+    # another error of torch's is its own, not a full disk's
+    monkeypatch.setattr(torch, "save", lambda obj, path: (_ for _ in ()).throw(RuntimeError("CUDA error: an illegal memory access")))
+    with pytest.raises(RuntimeError, match="^CUDA error: an illegal memory access$"):
         files.save_checkpoint({"step": 16})
     assert files.checkpoint.read_bytes() == before and not list(files.dir.glob(".*.tmp"))
 

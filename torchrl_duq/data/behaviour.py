@@ -147,6 +147,8 @@ def load_policy(path_or_name: str | Path):
         flag = "" if path.parent == POLICY_DIR else f" --out-dir {shlex.quote(str(path.parent))}"
         try:
             name, named = env_info(path.stem).name + "-medium", ""
+            if path.name != f"{name}.pt":  # (hopper.pt: the command writes hopper-medium.pt beside it)
+                named = f" (it writes {path.with_name(name + '.pt')}, not {path.name}: pass that file)"
         except ValueError:  # a file name no domain is read from: train-policy names its files
             name, named = "DOMAIN", f" (it writes <out-dir>/<domain>-medium.pt; {path.name} names no domain)"
         raise FileNotFoundError(

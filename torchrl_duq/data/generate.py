@@ -232,6 +232,15 @@ def _rollout_worker(policy_file: str, name: str, size: int, seed: int, num_envs:
     return rollout(actor, name, size=size, seed=seed, num_envs=num_envs, worker=worker, progress=progress)
 
 
+def _is_domain(name: str) -> bool:
+    # whether policy_path reads a domain from ``name`` (hopper, hopper-medium)
+    try:
+        env_info(name)
+    except ValueError:
+        return False
+    return True
+
+
 def make_dataset(
     name: str,
     *,
@@ -296,7 +305,8 @@ def make_dataset(
             )
     policy_file = Path(policy) if policy is not None else policy_path(name)
     if policy_file.suffix != ".pt":  # a name, as load_policy takes it
-        if policy_file.suffix or policy_file.exists() or len(policy_file.parts) > 1:  # (a name has none of them)
+        if policy_file.suffix or len(policy_file.parts) > 1 or (policy_file.exists() and not _is_domain(str(policy))):
+            # (a name has none of them; a domain's name stays one beside a folder of that name here)
             raise ValueError(
                 f"make_dataset: policy={str(policy)!r} is a path, and a policy file ends in .pt (one that "
                 "`torchrl-duq dataset train-policy` saved); pass that file, or a domain name (hopper) for "
@@ -383,7 +393,8 @@ def make_dataset(
     }
     # The old dataset stays whole until the new one is on disk: the Minari folder is written beside
     # it and swapped in last, the D4RL file replaces its own atomically (write_d4rl), so a failed or
-    # interrupted write leaves the old pair (a training run reading it keeps it)
+    # interrupted write leaves the old pair (a training run reading it keeps it), but for the two
+    # renames' instant between the D4RL file's swap and the Minari folder's
     staging = None
     try:
         if "minari" in targets:
@@ -409,5 +420,7 @@ def make_dataset(
             (staging / target.name).rename(target)
     finally:
         if staging is not None:
+            if (staging / "replaced").exists() and not targets["minari"].exists():  # stopped between the renames
+                (staging / "replaced").rename(targets["minari"])
             shutil.rmtree(staging, ignore_errors=True)
     return targets["d4rl"] if "d4rl" in targets else targets["minari"]

@@ -24,8 +24,8 @@ A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
     logs.previous/, logs.previous.N/
                      an earlier training's logs/, moved aside by a restart from step 0
 
-A run with a ``result.json`` for at least its ``steps`` is finished and is not
-run again; a run with a ``checkpoint.pt`` resumes from it. The checkpoint is
+A run with a ``result.json`` for at least its ``steps``, beside its evaluation row at
+the result's step, is finished and is not run again; a run with a ``checkpoint.pt`` resumes from it. The checkpoint is
 saved before the evaluation rows are rewritten from it, so a run killed at any
 point keeps every finished evaluation; a checkpoint older than the rows (restored from a
 backup) keeps the rows it lacks in ``evals.previous.jsonl`` and re-does them. A run with evaluation rows but no checkpoint
@@ -343,16 +343,17 @@ class RunFiles:
         return self._read_json(self.result)
 
     def finished_result(self, steps: int) -> dict | None:
-        """The ``result.json`` of a run finished at ``steps`` or more, and the last word of its
-        evaluations (its last row at the result's step); None otherwise: a run finished at a
-        smaller budget continues from its checkpoint, and a result without its last row (a copy
-        of the folder taken while the run wrote its end: ``git add`` read ``evals.jsonl`` first)
-        is made again from it. The sweep, ``train`` and the report all count a run by this."""
+        """The ``result.json`` of a run finished at ``steps`` or more, with its last evaluation
+        (a row at the result's step); None otherwise: a run finished at a smaller budget
+        continues from its checkpoint, and a result without its row (a copy of the folder taken
+        while the run wrote its end: ``git add`` read ``evals.jsonl`` first) is made again from
+        it. A run extended past ``steps`` since, with rows beyond its result, is still finished
+        at ``steps``. The sweep, ``train`` and the report count a run by this (the report also
+        asks that no row came after it)."""
         result = self.read_result()
         if result is None or result.get("steps", 0) < steps:
             return None
-        rows = self.read_evals()
-        return result if rows and rows[-1]["step"] == result["steps"] else None
+        return result if any(row["step"] == result["steps"] for row in self.read_evals()) else None
 
     @staticmethod
     def _read_rows(path: Path) -> list[dict]:
@@ -393,6 +394,8 @@ class RunFiles:
         try:
             _atomic_write(self.checkpoint, lambda tmp: torch.save(state, tmp))
         except RuntimeError as err:  # torch.save's writer reports a short write so ("unexpected pos")
+            if not any(words in str(err) for words in ("unexpected pos", "write")):
+                raise  # another error of torch's (a CUDA tensor's copy, say): its own message
             free = shutil.disk_usage(self.dir).free
             raise OSError(
                 f"{self.checkpoint} could not be written ({err}); {free / 2**20:.0f} MiB are free on its disk, "
