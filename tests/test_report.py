@@ -65,6 +65,31 @@ def test_a_grid_file_that_cannot_be_read_fails_the_report_before_any_file_is_rep
     assert not (tmp_path / "fresh").exists()
 
 
+
+def test_a_report_stopped_while_it_writes_leaves_each_file_whole(tmp_path, monkeypatch):
+    # the page was written in place: a report killed midway left half a README.md
+    fake_run(tmp_path / "runs", "hopper", "cql", False, 0, [1, 2, 10.0])
+    out = tmp_path / "out"
+    write_report(tmp_path / "runs", out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    fake_run(tmp_path / "runs", "hopper", "cql", False, 1, [1, 2, 30.0])
+    write_text = Path.write_text
+
+    def cut(self, text, *args, **kwargs):
+        if "README.md" in self.name:  # the page, written in place or aside
+            write_text(self, text[: len(text) // 2])
+            raise KeyboardInterrupt
+        return write_text(self, text, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", cut)
+    with pytest.raises(KeyboardInterrupt):
+        write_report(tmp_path / "runs", out)
+    after = {p.name: p.read_bytes() for p in out.iterdir()}
+    # the table and curves before it are the new ones, whole; the page is the old one; no part file
+    assert sorted(after) == sorted(before) and after["README.md"] == before["README.md"]
+    assert after["table1.md"] != before["table1.md"] and "(n=2)" in after["table1.md"].decode()
+
+
 def test_only_a_runs_last_result_at_the_grids_budget_counts(tmp_path):
     from torchrl_duq.report import collect_grid_runs
 
