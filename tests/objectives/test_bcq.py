@@ -618,6 +618,15 @@ def test_a_composite_spec_is_read_at_the_action_key_set_keys_names():
     assert loss.min_action.tolist() == [-2.0] * N_ACT and loss.max_action.tolist() == [2.0] * N_ACT
     assert [k for k in loss.state_dict() if k.endswith("_action")] == ["min_action", "max_action"]
     assert torch.isfinite(loss(data)["loss_qvalue"])
+    # its state_dict loads into a loss built as it was once set_keys names the key, and the error
+    # before says so (PyTorch's alone named two unexpected keys)
+    fresh = build()
+    with pytest.raises(RuntimeError, match=r"min_action, max_action\) are in the state_dict, but this loss has not read them "
+                       r"from its Composite action_spec at its action key 'action': call set_keys\(action=...\)"):
+        fresh.load_state_dict(loss.state_dict())
+    fresh.set_keys(action=key)
+    fresh.load_state_dict(loss.state_dict())
+    assert all(torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), loss.state_dict().values()))
     loss.set_keys(action="action")  # back to the default key, whose bounds are not the modules'
     assert loss.min_action is None
     with pytest.raises(ValueError, match=r"BCQLoss has action bounds \(\[-1.0, -1.0\], \[1.0, 1.0\]\) but its BCQPerturbation "
