@@ -77,10 +77,17 @@ def test_make_datasets_makes_the_grids_generator_v2_files(tmp_path):
         # (v3 would cut one a worker)
         assert int(f["timeouts"][:].sum()) == 2 * 16 and not f["terminals"][:].any()
     assert (meta["generator_version"], meta["size"], meta["seed"], meta["workers"]) == (2, 300, 0, 2)
-    assert f"{path}: generator v2, {meta['cpu']}, return mean {meta['return_mean']}" in out.stdout.splitlines()
+    import torch
+
+    kernels = torch.backends.cpu.get_cpu_capability()
+    assert (f"{path}: generator v2, {meta['cpu']}, return mean {meta['return_mean']} (torch's kernels in this call: "
+            f"{kernels})") in out.stdout.splitlines()
     # the grid's hopper runs are listed beside it, none on this 300-row file
     assert "runs on v2, " in out.stdout and "<- this file" not in out.stdout
     # a file that is there is kept as it is, and the worktree is gone
-    again = subprocess.run(script, env=env, capture_output=True, text=True, timeout=300)
+    # (and the kernels named are those the call's settings give: hopper's AMD file needs AVX2's)
+    avx2 = {"ATEN_CPU_CAPABILITY": "avx2"} if kernels in ("AVX2", "AVX512") else {}
+    again = subprocess.run(script, env={**env, **avx2}, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and f"{path} is there: not made again" in again.stdout
+    assert f"(torch's kernels in this call: {'AVX2' if avx2 else kernels})" in again.stdout
     assert subprocess.run(["git", "-C", str(ROOT), "worktree", "list"], capture_output=True, text=True).stdout == worktrees
