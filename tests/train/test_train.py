@@ -598,6 +598,37 @@ def test_a_restart_from_step_0_moves_the_earlier_trainings_logs_aside(tmp_path, 
     assert csv(run_dir / "logs") == ["15", "30", "45", "60"] and not (run_dir / "logs.previous.2").exists()
 
 
+def test_a_restart_from_step_0_moves_the_earlier_result_aside(tmp_path, hopper_data, monkeypatch):
+    # a copy with the result but not its row, and no checkpoint, trains again from step 0; killed
+    # after its own row at that step and before its result, the earlier result read as its own
+    cfg = tiny(tmp_path, steps=30)
+    first = train(cfg, hopper_data)
+    files = RunFiles(cfg.run_dir())
+    rows = files.read_evals()
+    files.checkpoint.unlink()
+    files.write_evals(rows[:-1])
+    assert files.status() == "restart"
+    monkeypatch.setattr(loop, "_learnt_coefficients", lambda loss: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(KeyboardInterrupt):  # stopped between the last row and the result
+        train(cfg, hopper_data)
+    monkeypatch.undo()
+    assert [row["step"] for row in files.read_evals()] == [15, 30] and files.finished_result(30) is None
+    assert json.loads(files.previous_result.read_text()) == first and files.status() == "interrupted"
+    again = train(cfg, hopper_data)  # from its checkpoint at 30: its result, the earlier one set aside
+    assert files.finished_result(30) == again and again["final_score"] == first["final_score"]
+    assert again["previous_evals"] == {"rows": 1, "reproduced": 1} and not files.previous_result.exists()
+    # a second restart keeps the next one apart, and one that has not re-done its rows keeps it
+    for kept in ("result.previous.json", "result.previous.1.json"):
+        files.checkpoint.unlink(missing_ok=True)
+        files.write_evals(rows[:1])
+        files.write_json(files.result, first)  # (its row lost, as above)
+        monkeypatch.setattr(loop, "make_update", counting_updates([], die_after=5))
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg, hopper_data)
+        monkeypatch.undo()
+        assert json.loads((files.dir / kept).read_text()) == first and not files.result.exists()
+
+
 def test_run_restarted_without_checkpoint_reproduces_and_keeps_its_earlier_evaluations(tmp_path, hopper_data):
     cfg = tiny(tmp_path, steps=45)
     train(cfg, hopper_data)

@@ -20,6 +20,9 @@ A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
                      checkpoint, where they did not reproduce evals.previous.jsonl
                      (where they did, the rows beyond it join evals.previous.jsonl)
     result.json      the final summary, written when the run finishes
+    result.previous.json, result.previous.N.json
+                     an earlier training's result.json, moved aside by a restart from
+                     step 0 (gone once the restart has reproduced its rows)
     logs/            the TorchRL logger's output (CSV by default)
     logs.previous/, logs.previous.N/
                      an earlier training's logs/, moved aside by a restart from step 0
@@ -323,6 +326,7 @@ class RunFiles:
         self.result = self.dir / "result.json"
         self.previous = self.dir / "evals.previous.jsonl"
         self.previous_config = self.dir / "config.previous.json"
+        self.previous_result = self.dir / "result.previous.json"
 
     @staticmethod
     def _read_json(path: Path) -> dict | None:
@@ -1133,6 +1137,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
             _keep_to_redo(files, earlier, saved)
             files.write_evals([])
         _keep_earlier_logs(files)  # and logs/ this training's lines only (TorchRL's CSVs append)
+        _keep_earlier_result(files)  # and result.json none but this training's
     # a restart on another file of its dataset (made again, on another machine, say) cannot
     # reproduce the earlier training's rows: they are kept, not compared
     other_data = {}
@@ -1309,6 +1314,7 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
     if previous and not other_data and all(same):  # re-done and reproduced: the result records it
         files.previous.unlink()
         files.previous_config.unlink(missing_ok=True)
+        files.previous_result.unlink(missing_ok=True)
     return result
 
 
@@ -1450,6 +1456,19 @@ def _keep_earlier_logs(files: RunFiles) -> Path | None:
         return None
     kept = next(path for i in itertools.count() if not (path := files.dir / ("logs.previous" + (f".{i}" if i else ""))).exists())
     logs.rename(kept)
+    return kept
+
+
+def _keep_earlier_result(files: RunFiles) -> Path | None:
+    """Moves an earlier training's ``result.json`` (a run started again from step 0, without its
+    checkpoint: its result was at a smaller budget, or its row was lost) to the first free
+    ``result.previous.json``, ``result.previous.1.json``, ...: beside this training's rows it
+    would read as their result once they reach its step. Returns where it went (None: none)."""
+    if not files.result.exists():
+        return None
+    kept = next(path for i in itertools.count()
+                if not (path := files.dir / ("result.previous" + (f".{i}" if i else "") + ".json")).exists())
+    files.result.rename(kept)
     return kept
 
 
