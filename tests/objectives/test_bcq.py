@@ -624,6 +624,9 @@ def test_a_composite_spec_is_read_at_the_action_key_set_keys_names():
     with pytest.raises(RuntimeError, match=r"min_action, max_action\) are in the state_dict, but this loss has not read them "
                        r"from its Composite action_spec at its action key 'action': call set_keys\(action=...\)"):
         fresh.load_state_dict(loss.state_dict())
+    # strict=False ignores them, as PyTorch ignores unexpected keys (the hook refused that load too)
+    assert fresh.load_state_dict(loss.state_dict(), strict=False).unexpected_keys == ["min_action", "max_action"]
+    assert fresh.min_action is None
     fresh.set_keys(action=key)
     fresh.load_state_dict(loss.state_dict())
     assert all(torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), loss.state_dict().values()))

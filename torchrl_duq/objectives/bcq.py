@@ -455,7 +455,6 @@ class BCQLoss(LossModule):
         self.register_buffer("max_action", high)
         if self._action_spec is not None:
             self._read_spec_bounds(strict=False)
-        self._register_load_state_dict_pre_hook(self._name_pending_bounds)
         self.num_qvalue_nets = num_qvalue_nets
         self.lmbda = float(lmbda)
         self.num_samples = int(num_samples)
@@ -497,15 +496,20 @@ class BCQLoss(LossModule):
         device = next(iter(self.parameters()), low).device
         self.min_action, self.max_action = low.to(device), high.to(device)
 
-    def _name_pending_bounds(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+    def load_state_dict(self, state_dict, *args, **kwargs):
         # a state_dict saved after set_keys(action=...) read a Composite spec's bounds, loaded into a
-        # loss that has not read them yet: PyTorch's "unexpected keys" alone does not say why
-        if self.min_action is None and f"{prefix}min_action" in state_dict:
-            error_msgs.append(
-                f"its action bounds (min_action, max_action) are in the state_dict, but this loss has not "
-                f"read them from its Composite action_spec at its action key {self.tensor_keys.action!r}: call "
-                "set_keys(action=...) as the saved loss had it before load_state_dict"
+        # loss that has not read them yet: PyTorch's "unexpected keys" alone does not say why (a
+        # strict=False load leaves them out, as it leaves any unexpected key: a load_state_dict
+        # pre-hook is told strict=True whatever the caller gave, and refused that load too)
+        strict = kwargs.get("strict", args[0] if args else True)
+        if strict and self.min_action is None and "min_action" in state_dict:
+            raise RuntimeError(
+                f"Error(s) in loading state_dict for {type(self).__name__}: its action bounds (min_action, "
+                "max_action) are in the state_dict, but this loss has not read them from its Composite "
+                f"action_spec at its action key {self.tensor_keys.action!r}: call set_keys(action=...) as "
+                "the saved loss had it before load_state_dict"
             )
+        return super().load_state_dict(state_dict, *args, **kwargs)
 
     def _check_network_keys(self) -> None:
         """The loss feeds its actor and Q networks ``(observation, action)`` under its
