@@ -629,6 +629,27 @@ def test_a_restart_from_step_0_moves_the_earlier_result_aside(tmp_path, hopper_d
         assert json.loads((files.dir / kept).read_text()) == first and not files.result.exists()
 
 
+def test_a_restart_extending_a_run_past_its_budget_reproduces_its_result_there(tmp_path, hopper_data, monkeypatch):
+    # a run finished at 30, copied without its checkpoint and extended to 60: stopped at 45 once
+    # it had reproduced the rows to 30, the earlier result is the run's at 30 again (aside, a
+    # sweep of 30 steps failed the run: a checkpoint beyond its steps)
+    from torchrl_duq.sweep import run_standing
+
+    cfg = tiny(tmp_path, steps=30)
+    first = train(cfg, hopper_data)
+    files = RunFiles(cfg.run_dir())
+    files.checkpoint.unlink()
+    monkeypatch.setattr(loop, "make_update", counting_updates([], die_after=50))
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny(tmp_path, steps=60), hopper_data)
+    monkeypatch.undo()
+    assert [row["step"] for row in files.read_evals()] == [15, 30, 45] and not files.previous_result.exists()
+    assert files.finished_result(30) == first and run_standing(cfg.validate()) == ("finished", {})
+    assert train(cfg, hopper_data) == first
+    longer = train(tiny(tmp_path, steps=60), hopper_data)
+    assert longer["steps"] == 60 and longer["previous_evals"] == {"rows": 2, "reproduced": 2}
+
+
 def test_run_restarted_without_checkpoint_reproduces_and_keeps_its_earlier_evaluations(tmp_path, hopper_data):
     cfg = tiny(tmp_path, steps=45)
     train(cfg, hopper_data)

@@ -22,7 +22,8 @@ A run lives in one directory (see :meth:`TrainConfig.run_dir`)::
     result.json      the final summary, written when the run finishes
     result.previous.json, result.previous.N.json
                      an earlier training's result.json, moved aside by a restart from
-                     step 0 (gone once the restart has reproduced its rows)
+                     step 0 (gone once the restart has reproduced its rows; back as
+                     result.json once it has reproduced those to the result's step)
     logs/            the TorchRL logger's output (CSV by default)
     logs.previous/, logs.previous.N/
                      an earlier training's logs/, moved aside by a restart from step 0
@@ -1228,6 +1229,8 @@ def _train(cfg: TrainConfig, files: RunFiles, replay_buffer) -> dict[str, Any]:
         sums, terms, count, interval_s, tic = {}, {}, 0, 0.0, time.perf_counter()
         checkpoint()
         files.write_evals(evals)
+        if not other_data:
+            _restore_earlier_result(files, evals)
         if logger is not None:
             # after the checkpoint: a run resumed from it logs each step at most once (killed
             # between the two, the evaluation's log line is lost; evals.jsonl keeps its row)
@@ -1470,6 +1473,26 @@ def _keep_earlier_result(files: RunFiles) -> Path | None:
                 if not (path := files.dir / ("result.previous" + (f".{i}" if i else "") + ".json")).exists())
     files.result.rename(kept)
     return kept
+
+
+def _restore_earlier_result(files: RunFiles, evals: list[dict]) -> None:
+    """Puts ``result.previous.json`` back as ``result.json`` once this training has reproduced the
+    earlier training's rows to that result's step, its own row there among them: a run extended
+    from step 0 past a smaller budget (a copy without its checkpoint) is finished at that budget
+    again, as one resumed from its checkpoint is (a sweep of that budget failed it: a checkpoint
+    beyond its steps). A result without its row, or not made from those rows, stays aside."""
+    if files.result.exists() or not files.previous_result.exists():
+        return
+    earlier = files._read_json(files.previous_result)
+    steps = earlier.get("steps")
+    rows = [p for p in files.read_previous() if p["step"] <= steps]
+    redone = {row["step"]: row for row in evals}
+    if not rows or rows[-1]["step"] != steps or not all(p["step"] in redone and _same_row(p, redone[p["step"]]) for p in rows):
+        return
+    if (earlier.get("final_score"), earlier.get("final_return"), earlier.get("best_score")) != (
+            rows[-1]["score_mean"], rows[-1]["return_mean"], max(p["score_mean"] for p in rows)):
+        return  # another training's result, set aside beside these rows
+    files.previous_result.rename(files.result)
 
 
 def _make_logger(cfg: TrainConfig, files: RunFiles, state: dict | None):
