@@ -650,6 +650,18 @@ def test_a_restart_extending_a_run_past_its_budget_reproduces_its_result_there(t
     assert longer["steps"] == 60 and longer["previous_evals"] == {"rows": 2, "reproduced": 2}
 
 
+def test_an_unreadable_earlier_result_stays_aside_and_training_goes_on(tmp_path):
+    # a result.previous.json cut by an edit, or of another shape, is not put back and does not
+    # stop the training at an evaluation (its own result.json is written at its end)
+    files = RunFiles(tmp_path / "run")
+    files.dir.mkdir()
+    rows = [{"step": 15, "score_mean": 1.0, "return_mean": 2.0}]
+    for text in ('{"steps": 15, "final_sc', '[15]', '{"final_score": 1.0}'):
+        files.previous_result.write_text(text)
+        loop._restore_earlier_result(files, rows)
+        assert files.previous_result.read_text() == text and not files.result.exists()
+
+
 def test_run_restarted_without_checkpoint_reproduces_and_keeps_its_earlier_evaluations(tmp_path, hopper_data):
     cfg = tiny(tmp_path, steps=45)
     train(cfg, hopper_data)

@@ -1483,8 +1483,13 @@ def _restore_earlier_result(files: RunFiles, evals: list[dict]) -> None:
     beyond its steps). A result without its row, or not made from those rows, stays aside."""
     if files.result.exists() or not files.previous_result.exists():
         return
-    earlier = files._read_json(files.previous_result)
-    steps = earlier.get("steps")
+    try:
+        earlier = files._read_json(files.previous_result)
+    except RunFileError:
+        return  # left aside as it is: this training's own result.json will be written
+    steps = earlier.get("steps") if isinstance(earlier, dict) else None
+    if not isinstance(steps, int):
+        return
     rows = [p for p in files.read_previous() if p["step"] <= steps]
     redone = {row["step"]: row for row in evals}
     if not rows or rows[-1]["step"] != steps or not all(p["step"] in redone and _same_row(p, redone[p["step"]]) for p in rows):
