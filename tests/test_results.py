@@ -77,9 +77,10 @@ def test_make_datasets_makes_the_grids_generator_v2_files(tmp_path):
         # (v3 would cut one a worker)
         assert int(f["timeouts"][:].sum()) == 2 * 16 and not f["terminals"][:].any()
     assert (meta["generator_version"], meta["size"], meta["seed"], meta["workers"]) == (2, 300, 0, 2)
-    import torch
-
-    kernels = torch.backends.cpu.get_cpu_capability()
+    # the kernels torch takes under the script's settings (env), not this process's: pytest run
+    # under ATEN_CPU_CAPABILITY=avx2 on an AVX-512 machine gives AVX2 here and AVX512 there
+    kernels = subprocess.run([sys.executable, "-c", "import torch; print(torch.backends.cpu.get_cpu_capability())"],
+                             env=env, capture_output=True, text=True, check=True).stdout.strip()
     assert (f"{path}: generator v2, {meta['cpu']}, return mean {meta['return_mean']} (torch's kernels in this call: "
             f"{kernels})") in out.stdout.splitlines()
     # the grid's hopper runs are listed beside it, none on this 300-row file
