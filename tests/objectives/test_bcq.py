@@ -55,10 +55,47 @@ def make_data(n=64, obs_key="observation", action_key="action", reward_key="rewa
 def test_forward_keys_and_finite():
     loss = make_loss()
     loss.make_value_estimator(gamma=0.99)
-    out = loss(make_data())
+    data = make_data()
+    torch.manual_seed(5)
+    out = loss(data)
     assert {"loss_actor", "loss_qvalue", "loss_vae"} <= set(out.keys())
     assert all(torch.isfinite(v).all() for v in out.values())
     assert set(loss.in_keys) >= {"observation", "action", ("next", "observation"), ("next", "reward")}
+    # the values, recomputed here from the real modules (BCQVAE, each Q network called on its own)
+    # with the same draws: the VAE's reparameterised noise, the target's clipped latents for
+    # num_samples=10 actions per next state, then the actor's latent
+    n, k, vae = 64, loss.num_samples, loss.vae_network
+    obs, action, next_obs = data["observation"], data["action"], data["next", "observation"]
+
+    def q(params, j, s, a):
+        with params[j].to_module(loss.qvalue_network):
+            return loss.qvalue_network(TensorDict({"observation": s, "action": a}, s.shape[:-1]))["state_action_value"][..., 0]
+
+    def perturb(params, s, a):
+        with params.to_module(loss.actor_network):
+            return loss.actor_network(TensorDict({"observation": s, "action": a}, s.shape[:-1]))["action"]
+
+    torch.manual_seed(5)
+    with torch.no_grad():
+        mean, log_std = vae.encoder(torch.cat([obs, action], -1)).chunk(2, -1)
+        std = log_std.clamp(-4, 15).exp()
+        recon = vae.decode(obs, mean + std * torch.randn(n, vae.latent_dim))
+        z = torch.randn(n, k, vae.latent_dim).clamp(-0.5, 0.5)
+        z_actor = torch.randn(n, vae.latent_dim).clamp(-0.5, 0.5)
+        rep = next_obs.unsqueeze(1).expand(n, k, N_OBS)
+        a_next = perturb(loss.target_actor_network_params, rep, vae.decode(rep, z))
+        q1, q2 = (q(loss.target_qvalue_network_params, j, rep, a_next) for j in (0, 1))
+        y = data["next", "reward"][:, 0] + 0.99 * (0.75 * torch.minimum(q1, q2) + 0.25 * torch.maximum(q1, q2)).max(1).values
+        pred = torch.stack([q(loss.qvalue_network_params, j, obs, action) for j in (0, 1)])
+        kl = 0.5 * (mean**2 + std**2 - 1 - torch.log(std**2))
+        a_actor = perturb(loss.actor_network_params, obs, vae.decode(obs, z_actor))
+        actor_q = q(loss.qvalue_network_params, 0, obs, a_actor)
+    torch.testing.assert_close(out["target_value"], y.mean())
+    torch.testing.assert_close(out["loss_qvalue"], ((pred - y) ** 2).sum(0).mean())
+    torch.testing.assert_close(out["pred_value"], pred.mean())
+    torch.testing.assert_close(out["loss_vae"], ((recon - action) ** 2).mean(-1).mean() + 0.5 * kl.mean(-1).mean())
+    torch.testing.assert_close(out["loss_actor"], -actor_q.mean())
+    torch.testing.assert_close(data["td_error"], (pred - y).abs().max(0).values)
 
 
 def test_loss_decreases_on_toy_problem():
@@ -255,11 +292,35 @@ def test_policy_actions_inside_action_spec():
     qvalue = ValueOperator(MLP(N_OBS + N_ACT, 1, num_cells=(16,)), in_keys=["observation", "action"])
     loss = BCQLoss(actor, qvalue, BCQVAE(N_OBS, N_ACT, num_cells=(16,), bounds=(low, high)), action_spec=spec)
     policy = loss.make_policy(num_samples=5)
+    vae, net = loss.vae_network, actor.module.net
+
+    def by_hand(obs, seed):
+        # 5 VAE candidates per state (clipped latents), each moved by at most phi * half-width and
+        # clipped into [low, high]; the one of the largest Q_1, computed with Q_1's own parameters
+        torch.manual_seed(seed)
+        flat = obs.reshape(-1, N_OBS)
+        rep = flat.unsqueeze(1).expand(len(flat), 5, N_OBS)
+        with torch.no_grad():
+            candidates = vae.decode(rep, torch.randn(len(flat), 5, vae.latent_dim).clamp(-0.5, 0.5))
+            moved = candidates + 0.5 * (high - low) / 2 * torch.tanh(net(torch.cat([rep, candidates], -1)))
+            moved = torch.maximum(torch.minimum(moved, high), low)
+            with loss.qvalue_network_params[0].to_module(qvalue):
+                q1 = qvalue(TensorDict({"observation": rep, "action": moved}, [len(flat), 5]))["state_action_value"][..., 0]
+        return moved[torch.arange(len(flat)), q1.argmax(1)].reshape(*obs.shape[:-1], N_ACT)
+
     # Unbatched and batched inputs, as an env rollout and a batch give them.
-    single = policy(TensorDict({"observation": 10 * torch.randn(N_OBS)}, []))["action"]
+    obs = 10 * torch.randn(N_OBS)
+    torch.manual_seed(1)
+    single = policy(TensorDict({"observation": obs}, []))["action"]
     assert single.shape == (N_ACT,) and spec.is_in(single)
-    batch = policy(TensorDict({"observation": 10 * torch.randn(2, 50, N_OBS)}, [2, 50]))["action"]
+    torch.testing.assert_close(single, by_hand(obs, 1), rtol=0, atol=1e-6)
+    obs = 10 * torch.randn(2, 50, N_OBS)
+    torch.manual_seed(2)
+    batch = policy(TensorDict({"observation": obs}, [2, 50]))["action"]
     assert batch.shape == (2, 50, N_ACT) and spec.is_in(batch)
+    torch.testing.assert_close(batch, by_hand(obs, 2), rtol=0, atol=1e-6)
+    # states this far out give actions on the bounds themselves (the clip of the perturbation)
+    assert bool(((batch == low) | (batch == high)).any())
 
 
 def test_policy_in_env_rollout():
