@@ -231,6 +231,14 @@ class TestLloyd:
         init = torch.tensor([[0.0, 0.0], [1.0, 1.0], [100.0, 100.0]])  # the last wins no point
         km = KMeans(3, init=init, seed=0).fit(x)
         assert sorted(km.counts_.tolist()) == [50, 50, 50]
+        # repaired into the three groups themselves: each centre its group's mean, and the
+        # inertia the groups' own squared spread
+        truth = torch.arange(150) // 50
+        assert same_partition(km.labels_, truth)
+        means = torch.stack([x[truth == i].mean(0) for i in range(3)])
+        torch.testing.assert_close(km.cluster_centers_, means[km.labels_[[0, 50, 100]].argsort()], atol=1e-5, rtol=0)
+        spread = sum(float((x[truth == i] - means[i]).double().square().sum()) for i in range(3))
+        assert km.inertia_ == pytest.approx(spread, rel=1e-4)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -271,6 +279,15 @@ class TestMiniBatch:
         km = KMeans(3, init=init, algorithm="minibatch", batch_size=4096, seed=0).fit(x)
         assert km.n_iter_ >= 25  # one epoch is ceil(100000 / 4096) = 25 steps
         assert (km.counts_ > 0).all()
+        # the counts and inertia are those of the centres' own labelling
+        assert torch.equal(km.predict(x), km.labels_)
+        assert torch.equal(km.counts_, torch.bincount(km.labels_, minlength=3))
+        assert km.inertia_ == pytest.approx(float((x - km.cluster_centers_[km.labels_]).double().square().sum()), rel=1e-5)
+        # three live centres split the cloud about as well as Lloyd's from k-means++ (92658 here);
+        # two dead centres leave the one-centre inertia (~2 * 100000), one dead centre ~136000
+        lloyd = KMeans(3, seed=0).fit(x)
+        assert km.inertia_ < 1.2 * lloyd.inertia_
+        assert km.counts_.min() > 0.2 * len(x)  # each centre holds a share of the cloud, not a stray point
 
 
 class TestErrors:
