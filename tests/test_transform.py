@@ -162,6 +162,21 @@ class TestExactValues:
         duq = DUQTransform(n_clusters=3, normalize=False, seed=0).fit(x)
         truth = torch.cdist(x.double(), (duq.cluster_centers_ + duq.loc_).double()).argmin(1)
         assert torch.equal(duq.predict(x), truth)
+        # the fit itself is the clustering of the same states moved to the origin in float64, where
+        # nothing cancels (scikit-learn's, 10 starts): the same partition, inertia and centres
+        # (cancelled float32 scores near 1000 would merge or split the groups)
+        from sklearn.cluster import KMeans as SkKMeans
+
+        sk = SkKMeans(3, n_init=10, random_state=0).fit((x.double() - 1000.0).numpy())
+        labels, ref = duq.predict(x), torch.from_numpy(sk.labels_)
+        assert len(set(zip(labels.tolist(), ref.tolist()))) == 3  # one-to-one: the same partition
+        assert sorted(duq.counts_.tolist()) == sorted(torch.bincount(ref).tolist()) == [100, 100, 100]
+        assert float(duq.inertia_) == pytest.approx(sk.inertia_, rel=1e-4)
+        order = [int(ref[labels == j][0]) for j in range(3)]  # scikit-learn's cluster of our cluster j
+        torch.testing.assert_close((duq.cluster_centers_ + duq.loc_).double(),
+                                   torch.from_numpy(sk.cluster_centers_[order]) + 1000.0, atol=1e-3, rtol=0)
+        # equal counts: no region is rarer than another, so every weight is 1 (c_max = c_min)
+        torch.testing.assert_close(duq.weights_, torch.ones(3))
 
     def test_weight_on_current(self):
         td, group, _ = hand_built()
@@ -390,7 +405,7 @@ class TestCache:
         torch.testing.assert_close(searched(td[batch["index"]].clone())["next", "reward"], batch["next", "reward"])
 
     def test_refit_on_the_same_buffer_and_a_loaded_clone(self):
-        td, _, _ = hand_built()
+        td, _, next_group = hand_built()
         rb = full_buffer(td)
         first = DUQTransform(n_clusters=3, seed=0).fit(rb)
         clone = DUQTransform(n_clusters=3)
@@ -398,6 +413,9 @@ class TestCache:
         rb.append_transform(clone)
         batch = rb.sample()
         torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * first.weight(batch).unsqueeze(1))
+        # the hand-built rewards times the weights of the s' groups (10, 30, 60 states: Eq. 7)
+        shaped = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), shaped)
         # a refit (another seed and range) replaces the column; the clone's codes no longer pass,
         # and it searches every row, without the warning meant for a column of other states
         second = DUQTransform(n_clusters=3, sigmoid_range=(-1.0, 1.0), seed=1).fit(rb)
@@ -405,6 +423,9 @@ class TestCache:
             warnings.simplefilter("error")
             batch = rb.sample()
         torch.testing.assert_close(batch["next", "reward"], batch["next", "reward_original"] * clone.weight(batch).unsqueeze(1))
+        # still the first fit's weights (range (-10, 25)), not those of the refit's range (-1, 1)
+        shaped = td["next", "reward"][batch["index"]].squeeze(1) * expected_weight(next_group[batch["index"]])
+        torch.testing.assert_close(batch["next", "reward"].squeeze(1), shaped)
         assert second.fit_token_ != clone.fit_token_
 
     def test_a_fit_of_other_n_clusters_replaces_the_column_unless_given_its_own(self, monkeypatch):
