@@ -105,7 +105,7 @@ def test_minari_values_match_file(minari_dir, episodes):
     assert td["episode"].tolist() == [0] * 5 + [1] * 7 + [2] * 4
 
 
-def test_terminated_and_truncated_kept_apart(d4rl_file):
+def test_terminated_and_truncated_kept_apart(d4rl_file, episodes):
     td = _storage(load_dataset(d4rl_file))
     term, trunc = td["next", "terminated"][:, 0], td["next", "truncated"][:, 0]
     assert term.nonzero().squeeze(-1).tolist() == [4]
@@ -114,8 +114,12 @@ def test_terminated_and_truncated_kept_apart(d4rl_file):
     # Root-level flags exist (as in TorchRL's dataset buffers) and are all False.
     for key in ("done", "terminated", "truncated"):
         assert td[key].shape == (16, 1) and not td[key].any()
-    # A truncated step keeps its real next state (TorchRL's D4RL loader zeroes it).
+    # A truncated step keeps its real next state (TorchRL's D4RL loader zeroes it): the episode's
+    # last observation, as are the terminated row 4's and the cut row 15's (float32, as D4RL stores them)
     assert td["next", "observation"][11].abs().sum() > 0
+    for row, episode in zip((4, 11, 15), episodes):
+        last = torch.from_numpy(episode["observations"][-1].astype(np.float32))
+        torch.testing.assert_close(td["next", "observation"][row], last, rtol=0, atol=0)
 
 
 def test_a_minari_0_4_dataset_keeps_its_metadata_in_root_attributes(tmp_path, minari_dir):
