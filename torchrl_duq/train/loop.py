@@ -1449,6 +1449,11 @@ def _compare_with_previous(files: RunFiles, row: dict) -> None:
         )
 
 
+def _first_free(folder: Path, stem: str, suffix: str = "") -> Path:
+    """The first of ``stem + suffix``, ``stem.1 + suffix``, ... in ``folder`` that does not exist."""
+    return next(path for i in itertools.count() if not (path := folder / f"{stem}{f'.{i}' if i else ''}{suffix}").exists())
+
+
 def _keep_earlier_logs(files: RunFiles) -> Path | None:
     """Moves an earlier training's ``logs/`` (a run started again from step 0, without its
     checkpoint) to the first free ``logs.previous``, ``logs.previous.1``, ...: TorchRL's CSV logger
@@ -1457,7 +1462,7 @@ def _keep_earlier_logs(files: RunFiles) -> Path | None:
     logs = files.dir / "logs"
     if not logs.is_dir() or not any(logs.iterdir()):
         return None
-    kept = next(path for i in itertools.count() if not (path := files.dir / ("logs.previous" + (f".{i}" if i else ""))).exists())
+    kept = _first_free(files.dir, "logs.previous")
     logs.rename(kept)
     return kept
 
@@ -1469,8 +1474,7 @@ def _keep_earlier_result(files: RunFiles) -> Path | None:
     would read as their result once they reach its step. Returns where it went (None: none)."""
     if not files.result.exists():
         return None
-    kept = next(path for i in itertools.count()
-                if not (path := files.dir / ("result.previous" + (f".{i}" if i else "") + ".json")).exists())
+    kept = _first_free(files.dir, "result.previous", ".json")
     files.result.rename(kept)
     return kept
 
